@@ -1,0 +1,68 @@
+"""Controllers that turn per-world commands into actuator controls, batched in Warp."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from hmg_warp.kernels import control as _k
+from hmg_warp.robot import BASE_JOINTS, G1
+from hmg_warp.sim import Sim
+
+__all__ = ["FloatingBaseController"]
+
+
+class FloatingBaseController:
+    """Drives the floating G1's base by a [vx, vy, yaw_rate, z] command per world.
+
+    vx, vy are in the base's heading frame [m/s], yaw_rate [rad/s], z the pelvis height [m]
+    (approached at ``z_rate_m_s``). The command is integrated into base targets every physics
+    step (a pre-step hook of the Sim, so it is part of the captured CUDA graph) and servoed by
+    the base's position and velocity actuators.
+    """
+
+    def __init__(self, robot: G1, sim: Sim, z_rate_m_s: float = 0.5):
+        if robot.embodiment != "floating":
+            raise ValueError(f"robot: FloatingBaseController needs the floating G1, got {robot.embodiment!r}")
+        m = sim.mjm
+        self.sim = sim
+        self.z_rate_m_s = float(z_rate_m_s)
+        names = [m.actuator(a).name for a in range(m.nu)]
+        dev = sim.device
+        self._act_pos = wp.array([names.index(f"{j}_pos") for j in BASE_JOINTS], dtype=int, device=dev)
+        self._act_vel = wp.array([names.index(f"{j}_vel") for j in BASE_JOINTS], dtype=int, device=dev)
+        self._qadr = np.array([m.joint(j).qposadr[0] for j in BASE_JOINTS])
+        self.command = wp.zeros((sim.nworld, 4), dtype=float, device=dev)
+        self.target = wp.zeros((sim.nworld, 4), dtype=float, device=dev)
+        sim.add_pre_step(self._launch)
+
+    def reset_from_state(self):
+        """Targets := the current base pose, command := hold still at the current height."""
+        q = self.sim.qpos.numpy()[:, self._qadr]  # x, y, z, yaw
+        self.target.assign(q.astype(np.float32))
+        cmd = np.zeros((self.sim.nworld, 4), dtype=np.float32)
+        cmd[:, 3] = q[:, 2]
+        self.command.assign(cmd)
+
+    def set_command(self, cmd):
+        """(nworld, 4) or (4,) [vx, vy, yaw_rate, z]; numpy, or a Warp array copied in place."""
+        if isinstance(cmd, wp.array):
+            if cmd.shape != self.command.shape:
+                raise ValueError(f"cmd: expected shape {self.command.shape}, got {cmd.shape}")
+            wp.copy(self.command, cmd)
+            return
+        c = np.asarray(cmd, dtype=np.float32)
+        c = np.broadcast_to(c, (self.sim.nworld, 4)) if c.shape == (4,) else c
+        if c.shape != (self.sim.nworld, 4):
+            raise ValueError(f"cmd: expected shape ({self.sim.nworld}, 4) or (4,) as "
+                             f"[vx, vy, yaw_rate, z], got {c.shape}")
+        self.command.assign(np.ascontiguousarray(c))
+
+    def base_pose(self) -> np.ndarray:
+        """Current (nworld, 4) base x, y, z, yaw (host copy)."""
+        return self.sim.qpos.numpy()[:, self._qadr]
+
+    def _launch(self):
+        wp.launch(_k.floating_base_track, dim=self.sim.nworld, device=self.sim.device,
+                  inputs=[self.command, self.sim.dt_s, self.z_rate_m_s, self._act_pos, self._act_vel],
+                  outputs=[self.target, self.sim.ctrl])

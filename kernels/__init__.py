@@ -1,0 +1,1 @@
+"""Warp kernels of hmg_warp (installed as ``hmg_warp.kernels``)."""

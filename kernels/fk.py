@@ -1,0 +1,141 @@
+"""Batched forward kinematics and site Jacobians of a MuJoCo kinematic tree.
+
+Same conventions as ``mujoco.mj_kinematics`` / ``mj_jacSite``: bodies in tree order (a parent
+precedes its children), hinge and slide joints measured from ``qpos0``, free-joint angular
+dofs in the body frame. Warp's ``wp.quat`` is xyzw; inputs and outputs here are wxyz.
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+JNT_FREE = wp.constant(0)
+JNT_BALL = wp.constant(1)
+JNT_SLIDE = wp.constant(2)
+JNT_HINGE = wp.constant(3)
+
+
+@wp.func
+def _quat_wxyz(q: wp.quat) -> wp.vec4:
+    return wp.vec4(q[3], q[0], q[1], q[2])
+
+
+@wp.kernel
+def fk_bodies_sites(
+    # Model:
+    body_parentid: wp.array(dtype=int),
+    body_jntadr: wp.array(dtype=int),
+    body_jntnum: wp.array(dtype=int),
+    body_pos: wp.array(dtype=wp.vec3),
+    body_quat: wp.array(dtype=wp.quat),  # xyzw
+    jnt_type: wp.array(dtype=int),
+    jnt_qposadr: wp.array(dtype=int),
+    jnt_dofadr: wp.array(dtype=int),
+    jnt_pos: wp.array(dtype=wp.vec3),
+    jnt_axis: wp.array(dtype=wp.vec3),
+    qpos0: wp.array(dtype=float),
+    site_bodyid: wp.array(dtype=int),
+    site_pos: wp.array(dtype=wp.vec3),
+    site_quat: wp.array(dtype=wp.quat),  # xyzw
+    # In:
+    qpos: wp.array2d(dtype=float),
+    # Out:
+    xpos_out: wp.array2d(dtype=wp.vec3),
+    xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
+    xquat_work: wp.array2d(dtype=wp.quat),  # xyzw copy, read by children
+    site_xpos_out: wp.array2d(dtype=wp.vec3),
+    site_xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
+    dof_axis_out: wp.array2d(dtype=wp.vec3),  # world axis of each dof
+    dof_anchor_out: wp.array2d(dtype=wp.vec3),  # world point the rotational dofs turn about
+):
+    """World poses of every body and site, and world axes/anchors of every dof, per row."""
+    b = wp.tid()
+    nbody = body_parentid.shape[0]
+    xpos_out[b, 0] = wp.vec3(0.0)
+    xquat_work[b, 0] = wp.quat_identity()
+    xquat_out[b, 0] = wp.vec4(1.0, 0.0, 0.0, 0.0)
+    for i in range(1, nbody):
+        p = body_parentid[i]
+        ppos = xpos_out[b, p]
+        pquat = xquat_work[b, p]
+        pos = ppos + wp.quat_rotate(pquat, body_pos[i])
+        quat = wp.mul(pquat, body_quat[i])
+        for k in range(body_jntnum[i]):
+            j = body_jntadr[i] + k
+            t = jnt_type[j]
+            qa = jnt_qposadr[j]
+            da = jnt_dofadr[j]
+            if t == JNT_FREE:
+                pos = wp.vec3(qpos[b, qa], qpos[b, qa + 1], qpos[b, qa + 2])
+                quat = wp.normalize(wp.quat(qpos[b, qa + 4], qpos[b, qa + 5], qpos[b, qa + 6], qpos[b, qa + 3]))
+                dof_axis_out[b, da + 0] = wp.vec3(1.0, 0.0, 0.0)
+                dof_axis_out[b, da + 1] = wp.vec3(0.0, 1.0, 0.0)
+                dof_axis_out[b, da + 2] = wp.vec3(0.0, 0.0, 1.0)
+                dof_axis_out[b, da + 3] = wp.quat_rotate(quat, wp.vec3(1.0, 0.0, 0.0))
+                dof_axis_out[b, da + 4] = wp.quat_rotate(quat, wp.vec3(0.0, 1.0, 0.0))
+                dof_axis_out[b, da + 5] = wp.quat_rotate(quat, wp.vec3(0.0, 0.0, 1.0))
+                for r in range(6):
+                    dof_anchor_out[b, da + r] = pos
+            elif t == JNT_BALL:
+                anchor = pos + wp.quat_rotate(quat, jnt_pos[j])
+                qloc = wp.normalize(wp.quat(qpos[b, qa + 1], qpos[b, qa + 2], qpos[b, qa + 3], qpos[b, qa]))
+                quat = wp.normalize(wp.mul(quat, qloc))
+                pos = anchor - wp.quat_rotate(quat, jnt_pos[j])
+                # Ball dofs are the child frame's axes (MuJoCo's cdof for mjJNT_BALL).
+                dof_axis_out[b, da + 0] = wp.quat_rotate(quat, wp.vec3(1.0, 0.0, 0.0))
+                dof_axis_out[b, da + 1] = wp.quat_rotate(quat, wp.vec3(0.0, 1.0, 0.0))
+                dof_axis_out[b, da + 2] = wp.quat_rotate(quat, wp.vec3(0.0, 0.0, 1.0))
+                for r in range(3):
+                    dof_anchor_out[b, da + r] = anchor
+            elif t == JNT_HINGE:
+                anchor = pos + wp.quat_rotate(quat, jnt_pos[j])
+                axis = wp.quat_rotate(quat, jnt_axis[j])
+                dof_axis_out[b, da] = axis
+                dof_anchor_out[b, da] = anchor
+                qloc = wp.quat_from_axis_angle(jnt_axis[j], qpos[b, qa] - qpos0[qa])
+                quat = wp.normalize(wp.mul(quat, qloc))
+                pos = anchor - wp.quat_rotate(quat, jnt_pos[j])
+            else:  # slide
+                axis = wp.quat_rotate(quat, jnt_axis[j])
+                dof_axis_out[b, da] = axis
+                dof_anchor_out[b, da] = pos + wp.quat_rotate(quat, jnt_pos[j])
+                pos = pos + axis * (qpos[b, qa] - qpos0[qa])
+        xpos_out[b, i] = pos
+        xquat_work[b, i] = quat
+        xquat_out[b, i] = _quat_wxyz(quat)
+    for s in range(site_bodyid.shape[0]):
+        bid = site_bodyid[s]
+        q = xquat_work[b, bid]
+        site_xpos_out[b, s] = xpos_out[b, bid] + wp.quat_rotate(q, site_pos[s])
+        site_xquat_out[b, s] = _quat_wxyz(wp.normalize(wp.mul(q, site_quat[s])))
+
+
+@wp.kernel
+def site_jacobian(
+    # Model:
+    dof_rot: wp.array(dtype=int),  # 1 for rotational dofs, 0 for translational
+    site_ids: wp.array(dtype=int),  # (S,) sites to differentiate
+    site_dof_mask: wp.array2d(dtype=int),  # (nsite, nv): dof moves the site
+    # In:
+    site_xpos: wp.array2d(dtype=wp.vec3),
+    dof_axis: wp.array2d(dtype=wp.vec3),
+    dof_anchor: wp.array2d(dtype=wp.vec3),
+    # Out:
+    jacp_out: wp.array4d(dtype=float),  # (B, S, 3, nv)
+    jacr_out: wp.array4d(dtype=float),  # (B, S, 3, nv)
+):
+    """Translational and rotational Jacobian columns of one (row, site, dof)."""
+    b, k, d = wp.tid()
+    s = site_ids[k]
+    jp = wp.vec3(0.0)
+    jr = wp.vec3(0.0)
+    if site_dof_mask[s, d] != 0:
+        axis = dof_axis[b, d]
+        if dof_rot[d] != 0:
+            jr = axis
+            jp = wp.cross(axis, site_xpos[b, s] - dof_anchor[b, d])
+        else:
+            jp = axis
+    for r in range(3):
+        jacp_out[b, k, r, d] = jp[r]
+        jacr_out[b, k, r, d] = jr[r]

@@ -1,0 +1,1 @@
+"""Task scenes of hmg_warp (installed as ``hmg_warp.tasks``)."""
