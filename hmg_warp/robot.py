@@ -269,6 +269,7 @@ def _add_hand(spec: mujoco.MjSpec, side: str):
     eq = spec.add_equality(name=f"{side}_hand_coupling", type=mujoco.mjtEq.mjEQ_JOINT,
                            name1=f"{side}_hand_finger_b_joint", name2=f"{side}_hand_finger_a_joint")
     eq.data[:5] = [0.0, 1.0, 0.0, 0.0, 0.0]
+    eq.solref = [0.01, 1.0]  # stiffer than the default: the fingers move as one
     link.add_site(name=f"{side}_hand", pos=[0.155, 0.0, 0.0], size=[0.01, 0.01, 0.01])
     act = spec.add_actuator(name=f"{side}_hand", target=f"{side}_hand_finger_a_joint",
                             trntype=mujoco.mjtTrn.mjTRN_JOINT)
@@ -308,6 +309,10 @@ def build_g1_spec(folder: pathlib.Path, embodiment: str = "legged") -> mujoco.Mj
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.iterations = 10
     spec.option.ls_iterations = 50
+    # Elliptic cones with a high impratio keep grasped objects from creeping out of the
+    # fingers (soft pyramidal friction lets a squeezed handle slide ~1 cm/s).
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0
 
     # Contacts as in mjlab's FULL_COLLISION: self collisions on, feet condim 3 with priority.
     for g in spec.geoms:
