@@ -307,7 +307,9 @@ def build_g1_spec(folder: pathlib.Path, embodiment: str = "legged") -> mujoco.Mj
     spec.modelname = f"g1_{embodiment}"
     spec.option.timestep = 0.005
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.option.iterations = 10
+    # 10 solver iterations are not always enough for float32 mujoco-warp to converge with
+    # elliptic cones (it then drifts from MuJoCo by ~1e-3); 20 is a cap, not a cost.
+    spec.option.iterations = 20
     spec.option.ls_iterations = 50
     # Elliptic cones with a high impratio keep grasped objects from creeping out of the
     # fingers (soft pyramidal friction lets a squeezed handle slide ~1 cm/s).

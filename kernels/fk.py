@@ -20,6 +20,16 @@ def _quat_wxyz(q: wp.quat) -> wp.vec4:
     return wp.vec4(q[3], q[0], q[1], q[2])
 
 
+@wp.func
+def _unit(q: wp.quat) -> wp.quat:
+    # MuJoCo's rule (a zero quaternion means identity) but NaN stays NaN: wp.normalize
+    # would turn a NaN rotation into a silent zero.
+    n = wp.length(q)
+    if n < 1.0e-10:
+        return wp.quat_identity()
+    return q / n
+
+
 @wp.kernel
 def fk_bodies_sites(
     # Model:
@@ -67,7 +77,7 @@ def fk_bodies_sites(
             da = jnt_dofadr[j]
             if t == JNT_FREE:
                 pos = wp.vec3(qpos[b, qa], qpos[b, qa + 1], qpos[b, qa + 2])
-                quat = wp.normalize(wp.quat(qpos[b, qa + 4], qpos[b, qa + 5], qpos[b, qa + 6], qpos[b, qa + 3]))
+                quat = _unit(wp.quat(qpos[b, qa + 4], qpos[b, qa + 5], qpos[b, qa + 6], qpos[b, qa + 3]))
                 dof_axis_out[b, da + 0] = wp.vec3(1.0, 0.0, 0.0)
                 dof_axis_out[b, da + 1] = wp.vec3(0.0, 1.0, 0.0)
                 dof_axis_out[b, da + 2] = wp.vec3(0.0, 0.0, 1.0)
@@ -78,8 +88,8 @@ def fk_bodies_sites(
                     dof_anchor_out[b, da + r] = pos
             elif t == JNT_BALL:
                 anchor = pos + wp.quat_rotate(quat, jnt_pos[j])
-                qloc = wp.normalize(wp.quat(qpos[b, qa + 1], qpos[b, qa + 2], qpos[b, qa + 3], qpos[b, qa]))
-                quat = wp.normalize(wp.mul(quat, qloc))
+                qloc = _unit(wp.quat(qpos[b, qa + 1], qpos[b, qa + 2], qpos[b, qa + 3], qpos[b, qa]))
+                quat = _unit(wp.mul(quat, qloc))
                 pos = anchor - wp.quat_rotate(quat, jnt_pos[j])
                 # Ball dofs are the child frame's axes (MuJoCo's cdof for mjJNT_BALL).
                 dof_axis_out[b, da + 0] = wp.quat_rotate(quat, wp.vec3(1.0, 0.0, 0.0))
@@ -93,7 +103,7 @@ def fk_bodies_sites(
                 dof_axis_out[b, da] = axis
                 dof_anchor_out[b, da] = anchor
                 qloc = wp.quat_from_axis_angle(jnt_axis[j], qpos[b, qa] - qpos0[qa])
-                quat = wp.normalize(wp.mul(quat, qloc))
+                quat = _unit(wp.mul(quat, qloc))
                 pos = anchor - wp.quat_rotate(quat, jnt_pos[j])
             else:  # slide
                 axis = wp.quat_rotate(quat, jnt_axis[j])
@@ -107,7 +117,7 @@ def fk_bodies_sites(
         bid = site_bodyid[s]
         q = xquat_work[b, bid]
         site_xpos_out[b, s] = xpos_out[b, bid] + wp.quat_rotate(q, site_pos[s])
-        site_xquat_out[b, s] = _quat_wxyz(wp.normalize(wp.mul(q, site_quat[s])))
+        site_xquat_out[b, s] = _quat_wxyz(_unit(wp.mul(q, site_quat[s])))
 
 
 @wp.kernel

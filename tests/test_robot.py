@@ -58,8 +58,6 @@ def test_stand_keyframe(g1_legged):
     key = m.key("stand")
     assert key.qpos[2] == pytest.approx(0.76)
     assert key.qpos[m.joint("left_knee_joint").qposadr[0]] > 0.5  # knees bent
-    d = mujoco.MjData(g1_scene(g1_legged))
-    mujoco.mj_resetDataKeyframe(d.model if hasattr(d, "model") else g1_scene(g1_legged), d, 0)
     mjm = g1_scene(g1_legged)
     d = mujoco.MjData(mjm)
     mujoco.mj_resetDataKeyframe(mjm, d, mjm.key("stand").id)
@@ -146,7 +144,7 @@ def test_one_hand_holds_a_drill_sized_load(g1_floating):
     mujoco.mju_mat2Quat(quat, rot.flatten())
     g = handle.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.02, 0.06, 0], quat=quat.tolist())
     g.mass = 1.5
-    spec.keys[0].delete() if hasattr(spec.keys[0], "delete") else spec.delete(spec.keys[0])
+    spec.delete(spec.keys[0])  # the keyframe's qpos no longer fits the model
     mjm = spec.compile()
     d = mujoco.MjData(mjm)
     key_q = mjm0.key("stand").qpos
