@@ -1,0 +1,36 @@
+"""hmg_warp: HumanoidMimicGen on NVIDIA Warp, mujoco-warp and Newton.
+
+Quaternions are wxyz (MuJoCo's order) everywhere in hmg_warp.
+"""
+
+from __future__ import annotations
+
+import importlib.util as _ilu
+import pathlib as _pl
+import sys as _sys
+
+__version__ = "0.1.0"
+
+
+def _map_source_tree():
+    """Run from a checkout without installing (PYTHONPATH=.): map kernels/ and tasks/ to
+    hmg_warp.kernels and hmg_warp.tasks, as the installed package's package-dir does."""
+    root = _pl.Path(__file__).resolve().parent.parent
+    for sub in ("kernels", "tasks"):
+        name = f"{__name__}.{sub}"
+        if name in _sys.modules or (_pl.Path(__file__).parent / sub).is_dir():
+            continue
+        try:
+            if _ilu.find_spec(name) is not None:
+                continue
+        except ModuleNotFoundError:
+            pass
+        init = root / sub / "__init__.py"
+        if init.is_file():
+            spec = _ilu.spec_from_file_location(name, init, submodule_search_locations=[str(init.parent)])
+            mod = _ilu.module_from_spec(spec)
+            _sys.modules[name] = mod
+            spec.loader.exec_module(mod)
+
+
+_map_source_tree()

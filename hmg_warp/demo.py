@@ -42,7 +42,7 @@ def run(cfg: DemoCfg) -> dict:
 
     if cfg.num_envs < 1 or cfg.steps < 1:
         raise SystemExit("--num-envs and --steps must be >= 1")
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING  # no banner, no module-load lines
     wp.init()
     device = wp.get_device(cfg.device)
     rng = np.random.default_rng(cfg.seed)

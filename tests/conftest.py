@@ -1,12 +1,11 @@
 """Shared fixtures. Every Warp test runs on the CPU device; GPU tests skip without CUDA."""
 
-import os
 
 import numpy as np
 import pytest
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING  # no banner, no module-load lines
 wp.init()
 
 CPU = "cpu"
@@ -64,4 +63,3 @@ def _no_fetch(monkeypatch):
     yield
 
 
-os.environ.setdefault("MUJOCO_GL", "egl")

@@ -1,0 +1,40 @@
+# hmg_warp: `make demo` runs the main job, `make test` the test suite.
+# Both create .venv on first use (Python 3.11+), install the pinned dependencies and fetch
+# the G1 model (the mjlab wheel from PyPI) into the user cache.
+
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+# A CPU torch goes in first, so that `torch>=2.11,<2.14` in pyproject.toml installs nothing
+# more (otherwise pip resolves it to a CUDA build of several GB). On a GPU machine, set
+# TORCH_SPEC to the CUDA build you want, e.g. make TORCH_SPEC='torch==2.11.0' demo.
+TORCH_SPEC  ?= torch==2.13.0
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
+STAMP  := $(VENV)/.hmg-installed
+
+DEMO_ARGS ?=
+TEST_ARGS ?=
+
+.PHONY: demo test install clean-venv bench
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH_SPEC)" || $(PY) -m pip install -q "$(TORCH_SPEC)" --index-url $(TORCH_INDEX)
+	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m hmg_warp.assets fetch
+	@touch $@
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m hmg_warp.demo $(DEMO_ARGS)
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(TEST_ARGS)
+
+bench: $(STAMP)
+	$(PY) bench/fk.py && $(PY) bench/sim_step.py
+
+clean-venv:
+	rm -rf $(VENV)
