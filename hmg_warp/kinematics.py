@@ -72,7 +72,20 @@ class Kinematics:
         v3 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float32).reshape(-1, 3),  # noqa: E731
                                 dtype=wp.vec3, device=d)
         qt = lambda a: wp.array(_wxyz_to_xyzw(np.asarray(a).reshape(-1, 4)), dtype=wp.quat, device=d)  # noqa: E731
-        self._body_parentid = i32(model.body_parentid)
+        # Each body's chain of ancestors from the root (world excluded), ending with itself.
+        chains = []
+        for b in range(model.nbody):
+            chain = []
+            while b > 0:
+                chain.append(b)
+                b = model.body_parentid[b]
+            chains.append(chain[::-1])
+        depth = max(1, max(len(c) for c in chains))
+        table = np.zeros((model.nbody, depth), dtype=np.int32)
+        for b, c in enumerate(chains):
+            table[b, :len(c)] = c
+        self._body_chain = wp.array(table, dtype=int, device=d)
+        self._body_depth = i32([len(c) for c in chains])
         self._body_jntadr = i32(np.maximum(model.body_jntadr, 0))
         self._body_jntnum = i32(model.body_jntnum)
         self._body_pos = v3(model.body_pos)
@@ -121,13 +134,16 @@ class Kinematics:
 
     def launch_fk(self, qpos: wp.array, out: FKBuffers):
         """FK of a (B, nq) float32 Warp array on this device into ``out`` (no checks)."""
-        wp.launch(_fk.fk_bodies_sites, dim=qpos.shape[0], device=self.device,
-                  inputs=[self._body_parentid, self._body_jntadr, self._body_jntnum, self._body_pos,
-                          self._body_quat, self._jnt_type, self._jnt_qposadr, self._jnt_dofadr,
-                          self._jnt_pos, self._jnt_axis, self._qpos0, self._site_bodyid,
-                          self._site_pos, self._site_quat, qpos],
-                  outputs=[out.body_pos, out.body_quat, out._quat_work, out.site_pos, out.site_quat,
-                           out.dof_axis, out.dof_anchor])
+        B = qpos.shape[0]
+        wp.launch(_fk.fk_bodies, dim=(B, self.nbody), device=self.device,
+                  inputs=[self._body_chain, self._body_depth, self._body_jntadr, self._body_jntnum,
+                          self._body_pos, self._body_quat, self._jnt_type, self._jnt_qposadr,
+                          self._jnt_dofadr, self._jnt_pos, self._jnt_axis, self._qpos0, qpos],
+                  outputs=[out.body_pos, out.body_quat, out._quat_work, out.dof_axis, out.dof_anchor])
+        if self.nsite:
+            wp.launch(_fk.fk_sites, dim=(B, self.nsite), device=self.device,
+                      inputs=[self._site_bodyid, self._site_pos, self._site_quat, out.body_pos, out._quat_work],
+                      outputs=[out.site_pos, out.site_quat])
 
     def launch_jacobians(self, fk_out: FKBuffers, site_ids: wp.array, jacp: wp.array, jacr: wp.array):
         """Jacobians of ``site_ids`` from a finished FK into (B, S, 3, nv) arrays (no checks)."""

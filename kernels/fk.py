@@ -31,9 +31,10 @@ def _unit(q: wp.quat) -> wp.quat:
 
 
 @wp.kernel
-def fk_bodies_sites(
+def fk_bodies(
     # Model:
-    body_parentid: wp.array(dtype=int),
+    body_chain: wp.array2d(dtype=int),  # (nbody, maxdepth): ancestors from the root, then the body
+    body_depth: wp.array(dtype=int),  # number of valid entries in body_chain
     body_jntadr: wp.array(dtype=int),
     body_jntnum: wp.array(dtype=int),
     body_pos: wp.array(dtype=wp.vec3),
@@ -44,80 +45,95 @@ def fk_bodies_sites(
     jnt_pos: wp.array(dtype=wp.vec3),
     jnt_axis: wp.array(dtype=wp.vec3),
     qpos0: wp.array(dtype=float),
-    site_bodyid: wp.array(dtype=int),
-    site_pos: wp.array(dtype=wp.vec3),
-    site_quat: wp.array(dtype=wp.quat),  # xyzw
     # In:
     qpos: wp.array2d(dtype=float),
     # Out:
     xpos_out: wp.array2d(dtype=wp.vec3),
     xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
-    xquat_work: wp.array2d(dtype=wp.quat),  # xyzw copy, read by children
-    site_xpos_out: wp.array2d(dtype=wp.vec3),
-    site_xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
+    xquat_work: wp.array2d(dtype=wp.quat),  # xyzw copy for the sites kernel
     dof_axis_out: wp.array2d(dtype=wp.vec3),  # world axis of each dof
     dof_anchor_out: wp.array2d(dtype=wp.vec3),  # world point the rotational dofs turn about
 ):
-    """World poses of every body and site, and world axes/anchors of every dof, per row."""
-    b = wp.tid()
-    nbody = body_parentid.shape[0]
-    xpos_out[b, 0] = wp.vec3(0.0)
-    xquat_work[b, 0] = wp.quat_identity()
-    xquat_out[b, 0] = wp.vec4(1.0, 0.0, 0.0, 0.0)
-    for i in range(1, nbody):
-        p = body_parentid[i]
-        ppos = xpos_out[b, p]
-        pquat = xquat_work[b, p]
-        pos = ppos + wp.quat_rotate(pquat, body_pos[i])
-        quat = wp.mul(pquat, body_quat[i])
-        for k in range(body_jntnum[i]):
-            j = body_jntadr[i] + k
+    """World pose of one body of one row, and the world axes/anchors of that body's dofs.
+
+    Each (row, body) thread walks its own chain from the root: a few times more arithmetic
+    than a per-row tree walk, but every thread is independent and the writes are coalesced.
+    """
+    b, i = wp.tid()
+    pos = wp.vec3(0.0)
+    quat = wp.quat_identity()
+    for k in range(body_depth[i]):
+        c = body_chain[i, k]
+        own = c == i
+        pos = pos + wp.quat_rotate(quat, body_pos[c])
+        quat = wp.mul(quat, body_quat[c])
+        for n in range(body_jntnum[c]):
+            j = body_jntadr[c] + n
             t = jnt_type[j]
             qa = jnt_qposadr[j]
             da = jnt_dofadr[j]
             if t == JNT_FREE:
                 pos = wp.vec3(qpos[b, qa], qpos[b, qa + 1], qpos[b, qa + 2])
                 quat = _unit(wp.quat(qpos[b, qa + 4], qpos[b, qa + 5], qpos[b, qa + 6], qpos[b, qa + 3]))
-                dof_axis_out[b, da + 0] = wp.vec3(1.0, 0.0, 0.0)
-                dof_axis_out[b, da + 1] = wp.vec3(0.0, 1.0, 0.0)
-                dof_axis_out[b, da + 2] = wp.vec3(0.0, 0.0, 1.0)
-                dof_axis_out[b, da + 3] = wp.quat_rotate(quat, wp.vec3(1.0, 0.0, 0.0))
-                dof_axis_out[b, da + 4] = wp.quat_rotate(quat, wp.vec3(0.0, 1.0, 0.0))
-                dof_axis_out[b, da + 5] = wp.quat_rotate(quat, wp.vec3(0.0, 0.0, 1.0))
-                for r in range(6):
-                    dof_anchor_out[b, da + r] = pos
+                if own:
+                    dof_axis_out[b, da + 0] = wp.vec3(1.0, 0.0, 0.0)
+                    dof_axis_out[b, da + 1] = wp.vec3(0.0, 1.0, 0.0)
+                    dof_axis_out[b, da + 2] = wp.vec3(0.0, 0.0, 1.0)
+                    dof_axis_out[b, da + 3] = wp.quat_rotate(quat, wp.vec3(1.0, 0.0, 0.0))
+                    dof_axis_out[b, da + 4] = wp.quat_rotate(quat, wp.vec3(0.0, 1.0, 0.0))
+                    dof_axis_out[b, da + 5] = wp.quat_rotate(quat, wp.vec3(0.0, 0.0, 1.0))
+                    for r in range(6):
+                        dof_anchor_out[b, da + r] = pos
             elif t == JNT_BALL:
                 anchor = pos + wp.quat_rotate(quat, jnt_pos[j])
                 qloc = _unit(wp.quat(qpos[b, qa + 1], qpos[b, qa + 2], qpos[b, qa + 3], qpos[b, qa]))
                 quat = _unit(wp.mul(quat, qloc))
                 pos = anchor - wp.quat_rotate(quat, jnt_pos[j])
-                # Ball dofs are the child frame's axes (MuJoCo's cdof for mjJNT_BALL).
-                dof_axis_out[b, da + 0] = wp.quat_rotate(quat, wp.vec3(1.0, 0.0, 0.0))
-                dof_axis_out[b, da + 1] = wp.quat_rotate(quat, wp.vec3(0.0, 1.0, 0.0))
-                dof_axis_out[b, da + 2] = wp.quat_rotate(quat, wp.vec3(0.0, 0.0, 1.0))
-                for r in range(3):
-                    dof_anchor_out[b, da + r] = anchor
+                if own:
+                    # Ball dofs are the child frame's axes (MuJoCo's cdof for mjJNT_BALL).
+                    dof_axis_out[b, da + 0] = wp.quat_rotate(quat, wp.vec3(1.0, 0.0, 0.0))
+                    dof_axis_out[b, da + 1] = wp.quat_rotate(quat, wp.vec3(0.0, 1.0, 0.0))
+                    dof_axis_out[b, da + 2] = wp.quat_rotate(quat, wp.vec3(0.0, 0.0, 1.0))
+                    for r in range(3):
+                        dof_anchor_out[b, da + r] = anchor
             elif t == JNT_HINGE:
                 anchor = pos + wp.quat_rotate(quat, jnt_pos[j])
-                axis = wp.quat_rotate(quat, jnt_axis[j])
-                dof_axis_out[b, da] = axis
-                dof_anchor_out[b, da] = anchor
+                if own:
+                    dof_axis_out[b, da] = wp.quat_rotate(quat, jnt_axis[j])
+                    dof_anchor_out[b, da] = anchor
                 qloc = wp.quat_from_axis_angle(jnt_axis[j], qpos[b, qa] - qpos0[qa])
                 quat = _unit(wp.mul(quat, qloc))
                 pos = anchor - wp.quat_rotate(quat, jnt_pos[j])
             else:  # slide
                 axis = wp.quat_rotate(quat, jnt_axis[j])
-                dof_axis_out[b, da] = axis
-                dof_anchor_out[b, da] = pos + wp.quat_rotate(quat, jnt_pos[j])
+                if own:
+                    dof_axis_out[b, da] = axis
+                    dof_anchor_out[b, da] = pos + wp.quat_rotate(quat, jnt_pos[j])
                 pos = pos + axis * (qpos[b, qa] - qpos0[qa])
-        xpos_out[b, i] = pos
-        xquat_work[b, i] = quat
-        xquat_out[b, i] = _quat_wxyz(quat)
-    for s in range(site_bodyid.shape[0]):
-        bid = site_bodyid[s]
-        q = xquat_work[b, bid]
-        site_xpos_out[b, s] = xpos_out[b, bid] + wp.quat_rotate(q, site_pos[s])
-        site_xquat_out[b, s] = _quat_wxyz(_unit(wp.mul(q, site_quat[s])))
+    xpos_out[b, i] = pos
+    xquat_work[b, i] = quat
+    xquat_out[b, i] = _quat_wxyz(quat)
+
+
+@wp.kernel
+def fk_sites(
+    # Model:
+    site_bodyid: wp.array(dtype=int),
+    site_pos: wp.array(dtype=wp.vec3),
+    site_quat: wp.array(dtype=wp.quat),  # xyzw
+    # In:
+    xpos: wp.array2d(dtype=wp.vec3),
+    xquat_work: wp.array2d(dtype=wp.quat),
+    # Out:
+    site_xpos_out: wp.array2d(dtype=wp.vec3),
+    site_xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
+):
+    """World pose of one site of one row, from its body's pose."""
+    b, s = wp.tid()
+    bid = site_bodyid[s]
+    q = xquat_work[b, bid]
+    site_xpos_out[b, s] = xpos[b, bid] + wp.quat_rotate(q, site_pos[s])
+    site_xquat_out[b, s] = _quat_wxyz(_unit(wp.mul(q, site_quat[s])))
 
 
 @wp.kernel
