@@ -18,7 +18,7 @@ import numpy as np
 import warp as wp
 
 
-def bench(embodiment, nworld, substeps, launches, device):
+def bench(embodiment, nworld, substeps, launches, device, cone=None, iterations=None):
     from hmg_warp.control import FloatingBaseController
     from hmg_warp.robot import G1
     from hmg_warp.scene import g1_scene
@@ -26,6 +26,10 @@ def bench(embodiment, nworld, substeps, launches, device):
 
     robot = G1(embodiment)
     mjm = g1_scene(robot)
+    if cone is not None:  # solver variants, for the ratio against the shipped settings
+        mjm.opt.cone = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}[cone]
+    if iterations is not None:
+        mjm.opt.iterations = iterations
     sim = Sim(mjm, SimCfg(nworld=nworld, device=device, substeps=substeps))
     sim.reset()
     if embodiment == "floating":
@@ -62,16 +66,21 @@ def main():
     ap.add_argument("--substeps", type=int, default=10)
     ap.add_argument("--launches", type=int, default=20)
     ap.add_argument("--device", default=None)
+    ap.add_argument("--variants", action="store_true", help="also pyramidal cones, 10 iterations")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING  # no banner, no module-load lines
     wp.init()
     device = wp.get_device(args.device)
     rows = [bench(e, args.nworld, args.substeps, args.launches, device) for e in ("legged", "floating")]
+    if args.variants:
+        # The DESIGN.md figure (2.55M at 4096 on an H100) used pyramidal cones, 10 iterations.
+        rows.append(bench("legged", args.nworld, args.substeps, args.launches, device, "pyramidal", 10))
+        rows[-1]["embodiment"] = "legged/pyr10"
     print(f"mujoco-warp G1 scene stepping on {device.name} ({device}), CUDA graph of {args.substeps} steps")
-    print(f"{'embodiment':<10}{'nworld':>8}{'env-steps/s':>14}{'1-core MuJoCo':>15}{'ratio':>8}{'contacts/world':>16}{'finite':>8}")
+    print(f"{'embodiment':<14}{'nworld':>8}{'env-steps/s':>14}{'1-core MuJoCo':>15}{'ratio':>8}{'contacts/world':>16}{'finite':>8}")
     for r in rows:
-        print(f"{r['embodiment']:<10}{r['nworld']:>8}{r['env_steps_per_s']:>14,.0f}{r['cpu_mujoco_steps_per_s']:>15,.0f}"
+        print(f"{r['embodiment']:<14}{r['nworld']:>8}{r['env_steps_per_s']:>14,.0f}{r['cpu_mujoco_steps_per_s']:>15,.0f}"
               f"{r['ratio_vs_one_core']:>8.0f}{r['contacts_per_world']:>16.1f}{str(r['finite']):>8}")
     if args.out:
         with open(args.out, "w") as f:
