@@ -106,7 +106,7 @@ class Kinematics:
             t, a = int(model.jnt_type[j]), model.jnt_dofadr[j]
             if t == mujoco.mjtJoint.mjJNT_FREE:
                 rot[a + 3:a + 6] = 1
-            elif t in (mujoco.mjtJoint.mjJNT_BALL, mujoco.mjtJoint.mjJNT_HINGE):
+            elif t in (int(mujoco.mjtJoint.mjJNT_BALL), int(mujoco.mjtJoint.mjJNT_HINGE)):
                 rot[a:a + (3 if t == mujoco.mjtJoint.mjJNT_BALL else 1)] = 1
         mask = np.zeros((max(model.nsite, 1), model.nv), dtype=np.int32)
         for s in range(model.nsite):

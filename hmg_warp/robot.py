@@ -218,8 +218,8 @@ class G1:
         lo = np.full(m.nq, -np.inf)
         hi = np.full(m.nq, np.inf)
         for j in range(m.njnt):
-            if m.jnt_limited[j] and m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE,
-                                                      mujoco.mjtJoint.mjJNT_SLIDE):
+            if m.jnt_limited[j] and int(m.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_HINGE),
+                                                           int(mujoco.mjtJoint.mjJNT_SLIDE)):
                 lo[m.jnt_qposadr[j]], hi[m.jnt_qposadr[j]] = m.jnt_range[j]
         return lo, hi
 

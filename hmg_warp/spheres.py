@@ -52,13 +52,13 @@ class SphereSet:
         return len(self.radii)
 
 
-def prepare_mesh(mesh, pitch: float | None = None) -> tuple[trimesh.Trimesh, str]:
+def prepare_mesh(mesh, pitch: float | None = None, device=None) -> tuple[trimesh.Trimesh, str]:
     """A watertight, outward-oriented solid for ``mesh``, and what was done to get it.
 
     A single watertight component is used as is. Anything else (several components, as CAD
     exports of robot links are: housings, covers and inner walls) becomes its solid envelope:
-    voxelised at ``pitch`` (default extent/64), interior filled, surface re-extracted with
-    marching cubes; the medial balls of a hollow housing would otherwise live in its walls.
+    voxelised at ``pitch`` (default extent/64) on the Warp device, interior filled, surface
+    re-extracted with marching cubes; the medial balls of a hollow housing would otherwise live in its walls.
     If that fails, the convex hull is used, with a warning. Empty or zero-area meshes raise.
     """
     if isinstance(mesh, (tuple, list)) and len(mesh) == 2:
@@ -75,7 +75,7 @@ def prepare_mesh(mesh, pitch: float | None = None) -> tuple[trimesh.Trimesh, str
         if float(m.volume) > 1e-12:
             return m, ""
     try:
-        env = _solid_envelope(m, pitch)
+        env = _solid_envelope(m, pitch, device)
         if env.is_watertight and float(env.volume) > 1e-12:
             return env, "envelope"
     except Exception as e:  # noqa: BLE001 - any failure falls back to the hull, loudly
@@ -88,19 +88,31 @@ def prepare_mesh(mesh, pitch: float | None = None) -> tuple[trimesh.Trimesh, str
     return hull, "convex hull"
 
 
-def _solid_envelope(mesh: trimesh.Trimesh, pitch: float | None) -> trimesh.Trimesh:
+def _solid_envelope(mesh: trimesh.Trimesh, pitch: float | None, device=None) -> trimesh.Trimesh:
+    """Voxel occupancy on the Warp device (winding number + a half-voxel surface band),
+    enclosed cavities filled, light blur, marching cubes."""
     from scipy import ndimage
     from skimage import measure
 
+    device = wp.get_device(device)
     ext = float(np.max(mesh.extents))
     pitch = float(pitch) if pitch else max(ext / 64.0, 1e-3)
-    vox = mesh.voxelized(pitch).fill()
-    occ = np.pad(vox.matrix.astype(np.float32), 2)
+    pad = 3
+    lo = mesh.bounds[0] - pad * pitch
+    dims = np.ceil((mesh.bounds[1] - mesh.bounds[0]) / pitch).astype(int) + 2 * pad + 1
+    wmesh = wp.Mesh(points=wp.array(np.asarray(mesh.vertices, np.float32), dtype=wp.vec3, device=device),
+                    indices=wp.array(np.asarray(mesh.faces, np.int32).reshape(-1), dtype=int, device=device),
+                    support_winding_number=True)
+    occ = wp.zeros(tuple(int(d) for d in dims), dtype=wp.int8, device=device)
+    wp.launch(_k.voxel_occupancy, dim=occ.shape, device=device,
+              inputs=[wmesh.id, wp.vec3(*lo.astype(np.float32)), pitch, 0.5 * pitch], outputs=[occ])
+    grid = ndimage.binary_fill_holes(occ.numpy().astype(bool))
+    if not grid.any():
+        raise ValueError("no voxel inside the mesh")
     # A light blur turns the voxel staircase into a smooth level set (no spurious tiny balls).
-    occ = ndimage.gaussian_filter(occ, sigma=0.6)
-    verts, faces, _, _ = measure.marching_cubes(occ, level=0.5)
-    verts = (verts - 2.0) @ vox.transform[:3, :3].T + vox.transform[:3, 3]
-    env = trimesh.Trimesh(verts, faces, process=True)
+    field_ = ndimage.gaussian_filter(grid.astype(np.float32), sigma=0.6)
+    verts, faces, _, _ = measure.marching_cubes(field_, level=0.5)
+    env = trimesh.Trimesh(verts * pitch + lo, faces, process=True)
     trimesh.repair.fix_normals(env)
     if env.volume < 0:
         env.invert()
@@ -135,8 +147,8 @@ def fit_spheres(mesh, max_spheres: int, inflate: float = 0.01, n_samples: int = 
     if inflate < 0:
         raise ValueError(f"inflate={inflate}: must be >= 0")
     t0 = time.perf_counter()
-    m, repair = prepare_mesh(mesh)
     device = wp.get_device(device)
+    m, repair = prepare_mesh(mesh, device=device)
     pts, nrm = _sample(m, n_samples, seed)
     held, _ = _sample(m, n_samples, seed + 7919)
 
@@ -195,3 +207,203 @@ def _metrics(m, wmesh, centers, radii, held, device) -> SphereFitMetrics:
               outputs=[out])
     o = out.numpy()
     return SphereFitMetrics(coverage, float(o.max()), float(np.percentile(o, 95)), len(radii), 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Robot sphere model
+# --------------------------------------------------------------------------------------------
+
+_CACHE_VERSION = "spheres-v1"
+_LEG_PREFIXES = tuple(f"{s}_{p}" for s in ("left", "right") for p in ("hip", "knee", "ankle"))
+
+
+@dataclass
+class RobotSpheres:
+    """Spheres fixed to the robot's bodies, and the self-collision pairs to check.
+
+    body: (S,) MuJoCo body id of each sphere; centers (S, 3) in that body's frame; radii (S,).
+    pairs: (P, 2) sphere index pairs (i < j) checked for self-collision: the bodies' pair is
+    not adjacent and not found colliding in ``ignore_fraction`` of random configurations.
+    """
+
+    body: np.ndarray
+    centers: np.ndarray
+    radii: np.ndarray
+    pairs: np.ndarray
+    body_names: tuple[str, ...]
+    ignored_body_pairs: frozenset
+    link_metrics: dict[str, SphereFitMetrics]
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+    def spheres_of(self, body_name: str) -> np.ndarray:
+        """Indices of the spheres on one body."""
+        b = self.body_names.index(body_name)
+        return np.nonzero(self.body == b)[0]
+
+
+def link_meshes(robot, include_legs: bool | None = None) -> dict[int, trimesh.Trimesh]:
+    """Each body's geometry in its own frame: visual meshes plus the hand primitives.
+
+    mjlab's collision capsules (geom group 3) approximate the meshes and are skipped. Legs of
+    the floating embodiment (welded, non-colliding: the paper's "G1 w/o legs") are left out.
+    """
+    import mujoco
+
+    m = robot.model if hasattr(robot, "model") else robot
+    if include_legs is None:
+        include_legs = getattr(robot, "embodiment", "legged") == "legged"
+    parts: dict[int, list[trimesh.Trimesh]] = {}
+    for g in range(m.ngeom):
+        b = int(m.geom_bodyid[g])
+        if b == 0:
+            continue
+        if not include_legs and m.body(b).name.startswith(_LEG_PREFIXES):
+            continue
+        t = int(m.geom_type[g])
+        if t == mujoco.mjtGeom.mjGEOM_MESH:
+            mid = m.geom_dataid[g]
+            va, vn = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+            fa, fn = m.mesh_faceadr[mid], m.mesh_facenum[mid]
+            mesh = trimesh.Trimesh(m.mesh_vert[va:va + vn].copy(), m.mesh_face[fa:fa + fn].copy(), process=False)
+        elif m.geom_group[g] != 3 and t == mujoco.mjtGeom.mjGEOM_BOX:
+            mesh = trimesh.creation.box(2.0 * m.geom_size[g])
+        elif m.geom_group[g] != 3 and t == mujoco.mjtGeom.mjGEOM_SPHERE:
+            mesh = trimesh.creation.icosphere(2, m.geom_size[g][0])
+        elif m.geom_group[g] != 3 and t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            mesh = trimesh.creation.capsule(2.0 * m.geom_size[g][1], m.geom_size[g][0])
+        else:
+            continue
+        T = np.eye(4)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, m.geom_quat[g])
+        T[:3, :3] = R.reshape(3, 3)
+        T[:3, 3] = m.geom_pos[g]
+        mesh.apply_transform(T)
+        parts.setdefault(b, []).append(mesh)
+    return {b: trimesh.util.concatenate(ms) for b, ms in sorted(parts.items())}
+
+
+def _allocate(budget: int, weights: np.ndarray, floor: int) -> np.ndarray:
+    n = np.maximum(floor, np.floor(budget * weights / weights.sum()).astype(int))
+    while n.sum() > budget and (n > floor).any():
+        n[np.argmax(np.where(n > floor, n, -1))] -= 1
+    rest = budget - n.sum()
+    order = np.argsort(-(budget * weights / weights.sum() - n))
+    for i in order[:max(rest, 0)]:
+        n[i] += 1
+    return n
+
+
+def _mesh_key(mesh: trimesh.Trimesh, *params) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(_CACHE_VERSION.encode())
+    h.update(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    h.update(repr(params).encode())
+    return h.hexdigest()[:32]
+
+
+def fit_cached(mesh: trimesh.Trimesh, max_spheres: int, inflate: float = 0.01, n_samples: int = 4096,
+               seed: int = 0, device=None, cache_dir=None) -> SphereSet:
+    """:func:`fit_spheres` with an on-disk cache keyed by the mesh and the parameters."""
+    import pathlib
+
+    from hmg_warp.assets import cache_root
+
+    folder = pathlib.Path(cache_dir) if cache_dir else cache_root() / "spheres"
+    key = _mesh_key(mesh, max_spheres, inflate, n_samples, seed)
+    path = folder / f"{key}.npz"
+    if path.is_file():
+        z = np.load(path)
+        met = SphereFitMetrics(*[float(v) for v in z["metrics"][:5]], repair=str(z["repair"]))
+        met.count = int(met.count)
+        return SphereSet(z["centers"], z["radii"], met)
+    s = fit_spheres(mesh, max_spheres, inflate=inflate, n_samples=n_samples, seed=seed, device=device)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    mt = s.metrics
+    np.savez(tmp, centers=s.centers, radii=s.radii, repair=np.array(mt.repair),
+             metrics=np.array([mt.coverage, mt.protrusion_max_m, mt.protrusion_p95_m, mt.count, mt.time_s]))
+    tmp.replace(path)  # atomic: a crash never leaves a half-written cache entry
+    return s
+
+
+def robot_spheres(robot, budget: int = 300, inflate: float = 0.01, n_samples: int = 4096, seed: int = 0,
+                  ignore_fraction: float = 0.8, n_configs: int = 1000, device=None,
+                  cache_dir=None) -> RobotSpheres:
+    """Sphere model of the robot: every body's geometry fitted with a share of ``budget``.
+
+    Shares follow each body's convex-hull area (at least 2 spheres a body). Fits are cached on
+    disk per body mesh and parameters, so a second call costs only the ignore list.
+    """
+    from hmg_warp.kinematics import Kinematics
+
+    m = robot.model if hasattr(robot, "model") else robot
+    meshes = link_meshes(robot)
+    bodies = np.array(list(meshes), dtype=np.int32)
+    weights = np.array([meshes[b].convex_hull.area for b in bodies])
+    shares = _allocate(budget, weights, 2)
+    names = tuple(m.body(i).name for i in range(m.nbody))
+    sb, sc, sr, metrics = [], [], [], {}
+    for b, n in zip(bodies, shares):
+        s = fit_cached(meshes[b], int(n), inflate=inflate, n_samples=n_samples, seed=seed, device=device,
+                       cache_dir=cache_dir)
+        sb.append(np.full(len(s), b, np.int32))
+        sc.append(s.centers)
+        sr.append(s.radii)
+        metrics[names[b]] = s.metrics
+    body = np.concatenate(sb)
+    centers = np.concatenate(sc).astype(np.float32)
+    radii = np.concatenate(sr).astype(np.float32)
+
+    # Ignore list: adjacent bodies, and pairs that collide in most random in-limit configurations.
+    ignored = set()
+    for b in bodies:
+        p = int(m.body_parentid[b])
+        if p in set(bodies.tolist()):
+            ignored.add((min(b, p), max(b, p)))
+    for sig in m.exclude_signature[:m.nexclude]:  # MuJoCo's own contact excludes (the fingers)
+        a, b = int(sig) >> 16, int(sig) & 0xFFFF
+        ignored.add((min(a, b), max(a, b)))
+    rng = np.random.default_rng(seed)
+    lo = np.array([m.jnt_range[j][0] if m.jnt_limited[j] else -np.pi for j in range(m.njnt)])
+    hi = np.array([m.jnt_range[j][1] if m.jnt_limited[j] else np.pi for j in range(m.njnt)])
+    q = np.tile(m.qpos0, (n_configs, 1))
+    for j in range(m.njnt):
+        if m.jnt_type[j] in (2, 3):  # slide, hinge
+            q[:, m.jnt_qposadr[j]] = rng.uniform(lo[j], hi[j], n_configs)
+    kin = Kinematics(m, device)
+    inc, out = kin.forward(q)
+    xpos = out.body_pos.numpy().astype(np.float64)
+    xquat = out.body_quat.numpy().astype(np.float64)
+    world = xpos[:, body] + _rotate(xquat[:, body], centers[None].astype(np.float64))
+    pair_hits: dict[tuple[int, int], int] = {}
+    ub = list(bodies)
+    for ai, a in enumerate(ub):
+        ia = np.nonzero(body == a)[0]
+        for b in ub[ai + 1:]:
+            if (a, b) in ignored:
+                continue
+            ib = np.nonzero(body == b)[0]
+            d = np.linalg.norm(world[:, ia, None, :] - world[:, None, ib, :], axis=-1) \
+                - radii[ia][None, :, None] - radii[ib][None, None, :]
+            pair_hits[(a, b)] = int((d.min(axis=(1, 2)) < 0).sum())
+    for pair, hits in pair_hits.items():
+        if hits >= ignore_fraction * n_configs:
+            ignored.add(pair)
+    ii, jj = np.triu_indices(len(radii), 1)
+    keep = np.array([(min(body[i], body[j]), max(body[i], body[j])) not in ignored and body[i] != body[j]
+                     for i, j in zip(ii, jj)], dtype=bool)
+    pairs = np.stack([ii[keep], jj[keep]], 1).astype(np.int32)
+    return RobotSpheres(body, centers, radii, pairs, names, frozenset(ignored), metrics)
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors v (..., 3) by unit quaternions q (..., 4) wxyz (numpy, broadcasting)."""
+    w, xyz = q[..., :1], q[..., 1:]
+    t = 2.0 * np.cross(xyz, v)
+    return v + w * t + np.cross(xyz, t)

@@ -108,3 +108,26 @@ def sphere_protrusion(
         if q.sign > 0.0:
             d = wp.length(p - x)
     outside_out[i] = d
+
+
+@wp.kernel
+def voxel_occupancy(
+    # Model:
+    mesh: wp.uint64,  # built with support_winding_number=True
+    origin: wp.vec3,
+    pitch: float,
+    band: float,
+    # Out:
+    occ_out: wp.array3d(dtype=wp.int8),
+):
+    """1 where a voxel centre is inside the mesh (winding number > 0.5, so overlapping
+    shells count once) or within ``band`` of its surface (thin covers and plates)."""
+    i, j, k = wp.tid()
+    p = origin + wp.vec3(float(i), float(j), float(k)) * pitch
+    q = wp.mesh_query_point_sign_winding_number(mesh, p, 1.0e6, 2.0, 0.5)
+    v = wp.int8(0)
+    if q.result:
+        x = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        if q.sign < 0.0 or wp.length(p - x) <= band:
+            v = wp.int8(1)
+    occ_out[i, j, k] = v

@@ -44,6 +44,7 @@ def random_qpos(robot, n: int, seed: int = 0) -> np.ndarray:
     lo, hi = robot.joint_limits()
     q = np.tile(m.qpos0, (n, 1))
     lim = np.isfinite(lo)
+    assert lim.sum() >= 17, "joint limits not found: the random configurations would not vary"
     q[:, lim] = rng.uniform(lo[lim], hi[lim], size=(n, int(lim.sum())))
     if robot.embodiment == "legged":
         q[:, 0:3] = rng.uniform(-2.0, 2.0, (n, 3))

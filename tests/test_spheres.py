@@ -71,3 +71,31 @@ def test_empty_or_flat_mesh_is_a_clear_error():
     assert fit_spheres(flat, 8, device=CPU).metrics.repair in ("envelope", "convex hull")
     with pytest.raises(ValueError, match="max_spheres"):
         fit_spheres(trimesh.creation.box(), 0, device=CPU)
+
+
+def test_robot_spheres_budget_cache_and_ignore_list(g1_floating, tmp_path, monkeypatch):
+    from hmg_warp import spheres as sp
+    from hmg_warp.collision import SphereCollision
+
+    rs = sp.robot_spheres(g1_floating, budget=300, device=CPU)
+    m = g1_floating.model
+    names = rs.body_names
+    assert 250 <= len(rs) <= 300
+    assert {names[b] for b in set(rs.body.tolist())} >= {"torso_link", "pelvis", "left_hand_finger_a",
+                                                         "right_wrist_yaw_link"}
+    assert not any(names[b].startswith("left_knee") for b in rs.body)  # the floating G1 has no legs
+    bid = lambda n: names.index(n)  # noqa: E731
+    pair = lambda a, b: (min(bid(a), bid(b)), max(bid(a), bid(b)))  # noqa: E731
+    assert pair("left_elbow_link", "left_wrist_roll_link") in rs.ignored_body_pairs  # adjacent
+    assert pair("left_hand_finger_a", "left_hand_finger_b") in rs.ignored_body_pairs  # MuJoCo exclude
+    assert pair("left_wrist_yaw_link", "right_wrist_yaw_link") not in rs.ignored_body_pairs
+    pb = {(min(rs.body[i], rs.body[j]), max(rs.body[i], rs.body[j])) for i, j in rs.pairs}
+    assert not (pb & rs.ignored_body_pairs)
+    # The stand pose is free of self-collision under the ignore list.
+    col = SphereCollision(g1_floating, rs, device=CPU)
+    assert col.query(g1_floating.stand_qpos()[None]).min_self[0] > 0
+    # Second call: every link comes from the cache (no fitting at all).
+    monkeypatch.setattr(sp, "fit_spheres", lambda *a, **k: (_ for _ in ()).throw(AssertionError("refit")))
+    again = sp.robot_spheres(g1_floating, budget=300, device=CPU)
+    assert np.array_equal(again.centers, rs.centers) and np.array_equal(again.pairs, rs.pairs)
+    assert m.nbody == len(names)

@@ -1,0 +1,435 @@
+"""Batched sphere collision queries for the robot: self, object spheres, boxes, planes, meshes.
+
+    col = SphereCollision(robot, robot_spheres(robot), num_envs=E)
+    world = World.make(num_envs=E, boxes=..., spheres=..., planes=World.floor(E))
+    res = col.query(qpos, world, row_env=env_of_each_row, grad=True)
+    res.min_distance, res.in_collision, res.cost, res.grad       # (B,), (B,), (B,), (B, nv)
+
+Rows (configurations) map to environments through ``row_env`` (default: all env 0); each
+environment has its own obstacles, its own sphere radii (shrink-in-collision edits them) and
+its own held objects. Gradients are w.r.t. the dofs (qvel space, MuJoCo's convention, as
+:func:`hmg_warp.kinematics.site_jacobians`). No Python loop over rows, spheres or obstacles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import trimesh
+import warp as wp
+
+from hmg_warp._arrays import as_warp_2d
+from hmg_warp.kernels import collision as _k
+from hmg_warp.kinematics import Kinematics
+from hmg_warp.spheres import RobotSpheres
+
+__all__ = ["CollisionCfg", "World", "CollisionResult", "TrajectoryResult", "SphereCollision"]
+
+_BIG = 1.0e9
+
+
+@dataclass
+class CollisionCfg:
+    activation_m: float = 0.02  # cost is zero beyond this distance
+    self_collision: bool = True
+    mesh_max_dist_m: float = 1.0  # mesh queries farther than this report nothing
+    held_slots: int = 32  # sphere slots per hand for held objects
+
+
+def _f32(a, shape_tail, name, E):
+    a = np.asarray(a, dtype=np.float32)
+    if a.ndim == len(shape_tail) + 1:
+        a = np.broadcast_to(a, (E,) + a.shape)
+    if a.ndim != len(shape_tail) + 2 or a.shape[0] != E or tuple(a.shape[2:]) != shape_tail:
+        tail = ", ".join(str(s) for s in shape_tail)
+        raise ValueError(f"{name}: expected shape (num_envs={E}, N{', ' + tail if tail else ''}) "
+                         f"or (N{', ' + tail if tail else ''}), got {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+@dataclass
+class World:
+    """Obstacles of every environment, as Warp arrays (build with :meth:`World.make`)."""
+
+    num_envs: int
+    sphere_centers: wp.array
+    sphere_radii: wp.array
+    box_pos: wp.array
+    box_quat: wp.array
+    box_half: wp.array
+    plane_normal: wp.array
+    plane_offset: wp.array
+    meshes: list = field(default_factory=list)  # (wp.Mesh, pos (E,) vec3, quat (E,) vec4)
+
+    @staticmethod
+    def floor(height_m: float = 0.0):
+        """A horizontal floor plane: (normal, offset) for :meth:`make`'s ``planes``."""
+        return (np.array([[0.0, 0.0, 1.0]]), np.array([height_m]))
+
+    @classmethod
+    def make(cls, num_envs: int = 1, spheres=None, boxes=None, planes=None, meshes=None, device=None):
+        """Obstacles from numpy arrays; per-env arrays lead with num_envs, shared ones do not.
+
+        spheres: (centers (.., N, 3), radii (.., N)) in the world frame.
+        boxes: (pos (.., K, 3), quat wxyz (.., K, 4), half_extents (.., K, 3)).
+        planes: (normal (.., P, 3), offset (.., P)): free space is normal . x > offset.
+        meshes: list of (trimesh.Trimesh, pos (.., 3), quat (.., 4)); watertight meshes.
+        """
+        E = int(num_envs)
+        if E < 1:
+            raise ValueError(f"num_envs={num_envs}: must be >= 1")
+        d = wp.get_device(device)
+        if spheres is None:
+            spheres = (np.zeros((1, 3)), np.zeros(1))
+        if boxes is None:
+            boxes = (np.zeros((1, 3)), np.tile([1.0, 0, 0, 0], (1, 1)), np.zeros((1, 3)))
+        if planes is None:
+            planes = (np.zeros((1, 3)), np.zeros(1))
+        sc = _f32(spheres[0], (3,), "spheres[0] (centers)", E)
+        sr = _f32(spheres[1], (), "spheres[1] (radii)", E)
+        bp = _f32(boxes[0], (3,), "boxes[0] (pos)", E)
+        bq = _f32(boxes[1], (4,), "boxes[1] (quat wxyz)", E)
+        bh = _f32(boxes[2], (3,), "boxes[2] (half extents)", E)
+        pn = _f32(planes[0], (3,), "planes[0] (normal)", E)
+        po = _f32(planes[1], (), "planes[1] (offset)", E)
+        if sc.shape[1] != sr.shape[1] or not (bp.shape[1] == bq.shape[1] == bh.shape[1]) \
+                or pn.shape[1] != po.shape[1]:
+            raise ValueError("spheres/boxes/planes: their arrays disagree on the number of obstacles")
+        nrm = np.linalg.norm(pn, axis=-1, keepdims=True)
+        pn = np.where(nrm > 0, pn / np.maximum(nrm, 1e-12), 0.0).astype(np.float32)
+        ms = []
+        for i, (mesh, pos, quat) in enumerate(meshes or []):
+            if not isinstance(mesh, trimesh.Trimesh) or not mesh.is_watertight:
+                raise ValueError(f"meshes[{i}]: expected a watertight trimesh.Trimesh (signed distance)")
+            wm = wp.Mesh(points=wp.array(np.asarray(mesh.vertices, np.float32), dtype=wp.vec3, device=d),
+                         indices=wp.array(np.asarray(mesh.faces, np.int32).reshape(-1), dtype=int, device=d))
+            p = np.broadcast_to(np.asarray(pos, np.float32), (E, 3))
+            q = np.broadcast_to(np.asarray(quat, np.float32), (E, 4))
+            ms.append((wm, wp.array(np.ascontiguousarray(p), dtype=wp.vec3, device=d),
+                       wp.array(np.ascontiguousarray(q), dtype=wp.vec4, device=d), mesh))
+        return cls(E, wp.array(sc, dtype=wp.vec3, device=d), wp.array(sr, dtype=float, device=d),
+                   wp.array(bp, dtype=wp.vec3, device=d), wp.array(bq, dtype=wp.vec4, device=d),
+                   wp.array(bh, dtype=wp.vec3, device=d), wp.array(pn, dtype=wp.vec3, device=d),
+                   wp.array(po, dtype=float, device=d), ms)
+
+
+@dataclass
+class CollisionResult:
+    """Per configuration: min signed distance [m] (self and world), mask, cost, dof gradient."""
+
+    min_distance: object
+    in_collision: object
+    cost: object
+    min_self: object
+    min_world: object
+    grad: object = None
+
+
+@dataclass
+class TrajectoryResult:
+    """Per waypoint (B, T') after interpolation, and per trajectory (B,)."""
+
+    min_distance: object  # (B, T')
+    cost: object  # (B, T')
+    traj_min_distance: object  # (B,)
+    in_collision: object  # (B,)
+
+
+class _Buffers:
+    def __init__(self, B, S, nv, device, grad):
+        d = device
+        self.centers = wp.zeros((B, S), dtype=wp.vec3, device=d)
+        self.min_self = wp.zeros(B, dtype=float, device=d)
+        self.min_world = wp.zeros(B, dtype=float, device=d)
+        self.min_all = wp.zeros(B, dtype=float, device=d)
+        self.hit = wp.zeros(B, dtype=wp.int8, device=d)
+        self.cost = wp.zeros(B, dtype=float, device=d)
+        self.grad_c = wp.zeros((B, S), dtype=wp.vec3, device=d)
+        self.sphere_min = wp.zeros((B, S), dtype=float, device=d)
+        self.grad_q = wp.zeros((B, nv), dtype=float, device=d) if grad else None
+
+
+class SphereCollision:
+    """Sphere collision model of one robot on one Warp device, with per-env state."""
+
+    def __init__(self, robot, spheres: RobotSpheres, cfg: CollisionCfg | None = None, device=None,
+                 num_envs: int = 1):
+        self.cfg = cfg or CollisionCfg()
+        self.robot = robot
+        self.model = robot.model if hasattr(robot, "model") else robot
+        self.device = wp.get_device(device)
+        self.kin = Kinematics(self.model, self.device)
+        self.num_envs = int(num_envs)
+        m, d, E = self.model, self.device, self.num_envs
+        self.spheres = spheres
+        S0 = len(spheres)
+        K = int(self.cfg.held_slots)
+        hands = [self._hand_body(s) for s in ("left", "right")]
+        self.held_range = {"left": (S0, S0 + K), "right": (S0 + K, S0 + 2 * K)}
+        self.hand_body = dict(zip(("left", "right"), hands))
+        body = np.concatenate([spheres.body, np.full(K, hands[0]), np.full(K, hands[1])]).astype(np.int32)
+        self.S = len(body)
+        self.sphere_body_np = body
+        local = np.zeros((E, self.S, 3), np.float32)
+        local[:, :S0] = spheres.centers
+        radii = np.zeros((E, self.S), np.float32)
+        radii[:, :S0] = spheres.radii
+        self.sphere_body = wp.array(body, dtype=int, device=d)
+        self.sphere_local = wp.array(local, dtype=wp.vec3, device=d)
+        self.radii = wp.array(radii, dtype=float, device=d)
+        self._radii_saved = None
+
+        # Self-collision partners (CSR, j > i): the fitted pairs, plus held-object slots
+        # against every sphere not on the holding hand's chain.
+        pairs = [tuple(p) for p in spheres.pairs]
+        for side, (lo, hi) in self.held_range.items():
+            chain = self._hand_chain(self.hand_body[side])
+            others = [i for i in range(S0) if int(spheres.body[i]) not in chain]
+            pairs += [(i, s) for s in range(lo, hi) for i in others]
+        pairs = np.array(sorted(pairs), dtype=np.int32).reshape(-1, 2)
+        start = np.searchsorted(pairs[:, 0], np.arange(self.S + 1)).astype(np.int32)
+        self.partner_start = wp.array(start, dtype=int, device=d)
+        self.partner = wp.array(pairs[:, 1].copy(), dtype=int, device=d)
+        self.num_pairs_robot = len(spheres.pairs)
+
+        mask = np.zeros((m.nbody, m.nv), dtype=np.int32)
+        for b in range(m.nbody):
+            chain, x = set(), b
+            while x > 0:
+                chain.add(x)
+                x = m.body_parentid[x]
+            mask[b] = [m.dof_bodyid[k] in chain for k in range(m.nv)]
+        self.body_dof_mask = wp.array(mask, dtype=int, device=d)
+        free, ball = int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)
+        qadr = [int(m.jnt_qposadr[j]) + (3 if int(m.jnt_type[j]) == free else 0)
+                for j in range(m.njnt) if int(m.jnt_type[j]) in (free, ball)]
+        self.quat_adr = wp.array(np.array(qadr or [0], np.int32), dtype=int, device=d)
+        self._nquat = len(qadr)
+        self._bufs: dict = {}
+
+    # -- helpers --------------------------------------------------------------------------
+    def _hand_body(self, side: str) -> int:
+        m = self.model
+        return int(m.site_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{side}_hand")])
+
+    def _hand_chain(self, hand: int) -> set:
+        """The hand body, its parent (wrist) and its descendants (fingers)."""
+        m = self.model
+        chain = {hand, int(m.body_parentid[hand])}
+        for b in range(m.nbody):
+            x = b
+            while x > 0:
+                if x == hand:
+                    chain.add(b)
+                    break
+                x = m.body_parentid[x]
+        return chain
+
+    def _row_env(self, row_env, B):
+        if row_env is None:
+            return wp.zeros(B, dtype=int, device=self.device)
+        if isinstance(row_env, wp.array):
+            a = row_env
+        else:
+            a = np.asarray(row_env)
+            if a.shape != (B,) or not np.issubdtype(a.dtype, np.integer):
+                raise ValueError(f"row_env: expected ({B},) integer env indices, got {a.shape} {a.dtype}")
+            if a.size and (a.min() < 0 or a.max() >= self.num_envs):
+                raise ValueError(f"row_env: indices must lie in [0, num_envs={self.num_envs})")
+            a = wp.array(a.astype(np.int32), dtype=int, device=self.device)
+        return a
+
+    def _check_world(self, world):
+        if world is not None and world.num_envs != self.num_envs:
+            raise ValueError(f"world: built for num_envs={world.num_envs}, this checker has {self.num_envs}")
+
+    def buffers(self, B: int, grad: bool) -> _Buffers:
+        key = (B, grad)
+        if key not in self._bufs:
+            self._bufs[key] = _Buffers(B, self.S, self.model.nv, self.device, grad)
+        return self._bufs[key]
+
+    # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
+    def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None):
+        """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks)."""
+        d, B, S, eta = self.device, qpos.shape[0], self.S, float(self.cfg.activation_m)
+        fk = fk or self.kin.buffers(B)
+        self.kin.launch_fk(qpos, fk)
+        wp.launch(_k.spheres_to_world, dim=(B, S), device=d,
+                  inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat],
+                  outputs=[buf.centers])
+        buf.min_self.fill_(_BIG)
+        buf.min_world.fill_(_BIG)
+        buf.cost.zero_()
+        buf.grad_c.zero_()
+        buf.sphere_min.fill_(_BIG)
+        if self.cfg.self_collision:
+            wp.launch(_k.self_collision, dim=(B, S), device=d,
+                      inputs=[self.partner_start, self.partner, eta, buf.centers, self.radii, row_env],
+                      outputs=[buf.min_self, buf.cost, buf.grad_c])
+        if world is not None:
+            outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
+            wp.launch(_k.spheres_vs_spheres, dim=(B, S), device=d,
+                      inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii, eta],
+                      outputs=outs)
+            wp.launch(_k.spheres_vs_boxes, dim=(B, S), device=d,
+                      inputs=[buf.centers, self.radii, row_env, world.box_pos, world.box_quat, world.box_half, eta],
+                      outputs=outs)
+            wp.launch(_k.spheres_vs_planes, dim=(B, S), device=d,
+                      inputs=[buf.centers, self.radii, row_env, world.plane_normal, world.plane_offset, eta],
+                      outputs=outs)
+            for wm, pos, quat, _ in world.meshes:
+                wp.launch(_k.spheres_vs_mesh, dim=(B, S), device=d,
+                          inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,
+                                  float(self.cfg.mesh_max_dist_m), eta], outputs=outs)
+        wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world],
+                  outputs=[buf.min_all, buf.hit])
+        if buf.grad_q is not None:
+            wp.launch(_k.sphere_grad_to_dofs, dim=(B, self.model.nv), device=d,
+                      inputs=[self.sphere_body, self.body_dof_mask, self.kin._dof_rot, buf.centers, buf.grad_c,
+                              fk.dof_axis, fk.dof_anchor], outputs=[buf.grad_q])
+        return fk
+
+    # -- checked interface --------------------------------------------------------------------
+    def query(self, qpos, world: World | None = None, row_env=None, grad: bool = False) -> CollisionResult:
+        """Collision of (B, nq) configurations; results come back as the input's kind."""
+        self._check_world(world)
+        inc = as_warp_2d(qpos, "qpos", self.model.nq, device=None)
+        if inc.device != self.device:
+            raise ValueError(f"qpos: on {inc.device}, but this SphereCollision lives on {self.device}")
+        B = inc.array.shape[0]
+        buf = _Buffers(B, self.S, self.model.nv, self.device, grad)
+        self.launch(inc.array, world, self._row_env(row_env, B), buf)
+        o = inc.out
+        hit = o(buf.hit)
+        hit = hit.astype(bool) if isinstance(hit, np.ndarray) else (hit.bool() if hasattr(hit, "bool") else hit)
+        return CollisionResult(o(buf.min_all), hit, o(buf.cost), o(buf.min_self), o(buf.min_world),
+                               o(buf.grad_q) if grad else None)
+
+    def query_trajectory(self, traj, world: World | None = None, row_env=None, substeps: int = 1) -> TrajectoryResult:
+        """Collision along (B, T, nq) trajectories, with ``substeps`` interpolated points per
+        segment so thin obstacles between waypoints are not skipped."""
+        self._check_world(world)
+        if substeps < 1:
+            raise ValueError(f"substeps={substeps}: must be >= 1")
+        kind = "numpy"
+        if isinstance(traj, wp.array):
+            kind, t = "warp", traj
+        elif type(traj).__module__.startswith("torch"):
+            kind, t = "torch", wp.from_torch(traj.detach().float().contiguous())
+        else:
+            a = np.asarray(traj, np.float32)
+            if a.ndim != 3 or a.shape[2] != self.model.nq:
+                raise ValueError(f"traj: expected shape (B, T, {self.model.nq}), got {a.shape}")
+            t = wp.array(a, dtype=float, device=self.device)
+        if t.ndim != 3 or t.shape[2] != self.model.nq:
+            raise ValueError(f"traj: expected shape (B, T, {self.model.nq}), got {tuple(t.shape)}")
+        B, T, nq = t.shape
+        Tn = (T - 1) * substeps + 1
+        dense = wp.zeros((B, Tn, nq), dtype=float, device=self.device)
+        wp.launch(_k.interpolate_waypoints, dim=(B, Tn, nq), device=self.device, inputs=[t, substeps],
+                  outputs=[dense])
+        if self._nquat:
+            wp.launch(_k.renormalise_quats, dim=(B, Tn, self._nquat), device=self.device,
+                      inputs=[self.quat_adr], outputs=[dense])
+        flat = dense.reshape((B * Tn, nq))
+        env = self._row_env(row_env, B)
+        env_np = env.numpy()
+        env_rows = wp.array(np.repeat(env_np, Tn).astype(np.int32), dtype=int, device=self.device)
+        buf = _Buffers(B * Tn, self.S, self.model.nv, self.device, False)
+        self.launch(flat, world, env_rows, buf)
+        dmin = buf.min_all.reshape((B, Tn))
+        cost = buf.cost.reshape((B, Tn))
+        dm = dmin.numpy()
+        traj_min = dm.min(axis=1)
+        out = {"numpy": lambda a: a.numpy() if isinstance(a, wp.array) else a,
+               "warp": lambda a: a if isinstance(a, wp.array) else wp.array(a, device=self.device),
+               "torch": lambda a: wp.to_torch(a) if isinstance(a, wp.array) else
+               wp.to_torch(wp.array(a, device=self.device))}[kind]
+        return TrajectoryResult(out(dmin), out(cost), out(traj_min.astype(np.float32)),
+                                out((traj_min < 0).astype(np.int8)) if kind != "numpy" else traj_min < 0)
+
+    # -- shrink in collision, held objects -------------------------------------------------------
+    def sphere_bodies(self, body_names) -> np.ndarray:
+        """(S,) int mask of the spheres on the named bodies (held slots of a hand included)."""
+        m = self.model
+        ids = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in body_names}
+        if -1 in ids:
+            raise ValueError(f"body_names: unknown body in {list(body_names)}")
+        return np.isin(self.sphere_body_np, list(ids)).astype(np.int32)
+
+    def shrink_in_collision(self, qpos_env, world: World, allowed_bodies, margin_m: float = 1e-3):
+        """Shrink, per environment, the spheres of ``allowed_bodies`` that penetrate the world at
+        that environment's current state ``qpos_env`` (num_envs, nq), until they clear it.
+
+        Call :meth:`restore_radii` afterwards (or use the returned context manager).
+        """
+        self._check_world(world)
+        inc = as_warp_2d(qpos_env, "qpos_env", self.model.nq, device=self.device)
+        if inc.array.shape[0] != self.num_envs:
+            raise ValueError(f"qpos_env: expected one row per environment ({self.num_envs}), "
+                             f"got {inc.array.shape[0]}")
+        if self._radii_saved is None:
+            self._radii_saved = wp.clone(self.radii)
+        allowed = wp.array(self.sphere_bodies(allowed_bodies), dtype=int, device=self.device)
+        env = wp.array(np.arange(self.num_envs, dtype=np.int32), dtype=int, device=self.device)
+        buf = _Buffers(self.num_envs, self.S, self.model.nv, self.device, False)
+        self.launch(inc.array, world, env, buf)
+        wp.launch(_k.shrink_radii, dim=(self.num_envs, self.S), device=self.device,
+                  inputs=[allowed, float(margin_m), buf.sphere_min], outputs=[self.radii])
+        return _Restore(self)
+
+    def restore_radii(self):
+        if self._radii_saved is not None:
+            wp.copy(self.radii, self._radii_saved)
+            self._radii_saved = None
+
+    def attach(self, side: str, envs, centers_obj, radii_obj, T_hand_obj):
+        """Attach a held object's spheres to a hand in ``envs``.
+
+        centers_obj (N, 3) / radii_obj (N,): the object's sphere model in its own frame (fit once,
+        cached: :func:`hmg_warp.spheres.fit_cached`); T_hand_obj (len(envs), 4, 4) or (4, 4): the
+        object's pose in the hand body frame at grasp time.
+        """
+        if side not in self.held_range:
+            raise ValueError(f"side={side!r}: expected 'left' or 'right'")
+        lo, hi = self.held_range[side]
+        c = np.asarray(centers_obj, np.float32).reshape(-1, 3)
+        r = np.asarray(radii_obj, np.float32).reshape(-1)
+        if len(c) != len(r) or len(c) > hi - lo:
+            raise ValueError(f"centers_obj/radii_obj: {len(c)} spheres for {hi - lo} held slots "
+                             "(raise CollisionCfg.held_slots or fit fewer)")
+        envs = np.atleast_1d(np.asarray(envs, np.int64))
+        T = np.broadcast_to(np.asarray(T_hand_obj, np.float64), (len(envs), 4, 4))
+        local = self.sphere_local.numpy()
+        radii = self.radii.numpy()
+        local[envs, lo:hi] = 0.0
+        radii[envs, lo:hi] = 0.0
+        local[envs, lo:lo + len(c)] = (np.einsum("eij,nj->eni", T[:, :3, :3], c) + T[:, None, :3, 3])
+        radii[envs, lo:lo + len(c)] = r
+        self.sphere_local.assign(local)
+        self.radii.assign(radii)
+        if self._radii_saved is not None:  # keep a restore point consistent with the new object
+            saved = self._radii_saved.numpy()
+            saved[envs, lo:hi] = radii[envs, lo:hi]
+            self._radii_saved.assign(saved)
+
+    def detach(self, side: str, envs):
+        lo, hi = self.held_range[side]
+        envs = np.atleast_1d(np.asarray(envs, np.int64))
+        radii = self.radii.numpy()
+        radii[envs, lo:hi] = 0.0
+        self.radii.assign(radii)
+
+
+class _Restore:
+    def __init__(self, col):
+        self.col = col
+
+    def __enter__(self):
+        return self.col
+
+    def __exit__(self, *exc):
+        self.col.restore_radii()

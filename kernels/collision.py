@@ -1,0 +1,401 @@
+"""Sphere collision queries, batched over configurations (rows) and environments.
+
+Conventions: signed distance d (negative = penetration); cost c(d) is CHOMP's smooth hinge with
+activation distance eta: -d + eta/2 (d < 0), (eta - d)^2 / (2 eta) (0 <= d <= eta), 0 beyond;
+gradients are accumulated per sphere centre (``grad_c``) and mapped to joint (dof) space by
+``sphere_grad_to_dofs``. Every query kernel folds into the same per-row outputs with atomics:
+``min_out`` (atomic min), ``cost_out`` (atomic add).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def hinge_cost(d: float, eta: float) -> float:
+    if d < 0.0:
+        return -d + 0.5 * eta
+    if d < eta:
+        return (eta - d) * (eta - d) / (2.0 * eta)
+    return 0.0
+
+
+@wp.func
+def hinge_slope(d: float, eta: float) -> float:
+    """dc/dd of hinge_cost."""
+    if d < 0.0:
+        return -1.0
+    if d < eta:
+        return (d - eta) / eta
+    return 0.0
+
+
+@wp.func
+def quat_wxyz(q: wp.vec4) -> wp.quat:
+    return wp.quat(q[1], q[2], q[3], q[0])
+
+
+@wp.kernel
+def spheres_to_world(
+    # Model:
+    sphere_body: wp.array(dtype=int),  # (S,)
+    sphere_local: wp.array2d(dtype=wp.vec3),  # (E, S) centre in the body frame (held objects vary)
+    # In:
+    row_env: wp.array(dtype=int),  # (B,)
+    body_pos: wp.array2d(dtype=wp.vec3),  # (B, nbody)
+    body_quat: wp.array2d(dtype=wp.vec4),  # (B, nbody) wxyz
+    # Out:
+    centers_out: wp.array2d(dtype=wp.vec3),  # (B, S)
+):
+    """World centre of every robot sphere in every row."""
+    b, s = wp.tid()
+    k = sphere_body[s]
+    centers_out[b, s] = body_pos[b, k] + wp.quat_rotate(quat_wxyz(body_quat[b, k]), sphere_local[row_env[b], s])
+
+
+@wp.kernel
+def self_collision(
+    # Model:
+    partner_start: wp.array(dtype=int),  # (S + 1,) CSR over sphere i's partners j > i
+    partner: wp.array(dtype=int),
+    eta: float,
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),  # (B, S)
+    radii: wp.array2d(dtype=float),  # (E, S)
+    row_env: wp.array(dtype=int),  # (B,)
+    # Out:
+    min_out: wp.array(dtype=float),  # (B,)
+    cost_out: wp.array(dtype=float),  # (B,)
+    grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
+):
+    """Robot self-collision of sphere i against its partner list (ignore list applied)."""
+    b, i = wp.tid()
+    e = row_env[b]
+    ci = centers[b, i]
+    ri = radii[e, i]
+    dmin = float(1.0e9)
+    cost = float(0.0)
+    gi = wp.vec3(0.0)
+    if ri > 0.0:
+        for n in range(partner_start[i], partner_start[i + 1]):
+            j = partner[n]
+            rj = radii[e, j]
+            if rj > 0.0:
+                v = ci - centers[b, j]
+                dist = wp.length(v)
+                d = dist - ri - rj
+                dmin = wp.min(dmin, d)
+                if d < eta:
+                    cost += hinge_cost(d, eta)
+                    u = v / wp.max(dist, 1.0e-9)
+                    g = hinge_slope(d, eta) * u
+                    gi += g
+                    wp.atomic_sub(grad_c_out, b, j, g)
+    if dmin < 1.0e9:
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        wp.atomic_add(grad_c_out, b, i, gi)
+
+
+@wp.kernel
+def spheres_vs_spheres(
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),  # (B, S) robot
+    radii: wp.array2d(dtype=float),  # (E, S)
+    row_env: wp.array(dtype=int),
+    obj_centers: wp.array2d(dtype=wp.vec3),  # (E, N) world frame
+    obj_radii: wp.array2d(dtype=float),  # (E, N); <= 0 marks an unused slot
+    eta: float,
+    # Out:
+    min_out: wp.array(dtype=float),
+    cost_out: wp.array(dtype=float),
+    grad_c_out: wp.array2d(dtype=wp.vec3),
+    sphere_min_out: wp.array2d(dtype=float),  # (B, S) per-sphere minimum (shrink rule)
+):
+    """Robot sphere against every object sphere of its row's environment."""
+    b, i = wp.tid()
+    e = row_env[b]
+    ri = radii[e, i]
+    if ri <= 0.0:
+        return
+    ci = centers[b, i]
+    dmin = float(1.0e9)
+    cost = float(0.0)
+    gi = wp.vec3(0.0)
+    for n in range(obj_centers.shape[1]):
+        rn = obj_radii[e, n]
+        if rn > 0.0:
+            v = ci - obj_centers[e, n]
+            dist = wp.length(v)
+            d = dist - ri - rn
+            dmin = wp.min(dmin, d)
+            if d < eta:
+                cost += hinge_cost(d, eta)
+                gi += hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+    if dmin < 1.0e9:
+        sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        wp.atomic_add(grad_c_out, b, i, gi)
+
+
+@wp.func
+def box_sdf_grad(p: wp.vec3, h: wp.vec3):
+    """Signed distance of p to an origin-centred box of half extents h, and its gradient."""
+    q = wp.vec3(wp.abs(p[0]) - h[0], wp.abs(p[1]) - h[1], wp.abs(p[2]) - h[2])
+    qo = wp.vec3(wp.max(q[0], 0.0), wp.max(q[1], 0.0), wp.max(q[2], 0.0))
+    lo = wp.length(qo)
+    sx = wp.sign(p[0])
+    sy = wp.sign(p[1])
+    sz = wp.sign(p[2])
+    if lo > 0.0:
+        g = wp.vec3(sx * qo[0], sy * qo[1], sz * qo[2]) / lo
+        return lo, g
+    # Inside: distance to the nearest face.
+    d = wp.max(q[0], wp.max(q[1], q[2]))
+    g = wp.vec3(0.0)
+    if q[0] >= q[1] and q[0] >= q[2]:
+        g = wp.vec3(sx, 0.0, 0.0)
+    elif q[1] >= q[2]:
+        g = wp.vec3(0.0, sy, 0.0)
+    else:
+        g = wp.vec3(0.0, 0.0, sz)
+    return d, g
+
+
+@wp.kernel
+def spheres_vs_boxes(
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),
+    radii: wp.array2d(dtype=float),
+    row_env: wp.array(dtype=int),
+    box_pos: wp.array2d(dtype=wp.vec3),  # (E, K)
+    box_quat: wp.array2d(dtype=wp.vec4),  # (E, K) wxyz
+    box_half: wp.array2d(dtype=wp.vec3),  # (E, K); a zero extent marks an unused slot
+    eta: float,
+    # Out:
+    min_out: wp.array(dtype=float),
+    cost_out: wp.array(dtype=float),
+    grad_c_out: wp.array2d(dtype=wp.vec3),
+    sphere_min_out: wp.array2d(dtype=float),  # (B, S) per-sphere minimum (shrink rule)
+):
+    """Robot sphere against every oriented box of its row's environment."""
+    b, i = wp.tid()
+    e = row_env[b]
+    ri = radii[e, i]
+    if ri <= 0.0:
+        return
+    ci = centers[b, i]
+    dmin = float(1.0e9)
+    cost = float(0.0)
+    gi = wp.vec3(0.0)
+    for k in range(box_pos.shape[1]):
+        h = box_half[e, k]
+        if h[0] > 0.0:
+            q = quat_wxyz(box_quat[e, k])
+            p = wp.quat_rotate_inv(q, ci - box_pos[e, k])
+            sd, gl = box_sdf_grad(p, h)
+            d = sd - ri
+            dmin = wp.min(dmin, d)
+            if d < eta:
+                cost += hinge_cost(d, eta)
+                gi += hinge_slope(d, eta) * wp.quat_rotate(q, gl)
+    if dmin < 1.0e9:
+        sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        wp.atomic_add(grad_c_out, b, i, gi)
+
+
+@wp.kernel
+def spheres_vs_planes(
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),
+    radii: wp.array2d(dtype=float),
+    row_env: wp.array(dtype=int),
+    plane_normal: wp.array2d(dtype=wp.vec3),  # (E, K) unit normal pointing to free space
+    plane_offset: wp.array2d(dtype=float),  # (E, K): free space is n.x > offset
+    eta: float,
+    # Out:
+    min_out: wp.array(dtype=float),
+    cost_out: wp.array(dtype=float),
+    grad_c_out: wp.array2d(dtype=wp.vec3),
+    sphere_min_out: wp.array2d(dtype=float),  # (B, S) per-sphere minimum (shrink rule)
+):
+    """Robot sphere against half-spaces (the floor)."""
+    b, i = wp.tid()
+    e = row_env[b]
+    ri = radii[e, i]
+    if ri <= 0.0:
+        return
+    ci = centers[b, i]
+    dmin = float(1.0e9)
+    cost = float(0.0)
+    gi = wp.vec3(0.0)
+    for k in range(plane_normal.shape[1]):
+        n = plane_normal[e, k]
+        if wp.dot(n, n) > 0.0:
+            d = wp.dot(n, ci) - plane_offset[e, k] - ri
+            dmin = wp.min(dmin, d)
+            if d < eta:
+                cost += hinge_cost(d, eta)
+                gi += hinge_slope(d, eta) * n
+    if dmin < 1.0e9:
+        sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        wp.atomic_add(grad_c_out, b, i, gi)
+
+
+@wp.kernel
+def spheres_vs_mesh(
+    # Model:
+    mesh: wp.uint64,  # watertight, in its own frame
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),
+    radii: wp.array2d(dtype=float),
+    row_env: wp.array(dtype=int),
+    mesh_pos: wp.array(dtype=wp.vec3),  # (E,) pose of this mesh per environment
+    mesh_quat: wp.array(dtype=wp.vec4),  # (E,) wxyz
+    max_dist: float,
+    eta: float,
+    # Out:
+    min_out: wp.array(dtype=float),
+    cost_out: wp.array(dtype=float),
+    grad_c_out: wp.array2d(dtype=wp.vec3),
+    sphere_min_out: wp.array2d(dtype=float),
+):
+    """Robot sphere against a triangle mesh (signed by the angle-weighted pseudo-normal)."""
+    b, i = wp.tid()
+    e = row_env[b]
+    ri = radii[e, i]
+    if ri <= 0.0:
+        return
+    q = quat_wxyz(mesh_quat[e])
+    p = wp.quat_rotate_inv(q, centers[b, i] - mesh_pos[e])
+    res = wp.mesh_query_point_sign_normal(mesh, p, max_dist + ri, 1.0e-3)
+    if not res.result:
+        return
+    x = wp.mesh_eval_position(mesh, res.face, res.u, res.v)
+    v = p - x
+    dist = wp.length(v)
+    sd = res.sign * dist
+    d = sd - ri
+    sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], d)
+    wp.atomic_min(min_out, b, d)
+    if d < eta:
+        wp.atomic_add(cost_out, b, hinge_cost(d, eta))
+        # d(sd)/dp = sign * v/|v| (the outward direction from the surface).
+        g = res.sign * v / wp.max(dist, 1.0e-9)
+        wp.atomic_add(grad_c_out, b, i, hinge_slope(d, eta) * wp.quat_rotate(q, g))
+
+
+@wp.kernel
+def sphere_grad_to_dofs(
+    # Model:
+    sphere_body: wp.array(dtype=int),
+    body_dof_mask: wp.array2d(dtype=int),  # (nbody, nv): dof moves the body
+    dof_rot: wp.array(dtype=int),
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),
+    grad_c: wp.array2d(dtype=wp.vec3),
+    dof_axis: wp.array2d(dtype=wp.vec3),
+    dof_anchor: wp.array2d(dtype=wp.vec3),
+    # Out:
+    grad_q_out: wp.array2d(dtype=float),  # (B, nv)
+):
+    """Joint-space gradient: sum over spheres of grad_c . (d centre / d dof)."""
+    b, d = wp.tid()
+    axis = dof_axis[b, d]
+    anchor = dof_anchor[b, d]
+    rot = dof_rot[d] != 0
+    acc = float(0.0)
+    for s in range(sphere_body.shape[0]):
+        if body_dof_mask[sphere_body[s], d] != 0:
+            g = grad_c[b, s]
+            if rot:
+                acc += wp.dot(g, wp.cross(axis, centers[b, s] - anchor))
+            else:
+                acc += wp.dot(g, axis)
+    grad_q_out[b, d] = acc
+
+
+@wp.kernel
+def interpolate_waypoints(
+    # In:
+    traj: wp.array3d(dtype=float),  # (B, T, nq)
+    substeps: int,
+    # Out:
+    out: wp.array3d(dtype=float),  # (B, (T - 1) * substeps + 1, nq)
+):
+    """Linear interpolation between waypoints (quaternions renormalised)."""
+    b, t, k = wp.tid()
+    T = traj.shape[1]
+    seg = t // substeps
+    a = float(t - seg * substeps) / float(substeps)
+    if seg >= T - 1:
+        seg = T - 2
+        a = 1.0
+    if T == 1:
+        seg = 0
+        a = 0.0
+    nxt = wp.min(seg + 1, T - 1)
+    out[b, t, k] = (1.0 - a) * traj[b, seg, k] + a * traj[b, nxt, k]
+
+
+@wp.kernel
+def renormalise_quats(
+    # Model:
+    quat_adr: wp.array(dtype=int),
+    # In/Out:
+    q: wp.array3d(dtype=float),
+):
+    b, t, n = wp.tid()
+    a = quat_adr[n]
+    w = q[b, t, a]
+    x = q[b, t, a + 1]
+    y = q[b, t, a + 2]
+    z = q[b, t, a + 3]
+    s = wp.sqrt(w * w + x * x + y * y + z * z)
+    if s > 0.0:
+        q[b, t, a] = w / s
+        q[b, t, a + 1] = x / s
+        q[b, t, a + 2] = y / s
+        q[b, t, a + 3] = z / s
+
+
+@wp.kernel
+def combine_min(
+    # In:
+    min_self: wp.array(dtype=float),
+    min_world: wp.array(dtype=float),
+    # Out:
+    min_out: wp.array(dtype=float),
+    hit_out: wp.array(dtype=wp.int8),
+):
+    b = wp.tid()
+    d = wp.min(min_self[b], min_world[b])
+    min_out[b] = d
+    hit_out[b] = wp.int8(1) if d < 0.0 else wp.int8(0)
+
+
+@wp.kernel
+def shrink_radii(
+    # Model:
+    sphere_allowed: wp.array(dtype=int),  # (S,) 1 where the sphere's body may touch
+    margin: float,
+    # In:
+    sphere_min: wp.array2d(dtype=float),  # (E, S) world distance of each sphere, one row per env
+    # In/Out:
+    radii: wp.array2d(dtype=float),  # (E, S)
+):
+    """Shrink allowed spheres that penetrate the world until they just clear it."""
+    e, s = wp.tid()
+    d = sphere_min[e, s]
+    if sphere_allowed[s] != 0 and d < 0.0:
+        radii[e, s] = wp.max(radii[e, s] + d - margin, 0.0)

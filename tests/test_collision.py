@@ -1,0 +1,247 @@
+"""Sphere collision queries against a numpy brute force (CPU device), gradients against
+finite differences, the table scenario, shrink-in-collision and held objects."""
+
+import mujoco
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import CPU, random_qpos
+from hmg_warp.collision import CollisionCfg, SphereCollision, World
+
+
+@pytest.fixture(scope="module")
+def g1f_spheres(g1_floating):
+    from hmg_warp.spheres import robot_spheres
+
+    return robot_spheres(g1_floating, device=CPU)
+
+
+def hinge(d, eta):
+    return np.where(d < 0, -d + eta / 2, np.where(d < eta, (eta - d) ** 2 / (2 * eta), 0.0))
+
+
+def world_centers(robot, col, q, env):
+    """Sphere centres from plain MuJoCo FK (independent of the Warp FK)."""
+    m = robot.model
+    d = mujoco.MjData(m)
+    local = col.sphere_local.numpy()
+    out = np.zeros((len(q), col.S, 3))
+    for r in range(len(q)):
+        d.qpos[:] = q[r]
+        mujoco.mj_kinematics(m, d)
+        R = d.xmat[col.sphere_body_np].reshape(-1, 3, 3)
+        out[r] = d.xpos[col.sphere_body_np] + np.einsum("sij,sj->si", R, local[env[r]])
+    return out
+
+
+def box_sdf(p, h):
+    q = np.abs(p) - h
+    return np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+
+
+def quat_mat(q):
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, q)
+    return R.reshape(3, 3)
+
+
+def brute_force(robot, col, world_np, q, env, eta):
+    """Per row: (min self, min world, cost) by explicit loops over all pairs and obstacles."""
+    c = world_centers(robot, col, q, env)
+    radii = col.radii.numpy()
+    start, partner = col.partner_start.numpy(), col.partner.numpy()
+    pairs = [(i, j) for i in range(col.S) for j in partner[start[i]:start[i + 1]]]
+    pi, pj = np.array(pairs).T
+    out = []
+    for r in range(len(q)):
+        e, rr, cr = env[r], radii[env[r]], c[r]
+        act = (rr[pi] > 0) & (rr[pj] > 0)
+        ds = np.linalg.norm(cr[pi] - cr[pj], axis=-1) - rr[pi] - rr[pj]
+        ds = ds[act]
+        live = rr > 0
+        dw = []
+        sc, sr = world_np["spheres"]
+        ok = sr[e] > 0
+        dw.append((np.linalg.norm(cr[live][:, None] - sc[e][ok][None], axis=-1) - rr[live][:, None] - sr[e][ok][None]).ravel())
+        bp, bq, bh = world_np["boxes"]
+        for k in range(bp.shape[1]):
+            if bh[e, k, 0] > 0:
+                R = quat_mat(bq[e, k])
+                p = (cr[live] - bp[e, k]) @ R
+                dw.append(box_sdf(p, bh[e, k]) - rr[live])
+        pn, po = world_np["planes"]
+        dw.append((cr[live] @ pn[0].T - po[0]).ravel() - np.repeat(rr[live], pn.shape[1]))
+        for mesh, pos, quat in world_np.get("meshes", []):  # meshes are boxes here: exact SDF
+            R = quat_mat(quat)
+            p = (cr[live] - pos) @ R
+            dw.append(box_sdf(p, mesh.extents / 2) - rr[live])
+        dw = np.concatenate(dw)
+        out.append((ds.min(), dw.min(), hinge(ds, eta).sum() + hinge(dw, eta).sum()))
+    return np.array(out)
+
+
+def make_world(E, seed=0, mesh=False):
+    rng = np.random.default_rng(seed)
+    sc = rng.uniform([-0.1, -0.5, 0.5], [0.6, 0.5, 1.2], (E, 64, 3))
+    sr = rng.uniform(0.02, 0.06, (E, 64))
+    sr[:, -4:] = 0.0  # unused slots
+    bp = rng.uniform([0.2, -0.5, 0.3], [0.7, 0.5, 1.0], (E, 8, 3))
+    bq = rng.normal(size=(E, 8, 4))
+    bq /= np.linalg.norm(bq, axis=-1, keepdims=True)
+    bh = rng.uniform(0.03, 0.15, (E, 8, 3))
+    planes = (np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]), np.array([0.0, -0.9]))
+    meshes = []
+    if mesh:
+        box = trimesh.creation.box((0.3, 0.5, 0.1))
+        meshes = [(box, np.array([0.45, 0.0, 0.75]), np.array([0.98, 0.0, 0.0, 0.2]) / np.linalg.norm([0.98, 0, 0, 0.2]))]
+    w = World.make(E, spheres=(sc, sr), boxes=(bp, bq, bh), planes=planes, meshes=meshes, device=CPU)
+    return w, {"spheres": (sc, sr), "boxes": (bp, bq, bh), "planes": (planes[0][None], planes[1][None]),
+               "meshes": meshes}
+
+
+def test_queries_match_brute_force(g1_floating, g1f_spheres):
+    E, B = 3, 12
+    col = SphereCollision(g1_floating, g1f_spheres, device=CPU, num_envs=E)
+    world, world_np = make_world(E, mesh=True)
+    q = random_qpos(g1_floating, B, seed=11)
+    q[:, g1_floating.group_qpos["base"]] = np.random.default_rng(1).uniform([-0.2, -0.2, 0.6, -0.5],
+                                                                             [0.2, 0.2, 0.8, 0.5], (B, 4))
+    env = np.arange(B) % E
+    res = col.query(q, world, row_env=env)
+    ref = brute_force(g1_floating, col, world_np, q, env, col.cfg.activation_m)
+    assert np.abs(res.min_self - ref[:, 0]).max() < 1e-5
+    assert np.abs(res.min_world - ref[:, 1]).max() < 1e-5
+    assert np.abs(res.min_distance - ref[:, :2].min(1)).max() < 1e-5
+    assert np.abs(res.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max())
+    assert np.array_equal(res.in_collision, ref[:, :2].min(1) < 0)
+    assert len(set(np.round(res.min_distance, 6))) > 3  # the rows differ
+
+
+def test_gradient_matches_finite_differences(g1_floating, g1f_spheres):
+    col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(activation_m=0.05), device=CPU)
+    world, _ = make_world(1, seed=2, mesh=True)
+    q = random_qpos(g1_floating, 4, seed=5)
+    q[:, g1_floating.group_qpos["base"]] = [0.0, 0.0, 0.7, 0.0]
+    res = col.query(q, world, grad=True)
+    m = g1_floating.model
+    eps = 1e-3
+    checked = 0
+    for k in range(m.nv):
+        dq = np.zeros(m.nv)
+        dq[k] = 1.0
+        qp, qm = q.copy(), q.copy()
+        for r in range(len(q)):
+            mujoco.mj_integratePos(m, qp[r], dq, eps)
+            mujoco.mj_integratePos(m, qm[r], dq, -eps)
+        fd = (col.query(qp, world).cost - col.query(qm, world).cost) / (2 * eps)
+        assert np.abs(fd - res.grad[:, k]).max() < 2e-2 * max(1.0, np.abs(fd).max()), k
+        checked += int(np.abs(fd).max() > 1e-3)
+    assert checked >= 5  # the test exercised real gradients
+
+
+def test_trajectory_matches_waypoint_queries(g1_floating, g1f_spheres):
+    col = SphereCollision(g1_floating, g1f_spheres, device=CPU)
+    world, _ = make_world(1, seed=3)
+    q0 = random_qpos(g1_floating, 2, seed=8)
+    q1 = random_qpos(g1_floating, 2, seed=9)
+    for q in (q0, q1):
+        q[:, g1_floating.group_qpos["base"]] = [0.0, 0.0, 0.7, 0.0]
+    traj = np.stack([q0, 0.5 * (q0 + q1), q1], axis=1)  # (B=2, T=3, nq)
+    res = col.query_trajectory(traj, world, substeps=4)
+    assert res.min_distance.shape == (2, 9)
+    direct = col.query(traj[:, 1], world).min_distance
+    assert np.allclose(res.min_distance[:, 4], direct, atol=1e-6)  # waypoint 1 = dense index 4
+    assert np.allclose(res.traj_min_distance, res.min_distance.min(1))
+
+
+def test_thin_obstacle_between_waypoints_is_caught(g1_floating, g1f_spheres):
+    """A 2 cm wall the hand jumps across between two waypoints: caught only with substeps."""
+    col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(self_collision=False), device=CPU)
+    robot = g1_floating
+    q = np.tile(robot.stand_qpos(), (1, 1))
+    qa, qb = q.copy(), q.copy()
+    base_y = robot.group_qpos["base"][1]
+    qa[0, base_y], qb[0, base_y] = -0.8, 0.8  # the whole robot slides 1.6 m sideways
+    wall = World.make(1, boxes=(np.array([[0.0, 0.0, 0.8]]), np.array([[1.0, 0, 0, 0]]),
+                                np.array([[1.0, 0.01, 1.0]])), device=CPU)
+    traj = np.stack([qa, qb], axis=1)
+    coarse = col.query_trajectory(traj, wall, substeps=1)
+    fine = col.query_trajectory(traj, wall, substeps=32)
+    assert not coarse.in_collision[0] and fine.in_collision[0]
+
+
+def test_arm_in_table_collides_standing_pose_does_not(g1_floating, g1f_spheres):
+    robot = g1_floating
+    col = SphereCollision(robot, g1f_spheres, device=CPU)
+    # A table top 30-60 cm in front of the pelvis, 80-86 cm high.
+    table = World.make(1, boxes=(np.array([[0.45, 0.0, 0.83]]), np.array([[1.0, 0, 0, 0]]),
+                                 np.array([[0.15, 0.4, 0.03]])), planes=World.floor(), device=CPU)
+    stand = robot.stand_qpos()
+    reach = stand.copy()
+    # Right forearm straight forward at elbow height: the hand (x 0.36, z 0.86) is in the top.
+    for j in ("right_shoulder_pitch_joint", "right_shoulder_roll_joint", "right_elbow_joint"):
+        reach[robot.model.joint(j).qposadr[0]] = 0.0
+    res = col.query(np.stack([stand, reach]), table)
+    assert not res.in_collision[0], res.min_distance
+    assert res.in_collision[1], res.min_distance
+    assert res.min_world[1] < 0 < res.min_world[0]
+
+
+def test_shrink_in_collision_and_restore(g1_floating, g1f_spheres):
+    robot = g1_floating
+    col = SphereCollision(robot, g1f_spheres, CollisionCfg(self_collision=False), device=CPU, num_envs=2)
+    stand = robot.stand_qpos()
+    hand = col.sphere_bodies(["right_wrist_yaw_link", "right_hand_finger_a", "right_hand_finger_b"])
+    centers = world_centers(robot, col, stand[None], [0])[0]
+    # An object sphere touching the right hand (a grasped object) in env 0 only.
+    k = int(np.nonzero(hand & (col.radii.numpy()[0] > 0))[0][0])
+    obj = np.zeros((2, 1, 3))
+    obj[:] = centers[k]
+    rad = np.array([[0.03], [0.0]])
+    world = World.make(2, spheres=(obj, rad), device=CPU)
+    before = col.query(np.stack([stand, stand]), world, row_env=[0, 1])
+    assert before.in_collision[0] and not before.in_collision[1]
+    r0 = col.radii.numpy().copy()
+    with col.shrink_in_collision(np.stack([stand, stand]), world,
+                                 ["right_wrist_yaw_link", "right_hand_finger_a", "right_hand_finger_b"]):
+        during = col.query(np.stack([stand, stand]), world, row_env=[0, 1])
+        shrunk = col.radii.numpy()
+        assert not during.in_collision[0]
+        assert np.array_equal(shrunk[1], r0[1])  # env 1 had nothing to shrink
+        assert np.array_equal(shrunk[0][hand == 0], r0[0][hand == 0])  # only allowed bodies change
+    assert np.array_equal(col.radii.numpy(), r0)
+
+
+def test_held_object_spheres_move_with_the_hand(g1_floating, g1f_spheres):
+    robot = g1_floating
+    col = SphereCollision(robot, g1f_spheres, device=CPU, num_envs=2)
+    stand = robot.stand_qpos()
+    T = np.eye(4)
+    T[:3, 3] = [0.25, 0.0, 0.0]  # 10 cm beyond the grasp point
+    col.attach("right", [0], np.zeros((1, 3)), np.array([0.05]), T)
+    # A box just where the held sphere is in env 0.
+    m = robot.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = stand
+    mujoco.mj_kinematics(m, d)
+    hb = col.hand_body["right"]
+    p = d.xpos[hb] + d.xmat[hb].reshape(3, 3) @ T[:3, 3]
+    box = World.make(2, boxes=(np.array([p]), np.array([[1.0, 0, 0, 0]]), np.array([[0.02, 0.02, 0.02]])),
+                     device=CPU)
+    res = col.query(np.stack([stand, stand]), box, row_env=[0, 1])
+    assert res.min_world[0] < 0 < res.min_world[1]
+    col.detach("right", [0])
+    assert col.query(stand[None], box).min_world[0] > 0
+
+
+def test_bad_input(g1_floating, g1f_spheres):
+    col = SphereCollision(g1_floating, g1f_spheres, device=CPU, num_envs=2)
+    with pytest.raises(ValueError, match=r"qpos: expected shape \(B, 25\)"):
+        col.query(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="row_env: indices must lie in"):
+        col.query(np.tile(g1_floating.stand_qpos(), (2, 1)), row_env=[0, 5])
+    with pytest.raises(ValueError, match="world: built for num_envs=1"):
+        col.query(np.tile(g1_floating.stand_qpos(), (2, 1)), World.make(1, device=CPU))
+    with pytest.raises(ValueError, match=r"boxes\[0\] \(pos\)"):
+        World.make(2, boxes=(np.zeros((3, 4, 3)), np.zeros((4, 4)), np.zeros((4, 3))), device=CPU)
