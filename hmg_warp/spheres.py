@@ -132,7 +132,7 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
 
 
 def fit_spheres(mesh, max_spheres: int, inflate: float = 0.01, n_samples: int = 4096, seed: int = 0,
-                device=None, n_candidates: int = 2048, min_gain: float = 1e-3) -> SphereSet:
+                device=None, n_candidates: int = 2048, min_gain: float = 0.0) -> SphereSet:
     """Fit at most ``max_spheres`` spheres to ``mesh`` (see the module docstring).
 
     Args:
@@ -140,7 +140,8 @@ def fit_spheres(mesh, max_spheres: int, inflate: float = 0.01, n_samples: int = 
         n_samples: surface samples for candidates and coverage (a second, held-out set of the
             same size measures coverage).
         n_candidates: medial balls grown (from the first samples).
-        min_gain: stop when the best next sphere covers less than this fraction of the samples.
+        min_gain: stop when the best next sphere covers less than this fraction of the samples
+            (default: stop only when it covers no new sample).
     """
     if max_spheres < 1:
         raise ValueError(f"max_spheres={max_spheres}: must be >= 1")
@@ -213,7 +214,7 @@ def _metrics(m, wmesh, centers, radii, held, device) -> SphereFitMetrics:
 # Robot sphere model
 # --------------------------------------------------------------------------------------------
 
-_CACHE_VERSION = "spheres-v1"
+_CACHE_VERSION = "spheres-v2"  # bump whenever fitting changes its result
 _LEG_PREFIXES = tuple(f"{s}_{p}" for s in ("left", "right") for p in ("hip", "knee", "ankle"))
 
 
