@@ -408,3 +408,64 @@ def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     w, xyz = q[..., :1], q[..., 1:]
     t = 2.0 * np.cross(xyz, v)
     return v + w * t + np.cross(xyz, t)
+
+
+# --------------------------------------------------------------------------------------------
+# Object sphere models
+# --------------------------------------------------------------------------------------------
+
+def usd_mesh(path, prim_path: str | None = None) -> trimesh.Trimesh:
+    """All UsdGeom.Mesh prims under ``prim_path`` (default: the whole stage) as one trimesh, in
+    the frame of ``prim_path`` (or the stage's world frame); polygons are fan-triangulated."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    if stage is None:
+        raise ValueError(f"path: cannot open USD stage {path}")
+    root = stage.GetPrimAtPath(prim_path) if prim_path else stage.GetPseudoRoot()
+    if not root or not root.IsValid():
+        raise ValueError(f"prim_path: no prim {prim_path!r} in {path}")
+    cache = UsdGeom.XformCache()
+    root_inv = np.linalg.inv(np.array(cache.GetLocalToWorldTransform(root)).T) if prim_path else np.eye(4)
+    parts = []
+    for prim in Usd.PrimRange(root):
+        if not prim.IsA(UsdGeom.Mesh):
+            continue
+        mesh = UsdGeom.Mesh(prim)
+        pts = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64)
+        counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
+        idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), dtype=np.int64)
+        if len(pts) == 0 or len(counts) == 0:
+            continue
+        tris, start = [], 0
+        for c in counts:
+            f = idx[start:start + c]
+            tris += [(f[0], f[k], f[k + 1]) for k in range(1, c - 1)]
+            start += c
+        T = root_inv @ np.array(cache.GetLocalToWorldTransform(prim)).T  # USD is row-vector
+        p = pts @ T[:3, :3].T + T[:3, 3]
+        parts.append(trimesh.Trimesh(p, np.array(tris), process=True))
+    if not parts:
+        raise ValueError(f"path: no UsdGeom.Mesh under {prim_path or '/'} in {path}")
+    return trimesh.util.concatenate(parts)
+
+
+def object_spheres(source, max_spheres: int = 32, inflate: float = 0.01, prim_path: str | None = None,
+                   n_samples: int = 4096, seed: int = 0, device=None, cache_dir=None) -> SphereSet:
+    """Sphere model of a prop, in its own frame: ``source`` is a trimesh, a mesh file
+    (STL/OBJ/PLY) or a USD file (``prim_path`` picks the prop). Cached on disk like the robot's,
+    so attaching a held object costs nothing after its first fit."""
+    import pathlib
+
+    if isinstance(source, trimesh.Trimesh):
+        mesh = source
+    else:
+        p = pathlib.Path(source)
+        if not p.is_file():
+            raise ValueError(f"source: {p} does not exist")
+        if p.suffix.lower() in (".usd", ".usda", ".usdc", ".usdz"):
+            mesh = usd_mesh(p, prim_path)
+        else:
+            mesh = trimesh.load(p, force="mesh")
+    return fit_cached(mesh, max_spheres, inflate=inflate, n_samples=n_samples, seed=seed, device=device,
+                      cache_dir=cache_dir)

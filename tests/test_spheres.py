@@ -99,3 +99,31 @@ def test_robot_spheres_budget_cache_and_ignore_list(g1_floating, tmp_path, monke
     again = sp.robot_spheres(g1_floating, budget=300, device=CPU)
     assert np.array_equal(again.centers, rs.centers) and np.array_equal(again.pairs, rs.pairs)
     assert m.nbody == len(names)
+
+
+def test_object_spheres_from_usd(tmp_path):
+    """A prop authored in USD (a 20 x 10 x 30 cm box, offset and rotated) gives the same
+    spheres as its trimesh, in the prop's own frame; the second call is a cache hit."""
+    from pxr import Gf, Usd, UsdGeom
+
+    from hmg_warp.spheres import object_spheres
+
+    box = trimesh.creation.box((0.2, 0.1, 0.3))
+    path = tmp_path / "prop.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    xf = UsdGeom.Xform.Define(stage, "/World/Prop")
+    xf.AddTranslateOp().Set(Gf.Vec3d(1.0, 2.0, 0.5))
+    xf.AddRotateZOp().Set(30.0)
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Prop/Geom")
+    mesh.CreatePointsAttr([Gf.Vec3f(*map(float, v)) for v in box.vertices])
+    mesh.CreateFaceVertexCountsAttr([3] * len(box.faces))
+    mesh.CreateFaceVertexIndicesAttr([int(i) for i in box.faces.reshape(-1)])
+    stage.Save()
+    a = object_spheres(path, 48, prim_path="/World/Prop", device=CPU, cache_dir=tmp_path / "c")
+    b = object_spheres(box, 48, device=CPU, cache_dir=tmp_path / "c")
+    assert np.allclose(a.centers, b.centers, atol=1e-5) and np.allclose(a.radii, b.radii, atol=1e-6)
+    n = len(list((tmp_path / "c").glob("*.npz")))
+    again = object_spheres(path, 48, prim_path="/World/Prop", device=CPU, cache_dir=tmp_path / "c")
+    assert np.array_equal(again.centers, a.centers) and len(list((tmp_path / "c").glob("*.npz"))) == n
+    with pytest.raises(ValueError, match="prim_path: no prim"):
+        object_spheres(path, 8, prim_path="/World/Nope", device=CPU, cache_dir=tmp_path / "c")
