@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import CPU, random_qpos
+from conftest import CPU, random_qpos, requires_cuda
 from hmg_warp.collision import CollisionCfg, SphereCollision, World
 
 
@@ -245,3 +245,25 @@ def test_bad_input(g1_floating, g1f_spheres):
         col.query(np.tile(g1_floating.stand_qpos(), (2, 1)), World.make(1, device=CPU))
     with pytest.raises(ValueError, match=r"boxes\[0\] \(pos\)"):
         World.make(2, boxes=(np.zeros((3, 4, 3)), np.zeros((4, 4)), np.zeros((4, 3))), device=CPU)
+
+
+@requires_cuda
+def test_cuda_matches_cpu(g1_floating, g1f_spheres):
+    world_c, _ = make_world(2, seed=4)
+    world_g, _ = make_world(2, seed=4)
+    world_g = World.make(2, spheres=(world_c.sphere_centers.numpy(), world_c.sphere_radii.numpy()),
+                         boxes=(world_c.box_pos.numpy(), world_c.box_quat.numpy(), world_c.box_half.numpy()),
+                         planes=World.floor(), device="cuda:0")
+    world_c = World.make(2, spheres=(world_g.sphere_centers.numpy(), world_g.sphere_radii.numpy()),
+                         boxes=(world_g.box_pos.numpy(), world_g.box_quat.numpy(), world_g.box_half.numpy()),
+                         planes=World.floor(), device=CPU)
+    q = random_qpos(g1_floating, 64, seed=12)
+    env = np.arange(64) % 2
+    a = SphereCollision(g1_floating, g1f_spheres, device=CPU, num_envs=2).query(q, world_c, env, grad=True)
+    import warp as wp
+
+    qg = wp.array(q.astype(np.float32), dtype=float, device="cuda:0")
+    b = SphereCollision(g1_floating, g1f_spheres, device="cuda:0", num_envs=2).query(qg, world_g, env, grad=True)
+    assert np.abs(a.min_distance - b.min_distance.numpy()).max() < 1e-5
+    assert np.abs(a.cost - b.cost.numpy()).max() < 1e-4 * max(1.0, np.abs(a.cost).max())
+    assert np.abs(a.grad - b.grad.numpy()).max() < 1e-3 * max(1.0, np.abs(a.grad).max())

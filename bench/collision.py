@@ -1,0 +1,161 @@
+"""Benchmark: G1 sphere fitting and batched collision queries (issue 4).
+
+    python bench/collision.py [--batch 4096] [--device cuda:0] [--out results.json]
+
+1. Fit every G1 link + the hands (legged, budget 300) from scratch (empty cache): wall time.
+2. B configurations x (self-collision + 64 object spheres + 8 boxes + floor), CUDA graph:
+   time per query with and without FK, sphere-pair tests per second, against
+   (a) a naive Warp kernel testing all sphere pairs (the 8.6e11 pairs/s reference kind) and
+   (b) a numpy brute force on the CPU (ratio), both measured in this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+
+import numpy as np
+import warp as wp
+
+
+@wp.kernel
+def naive_pairs(c: wp.array2d(dtype=wp.vec3), r: wp.array(dtype=float), out: wp.array(dtype=float)):
+    b, i = wp.tid()
+    ci = c[b, i]
+    m = float(1.0e9)
+    for j in range(c.shape[1]):
+        m = wp.min(m, wp.length(ci - c[b, j]) - r[i] - r[j])
+    wp.atomic_min(out, b, m)
+
+
+def timed(fn, device, reps):
+    fn()
+    wp.synchronize_device(device)
+    graph = None
+    if device.is_cuda:
+        with wp.ScopedCapture(device=device) as cap:
+            fn()
+        graph = cap.graph
+    run = (lambda: wp.capture_launch(graph)) if graph else fn
+    for _ in range(3):
+        run()
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        run()
+    wp.synchronize_device(device)
+    return (time.perf_counter() - t0) / reps
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=4096)
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--reps", type=int, default=50)
+    ap.add_argument("--cpu-rows", type=int, default=16)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+
+    from hmg_warp.collision import SphereCollision, World
+    from hmg_warp.robot import G1
+    from hmg_warp.spheres import robot_spheres
+
+    wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    device = wp.get_device(args.device)
+    robot = G1("legged")
+    res = {"device": str(device), "device_name": device.name, "batch": args.batch}
+
+    # Warm-up: compile the fitting kernels outside the timed fit.
+    import trimesh
+
+    from hmg_warp.spheres import fit_spheres
+
+    two = trimesh.util.concatenate([trimesh.creation.box((0.1, 0.1, 0.1)), trimesh.creation.icosphere(1, 0.03)])
+    fit_spheres(two, 4, device=device)
+    with tempfile.TemporaryDirectory() as cache:
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        rs = robot_spheres(robot, budget=300, device=device, cache_dir=cache)
+        fit_s = time.perf_counter() - t0
+    cov = np.array([m.coverage for m in rs.link_metrics.values()])
+    res.update(fit_all_links_s=fit_s, spheres=len(rs), links=len(rs.link_metrics), self_pairs=len(rs.pairs),
+               coverage_mean=float(cov.mean()), coverage_min=float(cov.min()),
+               protrusion_p95_max_m=float(max(m.protrusion_p95_m for m in rs.link_metrics.values())))
+
+    B = args.batch
+    rng = np.random.default_rng(0)
+    lo, hi = robot.joint_limits()
+    q = np.tile(robot.stand_qpos(), (B, 1))
+    arms = np.concatenate([robot.group_qpos[g] for g in ("waist", "left_arm", "right_arm")])
+    q[:, arms] = rng.uniform(lo[arms], hi[arms])
+    world = World.make(1, spheres=(rng.uniform([0.1, -0.5, 0.3], [0.8, 0.5, 1.3], (64, 3)), rng.uniform(0.02, 0.08, 64)),
+                       boxes=(rng.uniform([0.3, -0.6, 0.2], [0.9, 0.6, 1.0], (8, 3)), np.tile([1.0, 0, 0, 0], (8, 1)),
+                              rng.uniform(0.05, 0.2, (8, 3))),
+                       planes=World.floor(), device=device)
+    col = SphereCollision(robot, rs, device=device)
+    qw = wp.array(q.astype(np.float32), dtype=float, device=device)
+    env = wp.zeros(B, dtype=int, device=device)
+    buf = col.buffers(B, grad=False)
+    bufg = col.buffers(B, grad=True)
+    fk = col.kin.buffers(B)
+    t_query = timed(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
+    t_grad = timed(lambda: col.launch(qw, world, env, bufg, fk), device, args.reps)
+    t_fk = timed(lambda: col.kin.launch_fk(qw, fk), device, args.reps)
+    S_robot = len(rs)
+    pair_tests = B * (len(rs.pairs) + S_robot * (64 + 8 + 1))
+    # The naive all-pairs kernel over the same sphere count (self pairs only, S x S).
+    radii0 = wp.array(col.radii.numpy()[0], dtype=float, device=device)
+    mn = wp.zeros(B, dtype=float, device=device)
+    t_naive = timed(lambda: wp.launch(naive_pairs, dim=(B, col.S), inputs=[buf.centers, radii0, mn], device=device),
+                    device, args.reps)
+    naive_rate = B * col.S * col.S / t_naive
+
+    # numpy brute force on the CPU, on a few rows, scaled.
+    col.launch(qw, world, env, buf, fk)
+    centers = buf.centers.numpy()[: args.cpu_rows].astype(np.float64)
+    r = col.radii.numpy()[0].astype(np.float64)
+    pi, pj = rs.pairs[:, 0], rs.pairs[:, 1]
+    sc, sr = world.sphere_centers.numpy()[0], world.sphere_radii.numpy()[0]
+    bp, bh = world.box_pos.numpy()[0], world.box_half.numpy()[0]
+    t0 = time.perf_counter()
+    ref = []
+    for c in centers:
+        ds = np.linalg.norm(c[pi] - c[pj], axis=-1) - r[pi] - r[pj]
+        cr = c[:S_robot]
+        rr = r[:S_robot]
+        do = np.linalg.norm(cr[:, None] - sc[None], axis=-1) - rr[:, None] - sr[None]
+        qb = np.abs(cr[:, None] - bp[None]) - bh[None]
+        db = np.linalg.norm(np.maximum(qb, 0), axis=-1) + np.minimum(qb.max(-1), 0) - rr[:, None]
+        dp = cr[:, 2] - rr
+        ref.append(min(ds.min(), do.min(), db.min(), dp.min()))
+    cpu_s = (time.perf_counter() - t0) / args.cpu_rows * B
+    err = float(np.abs(np.array(ref) - buf.min_all.numpy()[: args.cpu_rows]).max())
+
+    res.update(query_with_fk_ms=t_query * 1e3, query_with_fk_and_grad_ms=t_grad * 1e3, fk_ms=t_fk * 1e3,
+               query_without_fk_ms=(t_query - t_fk) * 1e3, pair_tests=pair_tests,
+               pair_tests_per_s=pair_tests / (t_query - t_fk), naive_all_pairs_per_s=naive_rate,
+               fraction_of_naive=(pair_tests / (t_query - t_fk)) / naive_rate,
+               numpy_cpu_batch_s=cpu_s, speedup_vs_numpy=cpu_s / t_query, check_max_abs_err_m=err,
+               command="python bench/collision.py --batch %d" % B)
+    print(f"G1 sphere model on {device.name}: {len(rs)} spheres on {len(rs.link_metrics)} links, "
+          f"{len(rs.pairs)} self pairs; fit from scratch {fit_s:.2f} s "
+          f"(coverage mean {cov.mean():.3f}, min {cov.min():.3f})")
+    print(f"{'query (B=%d)' % B:<52}{'time':>10}")
+    print(f"{'FK + spheres + self + 64 spheres + 8 boxes + floor':<52}{t_query * 1e3:>8.3f} ms")
+    print(f"{'  same, with the dof gradient':<52}{t_grad * 1e3:>8.3f} ms")
+    print(f"{'  of which FK':<52}{t_fk * 1e3:>8.3f} ms")
+    print(f"{'pair tests/s (query without FK)':<52}{pair_tests / (t_query - t_fk):>10.3g}")
+    print(f"{'naive all-pairs Warp kernel, pairs/s':<52}{naive_rate:>10.3g}")
+    print(f"{'numpy brute force, 1 core (scaled to B)':<52}{cpu_s * 1e3:>8.1f} ms  (x{cpu_s / t_query:.0f})")
+    print(f"target <= 1 ms: {'PASS' if t_query <= 1e-3 else 'FAIL'}; fit <= 10 s: "
+          f"{'PASS' if fit_s <= 10 else 'FAIL'}; check err {err:.1e} m")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
