@@ -104,14 +104,18 @@ def main():
     t_query = timed(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
     t_grad = timed(lambda: col.launch(qw, world, env, bufg, fk), device, args.reps)
     t_fk = timed(lambda: col.kin.launch_fk(qw, fk), device, args.reps)
+    col.cfg.self_collision = False
+    t_world = timed(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
+    col.cfg.self_collision = True
     S_robot = len(rs)
     pair_tests = B * (len(rs.pairs) + S_robot * (64 + 8 + 1))
     # The naive all-pairs kernel over the same sphere count (self pairs only, S x S).
-    radii0 = wp.array(col.radii.numpy()[0], dtype=float, device=device)
+    radii0 = wp.array(col.radii.numpy()[0, :S_robot], dtype=float, device=device)
+    c_robot = wp.array(buf.centers.numpy()[:, :S_robot], dtype=wp.vec3, device=device)
     mn = wp.zeros(B, dtype=float, device=device)
-    t_naive = timed(lambda: wp.launch(naive_pairs, dim=(B, col.S), inputs=[buf.centers, radii0, mn], device=device),
+    t_naive = timed(lambda: wp.launch(naive_pairs, dim=(B, S_robot), inputs=[c_robot, radii0, mn], device=device),
                     device, args.reps)
-    naive_rate = B * col.S * col.S / t_naive
+    naive_rate = B * S_robot * S_robot / t_naive
 
     # numpy brute force on the CPU, on a few rows, scaled.
     col.launch(qw, world, env, buf, fk)
@@ -134,7 +138,7 @@ def main():
     cpu_s = (time.perf_counter() - t0) / args.cpu_rows * B
     err = float(np.abs(np.array(ref) - buf.min_all.numpy()[: args.cpu_rows]).max())
 
-    res.update(query_with_fk_ms=t_query * 1e3, query_with_fk_and_grad_ms=t_grad * 1e3, fk_ms=t_fk * 1e3,
+    res.update(world_only_with_fk_ms=t_world * 1e3, query_with_fk_ms=t_query * 1e3, query_with_fk_and_grad_ms=t_grad * 1e3, fk_ms=t_fk * 1e3,
                query_without_fk_ms=(t_query - t_fk) * 1e3, pair_tests=pair_tests,
                pair_tests_per_s=pair_tests / (t_query - t_fk), naive_all_pairs_per_s=naive_rate,
                fraction_of_naive=(pair_tests / (t_query - t_fk)) / naive_rate,
@@ -147,6 +151,7 @@ def main():
     print(f"{'FK + spheres + self + 64 spheres + 8 boxes + floor':<52}{t_query * 1e3:>8.3f} ms")
     print(f"{'  same, with the dof gradient':<52}{t_grad * 1e3:>8.3f} ms")
     print(f"{'  of which FK':<52}{t_fk * 1e3:>8.3f} ms")
+    print(f"{'  without self-collision (FK + world only)':<52}{t_world * 1e3:>8.3f} ms")
     print(f"{'pair tests/s (query without FK)':<52}{pair_tests / (t_query - t_fk):>10.3g}")
     print(f"{'naive all-pairs Warp kernel, pairs/s':<52}{naive_rate:>10.3g}")
     print(f"{'numpy brute force, 1 core (scaled to B)':<52}{cpu_s * 1e3:>8.1f} ms  (x{cpu_s / t_query:.0f})")

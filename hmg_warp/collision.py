@@ -181,17 +181,26 @@ class SphereCollision:
         self.radii = wp.array(radii, dtype=float, device=d)
         self._radii_saved = None
 
-        # Self-collision partners (CSR, j > i): the fitted pairs, plus held-object slots
-        # against every sphere not on the holding hand's chain.
-        pairs = [tuple(p) for p in spheres.pairs]
-        for side, (lo, hi) in self.held_range.items():
+        # Self-collision: a body-pair ignore table (the fitted spheres are sorted by body), and
+        # for held-object slots a per-hand exclusion of the holding hand's chain.
+        if np.any(np.diff(spheres.body) < 0):
+            raise ValueError("spheres: RobotSpheres.body must be sorted (robot_spheres builds it so)")
+        ignore = np.zeros((m.nbody, m.nbody), dtype=np.int32)
+        for a, b in spheres.ignored_body_pairs:
+            ignore[a, b] = ignore[b, a] = 1
+        np.fill_diagonal(ignore, 1)
+        self.body_ignore = wp.array(ignore, dtype=int, device=d)
+        self.num_robot = S0
+        slot_side = np.full(self.S, -1, np.int32)
+        slot_side[S0:S0 + K] = 0
+        slot_side[S0 + K:] = 1
+        excl = np.zeros((2, self.S), np.int32)
+        for k, side in enumerate(("left", "right")):
             chain = self._hand_chain(self.hand_body[side])
-            others = [i for i in range(S0) if int(spheres.body[i]) not in chain]
-            pairs += [(i, s) for s in range(lo, hi) for i in others]
-        pairs = np.array(sorted(pairs), dtype=np.int32).reshape(-1, 2)
-        start = np.searchsorted(pairs[:, 0], np.arange(self.S + 1)).astype(np.int32)
-        self.partner_start = wp.array(start, dtype=int, device=d)
-        self.partner = wp.array(pairs[:, 1].copy(), dtype=int, device=d)
+            excl[k, :S0] = np.isin(spheres.body, list(chain))
+        self.slot_side = wp.array(slot_side, dtype=int, device=d)
+        self.side_exclude = wp.array(excl, dtype=int, device=d)
+        self.held_active = False  # held_self_collision runs only while something is held
         self.num_pairs_robot = len(spheres.pairs)
 
         mask = np.zeros((m.nbody, m.nv), dtype=np.int32)
@@ -266,9 +275,13 @@ class SphereCollision:
         buf.grad_c.zero_()
         buf.sphere_min.fill_(_BIG)
         if self.cfg.self_collision:
-            wp.launch(_k.self_collision, dim=(B, S), device=d,
-                      inputs=[self.partner_start, self.partner, eta, buf.centers, self.radii, row_env],
-                      outputs=[buf.min_self, buf.cost, buf.grad_c])
+            wp.launch(_k.self_collision, dim=(B, self.num_robot), device=d,
+                      inputs=[self.sphere_body, self.body_ignore, self.num_robot, eta, buf.centers, self.radii,
+                              row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
+            if self.held_active:
+                wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
+                          inputs=[self.slot_side, self.side_exclude, self.num_robot, eta, buf.centers,
+                                  self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
             wp.launch(_k.spheres_vs_spheres, dim=(B, S), device=d,
@@ -411,6 +424,7 @@ class SphereCollision:
         radii[envs, lo:lo + len(c)] = r
         self.sphere_local.assign(local)
         self.radii.assign(radii)
+        self.held_active = True  # a captured graph of launch() must be recaptured now
         if self._radii_saved is not None:  # keep a restore point consistent with the new object
             saved = self._radii_saved.numpy()
             saved[envs, lo:hi] = radii[envs, lo:hi]
@@ -422,6 +436,7 @@ class SphereCollision:
         radii = self.radii.numpy()
         radii[envs, lo:hi] = 0.0
         self.radii.assign(radii)
+        self.held_active = bool((radii[:, self.num_robot:] > 0).any())
 
 
 class _Restore:

@@ -57,8 +57,9 @@ def spheres_to_world(
 @wp.kernel
 def self_collision(
     # Model:
-    partner_start: wp.array(dtype=int),  # (S + 1,) CSR over sphere i's partners j > i
-    partner: wp.array(dtype=int),
+    sphere_body: wp.array(dtype=int),  # (S,) spheres sorted by body
+    body_ignore: wp.array2d(dtype=int),  # (nbody, nbody): 1 = never check this body pair
+    num_robot: int,  # spheres [0, num_robot) are the robot's own
     eta: float,
     # In:
     centers: wp.array2d(dtype=wp.vec3),  # (B, S)
@@ -69,29 +70,83 @@ def self_collision(
     cost_out: wp.array(dtype=float),  # (B,)
     grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
 ):
-    """Robot self-collision of sphere i against its partner list (ignore list applied)."""
+    """Robot self-collision of sphere i against every later sphere j of a non-ignored body.
+
+    The j loop runs over consecutive spheres, so a warp's loads are coalesced; the ignore
+    test is a lookup in a small body-pair table (no per-pair index lists).
+    """
     b, i = wp.tid()
+    if i >= num_robot:
+        return
     e = row_env[b]
-    ci = centers[b, i]
     ri = radii[e, i]
+    if ri <= 0.0:
+        return
+    ci = centers[b, i]
+    bi = sphere_body[i]
     dmin = float(1.0e9)
     cost = float(0.0)
     gi = wp.vec3(0.0)
-    if ri > 0.0:
-        for n in range(partner_start[i], partner_start[i + 1]):
-            j = partner[n]
+    for j in range(i + 1, num_robot):
+        if body_ignore[bi, sphere_body[j]] == 0:
             rj = radii[e, j]
+            v = ci - centers[b, j]
+            dist = wp.length(v)
+            d = dist - ri - rj
             if rj > 0.0:
-                v = ci - centers[b, j]
-                dist = wp.length(v)
-                d = dist - ri - rj
                 dmin = wp.min(dmin, d)
                 if d < eta:
                     cost += hinge_cost(d, eta)
-                    u = v / wp.max(dist, 1.0e-9)
-                    g = hinge_slope(d, eta) * u
+                    g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
                     gi += g
                     wp.atomic_sub(grad_c_out, b, j, g)
+    if dmin < 1.0e9:
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        wp.atomic_add(grad_c_out, b, i, gi)
+
+
+@wp.kernel
+def held_self_collision(
+    # Model:
+    slot_side: wp.array(dtype=int),  # (S,) 0 left slot, 1 right slot, -1 robot sphere
+    side_exclude: wp.array2d(dtype=int),  # (2, S): 1 where a robot sphere is on that hand's chain
+    num_robot: int,
+    eta: float,
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),
+    radii: wp.array2d(dtype=float),
+    row_env: wp.array(dtype=int),
+    # Out:
+    min_out: wp.array(dtype=float),
+    cost_out: wp.array(dtype=float),
+    grad_c_out: wp.array2d(dtype=wp.vec3),
+):
+    """Held-object sphere (a slot) against the robot's spheres off the holding hand."""
+    b, k = wp.tid()
+    i = num_robot + k
+    e = row_env[b]
+    ri = radii[e, i]
+    if ri <= 0.0:
+        return
+    side = slot_side[i]
+    ci = centers[b, i]
+    dmin = float(1.0e9)
+    cost = float(0.0)
+    gi = wp.vec3(0.0)
+    for j in range(num_robot):
+        rj = radii[e, j]
+        if side_exclude[side, j] == 0 and rj > 0.0:
+            v = ci - centers[b, j]
+            dist = wp.length(v)
+            d = dist - ri - rj
+            dmin = wp.min(dmin, d)
+            if d < eta:
+                cost += hinge_cost(d, eta)
+                g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+                gi += g
+                wp.atomic_sub(grad_c_out, b, j, g)
     if dmin < 1.0e9:
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:

@@ -50,9 +50,7 @@ def brute_force(robot, col, world_np, q, env, eta):
     """Per row: (min self, min world, cost) by explicit loops over all pairs and obstacles."""
     c = world_centers(robot, col, q, env)
     radii = col.radii.numpy()
-    start, partner = col.partner_start.numpy(), col.partner.numpy()
-    pairs = [(i, j) for i in range(col.S) for j in partner[start[i]:start[i + 1]]]
-    pi, pj = np.array(pairs).T
+    pi, pj = col.spheres.pairs.T  # robot_spheres' own pair list (no held objects here)
     out = []
     for r in range(len(q)):
         e, rr, cr = env[r], radii[env[r]], c[r]
@@ -231,8 +229,16 @@ def test_held_object_spheres_move_with_the_hand(g1_floating, g1f_spheres):
                      device=CPU)
     res = col.query(np.stack([stand, stand]), box, row_env=[0, 1])
     assert res.min_world[0] < 0 < res.min_world[1]
-    col.detach("right", [0])
-    assert col.query(stand[None], box).min_world[0] > 0
+    # Held spheres also collide with the rest of the robot: move one onto the left hand.
+    lh = col.hand_body["left"]
+    T_left = np.eye(4)
+    T_left[:3, 3] = d.xmat[hb].reshape(3, 3).T @ (d.xpos[lh] - d.xpos[hb])
+    free = col.query(np.stack([stand, stand]), row_env=[0, 1]).min_self
+    col.attach("right", [1], np.zeros((1, 3)), np.array([0.03]), T_left)
+    hit = col.query(np.stack([stand, stand]), row_env=[0, 1]).min_self
+    assert hit[1] < 0 < free[1]
+    col.detach("right", [0, 1])
+    assert col.query(stand[None], box).min_world[0] > 0 and not col.held_active
 
 
 def test_bad_input(g1_floating, g1f_spheres):
