@@ -275,7 +275,7 @@ class SphereCollision:
         buf.grad_c.zero_()
         buf.sphere_min.fill_(_BIG)
         if self.cfg.self_collision:
-            wp.launch(_k.self_collision, dim=(B, self.num_robot), device=d,
+            wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
                       inputs=[self.sphere_body, self.body_ignore, self.num_robot, eta, buf.centers, self.radii,
                               row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
@@ -284,15 +284,10 @@ class SphereCollision:
                                   self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
-            wp.launch(_k.spheres_vs_spheres, dim=(B, S), device=d,
-                      inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii, eta],
-                      outputs=outs)
-            wp.launch(_k.spheres_vs_boxes, dim=(B, S), device=d,
-                      inputs=[buf.centers, self.radii, row_env, world.box_pos, world.box_quat, world.box_half, eta],
-                      outputs=outs)
-            wp.launch(_k.spheres_vs_planes, dim=(B, S), device=d,
-                      inputs=[buf.centers, self.radii, row_env, world.plane_normal, world.plane_offset, eta],
-                      outputs=outs)
+            wp.launch(_k.spheres_vs_world, dim=(B, S), device=d,
+                      inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii,
+                              world.box_pos, world.box_quat, world.box_half, world.plane_normal,
+                              world.plane_offset, eta], outputs=outs)
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, S), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,

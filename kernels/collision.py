@@ -72,8 +72,9 @@ def self_collision(
 ):
     """Robot self-collision of sphere i against every later sphere j of a non-ignored body.
 
-    The j loop runs over consecutive spheres, so a warp's loads are coalesced; the ignore
-    test is a lookup in a small body-pair table (no per-pair index lists).
+    Launched over (B, num_robot rounded up to 32) so that a warp holds 32 spheres of one row:
+    all its threads walk the same j from the warp's first sphere on, and every load of sphere
+    j is a broadcast. The ignore test is a lookup in a small body-pair table.
     """
     b, i = wp.tid()
     if i >= num_robot:
@@ -87,8 +88,9 @@ def self_collision(
     dmin = float(1.0e9)
     cost = float(0.0)
     gi = wp.vec3(0.0)
-    for j in range(i + 1, num_robot):
-        if body_ignore[bi, sphere_body[j]] == 0:
+    j0 = (i // 32) * 32 + 1
+    for j in range(j0, num_robot):
+        if j > i and body_ignore[bi, sphere_body[j]] == 0:
             rj = radii[e, j]
             v = ci - centers[b, j]
             dist = wp.length(v)
@@ -154,49 +156,6 @@ def held_self_collision(
         wp.atomic_add(grad_c_out, b, i, gi)
 
 
-@wp.kernel
-def spheres_vs_spheres(
-    # In:
-    centers: wp.array2d(dtype=wp.vec3),  # (B, S) robot
-    radii: wp.array2d(dtype=float),  # (E, S)
-    row_env: wp.array(dtype=int),
-    obj_centers: wp.array2d(dtype=wp.vec3),  # (E, N) world frame
-    obj_radii: wp.array2d(dtype=float),  # (E, N); <= 0 marks an unused slot
-    eta: float,
-    # Out:
-    min_out: wp.array(dtype=float),
-    cost_out: wp.array(dtype=float),
-    grad_c_out: wp.array2d(dtype=wp.vec3),
-    sphere_min_out: wp.array2d(dtype=float),  # (B, S) per-sphere minimum (shrink rule)
-):
-    """Robot sphere against every object sphere of its row's environment."""
-    b, i = wp.tid()
-    e = row_env[b]
-    ri = radii[e, i]
-    if ri <= 0.0:
-        return
-    ci = centers[b, i]
-    dmin = float(1.0e9)
-    cost = float(0.0)
-    gi = wp.vec3(0.0)
-    for n in range(obj_centers.shape[1]):
-        rn = obj_radii[e, n]
-        if rn > 0.0:
-            v = ci - obj_centers[e, n]
-            dist = wp.length(v)
-            d = dist - ri - rn
-            dmin = wp.min(dmin, d)
-            if d < eta:
-                cost += hinge_cost(d, eta)
-                gi += hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-    if dmin < 1.0e9:
-        sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
-        wp.atomic_min(min_out, b, dmin)
-    if cost > 0.0:
-        wp.atomic_add(cost_out, b, cost)
-        wp.atomic_add(grad_c_out, b, i, gi)
-
-
 @wp.func
 def box_sdf_grad(p: wp.vec3, h: wp.vec3):
     """Signed distance of p to an origin-centred box of half extents h, and its gradient."""
@@ -222,14 +181,18 @@ def box_sdf_grad(p: wp.vec3, h: wp.vec3):
 
 
 @wp.kernel
-def spheres_vs_boxes(
+def spheres_vs_world(
     # In:
-    centers: wp.array2d(dtype=wp.vec3),
-    radii: wp.array2d(dtype=float),
+    centers: wp.array2d(dtype=wp.vec3),  # (B, S) robot
+    radii: wp.array2d(dtype=float),  # (E, S)
     row_env: wp.array(dtype=int),
+    obj_centers: wp.array2d(dtype=wp.vec3),  # (E, N) world frame
+    obj_radii: wp.array2d(dtype=float),  # (E, N); <= 0 marks an unused slot
     box_pos: wp.array2d(dtype=wp.vec3),  # (E, K)
     box_quat: wp.array2d(dtype=wp.vec4),  # (E, K) wxyz
     box_half: wp.array2d(dtype=wp.vec3),  # (E, K); a zero extent marks an unused slot
+    plane_normal: wp.array2d(dtype=wp.vec3),  # (E, P) unit normal pointing to free space
+    plane_offset: wp.array2d(dtype=float),  # (E, P): free space is n.x > offset
     eta: float,
     # Out:
     min_out: wp.array(dtype=float),
@@ -237,7 +200,8 @@ def spheres_vs_boxes(
     grad_c_out: wp.array2d(dtype=wp.vec3),
     sphere_min_out: wp.array2d(dtype=float),  # (B, S) per-sphere minimum (shrink rule)
 ):
-    """Robot sphere against every oriented box of its row's environment."""
+    """Robot sphere against its environment's object spheres, oriented boxes and half-spaces
+    (one pass: the sphere is read once and each output is updated once)."""
     b, i = wp.tid()
     e = row_env[b]
     ri = radii[e, i]
@@ -247,6 +211,16 @@ def spheres_vs_boxes(
     dmin = float(1.0e9)
     cost = float(0.0)
     gi = wp.vec3(0.0)
+    for n in range(obj_centers.shape[1]):
+        rn = obj_radii[e, n]
+        if rn > 0.0:
+            v = ci - obj_centers[e, n]
+            dist = wp.length(v)
+            d = dist - ri - rn
+            dmin = wp.min(dmin, d)
+            if d < eta:
+                cost += hinge_cost(d, eta)
+                gi += hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
     for k in range(box_pos.shape[1]):
         h = box_half[e, k]
         if h[0] > 0.0:
@@ -258,47 +232,14 @@ def spheres_vs_boxes(
             if d < eta:
                 cost += hinge_cost(d, eta)
                 gi += hinge_slope(d, eta) * wp.quat_rotate(q, gl)
-    if dmin < 1.0e9:
-        sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
-        wp.atomic_min(min_out, b, dmin)
-    if cost > 0.0:
-        wp.atomic_add(cost_out, b, cost)
-        wp.atomic_add(grad_c_out, b, i, gi)
-
-
-@wp.kernel
-def spheres_vs_planes(
-    # In:
-    centers: wp.array2d(dtype=wp.vec3),
-    radii: wp.array2d(dtype=float),
-    row_env: wp.array(dtype=int),
-    plane_normal: wp.array2d(dtype=wp.vec3),  # (E, K) unit normal pointing to free space
-    plane_offset: wp.array2d(dtype=float),  # (E, K): free space is n.x > offset
-    eta: float,
-    # Out:
-    min_out: wp.array(dtype=float),
-    cost_out: wp.array(dtype=float),
-    grad_c_out: wp.array2d(dtype=wp.vec3),
-    sphere_min_out: wp.array2d(dtype=float),  # (B, S) per-sphere minimum (shrink rule)
-):
-    """Robot sphere against half-spaces (the floor)."""
-    b, i = wp.tid()
-    e = row_env[b]
-    ri = radii[e, i]
-    if ri <= 0.0:
-        return
-    ci = centers[b, i]
-    dmin = float(1.0e9)
-    cost = float(0.0)
-    gi = wp.vec3(0.0)
     for k in range(plane_normal.shape[1]):
-        n = plane_normal[e, k]
-        if wp.dot(n, n) > 0.0:
-            d = wp.dot(n, ci) - plane_offset[e, k] - ri
+        nrm = plane_normal[e, k]
+        if wp.dot(nrm, nrm) > 0.0:
+            d = wp.dot(nrm, ci) - plane_offset[e, k] - ri
             dmin = wp.min(dmin, d)
             if d < eta:
                 cost += hinge_cost(d, eta)
-                gi += hinge_slope(d, eta) * n
+                gi += hinge_slope(d, eta) * nrm
     if dmin < 1.0e9:
         sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
         wp.atomic_min(min_out, b, dmin)
