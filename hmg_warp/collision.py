@@ -264,6 +264,7 @@ class SphereCollision:
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks)."""
         d, B, S, eta = self.device, qpos.shape[0], self.S, float(self.cfg.activation_m)
+        g = int(buf.grad_q is not None)
         fk = fk or self.kin.buffers(B)
         self.kin.launch_fk(qpos, fk)
         wp.launch(_k.spheres_to_world, dim=(B, S), device=d,
@@ -272,26 +273,27 @@ class SphereCollision:
         buf.min_self.fill_(_BIG)
         buf.min_world.fill_(_BIG)
         buf.cost.zero_()
-        buf.grad_c.zero_()
+        if g:
+            buf.grad_c.zero_()
         buf.sphere_min.fill_(_BIG)
         if self.cfg.self_collision:
             wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
-                      inputs=[self.sphere_body, self.body_ignore, self.num_robot, eta, buf.centers, self.radii,
-                              row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
+                      inputs=[self.sphere_body, self.body_ignore, self.num_robot, eta, g, buf.centers,
+                              self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
-                          inputs=[self.slot_side, self.side_exclude, self.num_robot, eta, buf.centers,
+                          inputs=[self.slot_side, self.side_exclude, self.num_robot, eta, g, buf.centers,
                                   self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
             wp.launch(_k.spheres_vs_world, dim=(B, S), device=d,
                       inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii,
                               world.box_pos, world.box_quat, world.box_half, world.plane_normal,
-                              world.plane_offset, eta], outputs=outs)
+                              world.plane_offset, eta, g], outputs=outs)
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, S), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,
-                                  float(self.cfg.mesh_max_dist_m), eta], outputs=outs)
+                                  float(self.cfg.mesh_max_dist_m), eta, g], outputs=outs)
         wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world],
                   outputs=[buf.min_all, buf.hit])
         if buf.grad_q is not None:

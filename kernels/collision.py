@@ -61,6 +61,7 @@ def self_collision(
     body_ignore: wp.array2d(dtype=int),  # (nbody, nbody): 1 = never check this body pair
     num_robot: int,  # spheres [0, num_robot) are the robot's own
     eta: float,
+    want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # In:
     centers: wp.array2d(dtype=wp.vec3),  # (B, S)
     radii: wp.array2d(dtype=float),  # (E, S)
@@ -99,14 +100,16 @@ def self_collision(
                 dmin = wp.min(dmin, d)
                 if d < eta:
                     cost += hinge_cost(d, eta)
-                    g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-                    gi += g
-                    wp.atomic_sub(grad_c_out, b, j, g)
+                    if want_grad != 0:
+                        g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+                        gi += g
+                        wp.atomic_sub(grad_c_out, b, j, g)
     if dmin < 1.0e9:
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
         wp.atomic_add(cost_out, b, cost)
-        wp.atomic_add(grad_c_out, b, i, gi)
+        if want_grad != 0:
+            wp.atomic_add(grad_c_out, b, i, gi)
 
 
 @wp.kernel
@@ -116,6 +119,7 @@ def held_self_collision(
     side_exclude: wp.array2d(dtype=int),  # (2, S): 1 where a robot sphere is on that hand's chain
     num_robot: int,
     eta: float,
+    want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # In:
     centers: wp.array2d(dtype=wp.vec3),
     radii: wp.array2d(dtype=float),
@@ -146,14 +150,16 @@ def held_self_collision(
             dmin = wp.min(dmin, d)
             if d < eta:
                 cost += hinge_cost(d, eta)
-                g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-                gi += g
-                wp.atomic_sub(grad_c_out, b, j, g)
+                if want_grad != 0:
+                    g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+                    gi += g
+                    wp.atomic_sub(grad_c_out, b, j, g)
     if dmin < 1.0e9:
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
         wp.atomic_add(cost_out, b, cost)
-        wp.atomic_add(grad_c_out, b, i, gi)
+        if want_grad != 0:
+            wp.atomic_add(grad_c_out, b, i, gi)
 
 
 @wp.func
@@ -194,6 +200,7 @@ def spheres_vs_world(
     plane_normal: wp.array2d(dtype=wp.vec3),  # (E, P) unit normal pointing to free space
     plane_offset: wp.array2d(dtype=float),  # (E, P): free space is n.x > offset
     eta: float,
+    want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # Out:
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
@@ -245,7 +252,8 @@ def spheres_vs_world(
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
         wp.atomic_add(cost_out, b, cost)
-        wp.atomic_add(grad_c_out, b, i, gi)
+        if want_grad != 0:
+            wp.atomic_add(grad_c_out, b, i, gi)
 
 
 @wp.kernel
@@ -260,6 +268,7 @@ def spheres_vs_mesh(
     mesh_quat: wp.array(dtype=wp.vec4),  # (E,) wxyz
     max_dist: float,
     eta: float,
+    want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # Out:
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
@@ -286,6 +295,7 @@ def spheres_vs_mesh(
     wp.atomic_min(min_out, b, d)
     if d < eta:
         wp.atomic_add(cost_out, b, hinge_cost(d, eta))
+    if d < eta and want_grad != 0:
         # d(sd)/dp = sign * v/|v| (the outward direction from the surface).
         g = res.sign * v / wp.max(dist, 1.0e-9)
         wp.atomic_add(grad_c_out, b, i, hinge_slope(d, eta) * wp.quat_rotate(q, g))
