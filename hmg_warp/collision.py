@@ -185,11 +185,17 @@ class SphereCollision:
         # for held-object slots a per-hand exclusion of the holding hand's chain.
         if np.any(np.diff(spheres.body) < 0):
             raise ValueError("spheres: RobotSpheres.body must be sorted (robot_spheres builds it so)")
-        ignore = np.zeros((m.nbody, m.nbody), dtype=np.int32)
+        ignore = np.zeros((m.nbody, m.nbody), dtype=bool)
         for a, b in spheres.ignored_body_pairs:
-            ignore[a, b] = ignore[b, a] = 1
-        np.fill_diagonal(ignore, 1)
-        self.body_ignore = wp.array(ignore, dtype=int, device=d)
+            ignore[a, b] = ignore[b, a] = True
+        np.fill_diagonal(ignore, True)
+        sb = spheres.body
+        check = ~ignore[sb[:, None], sb[None, :]] & np.triu(np.ones((S0, S0), dtype=bool), 1)
+        nw = max(1, -(-S0 // 32))
+        padded = np.zeros((S0, nw * 32), dtype=bool)
+        padded[:, :S0] = check
+        words = (padded.reshape(S0, nw, 32) * (np.uint64(1) << np.arange(32, dtype=np.uint64))).sum(-1)
+        self.pair_bits = wp.array(words.astype(np.uint32), dtype=wp.uint32, device=d)
         self.num_robot = S0
         slot_side = np.full(self.S, -1, np.int32)
         slot_side[S0:S0 + K] = 0
@@ -278,8 +284,8 @@ class SphereCollision:
         buf.sphere_min.fill_(_BIG)
         if self.cfg.self_collision:
             wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
-                      inputs=[self.sphere_body, self.body_ignore, self.num_robot, eta, g, buf.centers,
-                              self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
+                      inputs=[self.pair_bits, self.num_robot, eta, g, buf.centers, self.radii, row_env],
+                      outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
                           inputs=[self.slot_side, self.side_exclude, self.num_robot, eta, g, buf.centers,

@@ -57,8 +57,7 @@ def spheres_to_world(
 @wp.kernel
 def self_collision(
     # Model:
-    sphere_body: wp.array(dtype=int),  # (S,) spheres sorted by body
-    body_ignore: wp.array2d(dtype=int),  # (nbody, nbody): 1 = never check this body pair
+    pair_bits: wp.array2d(dtype=wp.uint32),  # (S_robot, ceil(S_robot / 32)): bit j of row i = check (i, j)
     num_robot: int,  # spheres [0, num_robot) are the robot's own
     eta: float,
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
@@ -71,11 +70,12 @@ def self_collision(
     cost_out: wp.array(dtype=float),  # (B,)
     grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
 ):
-    """Robot self-collision of sphere i against every later sphere j of a non-ignored body.
+    """Robot self-collision of sphere i against the spheres its row of ``pair_bits`` marks
+    (j > i, bodies not ignored).
 
     Launched over (B, num_robot rounded up to 32) so that a warp holds 32 spheres of one row:
-    all its threads walk the same j from the warp's first sphere on, and every load of sphere
-    j is a broadcast. The ignore test is a lookup in a small body-pair table.
+    all its threads walk the same j, so every load of sphere j is a broadcast, and the pair
+    test costs one bit of a word loaded once per 32 candidates.
     """
     b, i = wp.tid()
     if i >= num_robot:
@@ -85,25 +85,27 @@ def self_collision(
     if ri <= 0.0:
         return
     ci = centers[b, i]
-    bi = sphere_body[i]
     dmin = float(1.0e9)
     cost = float(0.0)
     gi = wp.vec3(0.0)
-    j0 = (i // 32) * 32 + 1
-    for j in range(j0, num_robot):
-        if j > i and body_ignore[bi, sphere_body[j]] == 0:
-            rj = radii[e, j]
-            v = ci - centers[b, j]
-            dist = wp.length(v)
-            d = dist - ri - rj
-            if rj > 0.0:
-                dmin = wp.min(dmin, d)
-                if d < eta:
-                    cost += hinge_cost(d, eta)
-                    if want_grad != 0:
-                        g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-                        gi += g
-                        wp.atomic_sub(grad_c_out, b, j, g)
+    for w in range(i // 32, pair_bits.shape[1]):
+        bits = pair_bits[i, w]
+        if bits != wp.uint32(0):
+            for k in range(32):
+                if (bits >> wp.uint32(k)) & wp.uint32(1) != wp.uint32(0):
+                    j = w * 32 + k
+                    rj = radii[e, j]
+                    v = ci - centers[b, j]
+                    dist = wp.length(v)
+                    d = dist - ri - rj
+                    if rj > 0.0:
+                        dmin = wp.min(dmin, d)
+                        if d < eta:
+                            cost += hinge_cost(d, eta)
+                            if want_grad != 0:
+                                g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+                                gi += g
+                                wp.atomic_sub(grad_c_out, b, j, g)
     if dmin < 1.0e9:
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
