@@ -292,12 +292,14 @@ class SphereCollision:
                                   self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
-            wp.launch(_k.spheres_vs_world, dim=(B, S), device=d,
+            # Held-object slots only take part while something is held.
+            S_live = S if self.held_active else self.num_robot
+            wp.launch(_k.spheres_vs_world, dim=(B, S_live), device=d,
                       inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii,
                               world.box_pos, world.box_quat, world.box_half, world.plane_normal,
                               world.plane_offset, eta, g], outputs=outs)
             for wm, pos, quat, _ in world.meshes:
-                wp.launch(_k.spheres_vs_mesh, dim=(B, S), device=d,
+                wp.launch(_k.spheres_vs_mesh, dim=(B, S_live), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,
                                   float(self.cfg.mesh_max_dist_m), eta, g], outputs=outs)
         wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world],

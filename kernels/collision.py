@@ -232,7 +232,10 @@ def spheres_vs_world(
                 gi += hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
     for k in range(box_pos.shape[1]):
         h = box_half[e, k]
-        if h[0] > 0.0:
+        # Exact pruning: the box lies inside its circumscribed sphere, so this lower bound on
+        # the distance tells when the box can neither lower dmin nor add cost.
+        lb = wp.length(ci - box_pos[e, k]) - wp.length(h) - ri
+        if h[0] > 0.0 and (lb < dmin or lb < eta):
             q = quat_wxyz(box_quat[e, k])
             p = wp.quat_rotate_inv(q, ci - box_pos[e, k])
             sd, gl = box_sdf_grad(p, h)
