@@ -1,5 +1,9 @@
 """Sphere collision queries, batched over configurations (rows) and environments.
 
+The pair loops are written out in each kernel on purpose: factoring them into a shared
+wp.func returning (d, cost, grad) measured 10% slower on an H100 (1.31 vs 1.21 ms for the
+bench/collision.py query), so the repetition stays until a faster shared form is found.
+
 Conventions: signed distance d (negative = penetration); cost c(d) is CHOMP's smooth hinge with
 activation distance eta: -d + eta/2 (d < 0), (eta - d)^2 / (2 eta) (0 <= d <= eta), 0 beyond;
 gradients are accumulated per sphere centre (``grad_c``) and mapped to joint (dof) space by
