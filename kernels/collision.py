@@ -40,33 +40,6 @@ def quat_wxyz(q: wp.vec4) -> wp.quat:
     return wp.quat(q[1], q[2], q[3], q[0])
 
 
-@wp.func
-def sphere_pair(ci: wp.vec3, cj: wp.vec3, ri: float, rj: float, eta: float):
-    """Signed distance of two spheres, its hinge cost, and d(cost)/d(ci)."""
-    v = ci - cj
-    dist = wp.length(v)
-    d = dist - ri - rj
-    c = float(0.0)
-    g = wp.vec3(0.0)
-    if d < eta:
-        c = hinge_cost(d, eta)
-        g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-    return d, c, g
-
-
-@wp.func
-def flush_sphere(b: int, i: int, dmin: float, cost: float, gi: wp.vec3, want_grad: int,
-                 min_out: wp.array(dtype=float), cost_out: wp.array(dtype=float),
-                 grad_c_out: wp.array2d(dtype=wp.vec3)):
-    """Fold one sphere's results into its row: min distance, cost, and its centre gradient."""
-    if dmin < 1.0e9:
-        wp.atomic_min(min_out, b, dmin)
-    if cost > 0.0:
-        wp.atomic_add(cost_out, b, cost)
-        if want_grad != 0:
-            wp.atomic_add(grad_c_out, b, i, gi)
-
-
 @wp.kernel
 def spheres_to_world(
     # Model:
@@ -126,15 +99,23 @@ def self_collision(
                 if (bits >> wp.uint32(k)) & wp.uint32(1) != wp.uint32(0):
                     j = w * 32 + k
                     rj = radii[e, j]
+                    v = ci - centers[b, j]
+                    dist = wp.length(v)
+                    d = dist - ri - rj
                     if rj > 0.0:
-                        d, c, g = sphere_pair(ci, centers[b, j], ri, rj, eta)
                         dmin = wp.min(dmin, d)
-                        if c > 0.0:
-                            cost += c
+                        if d < eta:
+                            cost += hinge_cost(d, eta)
                             if want_grad != 0:
+                                g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
                                 gi += g
                                 wp.atomic_sub(grad_c_out, b, j, g)
-    flush_sphere(b, i, dmin, cost, gi, want_grad, min_out, cost_out, grad_c_out)
+    if dmin < 1.0e9:
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        if want_grad != 0:
+            wp.atomic_add(grad_c_out, b, i, gi)
 
 
 @wp.kernel
@@ -169,14 +150,22 @@ def held_self_collision(
     for j in range(num_robot):
         rj = radii[e, j]
         if side_exclude[side, j] == 0 and rj > 0.0:
-            d, c, g = sphere_pair(ci, centers[b, j], ri, rj, eta)
+            v = ci - centers[b, j]
+            dist = wp.length(v)
+            d = dist - ri - rj
             dmin = wp.min(dmin, d)
-            if c > 0.0:
-                cost += c
+            if d < eta:
+                cost += hinge_cost(d, eta)
                 if want_grad != 0:
+                    g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
                     gi += g
                     wp.atomic_sub(grad_c_out, b, j, g)
-    flush_sphere(b, i, dmin, cost, gi, want_grad, min_out, cost_out, grad_c_out)
+    if dmin < 1.0e9:
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        if want_grad != 0:
+            wp.atomic_add(grad_c_out, b, i, gi)
 
 
 @wp.func
@@ -238,10 +227,13 @@ def spheres_vs_world(
     for n in range(obj_centers.shape[1]):
         rn = obj_radii[e, n]
         if rn > 0.0:
-            d, c, g = sphere_pair(ci, obj_centers[e, n], ri, rn, eta)
+            v = ci - obj_centers[e, n]
+            dist = wp.length(v)
+            d = dist - ri - rn
             dmin = wp.min(dmin, d)
-            cost += c
-            gi += g
+            if d < eta:
+                cost += hinge_cost(d, eta)
+                gi += hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
     for k in range(box_pos.shape[1]):
         h = box_half[e, k]
         # Exact pruning: the box lies inside its circumscribed sphere, so this lower bound on
@@ -266,7 +258,11 @@ def spheres_vs_world(
                 gi += hinge_slope(d, eta) * nrm
     if dmin < 1.0e9:
         sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
-    flush_sphere(b, i, dmin, cost, gi, want_grad, min_out, cost_out, grad_c_out)
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        if want_grad != 0:
+            wp.atomic_add(grad_c_out, b, i, gi)
 
 
 @wp.kernel
