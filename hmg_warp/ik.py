@@ -1,0 +1,409 @@
+"""Batched whole-body IK with the HumanoidMimicGen joint-group preference.
+
+    ik = WholeBodyIK(robot, IKCfg())
+    res = ik.solve(q0, {"left_hand": poses_l, "right_hand": (poses_r, mask_r)})
+    q = res.q[res.success]
+
+Variables: waist, both arms and the locomotion group (base x, y, yaw and pelvis height z;
+roll and pitch held at q0's). For the legged G1 the leg joints follow a precomputed
+height -> leg-joint table (feet flat on the floor), so the configuration that is checked is
+the one the leg policy will stand in. Problems run the stages [arms], [arms + waist],
+[arms + locomotion], [all] in turn and stop at the first stage where a seed succeeds; seeds are
+q0 and random perturbations of the stage's free variables. Each iteration is a
+Levenberg-Marquardt step (analytic site Jacobians, per-row damping, accept/reject) in Warp
+kernels; there is no Python loop over problems or seeds.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import warp as wp
+
+from hmg_warp._arrays import as_warp_2d
+from hmg_warp.kernels import ik as _k
+from hmg_warp.kinematics import Kinematics
+from hmg_warp.robot import G1, STAND_HEIGHT_M
+
+__all__ = ["IKCfg", "IKResult", "WholeBodyIK", "leg_height_table", "STAGES"]
+
+STAGES = (("arms",), ("arms", "waist"), ("arms", "locomotion"), ("arms", "waist", "locomotion"))
+_LEG_TABLE_JOINTS = ("hip_pitch", "knee", "ankle_pitch")
+
+
+@dataclass
+class IKCfg:
+    num_seeds: int = 8
+    iterations: int = 60  # LM iterations per stage
+    pos_tol_m: float = 2e-3
+    rot_tol_rad: float = 0.02
+    rot_weight: float = 0.1  # cost weight of 1 rad^2 relative to 1 m^2
+    lambda0: float = 1e-3
+    max_step: float = 1.0  # per-iteration step norm in variable space
+    seed_noise_rad: float = 0.6
+    seed_noise_base_m: float = 0.3
+    seed: int = 0
+
+
+@dataclass
+class IKResult:
+    """q (B, nq) best per problem; q_all (B, K, nq) every seed, best first (the paper's Q);
+    success, pos_err [m], rot_err [rad], stage (index into the stage list, -1 = failed),
+    collision_free (B,) (None without a collision model)."""
+
+    q: np.ndarray
+    q_all: np.ndarray
+    success: np.ndarray
+    pos_err: np.ndarray
+    rot_err: np.ndarray
+    stage: np.ndarray
+    collision_free: np.ndarray | None = None
+
+
+def leg_height_table(robot: G1, z_lo: float = 0.40, z_hi: float = 0.79, n: int = 40):
+    """Hip pitch, knee and ankle pitch of both legs per pelvis height, feet flat on the floor.
+
+    Solved by least squares on plain MuJoCo FK, continued from the stand pose: sole height and
+    foot pitch exact, the foot kept under the hip as long as the ankle allows (below ~0.6 m the
+    ankle reaches its limit and the feet end up ahead of the pelvis). Returns (z (n,),
+    joint names, values (n, 6)) and the residuals (n, 3): sole height [m], pitch [rad], x [m].
+    """
+    from scipy.optimize import least_squares
+
+    m = robot.model
+    if robot.embodiment != "legged":
+        raise ValueError("robot: the leg height table is for the legged G1")
+    d = mujoco.MjData(m)
+    q0 = robot.stand_qpos()
+    d.qpos[:] = q0
+    mujoco.mj_kinematics(m, d)
+    sole_z = d.site("left_foot").xpos[2]
+    foot_x = d.site("left_foot").xpos[0]
+    names = [f"{s}_{j}_joint" for s in ("left", "right") for j in _LEG_TABLE_JOINTS]
+    adr = [m.joint(n_).qposadr[0] for n_ in names[:3]]
+    lo = [m.jnt_range[m.joint(n_).id][0] for n_ in names[:3]]
+    hi = [m.jnt_range[m.joint(n_).id][1] for n_ in names[:3]]
+
+    def residual(x, z):
+        q = q0.copy()
+        q[2] = z
+        q[adr] = x
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        p = d.site("left_foot").xpos
+        R = d.site("left_foot").xmat.reshape(3, 3)
+        return np.array([30.0 * (p[2] - sole_z), 10.0 * np.arctan2(R[2, 0], R[0, 0]), 3.0 * (p[0] - foot_x)])
+
+    zs = np.linspace(z_lo, z_hi, n)
+    vals = np.zeros((n, 3))
+    res = np.zeros((n, 3))
+    start = int(np.argmin(np.abs(zs - STAND_HEIGHT_M)))
+    for order in (range(start, n), range(start, -1, -1)):  # continue from the stand pose both ways
+        x = q0[adr]
+        for i in order:
+            sol = least_squares(residual, x, args=(zs[i],), bounds=(lo, hi))
+            x = sol.x
+            vals[i] = x
+            res[i] = residual(x, zs[i]) / [30.0, 10.0, 3.0]
+    # The legs are mirror images in the sagittal plane: the right leg takes the same angles.
+    return zs, tuple(names), np.concatenate([vals, vals], axis=1), res
+
+
+class WholeBodyIK:
+    """Batched whole-body IK for the G1 (legged or floating) on one Warp device."""
+
+    def __init__(self, robot: G1, cfg: IKCfg | None = None, device=None):
+        self.robot = robot
+        self.cfg = cfg or IKCfg()
+        self.device = wp.get_device(device)
+        m = robot.model
+        self.model = m
+        self.kin = Kinematics(m, self.device)
+        d = self.device
+        kinds, qadr, dof, lo, hi, noise, group = [], [], [], [], [], [], []
+        for g in ("waist", "left_arm", "right_arm"):
+            for j in robot.groups[g]:
+                kinds.append(0)
+                qadr.append(int(m.jnt_qposadr[j]))
+                dof.append(int(m.jnt_dofadr[j]))
+                lo.append(float(m.jnt_range[j][0]))
+                hi.append(float(m.jnt_range[j][1]))
+                noise.append(self.cfg.seed_noise_rad)
+                group.append("waist" if g == "waist" else "arms")
+        self.free_base = robot.embodiment == "legged"
+        if self.free_base:
+            zs, names, vals, _ = leg_height_table(robot)
+            self.table_z = zs
+            leg_adr = [m.joint(n).qposadr[0] for n in names]
+            leg_table = vals
+            z_lo, z_hi = float(zs[0]), float(zs[-1])
+            base_adr = [0, 1, 2, 0]
+            base_dof = [0, 1, 2, 5]
+        else:
+            leg_adr, leg_table = [], np.zeros((2, 1))
+            zs = np.array([0.0, 1.0])
+            z_lo, z_hi = 0.30, 1.00
+            base_adr = [int(m.joint(n).qposadr[0]) for n in ("base_x", "base_y", "base_z", "base_yaw")]
+            base_dof = [int(m.joint(n).dofadr[0]) for n in ("base_x", "base_y", "base_z", "base_yaw")]
+        for k, (kind, a, dd) in enumerate(zip((1, 2, 3, 4), base_adr, base_dof)):
+            kinds.append(kind)
+            qadr.append(a)
+            dof.append(dd)
+            lo.append(z_lo if kind == 3 else -1e6)
+            hi.append(z_hi if kind == 3 else 1e6)
+            noise.append(0.6 if kind == 4 else (0.1 if kind == 3 else self.cfg.seed_noise_base_m))
+            group.append("locomotion")
+        self.nx = len(kinds)
+        self.var_group = np.array(group)
+        # Groups counted by the seed ranking ("how many joint groups does this solution move").
+        sizes = {g: len(robot.groups[g]) for g in ("waist", "left_arm", "right_arm")}
+        self._group_cols = {"waist": np.arange(0, sizes["waist"]),
+                            "left_arm": np.arange(sizes["waist"], sizes["waist"] + sizes["left_arm"]),
+                            "right_arm": np.arange(sizes["waist"] + sizes["left_arm"],
+                                                   sizes["waist"] + sizes["left_arm"] + sizes["right_arm"]),
+                            "locomotion": np.nonzero(self.var_group == "locomotion")[0]}
+        self.var_lo_np = np.array(lo)
+        self.var_hi_np = np.array(hi)
+        self.var_kind = wp.array(np.array(kinds, np.int32), dtype=int, device=d)
+        self.var_qadr = wp.array(np.array(qadr, np.int32), dtype=int, device=d)
+        self.var_dof = wp.array(np.array(dof, np.int32), dtype=int, device=d)
+        self.var_lo = wp.array(self.var_lo_np.astype(np.float32), dtype=float, device=d)
+        self.var_hi = wp.array(self.var_hi_np.astype(np.float32), dtype=float, device=d)
+        self.var_noise = wp.array(np.array(noise, np.float32), dtype=float, device=d)
+        self.leg_qadr = wp.array(np.array(leg_adr, np.int32), dtype=int, device=d)
+        self.leg_table = wp.array(np.asarray(leg_table, np.float32), dtype=float, device=d)
+        self.table_z0 = float(zs[0])
+        self.table_dz = float(zs[1] - zs[0])
+
+    def stage_mask(self, groups) -> np.ndarray:
+        unknown = set(groups) - {"arms", "waist", "locomotion"}
+        if unknown:
+            raise ValueError(f"free: unknown joint groups {sorted(unknown)}; use 'arms', 'waist', 'locomotion'")
+        return np.isin(self.var_group, list(groups)).astype(np.int32)
+
+    def variables_of(self, q) -> np.ndarray:
+        """(B, nx) IK variables of configurations q (B, nq) (host; for tests and tools)."""
+        inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
+        B = inc.array.shape[0]
+        d = self.device
+        x = wp.zeros((B, self.nx), dtype=float, device=d)
+        bx, bc, lam = wp.zeros_like(x), wp.zeros(B, dtype=float, device=d), wp.zeros(B, dtype=float, device=d)
+        ones = wp.array(np.ones(B, np.int32), dtype=int, device=d)
+        wp.launch(_k.ik_seed, dim=B, device=d,
+                  inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
+                          self.var_noise, wp.zeros(self.nx, dtype=int, device=d), 1, 0, 0.0, inc.array,
+                          wp.array(np.arange(B, dtype=np.int32), dtype=int, device=d), ones,
+                          wp.zeros((B, 4), dtype=float, device=d), 0],
+                  outputs=[x, bx, bc, lam])
+        return x.numpy()
+
+    def to_qpos(self, x, q0, locomotion: bool = True) -> np.ndarray:
+        """qpos (B, nq) of IK variables x (B, nx) on top of q0 (B, nq): what the solver checks,
+        legs from the height table when ``locomotion`` (host; for tests and tools)."""
+        x = np.asarray(x, np.float32)
+        q0 = np.asarray(q0, np.float32)
+        B = len(x)
+        if x.shape != (B, self.nx) or q0.shape != (B, self.model.nq):
+            raise ValueError(f"x, q0: expected ({B}, {self.nx}) and ({B}, {self.model.nq}), got {x.shape}, {q0.shape}")
+        d = self.device
+        out = wp.zeros((B, self.model.nq), dtype=float, device=d)
+        wp.launch(_k.ik_vars_to_qpos, dim=B, device=d,
+                  inputs=[self.var_kind, self.var_qadr, int(self.free_base), int(locomotion), self.leg_qadr,
+                          self.leg_table, self.table_z0, self.table_dz, wp.array(x, dtype=float, device=d),
+                          wp.array(q0, dtype=float, device=d), wp.array(np.arange(B, dtype=np.int32), dtype=int, device=d)],
+                  outputs=[out])
+        return out.numpy()
+
+    def _base_guess(self, q0, sites, tpos, tquat, wpos) -> np.ndarray:
+        """(B, 4) base x, y, z, yaw that carries the hands' current positions onto their
+        targets by one planar rigid motion plus a height change (vectorised over problems)."""
+        x0 = self.variables_of(q0)
+        loco = np.nonzero(self.var_group == "locomotion")[0]
+        base = x0[:, loco].astype(np.float64)  # x, y, z, yaw
+        inc = as_warp_2d(q0, "q0", self.model.nq, device=self.device)
+        out = self.kin.buffers(len(q0))
+        self.kin.launch_fk(inc.array, out)
+        cur = out.site_pos.numpy()[:, sites].astype(np.float64)  # (B, T, 3)
+        cq = out.site_quat.numpy()[:, sites].astype(np.float64)
+        w = (wpos > 0) & np.isfinite(tpos).all(-1)
+        wsum = np.maximum(w.sum(1), 1)
+        tp = np.where(w[..., None], tpos, 0.0)
+        cc = (cur * w[..., None]).sum(1) / wsum[:, None]
+        ct = (tp * w[..., None]).sum(1) / wsum[:, None]
+        a, b = cur[..., :2] - cc[:, None, :2], tp[..., :2] - ct[:, None, :2]
+        cross = (w * (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])).sum(1)
+        dot = (w * (a * b).sum(-1)).sum(1)
+        theta = np.arctan2(cross, dot)
+        one = w.sum(1) == 1  # a single target: turn by its heading change instead
+
+        def heading(q):
+            wq, xq, yq, zq = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+            return np.arctan2(2 * (wq * zq + xq * yq), 1 - 2 * (yq * yq + zq * zq))
+
+        tq = np.where(np.isfinite(tquat), tquat, 0.0)
+        dh = ((heading(tq) - heading(cq)) * w).sum(1)
+        theta = np.where(one, np.arctan2(np.sin(dh), np.cos(dh)), theta)
+        c, s = np.cos(theta), np.sin(theta)
+        rel = base[:, :2] - cc[:, :2]
+        xy = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], 1) + ct[:, :2]
+        z = np.clip(base[:, 2] + (ct[:, 2] - cc[:, 2]), self.var_lo_np[loco[2]], self.var_hi_np[loco[2]])
+        guess = np.c_[xy, z, base[:, 3] + theta]
+        return np.where(w.any(1)[:, None], guess, base)
+
+    # -- input handling --------------------------------------------------------------------
+    def _targets(self, targets, B):
+        m = self.model
+        if not isinstance(targets, dict) or not targets:
+            raise ValueError("targets: expected a non-empty dict site name -> (B, 7) poses")
+        sites, pos, quat, wpos, wrot = [], [], [], [], []
+        for name, spec in targets.items():
+            sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, name)
+            if sid < 0:
+                names = [m.site(i).name for i in range(m.nsite)]
+                raise ValueError(f"targets: unknown end-effector {name!r}; sites are {names}")
+            mask, pw, rw = None, 1.0, self.cfg.rot_weight
+            if isinstance(spec, dict):
+                pose = spec["pose"]
+                mask = spec.get("mask")
+                pw = spec.get("pos_weight", pw)
+                rw = spec.get("rot_weight", rw)
+            elif isinstance(spec, (tuple, list)):
+                pose, mask = spec
+            else:
+                pose = spec
+            pose = np.asarray(pose, np.float64)
+            if pose.shape != (B, 7):
+                raise ValueError(f"targets[{name!r}]: expected shape ({B}, 7) = pos + quat wxyz, got {pose.shape}")
+            q = pose[:, 3:]
+            n = np.linalg.norm(q, axis=1)
+            finite = np.isfinite(n)
+            bad = finite & (np.abs(n - 1.0) > 1e-2)
+            if bad.any():
+                raise ValueError(f"targets[{name!r}]: quaternions of rows {np.nonzero(bad)[0][:5].tolist()} are "
+                                 f"not unit (norm {n[bad][:3]}); pass wxyz unit quaternions")
+            near = finite & (np.abs(n - 1.0) > 1e-6)
+            if near.any():
+                warnings.warn(f"targets[{name!r}]: normalising {int(near.sum())} nearly-unit quaternions",
+                              stacklevel=3)
+            q = np.where(finite[:, None], q / np.where(finite, n, 1.0)[:, None], q)
+            act = np.ones(B) if mask is None else np.asarray(mask, np.float64).reshape(-1)
+            if act.shape != (B,):
+                raise ValueError(f"targets[{name!r}] mask: expected shape ({B},), got {act.shape}")
+            pwv = np.broadcast_to(np.asarray(pw, np.float64), (B,)) * (act > 0)
+            rwv = np.broadcast_to(np.asarray(rw, np.float64), (B,)) * (act > 0)
+            sites.append(sid)
+            pos.append(pose[:, :3])
+            quat.append(q)
+            wpos.append(pwv)
+            wrot.append(rwv)
+        st = lambda a: np.stack(a, axis=1).astype(np.float32)  # noqa: E731
+        return np.array(sites, np.int32), st(pos), st(quat), st(wpos), st(wrot)
+
+    # -- solve ------------------------------------------------------------------------------
+    def solve(self, q0, targets: dict, free=None, world=None, num_seeds: int | None = None) -> IKResult:
+        """Solve B problems. ``free``: None (the staged order) or a list of groups
+        ('arms', 'waist', 'locomotion') for a single stage."""
+        if world is not None:
+            raise NotImplementedError("world: the collision term of the IK is not implemented yet")
+        cfg = self.cfg
+        K = int(num_seeds or cfg.num_seeds)
+        if K < 1:
+            raise ValueError(f"num_seeds={K}: must be >= 1")
+        inc = as_warp_2d(q0, "q0", self.model.nq, device=self.device)
+        B = inc.array.shape[0]
+        q0_np = inc.array.numpy().astype(np.float64)
+        sites, tpos, tquat, wpos, wrot = self._targets(targets, B)
+        stages = [tuple(free)] if free is not None else list(STAGES)
+        masks = [self.stage_mask(s) for s in stages]
+
+        d, R, nx, T = self.device, B * K, self.nx, len(sites)
+        arr = lambda a, dt=float: wp.array(a, dtype=dt, device=d)  # noqa: E731
+        q0w = arr(q0_np.astype(np.float32))
+        row_problem = arr(np.repeat(np.arange(B, dtype=np.int32), K), int)
+        target_site = arr(sites, int)
+        tp = wp.array(tpos, dtype=wp.vec3, device=d)
+        tq = wp.array(tquat, dtype=wp.vec4, device=d)
+        wpw, wrw = arr(wpos), arr(wrot)
+        x = wp.zeros((R, nx), dtype=float, device=d)
+        best_x = wp.zeros_like(x)
+        dx = wp.zeros_like(x)
+        best_cost = wp.zeros(R, dtype=float, device=d)
+        lam = wp.zeros(R, dtype=float, device=d)
+        H = wp.zeros((R, nx, nx), dtype=float, device=d)
+        Hb, A = wp.zeros_like(H), wp.zeros_like(H)
+        g, gb = wp.zeros_like(x), wp.zeros_like(x)
+        cost = wp.zeros(R, dtype=float, device=d)
+        perr, rerr = wp.zeros(R, dtype=float, device=d), wp.zeros(R, dtype=float, device=d)
+        qpos = wp.zeros((R, self.model.nq), dtype=float, device=d)
+        fk = self.kin.buffers(R)
+        jacp = wp.zeros((R, T, 3, self.model.nv), dtype=float, device=d)
+        jacr = wp.zeros_like(jacp)
+
+        loco_seed = arr(self._base_guess(q0_np, sites, tpos, tquat, wpos).astype(np.float32))
+        solved = np.zeros(B, bool)
+        stage_of = np.full(B, -1, np.int32)
+        final_q = np.zeros((B, K, self.model.nq))
+        final_move = np.full((B, K), np.inf)
+        x0_np = self.variables_of(q0_np)
+        final_cost = np.full((B, K), np.inf)
+        final_ok = np.zeros((B, K), bool)
+        final_pe = np.full((B, K), np.inf)
+        final_re = np.full((B, K), np.inf)
+
+        def evaluate(xx, loco_free):
+            wp.launch(_k.ik_vars_to_qpos, dim=R, device=d,
+                      inputs=[self.var_kind, self.var_qadr, int(self.free_base), int(loco_free), self.leg_qadr,
+                              self.leg_table, self.table_z0, self.table_dz, xx, q0w, row_problem], outputs=[qpos])
+            self.kin.launch_fk(qpos, fk)
+            self.kin.launch_jacobians(fk, target_site, jacp, jacr)
+            wp.launch(_k.ik_normal_equations, dim=R, device=d,
+                      inputs=[self.var_kind, self.var_dof, int(self.free_base), row_problem, fk.site_pos,
+                              fk.site_quat, fk.body_quat, target_site, jacp, jacr, tp, tq, wpw, wrw],
+                      outputs=[H, g, cost, perr, rerr])
+
+        for si, mask in enumerate(masks):
+            todo = ~solved
+            if not todo.any():
+                break
+            active = arr(np.repeat(todo, K).astype(np.int32), int)
+            free_w = arr(mask, int)
+            loco = int(mask[self.var_group == "locomotion"].any())
+            wp.launch(_k.ik_seed, dim=R, device=d,
+                      inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
+                              self.var_noise, free_w, K, int(cfg.seed) * 7919 + si, float(cfg.lambda0), q0w,
+                              row_problem, active, loco_seed, loco], outputs=[x, best_x, best_cost, lam])
+            for _ in range(cfg.iterations):
+                evaluate(x, loco)
+                wp.launch(_k.ik_lm_step, dim=R, device=d,
+                          inputs=[self.var_lo, self.var_hi, float(cfg.max_step), free_w, active, H, g, cost],
+                          outputs=[x, best_x, best_cost, Hb, gb, lam, A, dx])
+            evaluate(best_x, loco)
+            c = cost.numpy().reshape(B, K)
+            pe = perr.numpy().reshape(B, K)
+            re = rerr.numpy().reshape(B, K)
+            ok = np.isfinite(c) & (pe <= cfg.pos_tol_m) & (re <= cfg.rot_tol_rad)
+            qq = qpos.numpy().reshape(B, K, -1)
+            rows = np.nonzero(todo)[0]
+            final_q[rows], final_cost[rows] = qq[rows], np.where(np.isfinite(c[rows]), c[rows], np.inf)
+            final_ok[rows], final_pe[rows], final_re[rows] = ok[rows], pe[rows], re[rows]
+            bx = best_x.numpy().reshape(B, K, nx)
+            delta = np.abs(bx - x0_np[:, None])
+            moved = sum((delta[..., self._group_cols[gname]].max(axis=2) > 1e-3) for gname in self._group_cols)
+            final_move[rows] = (1e3 * moved + delta.sum(axis=2))[rows]
+            newly = todo & ok.any(axis=1)
+            stage_of[newly] = si
+            solved |= newly
+
+        # Seeds best first: successful ones by how many joint groups they move, then by how
+        # far (the paper's preference for moving few groups), then the failed ones by cost.
+        c_clip = np.clip(np.nan_to_num(final_cost, nan=1e5, posinf=1e5), 0.0, 1e5)
+        move = np.clip(np.nan_to_num(final_move, nan=1e5, posinf=1e5), 0.0, 1e5)
+        order = np.argsort(np.where(final_ok, move, 1e6 + c_clip), axis=1, kind="stable")
+        take = lambda a: np.take_along_axis(a, order, axis=1)  # noqa: E731
+        q_all = np.take_along_axis(final_q, order[..., None], axis=1)
+        pe_s, re_s, ok_s = take(final_pe), take(final_re), take(final_ok)
+        return IKResult(q=q_all[:, 0].copy(), q_all=q_all, success=ok_s[:, 0].copy(), pos_err=pe_s[:, 0].copy(),
+                        rot_err=re_s[:, 0].copy(), stage=stage_of, collision_free=None)

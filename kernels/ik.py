@@ -1,0 +1,345 @@
+"""Whole-body IK kernels: variables <-> qpos, LM normal equations, damped Cholesky steps.
+
+A problem row has nx variables x: hinge joint angles, and the locomotion group (base x, y,
+yaw, pelvis height z). ``var_kind`` says how each variable enters qpos and the Jacobian:
+0 hinge/slide joint (qpos address and dof), 1/2/3 base x/y/z, 4 base yaw.
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+VAR_JOINT = wp.constant(0)
+VAR_BASE_X = wp.constant(1)
+VAR_BASE_Y = wp.constant(2)
+VAR_BASE_Z = wp.constant(3)
+VAR_BASE_YAW = wp.constant(4)
+
+
+@wp.func
+def _q(w: float, x: float, y: float, z: float) -> wp.quat:
+    return wp.quat(x, y, z, w)
+
+
+@wp.kernel
+def ik_vars_to_qpos(
+    # Model:
+    var_kind: wp.array(dtype=int),  # (nx,)
+    var_qadr: wp.array(dtype=int),  # (nx,) qpos address of joint variables (or base joint)
+    free_base: int,  # 1: legged (free joint at qpos 0..6), 0: floating (base joints)
+    loco_free: int,  # 1 when the locomotion group moves in this stage (else q0's base and legs stay)
+    leg_qadr: wp.array(dtype=int),  # (L,) qpos addresses the height table drives
+    leg_table: wp.array2d(dtype=float),  # (H, L) leg joint values per table height
+    table_z0: float,
+    table_dz: float,
+    # In:
+    x: wp.array2d(dtype=float),  # (R, nx)
+    q0: wp.array2d(dtype=float),  # (P, nq)
+    row_problem: wp.array(dtype=int),  # (R,)
+    # Out:
+    qpos_out: wp.array2d(dtype=float),  # (R, nq)
+):
+    """qpos of each row: its problem's q0 with the variables written in (legs from the table)."""
+    r = wp.tid()
+    p = row_problem[r]
+    nq = q0.shape[1]
+    for k in range(nq):
+        qpos_out[r, k] = q0[p, k]
+    nx = var_kind.shape[0]
+    yaw = float(0.0)
+    has_yaw = int(0)
+    z = float(0.0)
+    has_z = int(0)
+    for v in range(nx):
+        kind = var_kind[v]
+        if kind == VAR_JOINT:
+            qpos_out[r, var_qadr[v]] = x[r, v]
+        elif loco_free == 0:
+            continue
+        elif kind == VAR_BASE_YAW:
+            yaw = x[r, v]
+            has_yaw = 1
+            if free_base == 0:
+                qpos_out[r, var_qadr[v]] = yaw
+        else:
+            if free_base != 0:
+                qpos_out[r, kind - VAR_BASE_X] = x[r, v]
+            else:
+                qpos_out[r, var_qadr[v]] = x[r, v]
+            if kind == VAR_BASE_Z:
+                z = x[r, v]
+                has_z = 1
+    if free_base != 0 and has_yaw != 0:
+        # Keep q0's roll/pitch (tilt) and replace its yaw: q = q_yaw(new) * q_tilt.
+        q = _q(q0[p, 3], q0[p, 4], q0[p, 5], q0[p, 6])
+        q = wp.normalize(q)
+        fwd = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+        yaw0 = wp.atan2(fwd[1], fwd[0])
+        tilt = wp.mul(wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), -yaw0), q)
+        qn = wp.mul(wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw), tilt)
+        qpos_out[r, 3] = qn[3]
+        qpos_out[r, 4] = qn[0]
+        qpos_out[r, 5] = qn[1]
+        qpos_out[r, 6] = qn[2]
+    if free_base != 0 and has_z != 0 and leg_qadr.shape[0] > 0:
+        H = leg_table.shape[0]
+        f = wp.clamp((z - table_z0) / table_dz, 0.0, float(H - 1))
+        i0 = wp.min(int(f), H - 2)
+        a = f - float(i0)
+        for k in range(leg_qadr.shape[0]):
+            qpos_out[r, leg_qadr[k]] = (1.0 - a) * leg_table[i0, k] + a * leg_table[i0 + 1, k]
+
+
+@wp.func
+def _rot_error(qt: wp.quat, qc: wp.quat) -> wp.vec3:
+    """World-frame rotation vector taking the current orientation qc to the target qt."""
+    e = wp.mul(qt, wp.quat_inverse(qc))
+    w = e[3]
+    v = wp.vec3(e[0], e[1], e[2])
+    if w < 0.0:
+        w = -w
+        v = -v
+    s = wp.length(v)
+    if s < 1.0e-9:
+        return 2.0 * v
+    return (2.0 * wp.atan2(s, w) / s) * v
+
+
+@wp.kernel
+def ik_normal_equations(
+    # Model:
+    var_kind: wp.array(dtype=int),
+    var_dof: wp.array(dtype=int),  # (nx,) dof column of joint / floating-base variables
+    free_base: int,
+    # In:
+    row_problem: wp.array(dtype=int),
+    site_pos: wp.array2d(dtype=wp.vec3),  # (R, nsite) from FK
+    site_quat: wp.array2d(dtype=wp.vec4),  # (R, nsite) wxyz
+    body_quat: wp.array2d(dtype=wp.vec4),  # (R, nbody) wxyz (pelvis = body 1)
+    target_site: wp.array(dtype=int),  # (T,) site index of each target slot
+    jacp: wp.array4d(dtype=float),  # (R, T, 3, nv)
+    jacr: wp.array4d(dtype=float),
+    target_pos: wp.array2d(dtype=wp.vec3),  # (P, T)
+    target_quat: wp.array2d(dtype=wp.vec4),  # (P, T) wxyz
+    w_pos: wp.array2d(dtype=float),  # (P, T); 0 = target inactive
+    w_rot: wp.array2d(dtype=float),  # (P, T); 0 = orientation free
+    # Out:
+    H_out: wp.array3d(dtype=float),  # (R, nx, nx) J^T W J
+    g_out: wp.array2d(dtype=float),  # (R, nx) J^T W r
+    cost_out: wp.array(dtype=float),  # (R,) r^T W r
+    pos_err_out: wp.array(dtype=float),  # (R,) max over active targets [m]
+    rot_err_out: wp.array(dtype=float),  # (R,) max over active targets with orientation [rad]
+):
+    """Residuals of every target of a row and the Gauss-Newton normal equations in x."""
+    r = wp.tid()
+    p = row_problem[r]
+    nx = var_kind.shape[0]
+    for a in range(nx):
+        g_out[r, a] = 0.0
+        for b in range(nx):
+            H_out[r, a, b] = 0.0
+    # Yaw of a free base turns about world z; its free-joint angular dofs are body-frame.
+    pq = body_quat[r, 1]
+    ez_body = wp.quat_rotate_inv(_q(pq[0], pq[1], pq[2], pq[3]), wp.vec3(0.0, 0.0, 1.0))
+    cost = float(0.0)
+    perr = float(0.0)
+    rerr = float(0.0)
+    for t in range(target_site.shape[0]):
+        wpos = w_pos[p, t]
+        if wpos > 0.0:
+            s = target_site[t]
+            ep = target_pos[p, t] - site_pos[r, s]
+            sq = site_quat[r, s]
+            tq = target_quat[p, t]
+            er = _rot_error(_q(tq[0], tq[1], tq[2], tq[3]), _q(sq[0], sq[1], sq[2], sq[3]))
+            wrot = w_rot[p, t]
+            perr = wp.max(perr, wp.length(ep))
+            if wrot > 0.0:
+                rerr = wp.max(rerr, wp.length(er))
+            cost += wpos * wp.dot(ep, ep) + wrot * wp.dot(er, er)
+            for a in range(nx):
+                ka = var_kind[a]
+                ja_p = wp.vec3(0.0)
+                ja_r = wp.vec3(0.0)
+                if ka == VAR_BASE_YAW and free_base != 0:
+                    for c in range(3):
+                        ja_p += ez_body[c] * wp.vec3(jacp[r, t, 0, 3 + c], jacp[r, t, 1, 3 + c], jacp[r, t, 2, 3 + c])
+                        ja_r += ez_body[c] * wp.vec3(jacr[r, t, 0, 3 + c], jacr[r, t, 1, 3 + c], jacr[r, t, 2, 3 + c])
+                else:
+                    d = var_dof[a]
+                    ja_p = wp.vec3(jacp[r, t, 0, d], jacp[r, t, 1, d], jacp[r, t, 2, d])
+                    ja_r = wp.vec3(jacr[r, t, 0, d], jacr[r, t, 1, d], jacr[r, t, 2, d])
+                g_out[r, a] = g_out[r, a] + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
+                # Upper triangle only; the solver mirrors it.
+                for b in range(a, nx):
+                    kb = var_kind[b]
+                    jb_p = wp.vec3(0.0)
+                    jb_r = wp.vec3(0.0)
+                    if kb == VAR_BASE_YAW and free_base != 0:
+                        for c in range(3):
+                            jb_p += ez_body[c] * wp.vec3(jacp[r, t, 0, 3 + c], jacp[r, t, 1, 3 + c], jacp[r, t, 2, 3 + c])
+                            jb_r += ez_body[c] * wp.vec3(jacr[r, t, 0, 3 + c], jacr[r, t, 1, 3 + c], jacr[r, t, 2, 3 + c])
+                    else:
+                        db = var_dof[b]
+                        jb_p = wp.vec3(jacp[r, t, 0, db], jacp[r, t, 1, db], jacp[r, t, 2, db])
+                        jb_r = wp.vec3(jacr[r, t, 0, db], jacr[r, t, 1, db], jacr[r, t, 2, db])
+                    H_out[r, a, b] = H_out[r, a, b] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
+    cost_out[r] = cost
+    pos_err_out[r] = perr
+    rot_err_out[r] = rerr
+
+
+@wp.kernel
+def ik_lm_step(
+    # Model:
+    var_lo: wp.array(dtype=float),
+    var_hi: wp.array(dtype=float),
+    max_step: float,
+    # In:
+    free: wp.array(dtype=int),  # (nx,) 1 = variable free in this stage
+    active: wp.array(dtype=int),  # (R,) 0 = frozen row (its problem is solved)
+    H: wp.array3d(dtype=float),  # trial normal equations (at x)
+    g: wp.array2d(dtype=float),
+    cost: wp.array(dtype=float),
+    # In/Out:
+    x: wp.array2d(dtype=float),  # trial point in, next trial point out
+    best_x: wp.array2d(dtype=float),
+    best_cost: wp.array(dtype=float),
+    H_best: wp.array3d(dtype=float),
+    g_best: wp.array2d(dtype=float),
+    lam: wp.array(dtype=float),
+    A: wp.array3d(dtype=float),  # (R, nx, nx) scratch for the factorisation
+    # Out:
+    dx: wp.array2d(dtype=float),  # (R, nx) scratch
+):
+    """One Levenberg-Marquardt iteration: accept or reject the trial, then a damped step
+    (H + lam (diag H + 1e-6)) dx = g over the free variables, clamped to the limits."""
+    r = wp.tid()
+    nx = x.shape[1]
+    if active[r] == 0:
+        for a in range(nx):
+            x[r, a] = best_x[r, a]
+        return
+    if cost[r] < best_cost[r]:
+        best_cost[r] = cost[r]
+        for a in range(nx):
+            best_x[r, a] = x[r, a]
+            g_best[r, a] = g[r, a]
+            for b in range(nx):
+                H_best[r, a, b] = H[r, a, b]
+        lam[r] = wp.max(lam[r] * 0.3, 1.0e-6)
+    else:
+        lam[r] = wp.min(lam[r] * 5.0, 1.0e6)
+    l = lam[r]
+    # Damped system over the free variables; frozen variables get an identity row.
+    for a in range(nx):
+        for b in range(nx):
+            v = float(0.0)
+            if free[a] != 0 and free[b] != 0:
+                if b >= a:
+                    v = H_best[r, a, b]
+                else:
+                    v = H_best[r, b, a]
+            A[r, a, b] = v
+        if free[a] != 0:
+            A[r, a, a] = A[r, a, a] * (1.0 + l) + l * 1.0e-3 + 1.0e-9
+            dx[r, a] = g_best[r, a]
+        else:
+            A[r, a, a] = 1.0
+            dx[r, a] = 0.0
+    # In-place Cholesky (lower) and two triangular solves.
+    for j in range(nx):
+        s = A[r, j, j]
+        for k in range(j):
+            s -= A[r, j, k] * A[r, j, k]
+        s = wp.sqrt(wp.max(s, 1.0e-12))
+        A[r, j, j] = s
+        for i in range(j + 1, nx):
+            t = A[r, i, j]
+            for k in range(j):
+                t -= A[r, i, k] * A[r, j, k]
+            A[r, i, j] = t / s
+    for i in range(nx):
+        t = dx[r, i]
+        for k in range(i):
+            t -= A[r, i, k] * dx[r, k]
+        dx[r, i] = t / A[r, i, i]
+    for ii in range(nx):
+        i = nx - 1 - ii
+        t = dx[r, i]
+        for k in range(i + 1, nx):
+            t -= A[r, k, i] * dx[r, k]
+        dx[r, i] = t / A[r, i, i]
+    # Trust region on the step size, then the limits.
+    n2 = float(0.0)
+    for a in range(nx):
+        n2 += dx[r, a] * dx[r, a]
+    sc = float(1.0)
+    if n2 > max_step * max_step:
+        sc = max_step / wp.sqrt(n2)
+    for a in range(nx):
+        v = best_x[r, a]
+        if free[a] != 0:
+            v = wp.clamp(v + sc * dx[r, a], var_lo[a], var_hi[a])
+        x[r, a] = v
+
+
+@wp.func
+def _yaw_of(w: float, x: float, y: float, z: float) -> float:
+    f = wp.quat_rotate(wp.normalize(_q(w, x, y, z)), wp.vec3(1.0, 0.0, 0.0))
+    return wp.atan2(f[1], f[0])
+
+
+@wp.kernel
+def ik_seed(
+    # Model:
+    var_kind: wp.array(dtype=int),
+    var_qadr: wp.array(dtype=int),
+    free_base: int,
+    var_lo: wp.array(dtype=float),
+    var_hi: wp.array(dtype=float),
+    var_noise: wp.array(dtype=float),  # (nx,) perturbation half-width of each variable
+    free: wp.array(dtype=int),  # (nx,)
+    num_seeds: int,
+    rng_seed: int,
+    lambda0: float,
+    # In:
+    q0: wp.array2d(dtype=float),
+    row_problem: wp.array(dtype=int),
+    active: wp.array(dtype=int),
+    loco_seed: wp.array2d(dtype=float),  # (P, 4) base x, y, z, yaw guess for seed 1
+    use_loco_seed: int,
+    # Out:
+    x_out: wp.array2d(dtype=float),
+    best_x_out: wp.array2d(dtype=float),
+    best_cost_out: wp.array(dtype=float),
+    lam_out: wp.array(dtype=float),
+):
+    """Seeds of a stage: seed 0 of a problem is q0; seed 1 takes the base guess when the
+    locomotion group is free; the others perturb the free variables."""
+    r = wp.tid()
+    if active[r] == 0:
+        return
+    p = row_problem[r]
+    k = r - p * num_seeds
+    state = wp.rand_init(rng_seed, r)
+    for v in range(var_kind.shape[0]):
+        kind = var_kind[v]
+        val = float(0.0)
+        if kind == VAR_JOINT:
+            val = q0[p, var_qadr[v]]
+        elif free_base != 0 and kind == VAR_BASE_YAW:
+            val = _yaw_of(q0[p, 3], q0[p, 4], q0[p, 5], q0[p, 6])
+        elif free_base != 0:
+            val = q0[p, kind - VAR_BASE_X]
+        else:
+            val = q0[p, var_qadr[v]]
+        if k == 1 and use_loco_seed != 0 and kind != VAR_JOINT:
+            val = loco_seed[p, kind - VAR_BASE_X]
+        elif k > 0 and free[v] != 0:
+            val = val + var_noise[v] * (2.0 * wp.randf(state) - 1.0)
+        val = wp.clamp(val, var_lo[v], var_hi[v])
+        x_out[r, v] = val
+        best_x_out[r, v] = val
+    best_cost_out[r] = 1.0e30
+    lam_out[r] = lambda0

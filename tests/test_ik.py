@@ -1,0 +1,135 @@
+"""Whole-body IK on the CPU device: reachable targets, the stage preference, unreachable
+targets, the leg height table and bad input."""
+
+import warnings
+
+import mujoco
+import numpy as np
+import pytest
+
+from conftest import CPU, random_qpos
+from hmg_warp.ik import IKCfg, WholeBodyIK, leg_height_table
+from hmg_warp.kinematics import fk_sites
+
+
+@pytest.fixture(scope="module")
+def ik_legged(g1_legged):
+    return WholeBodyIK(g1_legged, IKCfg(), device=CPU)
+
+
+@pytest.fixture(scope="module")
+def ik_floating(g1_floating):
+    return WholeBodyIK(g1_floating, IKCfg(), device=CPU)
+
+
+def hand_targets(robot, q):
+    sp, sq = fk_sites(robot, q, device=CPU)
+    return {s: np.c_[sp[:, robot.site_id(s)], sq[:, robot.site_id(s)]].astype(np.float64)
+            for s in ("left_hand", "right_hand")}
+
+
+def reachable_configs(robot, ik, n, seed):
+    """Random in-limit upper bodies on random base poses the solver can stand in."""
+    rng = np.random.default_rng(seed)
+    q0 = np.tile(robot.stand_qpos(), (n, 1))
+    x = ik.variables_of(random_qpos(robot, n, seed=seed))
+    loco = np.nonzero(ik.var_group == "locomotion")[0]
+    x[:, loco] = np.c_[rng.uniform(-0.3, 0.3, n), rng.uniform(-0.3, 0.3, n),
+                       rng.uniform(0.55, 0.78, n), rng.uniform(-1.0, 1.0, n)]
+    return q0, ik.to_qpos(x, q0)
+
+
+def test_leg_table_keeps_feet_flat_on_the_floor(g1_legged):
+    zs, names, vals, res = leg_height_table(g1_legged)
+    assert zs[0] <= 0.45 and zs[-1] >= 0.76  # deep squat (box on the floor) to standing
+    assert np.abs(res[:, 0]).max() < 1e-3  # sole on the floor
+    assert np.abs(res[:, 1]).max() < 0.01  # flat
+    m = g1_legged.model
+    d = mujoco.MjData(m)
+    for z, v in zip(zs[::8], vals[::8]):
+        q = g1_legged.stand_qpos()
+        q[2] = z
+        for n, a in zip(names, v):
+            q[m.joint(n).qposadr[0]] = a
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        assert abs(d.site("left_foot").xpos[2] - d.site("right_foot").xpos[2]) < 1e-6  # symmetric
+
+
+def test_reachable_targets_are_solved(g1_legged, ik_legged):
+    q0, goal = reachable_configs(g1_legged, ik_legged, 256, seed=21)
+    res = ik_legged.solve(q0, hand_targets(g1_legged, goal))
+    assert res.success.mean() >= 0.99, (res.success.mean(), np.bincount(res.stage + 1))
+    ok = res.success
+    assert (res.pos_err[ok] <= 2e-3).all() and (res.rot_err[ok] <= 0.02).all()
+    # The reported errors are the truth: re-check the returned configurations with FK.
+    t = hand_targets(g1_legged, res.q[ok])
+    want = hand_targets(g1_legged, goal[ok])
+    for s in t:
+        assert np.abs(t[s][:, :3] - want[s][:, :3]).max() < 2.1e-3
+    assert res.q_all.shape == (256, 8, g1_legged.nq)
+
+
+def test_one_arm_targets_solve_at_stage_one_moving_only_that_arm(g1_floating, ik_floating):
+    robot, ik = g1_floating, ik_floating
+    n = 64
+    q0 = random_qpos(robot, n, seed=4)
+    q0[:, robot.group_qpos["base"]] = [0.0, 0.0, 0.76, 0.0]
+    goal = q0.copy()
+    arm = robot.group_qpos["left_arm"]
+    lo, hi = robot.joint_limits()
+    goal[:, arm] = np.clip(q0[:, arm] + np.random.default_rng(5).uniform(-0.4, 0.4, (n, len(arm))), lo[arm], hi[arm])
+    res = ik.solve(q0, hand_targets(robot, goal))
+    others = np.setdiff1d(np.arange(robot.nq), arm)
+    unchanged = np.abs(res.q[:, others] - q0[:, others]).max(axis=1) < 1e-4
+    good = res.success & (res.stage == 0) & unchanged
+    assert good.mean() >= 0.95, (res.success.mean(), np.bincount(res.stage + 1), unchanged.mean())
+
+
+def test_unreachable_targets_fail(g1_floating, ik_floating):
+    robot = g1_floating
+    q0 = np.tile(robot.stand_qpos(), (4, 1))
+    t = hand_targets(robot, q0)
+    for s in t:
+        t[s][:, 0] += 2.0  # 2 m ahead of a robot whose base may not move
+    res = ik_floating.solve(q0, t, free=["arms", "waist"])
+    assert not res.success.any() and (res.pos_err > 1.0).all() and (res.stage == -1).all()
+
+
+def test_masks_and_free_orientation(g1_floating, ik_floating):
+    robot = g1_floating
+    q0 = np.tile(robot.stand_qpos(), (3, 1))
+    t = hand_targets(robot, q0)
+    t["left_hand"][:, 2] += 0.1
+    # Right hand inactive; left hand position only (orientation free).
+    res = ik_floating.solve(q0, {"left_hand": {"pose": t["left_hand"], "rot_weight": 0.0},
+                                 "right_hand": (t["right_hand"] + np.r_[1.0, 1.0, 1.0, 0, 0, 0, 0], np.zeros(3))})
+    assert res.success.all()
+    right = robot.group_qpos["right_arm"]
+    assert np.abs(res.q[:, right] - q0[:, right]).max() < 1e-6
+
+
+def test_bad_input(g1_floating, ik_floating):
+    robot = g1_floating
+    q0 = np.tile(robot.stand_qpos(), (2, 1))
+    t = hand_targets(robot, q0)
+    with pytest.raises(ValueError, match="targets: unknown end-effector 'nose'"):
+        ik_floating.solve(q0, {"nose": t["left_hand"]})
+    bad = t["left_hand"].copy()
+    bad[0, 3:] *= 2.0
+    with pytest.raises(ValueError, match=r"targets\['left_hand'\]: quaternions of rows \[0\]"):
+        ik_floating.solve(q0, {"left_hand": bad})
+    with pytest.raises(ValueError, match=r"targets\['left_hand'\]: expected shape \(2, 7\)"):
+        ik_floating.solve(q0, {"left_hand": t["left_hand"][:, :3]})
+    with pytest.raises(ValueError, match=r"q0: expected shape \(B, 25\)"):
+        ik_floating.solve(q0[:, :5], t)
+    near = t["left_hand"].copy()
+    near[:, 3:] *= 1.0 + 1e-4
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        ik_floating.solve(q0, {"left_hand": near}, free=["arms"])
+    assert any("normalising" in str(x.message) for x in w)
+    nan = t["left_hand"].copy()
+    nan[1, 0] = np.nan
+    res = ik_floating.solve(q0, {"left_hand": nan}, free=["arms"])
+    assert res.success[0] and not res.success[1]
