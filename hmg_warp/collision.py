@@ -267,12 +267,15 @@ class SphereCollision:
         return self._bufs[key]
 
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
-    def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None):
-        """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks)."""
+    def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
+               fk_done: bool = False):
+        """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
+        ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it)."""
         d, B, S, eta = self.device, qpos.shape[0], self.S, float(self.cfg.activation_m)
         g = int(buf.grad_q is not None)
         fk = fk or self.kin.buffers(B)
-        self.kin.launch_fk(qpos, fk)
+        if not fk_done:
+            self.kin.launch_fk(qpos, fk)
         wp.launch(_k.spheres_to_world, dim=(B, S), device=d,
                   inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat],
                   outputs=[buf.centers])

@@ -45,6 +45,7 @@ class IKCfg:
     max_step: float = 1.0  # per-iteration step norm in variable space
     seed_noise_rad: float = 0.6
     seed_noise_base_m: float = 0.3
+    collision_weight: float = 1.0  # weight of the sphere-collision cost (with a world)
     seed: int = 0
 
 
@@ -115,8 +116,11 @@ def leg_height_table(robot: G1, z_lo: float = 0.40, z_hi: float = 0.79, n: int =
 class WholeBodyIK:
     """Batched whole-body IK for the G1 (legged or floating) on one Warp device."""
 
-    def __init__(self, robot: G1, cfg: IKCfg | None = None, device=None):
+    def __init__(self, robot: G1, cfg: IKCfg | None = None, device=None, collision=None):
+        """collision: a :class:`hmg_warp.collision.SphereCollision` of the same robot and device,
+        used when ``solve`` gets a ``world``."""
         self.robot = robot
+        self.collision = collision
         self.cfg = cfg or IKCfg()
         self.device = wp.get_device(device)
         m = robot.model
@@ -303,11 +307,109 @@ class WholeBodyIK:
         return np.array(sites, np.int32), st(pos), st(quat), st(wpos), st(wrot)
 
     # -- solve ------------------------------------------------------------------------------
-    def solve(self, q0, targets: dict, free=None, world=None, num_seeds: int | None = None) -> IKResult:
+    def solve(self, q0, targets: dict, free=None, world=None, env=None, touch_bodies=None,
+              num_seeds: int | None = None) -> IKResult:
         """Solve B problems. ``free``: None (the staged order) or a list of groups
-        ('arms', 'waist', 'locomotion') for a single stage."""
-        if world is not None:
-            raise NotImplementedError("world: the collision term of the IK is not implemented yet")
+        ('arms', 'waist', 'locomotion') for a single stage. ``world``: obstacles (a
+        :class:`hmg_warp.collision.World`) for the collision term, ``env`` (B,) the environment of
+        each problem (default 0); with a world, success also requires the sphere model to be
+        collision-free. ``touch_bodies``: bodies allowed to touch (the hand and what it grasps):
+        their spheres that penetrate at q0 are shrunk for this solve (and restored after)."""
+        if world is not None and self.collision is None:
+            raise ValueError("world: this WholeBodyIK has no collision model; pass collision=SphereCollision(...)")
+        if world is None:
+            return self._solve(q0, targets, free, None, None, num_seeds)
+        col = self.collision
+        B = as_warp_2d(q0, "q0", self.model.nq, device=self.device).array.shape[0]
+        env_np = np.zeros(B, np.int32) if env is None else np.asarray(env, np.int32)
+        if env_np.shape != (B,) or (env_np.size and (env_np.min() < 0 or env_np.max() >= col.num_envs)):
+            raise ValueError(f"env: expected ({B},) indices in [0, {col.num_envs})")
+        if not touch_bodies:
+            return self._solve(q0, targets, free, world, env_np, num_seeds)
+        q0_np = np.asarray(q0.numpy() if isinstance(q0, wp.array) else q0, np.float64)
+        first = np.full(col.num_envs, -1)
+        first[env_np[::-1]] = np.arange(B)[::-1]
+        q_env = np.tile(self.robot.stand_qpos(), (col.num_envs, 1))
+        q_env[first >= 0] = q0_np[first[first >= 0]]
+        with col.shrink_in_collision(q_env, world, touch_bodies):
+            return self._solve(q0, targets, free, world, env_np, num_seeds)
+
+    def track(self, q, targets: dict, iterations: int = 3, free=("arms", "waist")):
+        """The per-step skill-adaptation fast path: from the previous solution ``q`` (B, nq),
+        ``iterations`` LM steps on torso and arms towards ``targets`` for every env at once (one
+        seed, no stages, no host sync until the result). Returns (q (B, nq), pos_err, rot_err)
+        in the input's array kind."""
+        inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
+        B = inc.array.shape[0]
+        sites, tpos, tquat, wpos, wrot = self._targets(targets, B)
+        st = self._state(B, 1, len(sites))
+        mask = self.stage_mask(free)
+        d = self.device
+        tp = wp.array(tpos, dtype=wp.vec3, device=d)
+        tq = wp.array(tquat, dtype=wp.vec4, device=d)
+        wpw = wp.array(wpos, dtype=float, device=d)
+        wrw = wp.array(wrot, dtype=float, device=d)
+        free_w = wp.array(mask, dtype=int, device=d)
+        target_site = wp.array(sites, dtype=int, device=d)
+        loco = int(mask[self.var_group == "locomotion"].any())
+        wp.launch(_k.ik_seed, dim=B, device=d,
+                  inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi, self.var_noise,
+                          free_w, 1, 0, float(self.cfg.lambda0), inc.array, st["row_problem"], st["active"],
+                          wp.zeros((B, 4), dtype=float, device=d), 0],
+                  outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
+        for _ in range(int(iterations)):
+            self._evaluate(st, st["x"], inc.array, loco, target_site, tp, tq, wpw, wrw)
+            self._step(st, free_w)
+        self._evaluate(st, st["best_x"], inc.array, loco, target_site, tp, tq, wpw, wrw)
+        return inc.out(st["qpos"]), inc.out(st["perr"]), inc.out(st["rerr"])
+
+    def _state(self, P, K, T):
+        d, R, nx, nv = self.device, P * K, self.nx, self.model.nv
+        st = {"row_problem": wp.array(np.repeat(np.arange(P, dtype=np.int32), K), dtype=int, device=d),
+              "active": wp.array(np.ones(R, np.int32), dtype=int, device=d),
+              "x": wp.zeros((R, nx), dtype=float, device=d)}
+        for k in ("best_x", "dx", "g", "gb"):
+            st[k] = wp.zeros((R, nx), dtype=float, device=d)
+        for k in ("best_cost", "lam", "cost", "perr", "rerr"):
+            st[k] = wp.zeros(R, dtype=float, device=d)
+        for k in ("H", "Hb", "A"):
+            st[k] = wp.zeros((R, nx, nx), dtype=float, device=d)
+        st["qpos"] = wp.zeros((R, self.model.nq), dtype=float, device=d)
+        st["fk"] = self.kin.buffers(R)
+        st["jacp"] = wp.zeros((R, T, 3, nv), dtype=float, device=d)
+        st["jacr"] = wp.zeros((R, T, 3, nv), dtype=float, device=d)
+        st["jx"] = wp.zeros((R, T, 6, nx), dtype=float, device=d)
+        return st
+
+    def _evaluate(self, st, xx, q0w, loco, target_site, tp, tq, wpw, wrw):
+        d, R = self.device, st["x"].shape[0]
+        fk = st["fk"]
+        wp.launch(_k.ik_vars_to_qpos, dim=R, device=d,
+                  inputs=[self.var_kind, self.var_qadr, int(self.free_base), int(loco), self.leg_qadr,
+                          self.leg_table, self.table_z0, self.table_dz, xx, q0w, st["row_problem"]],
+                  outputs=[st["qpos"]])
+        self.kin.launch_fk(st["qpos"], fk)
+        self.kin.launch_jacobians(fk, target_site, st["jacp"], st["jacr"])
+        wp.launch(_k.ik_var_jacobian, dim=(R, target_site.shape[0], self.nx), device=d,
+                  inputs=[self.var_kind, self.var_dof, int(self.free_base), fk.body_quat, st["jacp"], st["jacr"]],
+                  outputs=[st["jx"]])
+        wp.launch(_k.ik_normal_equations, dim=R, device=d,
+                  inputs=[st["row_problem"], fk.site_pos, fk.site_quat, target_site, st["jx"], tp, tq, wpw, wrw],
+                  outputs=[st["H"], st["g"], st["cost"], st["perr"], st["rerr"]])
+        if "world" in st:
+            cbuf = st["cbuf"]
+            self.collision.launch(st["qpos"], st["world"], st["row_env"], cbuf, fk=fk, fk_done=True)
+            wp.launch(_k.ik_add_collision, dim=R, device=d,
+                      inputs=[self.var_kind, self.var_dof, int(self.free_base), float(self.cfg.collision_weight),
+                              fk.body_quat, cbuf.cost, cbuf.grad_q], outputs=[st["H"], st["g"], st["cost"]])
+
+    def _step(self, st, free_w):
+        wp.launch(_k.ik_lm_step, dim=st["x"].shape[0], device=self.device,
+                  inputs=[self.var_lo, self.var_hi, float(self.cfg.max_step), free_w, st["active"], st["H"], st["g"],
+                          st["cost"]],
+                  outputs=[st["x"], st["best_x"], st["best_cost"], st["Hb"], st["gb"], st["lam"], st["A"], st["dx"]])
+
+    def _solve(self, q0, targets, free, world, env_np, num_seeds) -> IKResult:
         cfg = self.cfg
         K = int(num_seeds or cfg.num_seeds)
         if K < 1:
@@ -319,79 +421,60 @@ class WholeBodyIK:
         stages = [tuple(free)] if free is not None else list(STAGES)
         masks = [self.stage_mask(s) for s in stages]
 
-        d, R, nx, T = self.device, B * K, self.nx, len(sites)
+        d, R, nx = self.device, B * K, self.nx
         arr = lambda a, dt=float: wp.array(a, dtype=dt, device=d)  # noqa: E731
         q0w = arr(q0_np.astype(np.float32))
-        row_problem = arr(np.repeat(np.arange(B, dtype=np.int32), K), int)
         target_site = arr(sites, int)
         tp = wp.array(tpos, dtype=wp.vec3, device=d)
         tq = wp.array(tquat, dtype=wp.vec4, device=d)
         wpw, wrw = arr(wpos), arr(wrot)
-        x = wp.zeros((R, nx), dtype=float, device=d)
-        best_x = wp.zeros_like(x)
-        dx = wp.zeros_like(x)
-        best_cost = wp.zeros(R, dtype=float, device=d)
-        lam = wp.zeros(R, dtype=float, device=d)
-        H = wp.zeros((R, nx, nx), dtype=float, device=d)
-        Hb, A = wp.zeros_like(H), wp.zeros_like(H)
-        g, gb = wp.zeros_like(x), wp.zeros_like(x)
-        cost = wp.zeros(R, dtype=float, device=d)
-        perr, rerr = wp.zeros(R, dtype=float, device=d), wp.zeros(R, dtype=float, device=d)
-        qpos = wp.zeros((R, self.model.nq), dtype=float, device=d)
-        fk = self.kin.buffers(R)
-        jacp = wp.zeros((R, T, 3, self.model.nv), dtype=float, device=d)
-        jacr = wp.zeros_like(jacp)
-
+        st = self._state(B, K, len(sites))
+        if world is not None:
+            st["world"] = world
+            st["cbuf"] = self.collision.buffers(R, grad=True)
+            st["row_env"] = arr(np.repeat(env_np, K).astype(np.int32), int)
         loco_seed = arr(self._base_guess(q0_np, sites, tpos, tquat, wpos).astype(np.float32))
+        x0_np = self.variables_of(q0_np)
+
         solved = np.zeros(B, bool)
         stage_of = np.full(B, -1, np.int32)
         final_q = np.zeros((B, K, self.model.nq))
         final_move = np.full((B, K), np.inf)
-        x0_np = self.variables_of(q0_np)
         final_cost = np.full((B, K), np.inf)
         final_ok = np.zeros((B, K), bool)
         final_pe = np.full((B, K), np.inf)
         final_re = np.full((B, K), np.inf)
-
-        def evaluate(xx, loco_free):
-            wp.launch(_k.ik_vars_to_qpos, dim=R, device=d,
-                      inputs=[self.var_kind, self.var_qadr, int(self.free_base), int(loco_free), self.leg_qadr,
-                              self.leg_table, self.table_z0, self.table_dz, xx, q0w, row_problem], outputs=[qpos])
-            self.kin.launch_fk(qpos, fk)
-            self.kin.launch_jacobians(fk, target_site, jacp, jacr)
-            wp.launch(_k.ik_normal_equations, dim=R, device=d,
-                      inputs=[self.var_kind, self.var_dof, int(self.free_base), row_problem, fk.site_pos,
-                              fk.site_quat, fk.body_quat, target_site, jacp, jacr, tp, tq, wpw, wrw],
-                      outputs=[H, g, cost, perr, rerr])
-
+        final_cf = np.zeros((B, K), bool)
         for si, mask in enumerate(masks):
             todo = ~solved
             if not todo.any():
                 break
-            active = arr(np.repeat(todo, K).astype(np.int32), int)
+            st["active"] = arr(np.repeat(todo, K).astype(np.int32), int)
             free_w = arr(mask, int)
             loco = int(mask[self.var_group == "locomotion"].any())
             wp.launch(_k.ik_seed, dim=R, device=d,
                       inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
                               self.var_noise, free_w, K, int(cfg.seed) * 7919 + si, float(cfg.lambda0), q0w,
-                              row_problem, active, loco_seed, loco], outputs=[x, best_x, best_cost, lam])
+                              st["row_problem"], st["active"], loco_seed, loco],
+                      outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
             for _ in range(cfg.iterations):
-                evaluate(x, loco)
-                wp.launch(_k.ik_lm_step, dim=R, device=d,
-                          inputs=[self.var_lo, self.var_hi, float(cfg.max_step), free_w, active, H, g, cost],
-                          outputs=[x, best_x, best_cost, Hb, gb, lam, A, dx])
-            evaluate(best_x, loco)
-            c = cost.numpy().reshape(B, K)
-            pe = perr.numpy().reshape(B, K)
-            re = rerr.numpy().reshape(B, K)
+                self._evaluate(st, st["x"], q0w, loco, target_site, tp, tq, wpw, wrw)
+                self._step(st, free_w)
+            self._evaluate(st, st["best_x"], q0w, loco, target_site, tp, tq, wpw, wrw)
+            c = st["cost"].numpy().reshape(B, K)
+            pe = st["perr"].numpy().reshape(B, K)
+            re = st["rerr"].numpy().reshape(B, K)
             ok = np.isfinite(c) & (pe <= cfg.pos_tol_m) & (re <= cfg.rot_tol_rad)
-            qq = qpos.numpy().reshape(B, K, -1)
             rows = np.nonzero(todo)[0]
-            final_q[rows], final_cost[rows] = qq[rows], np.where(np.isfinite(c[rows]), c[rows], np.inf)
+            if world is not None:
+                free_of_col = st["cbuf"].min_all.numpy().reshape(B, K) >= 0.0
+                ok &= free_of_col
+                final_cf[rows] = free_of_col[rows]
+            final_q[rows] = st["qpos"].numpy().reshape(B, K, -1)[rows]
+            final_cost[rows] = np.where(np.isfinite(c[rows]), c[rows], np.inf)
             final_ok[rows], final_pe[rows], final_re[rows] = ok[rows], pe[rows], re[rows]
-            bx = best_x.numpy().reshape(B, K, nx)
-            delta = np.abs(bx - x0_np[:, None])
-            moved = sum((delta[..., self._group_cols[gname]].max(axis=2) > 1e-3) for gname in self._group_cols)
+            delta = np.abs(st["best_x"].numpy().reshape(B, K, nx) - x0_np[:, None])
+            moved = sum((delta[..., cols].max(axis=2) > 1e-3) for cols in self._group_cols.values())
             final_move[rows] = (1e3 * moved + delta.sum(axis=2))[rows]
             newly = todo & ok.any(axis=1)
             stage_of[newly] = si
@@ -404,6 +487,8 @@ class WholeBodyIK:
         order = np.argsort(np.where(final_ok, move, 1e6 + c_clip), axis=1, kind="stable")
         take = lambda a: np.take_along_axis(a, order, axis=1)  # noqa: E731
         q_all = np.take_along_axis(final_q, order[..., None], axis=1)
-        pe_s, re_s, ok_s = take(final_pe), take(final_re), take(final_ok)
-        return IKResult(q=q_all[:, 0].copy(), q_all=q_all, success=ok_s[:, 0].copy(), pos_err=pe_s[:, 0].copy(),
-                        rot_err=re_s[:, 0].copy(), stage=stage_of, collision_free=None)
+        ok_s = take(final_ok)
+        cf = take(final_cf)[:, 0].copy() if world is not None else None
+        return IKResult(q=q_all[:, 0].copy(), q_all=q_all, success=ok_s[:, 0].copy(),
+                        pos_err=take(final_pe)[:, 0].copy(), rot_err=take(final_re)[:, 0].copy(),
+                        stage=stage_of, collision_free=cf)

@@ -106,25 +106,48 @@ def _rot_error(qt: wp.quat, qc: wp.quat) -> wp.vec3:
 
 
 @wp.kernel
-def ik_normal_equations(
+def ik_var_jacobian(
     # Model:
     var_kind: wp.array(dtype=int),
     var_dof: wp.array(dtype=int),  # (nx,) dof column of joint / floating-base variables
     free_base: int,
     # In:
+    body_quat: wp.array2d(dtype=wp.vec4),  # (R, nbody) wxyz (pelvis = body 1)
+    jacp: wp.array4d(dtype=float),  # (R, T, 3, nv)
+    jacr: wp.array4d(dtype=float),
+    # Out:
+    jx_out: wp.array4d(dtype=float),  # (R, T, 6, nx): position rows, then rotation rows
+):
+    """Jacobian of each target w.r.t. one IK variable: a dof column, or for the yaw of a
+    free base the world-z turn expressed in its body-frame angular dofs."""
+    r, t, v = wp.tid()
+    if var_kind[v] == VAR_BASE_YAW and free_base != 0:
+        pq = body_quat[r, 1]
+        ez = wp.quat_rotate_inv(_q(pq[0], pq[1], pq[2], pq[3]), wp.vec3(0.0, 0.0, 1.0))
+        for k in range(3):
+            jx_out[r, t, k, v] = ez[0] * jacp[r, t, k, 3] + ez[1] * jacp[r, t, k, 4] + ez[2] * jacp[r, t, k, 5]
+            jx_out[r, t, 3 + k, v] = ez[0] * jacr[r, t, k, 3] + ez[1] * jacr[r, t, k, 4] + ez[2] * jacr[r, t, k, 5]
+    else:
+        d = var_dof[v]
+        for k in range(3):
+            jx_out[r, t, k, v] = jacp[r, t, k, d]
+            jx_out[r, t, 3 + k, v] = jacr[r, t, k, d]
+
+
+@wp.kernel
+def ik_normal_equations(
+    # In:
     row_problem: wp.array(dtype=int),
     site_pos: wp.array2d(dtype=wp.vec3),  # (R, nsite) from FK
     site_quat: wp.array2d(dtype=wp.vec4),  # (R, nsite) wxyz
-    body_quat: wp.array2d(dtype=wp.vec4),  # (R, nbody) wxyz (pelvis = body 1)
     target_site: wp.array(dtype=int),  # (T,) site index of each target slot
-    jacp: wp.array4d(dtype=float),  # (R, T, 3, nv)
-    jacr: wp.array4d(dtype=float),
+    jx: wp.array4d(dtype=float),  # (R, T, 6, nx) from ik_var_jacobian
     target_pos: wp.array2d(dtype=wp.vec3),  # (P, T)
     target_quat: wp.array2d(dtype=wp.vec4),  # (P, T) wxyz
     w_pos: wp.array2d(dtype=float),  # (P, T); 0 = target inactive
     w_rot: wp.array2d(dtype=float),  # (P, T); 0 = orientation free
     # Out:
-    H_out: wp.array3d(dtype=float),  # (R, nx, nx) J^T W J
+    H_out: wp.array3d(dtype=float),  # (R, nx, nx) J^T W J (upper triangle)
     g_out: wp.array2d(dtype=float),  # (R, nx) J^T W r
     cost_out: wp.array(dtype=float),  # (R,) r^T W r
     pos_err_out: wp.array(dtype=float),  # (R,) max over active targets [m]
@@ -133,14 +156,11 @@ def ik_normal_equations(
     """Residuals of every target of a row and the Gauss-Newton normal equations in x."""
     r = wp.tid()
     p = row_problem[r]
-    nx = var_kind.shape[0]
+    nx = jx.shape[3]
     for a in range(nx):
         g_out[r, a] = 0.0
         for b in range(nx):
             H_out[r, a, b] = 0.0
-    # Yaw of a free base turns about world z; its free-joint angular dofs are body-frame.
-    pq = body_quat[r, 1]
-    ez_body = wp.quat_rotate_inv(_q(pq[0], pq[1], pq[2], pq[3]), wp.vec3(0.0, 0.0, 1.0))
     cost = float(0.0)
     perr = float(0.0)
     rerr = float(0.0)
@@ -158,31 +178,12 @@ def ik_normal_equations(
                 rerr = wp.max(rerr, wp.length(er))
             cost += wpos * wp.dot(ep, ep) + wrot * wp.dot(er, er)
             for a in range(nx):
-                ka = var_kind[a]
-                ja_p = wp.vec3(0.0)
-                ja_r = wp.vec3(0.0)
-                if ka == VAR_BASE_YAW and free_base != 0:
-                    for c in range(3):
-                        ja_p += ez_body[c] * wp.vec3(jacp[r, t, 0, 3 + c], jacp[r, t, 1, 3 + c], jacp[r, t, 2, 3 + c])
-                        ja_r += ez_body[c] * wp.vec3(jacr[r, t, 0, 3 + c], jacr[r, t, 1, 3 + c], jacr[r, t, 2, 3 + c])
-                else:
-                    d = var_dof[a]
-                    ja_p = wp.vec3(jacp[r, t, 0, d], jacp[r, t, 1, d], jacp[r, t, 2, d])
-                    ja_r = wp.vec3(jacr[r, t, 0, d], jacr[r, t, 1, d], jacr[r, t, 2, d])
+                ja_p = wp.vec3(jx[r, t, 0, a], jx[r, t, 1, a], jx[r, t, 2, a])
+                ja_r = wp.vec3(jx[r, t, 3, a], jx[r, t, 4, a], jx[r, t, 5, a])
                 g_out[r, a] = g_out[r, a] + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
-                # Upper triangle only; the solver mirrors it.
                 for b in range(a, nx):
-                    kb = var_kind[b]
-                    jb_p = wp.vec3(0.0)
-                    jb_r = wp.vec3(0.0)
-                    if kb == VAR_BASE_YAW and free_base != 0:
-                        for c in range(3):
-                            jb_p += ez_body[c] * wp.vec3(jacp[r, t, 0, 3 + c], jacp[r, t, 1, 3 + c], jacp[r, t, 2, 3 + c])
-                            jb_r += ez_body[c] * wp.vec3(jacr[r, t, 0, 3 + c], jacr[r, t, 1, 3 + c], jacr[r, t, 2, 3 + c])
-                    else:
-                        db = var_dof[b]
-                        jb_p = wp.vec3(jacp[r, t, 0, db], jacp[r, t, 1, db], jacp[r, t, 2, db])
-                        jb_r = wp.vec3(jacr[r, t, 0, db], jacr[r, t, 1, db], jacr[r, t, 2, db])
+                    jb_p = wp.vec3(jx[r, t, 0, b], jx[r, t, 1, b], jx[r, t, 2, b])
+                    jb_r = wp.vec3(jx[r, t, 3, b], jx[r, t, 4, b], jx[r, t, 5, b])
                     H_out[r, a, b] = H_out[r, a, b] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
     cost_out[r] = cost
     pos_err_out[r] = perr
@@ -343,3 +344,45 @@ def ik_seed(
         best_x_out[r, v] = val
     best_cost_out[r] = 1.0e30
     lam_out[r] = lambda0
+
+
+@wp.kernel
+def ik_add_collision(
+    # Model:
+    var_kind: wp.array(dtype=int),
+    var_dof: wp.array(dtype=int),
+    free_base: int,
+    weight: float,
+    # In:
+    body_quat: wp.array2d(dtype=wp.vec4),  # (R, nbody) wxyz (pelvis = body 1)
+    col_cost: wp.array(dtype=float),  # (R,) hinge cost c >= 0
+    col_grad: wp.array2d(dtype=float),  # (R, nv) dc/d(dof)
+    # In/Out:
+    H: wp.array3d(dtype=float),
+    g: wp.array2d(dtype=float),
+    cost: wp.array(dtype=float),
+):
+    """Add w*c to the cost as the squared residual sqrt(w c): J = w grad / (2 sqrt(w c))."""
+    r = wp.tid()
+    c = col_cost[r]
+    if c <= 0.0:
+        return
+    cost[r] = cost[r] + weight * c
+    nx = var_kind.shape[0]
+    pq = body_quat[r, 1]
+    ez_body = wp.quat_rotate_inv(_q(pq[0], pq[1], pq[2], pq[3]), wp.vec3(0.0, 0.0, 1.0))
+    scale = weight / (4.0 * weight * c + 1.0e-12)
+    for a in range(nx):
+        ga = float(0.0)
+        if var_kind[a] == VAR_BASE_YAW and free_base != 0:
+            ga = ez_body[0] * col_grad[r, 3] + ez_body[1] * col_grad[r, 4] + ez_body[2] * col_grad[r, 5]
+        else:
+            ga = col_grad[r, var_dof[a]]
+        g[r, a] = g[r, a] - 0.5 * weight * ga
+        for b in range(a, nx):
+            gb = float(0.0)
+            if var_kind[b] == VAR_BASE_YAW and free_base != 0:
+                gb = ez_body[0] * col_grad[r, 3] + ez_body[1] * col_grad[r, 4] + ez_body[2] * col_grad[r, 5]
+            else:
+                gb = col_grad[r, var_dof[b]]
+            H[r, a, b] = H[r, a, b] + scale * weight * ga * gb

@@ -133,3 +133,57 @@ def test_bad_input(g1_floating, ik_floating):
     nan[1, 0] = np.nan
     res = ik_floating.solve(q0, {"left_hand": nan}, free=["arms"])
     assert res.success[0] and not res.success[1]
+
+
+def test_collision_aware_solutions_are_collision_free(g1_floating):
+    from hmg_warp.collision import SphereCollision, World
+    from hmg_warp.spheres import robot_spheres
+
+    robot = g1_floating
+    n = 32
+    col = SphereCollision(robot, robot_spheres(robot, device=CPU), device=CPU, num_envs=n)
+    ik = WholeBodyIK(robot, IKCfg(), device=CPU, collision=col)
+    goal = np.tile(robot.stand_qpos(), (n, 1))
+    arm = robot.group_qpos["right_arm"]
+    lo, hi = robot.joint_limits()
+    goal[:, arm] = np.clip(goal[:, arm] + np.random.default_rng(40).uniform(-0.9, 0.9, (n, len(arm))), lo[arm], hi[arm])
+    t = hand_targets(robot, goal)
+    # One table per environment, its top 10 cm under that environment's right-hand target.
+    hand = t["right_hand"][:, :3]
+    top = hand[:, 2] - 0.10
+    world = World.make(n, boxes=(np.c_[hand[:, 0], hand[:, 1], top - 0.02][:, None], np.tile([1.0, 0, 0, 0], (n, 1, 1)),
+                                 np.tile([0.25, 0.25, 0.02], (n, 1, 1))), device=CPU)
+    env = np.arange(n)
+    goal_free = col.query(goal, world, row_env=env).min_distance >= 0  # a collision-free solution exists
+    assert goal_free.sum() >= 10
+    q0 = np.tile(robot.stand_qpos(), (n, 1))
+    targets = {"right_hand": t["right_hand"]}
+    res = ik.solve(q0, targets, world=world, env=env)
+    assert res.collision_free is not None
+    check = col.query(res.q, world, row_env=env)
+    assert (check.min_distance[res.success] >= 0).all()  # every reported success is free
+    assert res.success[goal_free].mean() >= 0.8, (res.success[goal_free].mean(), goal_free.sum())
+    # Without the world the same targets give colliding solutions: the term is doing work.
+    plain = ik.solve(q0, targets)
+    assert (col.query(plain.q, world, row_env=env).min_distance < 0).any()
+
+
+def test_tracking_fast_path_follows_a_moving_target(g1_floating, ik_floating):
+    """Per-step adaptation: warm-started from the last solution, 3 iterations a step keep the
+    hands on targets that move 1 cm a step, moving only torso and arms."""
+    robot = g1_floating
+    n = 16
+    q = np.tile(robot.stand_qpos(), (n, 1))
+    start = hand_targets(robot, q)
+    rng = np.random.default_rng(2)
+    direction = rng.normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    errs = []
+    for step in range(1, 11):
+        t = {s: v.copy() for s, v in start.items()}
+        t["left_hand"][:, :3] += 0.01 * step * direction
+        q, pe, re = ik_floating.track(q, t, iterations=3)
+        errs.append(pe.max())
+    assert max(errs) < 2e-3, errs
+    base = robot.group_qpos["base"]
+    assert np.abs(q[:, base] - robot.stand_qpos()[base]).max() < 1e-6
