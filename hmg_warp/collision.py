@@ -268,10 +268,12 @@ class SphereCollision:
 
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
-               fk_done: bool = False):
+               fk_done: bool = False, activation_m: float | None = None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
-        ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it)."""
-        d, B, S, eta = self.device, qpos.shape[0], self.S, float(self.cfg.activation_m)
+        ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
+        ``activation_m`` overrides the cost's activation distance for this call."""
+        d, B, S = self.device, qpos.shape[0], self.S
+        eta = float(self.cfg.activation_m if activation_m is None else activation_m)
         g = int(buf.grad_q is not None)
         fk = fk or self.kin.buffers(B)
         if not fk_done:

@@ -46,6 +46,9 @@ class IKCfg:
     seed_noise_rad: float = 0.6
     seed_noise_base_m: float = 0.3
     collision_weight: float = 1.0  # weight of the sphere-collision cost (with a world)
+    # Activation distance of that cost: small, so that a collision-free target near an
+    # obstacle (or near the body itself) is not pushed away from.
+    collision_activation_m: float = 0.005
     seed: int = 0
 
 
@@ -398,7 +401,8 @@ class WholeBodyIK:
                   outputs=[st["H"], st["g"], st["cost"], st["perr"], st["rerr"]])
         if "world" in st:
             cbuf = st["cbuf"]
-            self.collision.launch(st["qpos"], st["world"], st["row_env"], cbuf, fk=fk, fk_done=True)
+            self.collision.launch(st["qpos"], st["world"], st["row_env"], cbuf, fk=fk, fk_done=True,
+                                  activation_m=self.cfg.collision_activation_m)
             wp.launch(_k.ik_add_collision, dim=R, device=d,
                       inputs=[self.var_kind, self.var_dof, int(self.free_base), float(self.cfg.collision_weight),
                               fk.body_quat, cbuf.cost, cbuf.grad_q], outputs=[st["H"], st["g"], st["cost"]])
