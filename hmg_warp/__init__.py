@@ -34,3 +34,23 @@ def _map_source_tree():
 
 
 _map_source_tree()
+
+# The public surface, imported lazily so that `import hmg_warp` stays cheap.
+_PUBLIC = {
+    "G1": "hmg_warp.robot", "g1_dir": "hmg_warp.assets", "g1_scene": "hmg_warp.scene",
+    "Sim": "hmg_warp.sim", "SimCfg": "hmg_warp.sim", "FloatingBaseController": "hmg_warp.control",
+    "Kinematics": "hmg_warp.kinematics", "fk": "hmg_warp.kinematics", "fk_sites": "hmg_warp.kinematics",
+    "site_jacobians": "hmg_warp.kinematics", "fit_spheres": "hmg_warp.spheres",
+    "robot_spheres": "hmg_warp.spheres", "object_spheres": "hmg_warp.spheres",
+    "SphereCollision": "hmg_warp.collision", "World": "hmg_warp.collision",
+    "WholeBodyIK": "hmg_warp.ik", "IKCfg": "hmg_warp.ik",
+}
+__all__ = sorted(_PUBLIC)
+
+
+def __getattr__(name):
+    if name in _PUBLIC:
+        import importlib
+
+        return getattr(importlib.import_module(_PUBLIC[name]), name)
+    raise AttributeError(f"module 'hmg_warp' has no attribute {name!r}")
