@@ -3,6 +3,8 @@ the public names resolve."""
 
 import importlib
 import pathlib
+import subprocess
+import sys
 
 import hmg_warp
 
@@ -13,7 +15,10 @@ def test_layout_maps_into_the_package():
     root = pathlib.Path(hmg_warp.__file__).resolve().parent.parent
     assert pathlib.Path(k.__file__).resolve().parent == root / "kernels"
     assert pathlib.Path(t.__file__).resolve().parent == root / "tasks"
-    assert importlib.util.find_spec("kernels") is None  # no generic top-level name
+    # No generic top-level name from the installed package (outside the source tree's cwd).
+    probe = "import importlib.util as u; print(u.find_spec('kernels') is None and u.find_spec('tasks') is None)"
+    out = subprocess.run([sys.executable, "-c", probe], cwd="/", capture_output=True, text=True)
+    assert out.stdout.strip() == "True", out.stderr
 
 
 def test_public_names_resolve():
