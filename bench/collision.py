@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 import warp as wp
+from _common import random_upper_body, time_graph
 
 
 @wp.kernel
@@ -28,25 +29,6 @@ def naive_pairs(c: wp.array2d(dtype=wp.vec3), r: wp.array(dtype=float), out: wp.
     for j in range(c.shape[1]):
         m = wp.min(m, wp.length(ci - c[b, j]) - r[i] - r[j])
     wp.atomic_min(out, b, m)
-
-
-def timed(fn, device, reps):
-    fn()
-    wp.synchronize_device(device)
-    graph = None
-    if device.is_cuda:
-        with wp.ScopedCapture(device=device) as cap:
-            fn()
-        graph = cap.graph
-    run = (lambda: wp.capture_launch(graph)) if graph else fn
-    for _ in range(3):
-        run()
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        run()
-    wp.synchronize_device(device)
-    return (time.perf_counter() - t0) / reps
 
 
 def main():
@@ -87,10 +69,7 @@ def main():
 
     B = args.batch
     rng = np.random.default_rng(0)
-    lo, hi = robot.joint_limits()
-    q = np.tile(robot.stand_qpos(), (B, 1))
-    arms = np.concatenate([robot.group_qpos[g] for g in ("waist", "left_arm", "right_arm")])
-    q[:, arms] = rng.uniform(lo[arms], hi[arms])
+    _, q, _ = random_upper_body(robot, B, rng)
     world = World.make(1, spheres=(rng.uniform([0.1, -0.5, 0.3], [0.8, 0.5, 1.3], (64, 3)), rng.uniform(0.02, 0.08, 64)),
                        boxes=(rng.uniform([0.3, -0.6, 0.2], [0.9, 0.6, 1.0], (8, 3)), np.tile([1.0, 0, 0, 0], (8, 1)),
                               rng.uniform(0.05, 0.2, (8, 3))),
@@ -101,11 +80,11 @@ def main():
     buf = col.buffers(B, grad=False)
     bufg = col.buffers(B, grad=True)
     fk = col.kin.buffers(B)
-    t_query = timed(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
-    t_grad = timed(lambda: col.launch(qw, world, env, bufg, fk), device, args.reps)
-    t_fk = timed(lambda: col.kin.launch_fk(qw, fk), device, args.reps)
+    t_query = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
+    t_grad = time_graph(lambda: col.launch(qw, world, env, bufg, fk), device, args.reps)
+    t_fk = time_graph(lambda: col.kin.launch_fk(qw, fk), device, args.reps)
     col.cfg.self_collision = False
-    t_world = timed(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
+    t_world = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
     col.cfg.self_collision = True
     S_robot = len(rs)
     pair_tests = B * (len(rs.pairs) + S_robot * (64 + 8 + 1))
@@ -113,7 +92,7 @@ def main():
     radii0 = wp.array(col.radii.numpy()[0, :S_robot], dtype=float, device=device)
     c_robot = wp.array(buf.centers.numpy()[:, :S_robot], dtype=wp.vec3, device=device)
     mn = wp.zeros(B, dtype=float, device=device)
-    t_naive = timed(lambda: wp.launch(naive_pairs, dim=(B, S_robot), inputs=[c_robot, radii0, mn], device=device),
+    t_naive = time_graph(lambda: wp.launch(naive_pairs, dim=(B, S_robot), inputs=[c_robot, radii0, mn], device=device),
                     device, args.reps)
     naive_rate = B * S_robot * S_robot / t_naive
 

@@ -17,6 +17,7 @@ import time
 import mujoco
 import numpy as np
 import warp as wp
+from _common import time_graph
 
 
 def random_qpos(robot, n, seed=0):
@@ -28,33 +29,6 @@ def random_qpos(robot, n, seed=0):
     quat = rng.normal(size=(n, 4))
     q[:, 3:7] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
     return q
-
-
-def time_graph(fn, device, reps):
-    fn()  # compile and warm up
-    wp.synchronize_device(device)
-    if device.is_cuda:
-        with wp.ScopedCapture(device=device) as cap:
-            fn()
-        graph = cap.graph
-        run = lambda: wp.capture_launch(graph)  # noqa: E731
-    else:
-        run = fn
-    for _ in range(3):
-        run()
-    wp.synchronize_device(device)
-    start = wp.Event(device, enable_timing=True) if device.is_cuda else None
-    end = wp.Event(device, enable_timing=True) if device.is_cuda else None
-    t0 = time.perf_counter()
-    if start:
-        wp.record_event(start)
-    for _ in range(reps):
-        run()
-    if end:
-        wp.record_event(end)
-    wp.synchronize_device(device)
-    wall = (time.perf_counter() - t0) / reps
-    return (wp.get_event_elapsed_time(start, end) / 1e3 / reps) if start else wall
 
 
 def main():

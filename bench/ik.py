@@ -23,6 +23,7 @@ import time
 import mujoco
 import numpy as np
 import warp as wp
+from _common import random_upper_body
 
 
 def targets_from(robot, q):
@@ -162,11 +163,8 @@ def main():
     B = args.batch
     ik = WholeBodyIK(robot, IKCfg(num_seeds=args.seeds), device=device)
     rng = np.random.default_rng(0)
-    q0 = np.tile(robot.stand_qpos(), (B, 1))
+    q0, qr, up = random_upper_body(robot, B, rng)
     lo, hi = robot.joint_limits()
-    up = np.concatenate([robot.group_qpos[g] for g in ("waist", "left_arm", "right_arm")])
-    qr = q0.copy()
-    qr[:, up] = rng.uniform(lo[up], hi[up])
     x = ik.variables_of(qr)
     loco = np.nonzero(ik.var_group == "locomotion")[0]
     x[:, loco] = np.c_[rng.uniform(-0.3, 0.3, B), rng.uniform(-0.3, 0.3, B), rng.uniform(0.6, 0.78, B),

@@ -1,0 +1,48 @@
+"""Helpers shared by the benchmarks (run as `python bench/<name>.py`, so this imports as _common)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import warp as wp
+
+UPPER_BODY = ("waist", "left_arm", "right_arm")
+
+
+def time_graph(fn, device, reps: int) -> float:
+    """Seconds per call of ``fn`` (kernel launches only): compiled and warmed up first, replayed
+    as a CUDA graph and timed with events on CUDA devices, plain wall clock on the CPU."""
+    fn()
+    wp.synchronize_device(device)
+    run = fn
+    if device.is_cuda:
+        with wp.ScopedCapture(device=device) as cap:
+            fn()
+        graph = cap.graph
+        run = lambda: wp.capture_launch(graph)  # noqa: E731
+    for _ in range(3):
+        run()
+    wp.synchronize_device(device)
+    if device.is_cuda:
+        start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+        wp.record_event(start)
+        for _ in range(reps):
+            run()
+        wp.record_event(end)
+        wp.synchronize_device(device)
+        return wp.get_event_elapsed_time(start, end) / 1e3 / reps
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        run()
+    return (time.perf_counter() - t0) / reps
+
+
+def random_upper_body(robot, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(stand (n, nq), stand with waist and arms uniform within their limits, their qpos addresses)."""
+    stand = np.tile(robot.stand_qpos(), (n, 1))
+    lo, hi = robot.joint_limits()
+    adr = np.concatenate([robot.group_qpos[g] for g in UPPER_BODY])
+    q = stand.copy()
+    q[:, adr] = rng.uniform(lo[adr], hi[adr], (n, len(adr)))
+    return stand, q, adr
