@@ -181,20 +181,13 @@ class SphereCollision:
         self.radii = wp.array(radii, dtype=float, device=d)
         self._radii_saved = None
 
-        # Self-collision: a body-pair ignore table (the fitted spheres are sorted by body), and
-        # for held-object slots a per-hand exclusion of the holding hand's chain.
-        if np.any(np.diff(spheres.body) < 0):
-            raise ValueError("spheres: RobotSpheres.body must be sorted (robot_spheres builds it so)")
-        ignore = np.zeros((m.nbody, m.nbody), dtype=bool)
-        for a, b in spheres.ignored_body_pairs:
-            ignore[a, b] = ignore[b, a] = True
-        np.fill_diagonal(ignore, True)
-        sb = spheres.body
-        check = ~ignore[sb[:, None], sb[None, :]] & np.triu(np.ones((S0, S0), dtype=bool), 1)
-        nw = max(1, -(-S0 // 32))
-        padded = np.zeros((S0, nw * 32), dtype=bool)
-        padded[:, :S0] = check
-        words = (padded.reshape(S0, nw, 32) * (np.uint64(1) << np.arange(32, dtype=np.uint64))).sum(-1)
+        # Self-collision: the fitted pair list as one bitset row per sphere (bit j of row i,
+        # i < j), and for held-object slots a per-hand exclusion of the holding hand's chain.
+        check = np.zeros((S0, max(1, -(-S0 // 32)) * 32), dtype=bool)
+        lo_i = np.minimum(spheres.pairs[:, 0], spheres.pairs[:, 1])
+        hi_i = np.maximum(spheres.pairs[:, 0], spheres.pairs[:, 1])
+        check[lo_i, hi_i] = True
+        words = (check.reshape(S0, -1, 32) * (np.uint64(1) << np.arange(32, dtype=np.uint64))).sum(-1)
         self.pair_bits = wp.array(words.astype(np.uint32), dtype=wp.uint32, device=d)
         self.num_robot = S0
         slot_side = np.full(self.S, -1, np.int32)
@@ -207,7 +200,6 @@ class SphereCollision:
         self.slot_side = wp.array(slot_side, dtype=int, device=d)
         self.side_exclude = wp.array(excl, dtype=int, device=d)
         self.held_active = False  # held_self_collision runs only while something is held
-        self.num_pairs_robot = len(spheres.pairs)
 
         mask = np.zeros((m.nbody, m.nv), dtype=np.int32)
         for b in range(m.nbody):

@@ -396,9 +396,11 @@ def robot_spheres(robot, budget: int = 300, inflate: float = 0.01, n_samples: in
     for pair, hits in pair_hits.items():
         if hits >= ignore_fraction * n_configs:
             ignored.add(pair)
+    ign = np.eye(m.nbody, dtype=bool)  # a body never checks itself
+    for a, b in ignored:
+        ign[a, b] = ign[b, a] = True
     ii, jj = np.triu_indices(len(radii), 1)
-    keep = np.array([(min(body[i], body[j]), max(body[i], body[j])) not in ignored and body[i] != body[j]
-                     for i, j in zip(ii, jj)], dtype=bool)
+    keep = ~ign[body[ii], body[jj]]
     pairs = np.stack([ii[keep], jj[keep]], 1).astype(np.int32)
     return RobotSpheres(body, centers, radii, pairs, names, frozenset(ignored), metrics)
 
