@@ -224,10 +224,10 @@ class WholeBodyIK:
                   outputs=[out])
         return out.numpy()
 
-    def _base_guess(self, q0, sites, tpos, tquat, wpos) -> np.ndarray:
+    def _base_guess(self, q0, x0, sites, tpos, tquat, wpos) -> np.ndarray:
         """(B, 4) base x, y, z, yaw that carries the hands' current positions onto their
-        targets by one planar rigid motion plus a height change (vectorised over problems)."""
-        x0 = self.variables_of(q0)
+        targets by one planar rigid motion plus a height change (vectorised over problems);
+        x0 = variables_of(q0)."""
         loco = np.nonzero(self.var_group == "locomotion")[0]
         base = x0[:, loco].astype(np.float64)  # x, y, z, yaw
         inc = as_warp_2d(q0, "q0", self.model.nq, device=self.device)
@@ -437,8 +437,8 @@ class WholeBodyIK:
             st["world"] = world
             st["cbuf"] = self.collision.buffers(R, grad=True)
             st["row_env"] = arr(np.repeat(env_np, K).astype(np.int32), int)
-        loco_seed = arr(self._base_guess(q0_np, sites, tpos, tquat, wpos).astype(np.float32))
         x0_np = self.variables_of(q0_np)
+        loco_seed = arr(self._base_guess(q0_np, x0_np, sites, tpos, tquat, wpos).astype(np.float32))
 
         solved = np.zeros(B, bool)
         stage_of = np.full(B, -1, np.int32)

@@ -21,6 +21,12 @@ def _q(w: float, x: float, y: float, z: float) -> wp.quat:
     return wp.quat(x, y, z, w)
 
 
+@wp.func
+def _yaw_of(w: float, x: float, y: float, z: float) -> float:
+    f = wp.quat_rotate(wp.normalize(_q(w, x, y, z)), wp.vec3(1.0, 0.0, 0.0))
+    return wp.atan2(f[1], f[0])
+
+
 @wp.kernel
 def ik_vars_to_qpos(
     # Model:
@@ -71,10 +77,8 @@ def ik_vars_to_qpos(
                 has_z = 1
     if free_base != 0 and has_yaw != 0:
         # Keep q0's roll/pitch (tilt) and replace its yaw: q = q_yaw(new) * q_tilt.
-        q = _q(q0[p, 3], q0[p, 4], q0[p, 5], q0[p, 6])
-        q = wp.normalize(q)
-        fwd = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-        yaw0 = wp.atan2(fwd[1], fwd[0])
+        q = wp.normalize(_q(q0[p, 3], q0[p, 4], q0[p, 5], q0[p, 6]))
+        yaw0 = _yaw_of(q0[p, 3], q0[p, 4], q0[p, 5], q0[p, 6])
         tilt = wp.mul(wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), -yaw0), q)
         qn = wp.mul(wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), yaw), tilt)
         qpos_out[r, 3] = qn[3]
@@ -105,6 +109,21 @@ def _rot_error(qt: wp.quat, qc: wp.quat) -> wp.vec3:
     return (2.0 * wp.atan2(s, w) / s) * v
 
 
+@wp.func
+def _pelvis_z_in_body(q: wp.vec4) -> wp.vec3:
+    """World z in the frame of a pelvis with orientation q (wxyz)."""
+    return wp.quat_rotate_inv(_q(q[0], q[1], q[2], q[3]), wp.vec3(0.0, 0.0, 1.0))
+
+
+@wp.func
+def _dof_to_var(kind: int, free_base: int, ez: wp.vec3, v3: float, v4: float, v5: float, vd: float) -> float:
+    """A dof-space quantity for one IK variable: its own dof's entry ``vd``, or for the yaw of a
+    free base the world-z turn in the free joint's body-frame angular dofs (v3, v4, v5)."""
+    if kind == VAR_BASE_YAW and free_base != 0:
+        return ez[0] * v3 + ez[1] * v4 + ez[2] * v5
+    return vd
+
+
 @wp.kernel
 def ik_var_jacobian(
     # Model:
@@ -121,17 +140,14 @@ def ik_var_jacobian(
     """Jacobian of each target w.r.t. one IK variable: a dof column, or for the yaw of a
     free base the world-z turn expressed in its body-frame angular dofs."""
     r, t, v = wp.tid()
-    if var_kind[v] == VAR_BASE_YAW and free_base != 0:
-        pq = body_quat[r, 1]
-        ez = wp.quat_rotate_inv(_q(pq[0], pq[1], pq[2], pq[3]), wp.vec3(0.0, 0.0, 1.0))
-        for k in range(3):
-            jx_out[r, t, k, v] = ez[0] * jacp[r, t, k, 3] + ez[1] * jacp[r, t, k, 4] + ez[2] * jacp[r, t, k, 5]
-            jx_out[r, t, 3 + k, v] = ez[0] * jacr[r, t, k, 3] + ez[1] * jacr[r, t, k, 4] + ez[2] * jacr[r, t, k, 5]
-    else:
-        d = var_dof[v]
-        for k in range(3):
-            jx_out[r, t, k, v] = jacp[r, t, k, d]
-            jx_out[r, t, 3 + k, v] = jacr[r, t, k, d]
+    ez = _pelvis_z_in_body(body_quat[r, 1])
+    kind = var_kind[v]
+    d = var_dof[v]
+    for k in range(3):
+        jx_out[r, t, k, v] = _dof_to_var(kind, free_base, ez, jacp[r, t, k, 3], jacp[r, t, k, 4], jacp[r, t, k, 5],
+                                         jacp[r, t, k, d])
+        jx_out[r, t, 3 + k, v] = _dof_to_var(kind, free_base, ez, jacr[r, t, k, 3], jacr[r, t, k, 4],
+                                             jacr[r, t, k, 5], jacr[r, t, k, d])
 
 
 @wp.kernel
@@ -285,12 +301,6 @@ def ik_lm_step(
         x[r, a] = v
 
 
-@wp.func
-def _yaw_of(w: float, x: float, y: float, z: float) -> float:
-    f = wp.quat_rotate(wp.normalize(_q(w, x, y, z)), wp.vec3(1.0, 0.0, 0.0))
-    return wp.atan2(f[1], f[0])
-
-
 @wp.kernel
 def ik_seed(
     # Model:
@@ -369,20 +379,13 @@ def ik_add_collision(
         return
     cost[r] = cost[r] + weight * c
     nx = var_kind.shape[0]
-    pq = body_quat[r, 1]
-    ez_body = wp.quat_rotate_inv(_q(pq[0], pq[1], pq[2], pq[3]), wp.vec3(0.0, 0.0, 1.0))
+    ez = _pelvis_z_in_body(body_quat[r, 1])
     scale = weight / (4.0 * weight * c + 1.0e-12)
     for a in range(nx):
-        ga = float(0.0)
-        if var_kind[a] == VAR_BASE_YAW and free_base != 0:
-            ga = ez_body[0] * col_grad[r, 3] + ez_body[1] * col_grad[r, 4] + ez_body[2] * col_grad[r, 5]
-        else:
-            ga = col_grad[r, var_dof[a]]
+        ga = _dof_to_var(var_kind[a], free_base, ez, col_grad[r, 3], col_grad[r, 4], col_grad[r, 5],
+                         col_grad[r, var_dof[a]])
         g[r, a] = g[r, a] - 0.5 * weight * ga
         for b in range(a, nx):
-            gb = float(0.0)
-            if var_kind[b] == VAR_BASE_YAW and free_base != 0:
-                gb = ez_body[0] * col_grad[r, 3] + ez_body[1] * col_grad[r, 4] + ez_body[2] * col_grad[r, 5]
-            else:
-                gb = col_grad[r, var_dof[b]]
+            gb = _dof_to_var(var_kind[b], free_base, ez, col_grad[r, 3], col_grad[r, 4], col_grad[r, 5],
+                             col_grad[r, var_dof[b]])
             H[r, a, b] = H[r, a, b] + scale * weight * ga * gb
