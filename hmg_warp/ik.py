@@ -323,13 +323,14 @@ class WholeBodyIK:
         if world is None:
             return self._solve(q0, targets, free, None, None, num_seeds)
         col = self.collision
-        B = as_warp_2d(q0, "q0", self.model.nq, device=self.device).array.shape[0]
+        q0_w = as_warp_2d(q0, "q0", self.model.nq, device=self.device).array
+        B = q0_w.shape[0]
         env_np = np.zeros(B, np.int32) if env is None else np.asarray(env, np.int32)
         if env_np.shape != (B,) or (env_np.size and (env_np.min() < 0 or env_np.max() >= col.num_envs)):
             raise ValueError(f"env: expected ({B},) indices in [0, {col.num_envs})")
         if not touch_bodies:
             return self._solve(q0, targets, free, world, env_np, num_seeds)
-        q0_np = np.asarray(q0.numpy() if isinstance(q0, wp.array) else q0, np.float64)
+        q0_np = q0_w.numpy().astype(np.float64)
         first = np.full(col.num_envs, -1)
         first[env_np[::-1]] = np.arange(B)[::-1]
         q_env = np.tile(self.robot.stand_qpos(), (col.num_envs, 1))

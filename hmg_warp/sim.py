@@ -128,6 +128,6 @@ class Sim:
         """Drop the CUDA graph (call after replacing any array a captured launch reads)."""
         self._graph = None
 
-    def contact_count(self) -> np.ndarray:
+    def contact_count(self) -> int:
         """Active contacts summed over all worlds (host sync; for logs, not the hot path)."""
         return int(self.d.nacon.numpy()[0])
