@@ -15,25 +15,29 @@ STAMP  := $(VENV)/.hmg-installed
 DEMO_ARGS ?=
 TEST_ARGS ?=
 
-.PHONY: demo test install clean-venv bench
+.PHONY: demo test install assets clean-venv bench
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_SPEC)" || $(PY) -m pip install -q "$(TORCH_SPEC)" --index-url $(TORCH_INDEX)
 	$(PY) -m pip install -q -e ".[dev]"
-	$(PY) -m hmg_warp.assets fetch
 	@touch $@
 
 install: $(STAMP)
 
-demo: $(STAMP)
+# The G1 folder lives wherever $$HMG_CACHE_DIR / $$HMG_G1_DIR say *now*, so it is resolved on
+# every run (a cache hit costs nothing), not once with the install.
+assets: $(STAMP)
+	@$(PY) -m hmg_warp.assets fetch >/dev/null
+
+demo: assets
 	$(PY) -m hmg_warp.demo $(DEMO_ARGS)
 
-test: $(STAMP)
+test: assets
 	$(PY) -m pytest -q $(TEST_ARGS)
 
-bench: $(STAMP)
+bench: assets
 	$(PY) bench/fk.py && $(PY) bench/sim_step.py
 
 clean-venv:
