@@ -29,6 +29,9 @@ class SimCfg:
     device: str | None = None  # Warp device; None = Warp's default (CUDA if present)
     substeps: int = 1  # physics steps per Sim.step() call
     graph: bool = True  # capture each Sim.step() in a CUDA graph on CUDA devices
+    # Model fields given one copy per world (domain randomisation), e.g. ("body_mass",);
+    # every other field stays shared by all worlds.
+    per_world_fields: tuple[str, ...] = ()
 
 
 class Sim:
@@ -47,7 +50,7 @@ class Sim:
         self.cfg = cfg
         self.device = wp.get_device(cfg.device)
         with wp.ScopedDevice(self.device):
-            self.m = mjw.put_model(mjm)
+            self.m = mjw.put_model(mjm, batch_sizes={f: cfg.nworld for f in cfg.per_world_fields})
             self.d = mjw.make_data(mjm, nworld=cfg.nworld, nconmax=cfg.nconmax, njmax=cfg.njmax)
         self._pre_step: list[Callable[[], None]] = []
         self._graph = None
