@@ -24,7 +24,8 @@ import sys
 import time
 from dataclasses import dataclass
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering for --video; before mujoco loads
+if "--video" in sys.argv:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering; must be set before mujoco loads
 
 import torch  # noqa: E402
 import tyro  # noqa: E402

@@ -1,0 +1,129 @@
+"""The locomotion task, its training script and the shipped leg policy (CPU device, 4 envs)."""
+
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from hmg_warp.locomotion import FRAME_DIM, SHIPPED_POLICY, LocomotionPolicy
+from hmg_warp.tasks.locomotion import LocomotionCfg, LocomotionEnv
+
+CPU = "cpu"
+
+
+@pytest.fixture(scope="module")
+def env(g1_legged):
+    return LocomotionEnv(LocomotionCfg(num_envs=4, device=CPU, seed=3), robot=g1_legged)
+
+
+def test_step_shapes_and_auto_reset(env):
+    obs = env.get_observations()
+    assert obs["policy"].shape == (4, FRAME_DIM * env.cfg.history)
+    assert obs["critic"].shape[0] == 4
+    obs, rew, done, extras = env.step(torch.zeros(4, 12))
+    assert rew.shape == (4,) and done.shape == (4,) and extras["time_outs"].shape == (4,)
+    assert torch.isfinite(obs["policy"]).all() and torch.isfinite(rew).all()
+    assert env.episode_length_buf.tolist() == [1, 1, 1, 1]
+    # Knock world 2 over: the next step ends its episode as a fall and resets it to the stand pose.
+    env.qpos[2, 3:7] = torch.tensor([0.7071068, 0.7071068, 0.0, 0.0])  # lying on its side
+    obs, rew, done, extras = env.step(torch.zeros(4, 12))
+    assert done.tolist() == [False, False, True, False]
+    assert not bool(extras["time_outs"][2])
+    assert int(env.episode_length_buf[2]) == 0 and int(env.episode_length_buf[0]) == 2
+    assert abs(float(env.qpos[2, 2]) - 0.76) < 1e-5
+    assert rew[2] < rew[0]  # the fall penalty
+    # A fresh episode's history holds its first frame only.
+    hist = obs["policy"][2].view(env.cfg.history, FRAME_DIM)
+    assert torch.allclose(hist[0], hist[-1])
+    # Timeouts are reported as such, not as falls.
+    env.episode_length_buf[1] = env.max_episode_length - 1
+    _, _, done, extras = env.step(torch.zeros(4, 12))
+    assert bool(done[1]) and bool(extras["time_outs"][1])
+
+
+def test_commands_and_randomisation_stay_in_range(env):
+    c = env.cfg
+    env._sample_commands(torch.ones(4, dtype=torch.bool))
+    cmd = env.command
+    assert ((cmd[:, 0] >= c.vx[0]) & (cmd[:, 0] <= c.vx[1])).all()
+    assert ((cmd[:, 3] >= c.z[0]) & (cmd[:, 3] <= c.z[1] + 1e-6)).all()
+    # Per-world model fields differ between worlds and stay within their ranges.
+    fr = env.geom_friction[:, 0, 0]
+    assert fr.unique().numel() == 4 and ((fr >= c.friction[0]) & (fr <= c.friction[1])).all()
+    hand = env.body_mass[:, env.hand_body] - env.nom_mass[env.hand_body] * 1.1
+    assert (hand <= c.payload_kg[1] + 1e-5).all()
+    with pytest.raises(ValueError, match="LocomotionCfg.z"):
+        LocomotionEnv(LocomotionCfg(num_envs=1, device=CPU, z=(0.5, 0.9)), robot=env.robot)
+
+
+def test_policy_frame_matches_env(env, tmp_path):
+    """LocomotionPolicy computes the observation exactly as the training env does."""
+    from hmg_warp.locomotion import ObsLayout
+
+    layout = ObsLayout(env.robot, CPU)
+    frame = layout.frame(env.qpos, env.qvel, env.actions, env.command)
+    env._observe(torch.zeros(4, dtype=torch.bool))
+    assert torch.allclose(frame, env.clean_frame)
+
+
+def _train(args):
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "train"))
+    import locomotion as script
+
+    return script, script.train(script.Train(**args))
+
+
+def test_ppo_iteration_and_exact_resume(tmp_path):
+    script, ckpt = _train(dict(num_envs=4, max_iterations=1, device=CPU, log_dir=str(tmp_path / "run"),
+                               seed=1, chunk=1, export=True))
+    state = torch.load(ckpt, weights_only=False)
+    level = state["infos"]["env"]["curriculum_level"]
+    assert state["iter"] == 0 and 0.0 <= level <= 1.0
+    spec = json.loads((tmp_path / "run" / "exported" / "policy.json").read_text())
+    assert spec["obs_dim"] == FRAME_DIM * 5 and len(spec["action_scale"]) == 12
+    # Resume: the iteration count and the weights come back, then training goes on from there.
+    env = script.LocomotionEnv(script.LocomotionCfg(num_envs=4, device=CPU, seed=1))
+    runner = script._Runner(env, script.ppo_cfg(), tmp_path / "resumed", CPU)
+    runner.load(str(ckpt))
+    assert runner.iteration == 0 and float(env.level) == pytest.approx(level)
+    for k, v in state["actor_state_dict"].items():
+        assert torch.equal(runner.runner.alg.actor.state_dict()[k].cpu(), v.cpu()), k
+    _, ckpt2 = _train(dict(num_envs=4, max_iterations=2, device=CPU, resume=str(ckpt), seed=1, chunk=1,
+                           export=False))
+    assert torch.load(ckpt2, weights_only=False)["iter"] == 1
+
+
+def _rollout(robot, command, seconds):
+    """The shipped policy on a CPU G1 without disturbances; returns (fell, mean vx)."""
+    cfg = LocomotionCfg(num_envs=4, device=CPU, seed=0, curriculum=False, curriculum_start=0.0,
+                        payload_kg=(0.0, 0.0), push_s=(1e9, 1e9), delay_prob=0.0, command_s=(1e9, 1e9),
+                        friction=(0.8, 0.8), mass_scale=(1, 1), kp_scale=(1, 1), kd_scale=(1, 1),
+                        strength=(1, 1), init_joint_noise=0.0, noise=False)
+    env = LocomotionEnv(cfg, robot=robot)
+    policy = LocomotionPolicy(robot, 4, CPU)
+    cmd = torch.tensor(command, dtype=torch.float32).expand(4, 4).clone()
+    fell = torch.zeros(4, dtype=torch.bool)
+    vx = []
+    for _ in range(int(seconds / env.dt)):
+        env.command = cmd.clone()
+        targets = policy.act(env.qpos, env.qvel, env.command)
+        _, _, done, extras = env.step((targets - env.layout.leg_default) / env.layout.action_scale)
+        fell |= done & ~extras["time_outs"]
+        vx.append(float((env.errors_signed[:, 0] + cmd[:, 0]).mean()))
+    return fell, float(np.mean(vx[len(vx) // 2:]))
+
+
+@pytest.mark.skipif(not SHIPPED_POLICY.is_file(), reason="no shipped policy")
+def test_shipped_policy_stands_and_walks(g1_legged):
+    fell, _ = _rollout(g1_legged, [0.0, 0.0, 0.0, 0.76], 10.0)
+    assert not fell.any(), "the shipped policy fell at zero command"
+    fell, vx = _rollout(g1_legged, [0.5, 0.0, 0.0, 0.76], 5.0)
+    assert not fell.any(), "the shipped policy fell walking at 0.5 m/s"
+    assert vx > 0.25, f"the shipped policy walked at {vx:.2f} m/s for a 0.5 m/s command"
+
+
+def test_policy_loader_errors(g1_legged, tmp_path):
+    with pytest.raises(FileNotFoundError, match="train/locomotion.py"):
+        LocomotionPolicy(g1_legged, 4, CPU, tmp_path / "missing.pt")
