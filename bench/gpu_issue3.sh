@@ -2,6 +2,7 @@
 # Issue 3 on the GPU machine: train (or resume) the leg policy for MINUTES, then copy the
 # run (checkpoint, exported policy, logs) to $OUT. RESUME=<checkpoint> continues a run.
 set -uo pipefail
+export PYTHONUNBUFFERED=1
 export HMG_G1_DIR=${HMG_G1_DIR:-/tmp/gpu-data/g1}
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 RUN=${RUN:-/tmp/loco}
@@ -13,3 +14,7 @@ last=$(ls -t "$RUN"/model_*.pt | head -1)
 cp "$last" "$OUT/"; cp -r "$RUN/exported" "$OUT/" 2>/dev/null; cp "$RUN/train.log" "$OUT/" 2>/dev/null
 tar czf "$OUT/tb.tgz" -C "$RUN" $(cd "$RUN" && ls events.out.tfevents.* 2>/dev/null) 2>/dev/null
 ls -la "$OUT"
+if [ -n "${PLAY:-}" ] && [ -f "$RUN/exported/policy.pt" ]; then
+  python train/locomotion.py play --checkpoint "$RUN/exported/policy.pt" --num-envs "${PLAY_ENVS:-1080}" \
+    --json-out "$OUT/eval.json" 2>&1 | grep -v -E 'Warp|^\s*$' | tee "$OUT/eval.txt" | head -40
+fi
