@@ -50,6 +50,9 @@ class IKCfg:
     # obstacle (or near the body itself) is not pushed away from.
     collision_activation_m: float = 0.005
     seed: int = 0
+    # On CUDA devices, capture each stage's LM iterations in a CUDA graph, cached per problem
+    # shape (batch, seeds, targets, world) and replayed on later solves of that shape.
+    graph: bool = True
 
 
 @dataclass
@@ -408,6 +411,51 @@ class WholeBodyIK:
                       inputs=[self.var_kind, self.var_dof, int(self.free_base), float(self.cfg.collision_weight),
                               fk.body_quat, cbuf.cost, cbuf.grad_q], outputs=[st["H"], st["g"], st["cost"]])
 
+    def _workspace(self, B: int, K: int, T: int, world) -> dict:
+        """Buffers (and CUDA graphs) of one problem shape, reused by later solves of that shape."""
+        cache = self.__dict__.setdefault("_workspaces", {})
+        key = (B, K, T, id(world) if world is not None else None)
+        ws = cache.get(key)
+        if ws is not None and ws["world"] is world:
+            return ws
+        d, R = self.device, B * K
+        st = self._state(B, K, T)
+        if world is not None:
+            st["world"] = world
+            st["cbuf"] = self.collision.buffers(R, grad=True)
+            st["row_env"] = wp.zeros(R, dtype=int, device=d)
+        ws = {"st": st, "world": world, "free": {}, "graphs": {},
+              "q0w": wp.zeros((B, self.model.nq), dtype=float, device=d),
+              "target_site": wp.zeros(T, dtype=int, device=d),
+              "tp": wp.zeros((B, T), dtype=wp.vec3, device=d), "tq": wp.zeros((B, T), dtype=wp.vec4, device=d),
+              "wpw": wp.zeros((B, T), dtype=float, device=d), "wrw": wp.zeros((B, T), dtype=float, device=d),
+              "loco_seed": wp.zeros((B, 4), dtype=float, device=d)}
+        if len(cache) >= 8:  # a few shapes at a time; buffers of the oldest go
+            cache.pop(next(iter(cache)))
+        cache[key] = ws
+        return ws
+
+    def _iterate(self, ws: dict, key, free_w, loco: int):
+        """One stage's LM iterations and the final evaluation of the best variables."""
+        st = ws["st"]
+        args = (ws["q0w"], loco, ws["target_site"], ws["tp"], ws["tq"], ws["wpw"], ws["wrw"])
+
+        def run():
+            for _ in range(self.cfg.iterations):
+                self._evaluate(st, st["x"], *args)
+                self._step(st, free_w)
+            self._evaluate(st, st["best_x"], *args)
+
+        if not (self.device.is_cuda and self.cfg.graph):
+            run()
+            return
+        graph = ws["graphs"].get(key)
+        if graph is None:
+            with wp.ScopedCapture(device=self.device) as cap:
+                run()
+            graph = ws["graphs"][key] = cap.graph
+        wp.capture_launch(graph)
+
     def _step(self, st, free_w):
         wp.launch(_k.ik_lm_step, dim=st["x"].shape[0], device=self.device,
                   inputs=[self.var_lo, self.var_hi, float(self.cfg.max_step), free_w, st["active"], st["H"], st["g"],
@@ -427,19 +475,19 @@ class WholeBodyIK:
         masks = [self.stage_mask(s) for s in stages]
 
         d, R, nx = self.device, B * K, self.nx
-        arr = lambda a, dt=float: wp.array(a, dtype=dt, device=d)  # noqa: E731
-        q0w = arr(q0_np.astype(np.float32))
-        target_site = arr(sites, int)
-        tp = wp.array(tpos, dtype=wp.vec3, device=d)
-        tq = wp.array(tquat, dtype=wp.vec4, device=d)
-        wpw, wrw = arr(wpos), arr(wrot)
-        st = self._state(B, K, len(sites))
+        ws = self._workspace(B, K, len(sites), world)
+        st = ws["st"]
+        ws["q0w"].assign(q0_np.astype(np.float32))
+        ws["target_site"].assign(np.asarray(sites, np.int32))
+        ws["tp"].assign(np.asarray(tpos, np.float32))
+        ws["tq"].assign(np.asarray(tquat, np.float32))
+        ws["wpw"].assign(np.asarray(wpos, np.float32))
+        ws["wrw"].assign(np.asarray(wrot, np.float32))
         if world is not None:
-            st["world"] = world
-            st["cbuf"] = self.collision.buffers(R, grad=True)
-            st["row_env"] = arr(np.repeat(env_np, K).astype(np.int32), int)
+            st["row_env"].assign(np.repeat(env_np, K).astype(np.int32))
+        q0w = ws["q0w"]
         x0_np = self.variables_of(q0_np)
-        loco_seed = arr(self._base_guess(q0_np, x0_np, sites, tpos, tquat, wpos).astype(np.float32))
+        ws["loco_seed"].assign(self._base_guess(q0_np, x0_np, sites, tpos, tquat, wpos).astype(np.float32))
 
         solved = np.zeros(B, bool)
         stage_of = np.full(B, -1, np.int32)
@@ -454,18 +502,18 @@ class WholeBodyIK:
             todo = ~solved
             if not todo.any():
                 break
-            st["active"] = arr(np.repeat(todo, K).astype(np.int32), int)
-            free_w = arr(mask, int)
+            st["active"].assign(np.repeat(todo, K).astype(np.int32))
+            key = tuple(int(v) for v in mask)
+            free_w = ws["free"].get(key)
+            if free_w is None:
+                free_w = ws["free"][key] = wp.array(mask.astype(np.int32), dtype=int, device=d)
             loco = int(mask[self.var_group == "locomotion"].any())
             wp.launch(_k.ik_seed, dim=R, device=d,
                       inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
                               self.var_noise, free_w, K, int(cfg.seed) * 7919 + si, float(cfg.lambda0), q0w,
-                              st["row_problem"], st["active"], loco_seed, loco],
+                              st["row_problem"], st["active"], ws["loco_seed"], loco],
                       outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
-            for _ in range(cfg.iterations):
-                self._evaluate(st, st["x"], q0w, loco, target_site, tp, tq, wpw, wrw)
-                self._step(st, free_w)
-            self._evaluate(st, st["best_x"], q0w, loco, target_site, tp, tq, wpw, wrw)
+            self._iterate(ws, key, free_w, loco)
             c = st["cost"].numpy().reshape(B, K)
             pe = st["perr"].numpy().reshape(B, K)
             re = st["rerr"].numpy().reshape(B, K)

@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from conftest import CPU, random_qpos
+from conftest import CPU, random_qpos, requires_cuda
 from hmg_warp.ik import IKCfg, WholeBodyIK, leg_height_table
 from hmg_warp.kinematics import fk_sites
 
@@ -187,3 +187,36 @@ def test_tracking_fast_path_follows_a_moving_target(g1_floating, ik_floating):
     assert max(errs) < 2e-3, errs
     base = robot.group_qpos["base"]
     assert np.abs(q[:, base] - robot.stand_qpos()[base]).max() < 1e-6
+
+
+def _problems(robot, ik, n, seed):
+    q0, q = reachable_configs(robot, ik, n, seed)
+    return q0, hand_targets(robot, q)
+
+
+def _solve_twice(robot, ik, seed):
+    q0, targets = _problems(robot, ik, 16, seed)
+    first = ik.solve(q0, targets)
+    again = ik.solve(q0, targets)  # the cached workspace (and, on CUDA, the captured graphs)
+    return first, again
+
+
+def test_repeated_solves_reuse_the_workspace_without_carrying_state(g1_floating, ik_floating):
+    first, again = _solve_twice(g1_floating, ik_floating, 11)
+    np.testing.assert_array_equal(first.success, again.success)
+    np.testing.assert_allclose(first.q_all, again.q_all, atol=1e-6)
+    other, _ = _solve_twice(g1_floating, ik_floating, 12)  # same shape, new problems
+    fresh = WholeBodyIK(g1_floating, IKCfg(), device=CPU).solve(*_problems(g1_floating, ik_floating, 16, 12))
+    np.testing.assert_allclose(other.q_all, fresh.q_all, atol=1e-6)
+
+
+@requires_cuda
+def test_cuda_graph_solve_matches_uncaptured(g1_floating):
+    q0, targets = _problems(g1_floating, WholeBodyIK(g1_floating, device=CPU), 64, 5)
+    graphed = WholeBodyIK(g1_floating, IKCfg(graph=True), device="cuda:0")
+    plain = WholeBodyIK(g1_floating, IKCfg(graph=False), device="cuda:0")
+    a, b = graphed.solve(q0, targets), plain.solve(q0, targets)
+    a2 = graphed.solve(q0, targets)
+    np.testing.assert_array_equal(a.success, b.success)
+    np.testing.assert_allclose(a.q, b.q, atol=1e-5)
+    np.testing.assert_allclose(a2.q, b.q, atol=1e-5)
