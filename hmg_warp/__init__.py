@@ -43,7 +43,7 @@ _PUBLIC = {
     "site_jacobians": "hmg_warp.kinematics", "fit_spheres": "hmg_warp.spheres",
     "robot_spheres": "hmg_warp.spheres", "object_spheres": "hmg_warp.spheres",
     "SphereCollision": "hmg_warp.collision", "World": "hmg_warp.collision",
-    "WholeBodyIK": "hmg_warp.ik", "IKCfg": "hmg_warp.ik",
+    "WholeBodyIK": "hmg_warp.ik", "IKCfg": "hmg_warp.ik", "LocomotionPolicy": "hmg_warp.locomotion",
 }
 __all__ = sorted(_PUBLIC)
 

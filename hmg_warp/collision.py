@@ -260,10 +260,11 @@ class SphereCollision:
 
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
-               fk_done: bool = False, activation_m: float | None = None):
+               fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
-        ``activation_m`` overrides the cost's activation distance for this call."""
+        ``activation_m`` overrides the cost's activation distance for this call, and
+        ``self_collision`` the config's choice (a base path in a fixed posture needs none)."""
         d, B, S = self.device, qpos.shape[0], self.S
         eta = float(self.cfg.activation_m if activation_m is None else activation_m)
         g = int(buf.grad_q is not None)
@@ -279,7 +280,7 @@ class SphereCollision:
         if g:
             buf.grad_c.zero_()
         buf.sphere_min.fill_(_BIG)
-        if self.cfg.self_collision:
+        if self.cfg.self_collision if self_collision is None else self_collision:
             wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
                       inputs=[self.pair_bits, self.num_robot, eta, g, buf.centers, self.radii, row_env],
                       outputs=[buf.min_self, buf.cost, buf.grad_c])

@@ -9,7 +9,15 @@ from hmg_warp.kernels import control as _k
 from hmg_warp.robot import BASE_JOINTS, G1
 from hmg_warp.sim import Sim
 
-__all__ = ["FloatingBaseController"]
+__all__ = ["FloatingBaseController", "LocomotionPolicy"]
+
+
+def __getattr__(name):  # LocomotionPolicy (torch) loads on first use
+    if name == "LocomotionPolicy":
+        from hmg_warp.locomotion import LocomotionPolicy
+
+        return LocomotionPolicy
+    raise AttributeError(f"module 'hmg_warp.control' has no attribute {name!r}")
 
 
 class FloatingBaseController:

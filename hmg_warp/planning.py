@@ -1,0 +1,462 @@
+"""Trajectory-sampling motion planning on the sphere collision model, batched over problems.
+
+    plan = plan_joint_motion(q_start, q_goal, ("left_arm",), world, collision=col)
+    plan.traj[b, :plan.length[b]]        # joint targets at the controller rate, within limits
+
+    path = plan_base_path(base_start, base_goal, world, collision=col, posture=q_walk)
+    follower = BasePathFollower(path)
+    cmd, done = follower.command(base_pose)   # [vx, vy, yaw_rate, z] for the leg policy
+
+Both planners sample K smooth candidates per problem (the straight line plus sine-mode
+perturbations that vanish at the ends, so start and goal are exact), check all B*K*T
+configurations in batched sphere-collision launches (robot self + world for arm motions;
+the whole-body spheres in the walking posture against the world for base paths), keep the
+best collision-free one and refine it by a few rounds of resampling around it with a
+shrinking spread (CEM style, the best is never lost). Nothing loops over problems in Python:
+the loops are over sampling rounds and memory-bounded chunks of samples.
+
+Failure is reported, not hidden: ``reason`` is 0 (solved), 1 (start in collision),
+2 (goal in collision) or 3 (no collision-free candidate found).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from hmg_warp._arrays import as_warp_2d
+from hmg_warp.kernels import planning as _k
+
+__all__ = ["PlanCfg", "PlanResult", "BasePlanCfg", "BasePathResult", "FollowerCfg", "BasePathFollower",
+           "plan_joint_motion", "plan_base_path", "REASONS"]
+
+REASONS = ("solved", "start in collision", "goal in collision", "no collision-free path found")
+_BIG = 1.0e9
+
+
+@dataclass
+class PlanCfg:
+    """Arm (joint-space) planning."""
+
+    num_samples: int = 256  # K candidates per problem and round
+    num_waypoints: int = 32  # T waypoints per candidate
+    substeps: int = 2  # checked points per waypoint interval: (T - 1) * substeps + 1
+    num_modes: int = 4  # sine modes of the perturbation
+    noise_rad: float = 0.6  # spread of the first round's mode coefficients (mode m: / (m + 1))
+    refine_rounds: int = 3  # resampling rounds around the best, spread shrinking each round
+    refine_shrink: float = 0.5
+    margin_m: float = 0.0  # clearance the path must keep (sphere model, signed distance)
+    resolution_m: float = 0.01  # spheres moving less than this between checked points need no sweep test
+    smooth_weight: float = 0.05
+    collision_weight: float = 10.0
+    max_rows: int = 1 << 20  # configurations per collision launch (bounds memory)
+    dt_s: float = 0.02  # controller rate of the time-parametrised output
+    vel_limit: float = 1.0  # rad/s, every free joint
+    acc_limit: float = 4.0  # rad/s^2
+    seed: int = 0
+
+
+@dataclass
+class PlanResult:
+    """traj (B, L, nq) at cfg.dt_s, padded with the goal after length[b] steps; success,
+    min_distance [m] along the dense check, cost (score of the chosen candidate), reason,
+    duration_s (B,) and the checked waypoints (B, T, nq)."""
+
+    traj: np.ndarray
+    length: np.ndarray
+    success: np.ndarray
+    min_distance: np.ndarray
+    cost: np.ndarray
+    reason: np.ndarray
+    duration_s: np.ndarray
+    waypoints: np.ndarray
+
+
+@dataclass
+class BasePlanCfg:
+    """Base (SE(2) + height) path planning."""
+
+    num_samples: int = 256
+    num_waypoints: int = 48
+    substeps: int = 1  # checked points per waypoint interval
+    num_modes: int = 4
+    noise_m: float = 1.0  # lateral spread of the first round (x and y modes)
+    noise_yaw_rad: float = 0.5
+    refine_rounds: int = 3
+    refine_shrink: float = 0.5
+    margin_m: float = 0.02
+    resolution_m: float = 0.03
+    yaw_weight_m_per_rad: float = 0.3  # turning 1 rad costs like walking this far
+    smooth_weight: float = 0.05
+    collision_weight: float = 10.0
+    max_rows: int = 1 << 20
+    seed: int = 0
+
+
+@dataclass
+class BasePathResult:
+    """waypoints (B, T, 4) [x, y, yaw, z] of the chosen path; success, min_distance, cost, reason."""
+
+    waypoints: np.ndarray
+    success: np.ndarray
+    min_distance: np.ndarray
+    cost: np.ndarray
+    reason: np.ndarray
+
+
+def _group_qadr(robot, free) -> np.ndarray:
+    if isinstance(free, str):
+        free = (free,)
+    free = tuple(free)
+    if free and all(isinstance(f, str) for f in free):
+        names = {"arms": ("left_arm", "right_arm")}
+        groups = [g for f in free for g in names.get(f, (f,))]
+        unknown = [g for g in groups if g not in robot.group_qpos or g == "base"]
+        if unknown:
+            raise ValueError(f"free_joints: unknown groups {unknown}; use "
+                             f"{sorted(k for k in robot.group_qpos if k != 'base') + ['arms']} or qpos indices")
+        return np.concatenate([robot.group_qpos[g] for g in groups]).astype(np.int32)
+    qadr = np.asarray(free, dtype=np.int64).reshape(-1)
+    if qadr.size == 0 or qadr.min() < 0 or qadr.max() >= robot.model.nq:
+        raise ValueError(f"free_joints: expected group names or qpos indices in [0, {robot.model.nq})")
+    return qadr.astype(np.int32)
+
+
+class _Sampler:
+    """The sampling loop shared by both planners: rounds x chunks of (B, Kc) candidates."""
+
+    def __init__(self, collision, B, nf, cfg, world, env_np):
+        self.col, self.B, self.nf, self.cfg, self.world = collision, B, nf, cfg, world
+        self.d = collision.device
+        if cfg.num_waypoints < 2 or cfg.substeps < 1:
+            raise ValueError(f"num_waypoints={cfg.num_waypoints} (must be >= 2), substeps={cfg.substeps} (>= 1)")
+        self.T = (cfg.num_waypoints - 1) * cfg.substeps + 1
+        if cfg.num_samples < 1:
+            raise ValueError(f"num_samples={cfg.num_samples}: must be >= 1")
+        self.Kc = int(max(1, min(cfg.num_samples, cfg.max_rows // (B * self.T))))
+        self.M = int(cfg.num_modes)
+        d = self.d
+        self.mean = wp.zeros((B, self.M, nf), dtype=float, device=d)
+        self.best_score = wp.full(B, _BIG, dtype=float, device=d)
+        self.best_ok = wp.zeros(B, dtype=int, device=d)
+        self.best_min = wp.full(B, -_BIG, dtype=float, device=d)
+        self.coeffs = wp.zeros((B, self.Kc, self.M, nf), dtype=float, device=d)
+        rows = B * self.Kc * self.T
+        self.rows = rows
+        self.violation = wp.zeros(rows, dtype=float, device=d)
+        self.env_rows = wp.array(np.repeat(env_np, self.Kc * self.T).astype(np.int32), dtype=int, device=d)
+        self.buf = collision.buffers(rows, grad=False)
+        self.seg_ok = wp.zeros(rows, dtype=int, device=d)
+        self.traj_min = wp.zeros((B, self.Kc), dtype=float, device=d)
+        self.traj_score = wp.zeros((B, self.Kc), dtype=float, device=d)
+        self.traj_ok = wp.zeros((B, self.Kc), dtype=int, device=d)
+        self.s_grid = wp.array(np.tile(np.linspace(0.0, 1.0, self.T, dtype=np.float32), (B, 1)), dtype=float,
+                               device=d)
+
+    def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision):
+        """make_rows(coeffs, s_of) fills qpos rows (and self.violation); returns the qpos array."""
+        cfg, d = self.cfg, self.d
+        sig = wp.array(np.asarray(sigma, np.float32), dtype=float, device=d)
+        lq = wp.array(np.asarray(length_qadr, np.int32), dtype=int, device=d)
+        lw = wp.array(np.asarray(length_weight, np.float32), dtype=float, device=d)
+        lev = wp.array(np.asarray(lever, np.float32), dtype=float, device=d)
+        n_chunks = -(-cfg.num_samples // self.Kc)
+        for r in range(int(cfg.refine_rounds) + 1):
+            scale = float(cfg.refine_shrink) ** r
+            for c in range(n_chunks):
+                wp.launch(_k.sample_coeffs, dim=(self.B, self.Kc, self.M, self.nf), device=d,
+                          inputs=[self.mean, sig, scale, int(cfg.seed) * 100_003 + r * 1009 + c],
+                          outputs=[self.coeffs])
+                qpos = make_rows(self.coeffs, self.s_grid)
+                self.col.launch(qpos, self.world, self.env_rows, self.buf, self_collision=self_collision)
+                wp.launch(_k.segment_clear, dim=self.rows, device=d,
+                          inputs=[self.buf.centers, self.col.radii, self.buf.sphere_min, self.env_rows,
+                                  length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m)],
+                          outputs=[self.seg_ok])
+                wp.launch(_k.score_paths, dim=(self.B, self.Kc), device=d,
+                          inputs=[self.buf.min_all, self.buf.cost, self.violation, length_rows(), lq, lw,
+                                  self.seg_ok, self.coeffs, self.T, float(cfg.margin_m), float(cfg.smooth_weight),
+                                  float(cfg.collision_weight)],
+                          outputs=[self.traj_min, self.traj_score, self.traj_ok])
+                wp.launch(_k.select_best, dim=self.B, device=d,
+                          inputs=[self.traj_min, self.traj_score, self.traj_ok, self.coeffs, 0],
+                          outputs=[self.best_score, self.best_ok, self.best_min, self.mean])
+        return self.mean.numpy(), self.best_ok.numpy().astype(bool), self.best_min.numpy(), self.best_score.numpy()
+
+
+def _levers(collision, qadr) -> np.ndarray | float:
+    """Upper bounds on how far any robot sphere can be from each joint's axis (any
+    configuration): sphere offset + the rigid body offsets along the chain + the joint's offset
+    in its body. A joint moving by dq moves no sphere farther than lever * |dq| (slides: 1).
+    qadr None: the bound from the root body (the base planner's reach for turning)."""
+    m = collision.model
+    body, local, radii = collision.sphere_body_np, collision.sphere_local.numpy()[0], collision.radii.numpy()[0]
+    live = radii > 0
+    off = np.linalg.norm(m.body_pos, axis=1)
+
+    def reach_from(root: int) -> float:
+        best = 0.0
+        for s in np.nonzero(live)[0]:
+            b, dist = int(body[s]), float(np.linalg.norm(local[s]))
+            while b != root and b > 0:
+                dist += off[b]
+                b = int(m.body_parentid[b])
+            if b == root:
+                best = max(best, dist)
+        return best
+
+    if qadr is None:
+        root = int(m.body_rootid[1]) if m.nbody > 1 else 0
+        return reach_from(root) + 0.05
+    out = []
+    slide = int(__import__("mujoco").mjtJoint.mjJNT_SLIDE)
+    for a in qadr:
+        j = int(np.nonzero(m.jnt_qposadr == a)[0][0])
+        if int(m.jnt_type[j]) == slide:
+            out.append(1.0)
+        else:
+            out.append(reach_from(int(m.jnt_bodyid[j])) + float(np.linalg.norm(m.jnt_pos[j])))
+    return np.array(out)
+
+
+def _endpoint_clearance(collision, q, world, env, self_collision=None) -> np.ndarray:
+    B = q.shape[0]
+    buf = collision.buffers(B, grad=False)
+    rows = wp.array(np.asarray(env, np.int32), dtype=int, device=collision.device)
+    collision.launch(q, world, rows, buf, self_collision=self_collision)
+    return buf.min_all.numpy().copy()
+
+
+def _env(env, B, collision):
+    e = np.zeros(B, np.int32) if env is None else np.asarray(env, np.int32).reshape(-1)
+    if e.shape != (B,) or (B and (e.min() < 0 or e.max() >= collision.num_envs)):
+        raise ValueError(f"env: expected ({B},) indices in [0, {collision.num_envs})")
+    return e
+
+
+def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | None = None, *,
+                      collision, env=None) -> PlanResult:
+    """Collision-free joint motions from ``q_start`` to ``q_goal`` (B, nq) moving only
+    ``free_joints`` (group names such as ``"left_arm"``, ``"arms"``, ``"waist"``, or qpos
+    indices; every other joint stays at q_start). ``collision``: the robot's
+    :class:`~hmg_warp.collision.SphereCollision`; ``world``: its obstacles; ``env`` (B,)."""
+    cfg = cfg or PlanCfg()
+    robot = collision.robot
+    d = collision.device
+    qs = as_warp_2d(q_start, "q_start", robot.model.nq, device=d).array
+    qg = as_warp_2d(q_goal, "q_goal", robot.model.nq, device=d).array
+    B = qs.shape[0]
+    if qg.shape[0] != B:
+        raise ValueError(f"q_goal: {qg.shape[0]} rows for {B} start rows")
+    for v in ("vel_limit", "acc_limit", "dt_s"):
+        if not getattr(cfg, v) > 0:
+            raise ValueError(f"PlanCfg.{v}={getattr(cfg, v)}: must be > 0")
+    env_np = _env(env, B, collision)
+    qadr = _group_qadr(robot, free_joints)
+    nf = qadr.size
+    lo_all, hi_all = robot.joint_limits()
+    lo, hi = lo_all[qadr], hi_all[qadr]
+    qs_np, qg_np = qs.numpy().astype(np.float64), qg.numpy().astype(np.float64)
+    fixed = np.setdiff1d(np.arange(robot.model.nq), qadr)
+    moved_fixed = np.abs(qg_np[:, fixed] - qs_np[:, fixed]).max(axis=1) > 1e-4 if fixed.size else np.zeros(B, bool)
+    if moved_fixed.any():
+        raise ValueError(f"q_goal: rows {np.nonzero(moved_fixed)[0][:5].tolist()} differ from q_start outside "
+                         "free_joints; plan the other joints separately or add them to free_joints")
+    out_lim = ((qs_np[:, qadr] < lo - 1e-4) | (qs_np[:, qadr] > hi + 1e-4) |
+               (qg_np[:, qadr] < lo - 1e-4) | (qg_np[:, qadr] > hi + 1e-4)).any(axis=1)
+    if out_lim.any():
+        raise ValueError(f"q_start/q_goal: rows {np.nonzero(out_lim)[0][:5].tolist()} are outside the joint limits")
+
+    start_clear = _endpoint_clearance(collision, qs, world, env_np)
+    goal_clear = _endpoint_clearance(collision, qg, world, env_np)
+
+    smp = _Sampler(collision, B, nf, cfg, world, env_np)
+    qadr_w = wp.array(qadr, dtype=int, device=d)
+    lo_w = wp.array(lo.astype(np.float32), dtype=float, device=d)
+    hi_w = wp.array(hi.astype(np.float32), dtype=float, device=d)
+    qrows = wp.zeros((smp.rows, robot.model.nq), dtype=float, device=d)
+
+    def make_rows(coeffs, s_of):
+        wp.launch(_k.joint_paths, dim=(B, coeffs.shape[1], s_of.shape[1]), device=d,
+                  inputs=[qs, qg, coeffs, qadr_w, lo_w, hi_w, s_of], outputs=[qrows, smp.violation])
+        return qrows
+
+    mean, ok, dmin, score = smp.run(np.full(nf, cfg.noise_rad), make_rows, lambda: qrows, qadr,
+                                    np.ones(nf), _levers(collision, qadr), None)
+    reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
+    success = reason == 0
+
+    # Waypoints of the chosen path and its time parametrisation under the velocity and
+    # acceleration limits: s(t) trapezoidal with |q'| s' <= v and |q'| s'' + |q''| s'^2 <= a.
+    best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)
+    waypoints = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, np.linspace(0, 1, cfg.num_waypoints), B, robot, d)
+    s_of, length, duration = _time_scaling(qs_np[:, qadr], qg_np[:, qadr], mean, cfg)
+    traj = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, s_of, B, robot, d)
+    return PlanResult(traj=traj, length=length, success=success,
+                      min_distance=np.minimum(dmin, np.minimum(start_clear, goal_clear)),
+                      cost=np.where(ok, score, np.inf), reason=reason.astype(np.int32),
+                      duration_s=duration, waypoints=waypoints)
+
+
+def _eval_joint(qs, qg, coeffs, qadr_w, lo_w, hi_w, s, B, robot, d):
+    s = np.broadcast_to(np.asarray(s, np.float32), (B, np.shape(s)[-1])).copy()
+    L = s.shape[1]
+    s_w = wp.array(s, dtype=float, device=d)
+    out = wp.zeros((B * L, robot.model.nq), dtype=float, device=d)
+    viol = wp.zeros(B * L, dtype=float, device=d)
+    wp.launch(_k.joint_paths, dim=(B, 1, L), device=d, inputs=[qs, qg, coeffs, qadr_w, lo_w, hi_w, s_w],
+              outputs=[out, viol])
+    return out.numpy().reshape(B, L, -1)
+
+
+def _time_scaling(a, g, coeffs, cfg: PlanCfg):
+    """Per problem: s at every control tick (B, L) (1 after the end), ticks, duration [s]."""
+    s = np.linspace(0.0, 1.0, 513)
+    M = coeffs.shape[1]
+    w = np.arange(1, M + 1) * np.pi  # (M,)
+    dq = (g - a)[:, None, :] + np.einsum("m,sm,bmj->bsj", w, np.cos(np.outer(s, w)), coeffs)
+    ddq = -np.einsum("m,sm,bmj->bsj", w * w, np.sin(np.outer(s, w)), coeffs)
+    d1 = np.abs(dq).max(axis=1).max(axis=1)  # (B,) max over s and joints of |dq/ds|
+    d2 = np.abs(ddq).max(axis=1).max(axis=1)
+    tiny = 1e-9
+    vs = np.minimum(cfg.vel_limit / np.maximum(d1, tiny), np.sqrt(cfg.acc_limit / (2 * np.maximum(d2, tiny))))
+    acc = cfg.acc_limit / (2 * np.maximum(d1, tiny))
+    tri = vs * vs / acc >= 1.0  # never reaches the cruise speed
+    t_acc = np.where(tri, np.sqrt(1.0 / acc), vs / acc)
+    vpk = np.where(tri, np.sqrt(acc), vs)
+    duration = np.where(tri, 2 * t_acc, 1.0 / vs + vs / acc)
+    duration = np.where(d1 < 1e-6, 0.0, duration)
+    ticks = np.ceil(duration / cfg.dt_s).astype(np.int64) + 1
+    L = int(ticks.max())
+    t = np.arange(L)[None, :] * cfg.dt_s
+    T = duration[:, None]
+    ta = t_acc[:, None]
+    a_ = acc[:, None]
+    v_ = vpk[:, None]
+    s_acc = 0.5 * a_ * t * t
+    s_cruise = 0.5 * a_ * ta * ta + v_ * (t - ta)
+    tr = np.maximum(T - t, 0.0)
+    s_dec = 1.0 - 0.5 * a_ * tr * tr
+    st = np.where(t < ta, s_acc, np.where(t <= T - ta, s_cruise, s_dec))
+    st = np.where(t >= T, 1.0, np.clip(st, 0.0, 1.0))
+    return st.astype(np.float32), ticks.astype(np.int32), duration
+
+
+def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None, *, collision, posture,
+                   env=None) -> BasePathResult:
+    """Collision-free base paths from ``base_start`` to ``base_goal`` (B, 4) [x, y, yaw, z]:
+    the whole-body spheres in ``posture`` (B, nq) or (nq,) (the walking configuration; its base
+    coordinates are replaced along the path) swept against ``world``. The height z is
+    interpolated linearly; x, y and yaw follow the sampled curve."""
+    cfg = cfg or BasePlanCfg()
+    robot = collision.robot
+    d = collision.device
+    st = as_warp_2d(base_start, "base_start", 4, device=d).array
+    gl = as_warp_2d(base_goal, "base_goal", 4, device=d).array
+    B = st.shape[0]
+    if gl.shape[0] != B:
+        raise ValueError(f"base_goal: {gl.shape[0]} rows for {B} start rows")
+    post = np.asarray(posture, np.float32)
+    post = np.broadcast_to(post, (B, robot.model.nq)) if post.ndim == 1 else post
+    if post.shape != (B, robot.model.nq):
+        raise ValueError(f"posture: expected ({B}, {robot.model.nq}) or ({robot.model.nq},), got {post.shape}")
+    env_np = _env(env, B, collision)
+    legged = robot.embodiment == "legged"
+    m = robot.model
+    adr = np.zeros(4, np.int32) if legged else np.array(
+        [m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
+    # Unwrap the goal heading so the straight line turns the short way.
+    s_np, g_np = st.numpy().astype(np.float64), gl.numpy().astype(np.float64)
+    g_np[:, 2] = s_np[:, 2] + np.arctan2(np.sin(g_np[:, 2] - s_np[:, 2]), np.cos(g_np[:, 2] - s_np[:, 2]))
+    gl = wp.array(g_np.astype(np.float32), dtype=float, device=d)
+    post_w = wp.array(np.ascontiguousarray(post), dtype=float, device=d)
+    adr_w = wp.array(adr, dtype=int, device=d)
+
+    smp = _Sampler(collision, B, 3, cfg, world, env_np)
+    qrows = wp.zeros((smp.rows, m.nq), dtype=float, device=d)
+    poses = wp.zeros((smp.rows, 4), dtype=float, device=d)
+
+    def make_rows(coeffs, s_of, q_out=qrows, p_out=poses):
+        wp.launch(_k.base_paths, dim=(B, coeffs.shape[1], s_of.shape[1]), device=d,
+                  inputs=[st, gl, coeffs, post_w, int(legged), adr_w, s_of], outputs=[q_out, p_out])
+        return q_out
+
+    def endpoint(pose):
+        q = wp.zeros((B, m.nq), dtype=float, device=d)
+        p = wp.zeros((B, 4), dtype=float, device=d)
+        zero = wp.zeros((B, 1, cfg.num_modes, 3), dtype=float, device=d)
+        s0 = wp.array(np.full((B, 1), pose, np.float32), dtype=float, device=d)
+        wp.launch(_k.base_paths, dim=(B, 1, 1), device=d, inputs=[st, gl, zero, post_w, int(legged), adr_w, s0],
+                  outputs=[q, p])
+        return _endpoint_clearance(collision, q, world, env_np, self_collision=False)
+
+    start_clear, goal_clear = endpoint(0.0), endpoint(1.0)
+    sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
+    yw = cfg.yaw_weight_m_per_rad ** 2
+    reach = _levers(collision, None)
+    mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),
+                                    np.array([1.0, 1.0, reach]), False)
+    reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
+    T = cfg.num_waypoints
+    best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)
+    q1 = wp.zeros((B * T, m.nq), dtype=float, device=d)
+    p1 = wp.zeros((B * T, 4), dtype=float, device=d)
+    grid = wp.array(np.tile(np.linspace(0.0, 1.0, T, dtype=np.float32), (B, 1)), dtype=float, device=d)
+    make_rows(best, grid, q1, p1)
+    return BasePathResult(waypoints=p1.numpy().reshape(B, T, 4), success=reason == 0,
+                          min_distance=np.minimum(dmin, np.minimum(start_clear, goal_clear)),
+                          cost=np.where(ok, score, np.inf), reason=reason.astype(np.int32))
+
+
+@dataclass
+class FollowerCfg:
+    """Pure pursuit of base paths within the leg policy's trained command box."""
+
+    lookahead_m: float = 0.3
+    vx: tuple[float, float] = (-0.6, 1.0)
+    vy_max: float = 0.4
+    yaw_rate_max: float = 1.0
+    kp_pos: float = 1.5  # 1/s: speed = kp * distance to the end, capped
+    kp_yaw: float = 2.0
+    tol_pos_m: float = 0.05
+    tol_yaw_rad: float = 0.1
+
+
+class BasePathFollower:
+    """Turns base paths (B, W, 4) [x, y, yaw, z] into [vx, vy, yaw_rate, z] commands each control
+    step, closed loop on the measured base pose, with a per-env forward-only progress index."""
+
+    def __init__(self, paths, cfg: FollowerCfg | None = None, device=None, num_waypoints=None):
+        self.cfg = cfg or FollowerCfg()
+        p = paths.waypoints if isinstance(paths, BasePathResult) else paths
+        p = np.asarray(p, np.float32)
+        if p.ndim != 3 or p.shape[2] != 4:
+            raise ValueError(f"paths: expected (B, W, 4) [x, y, yaw, z], got {p.shape}")
+        self.device = wp.get_device(device)
+        B, W, _ = p.shape
+        n = np.full(B, W, np.int32) if num_waypoints is None else np.asarray(num_waypoints, np.int32)
+        if n.shape != (B,) or (n > W).any():
+            raise ValueError(f"num_waypoints: expected ({B},) counts <= {W}")
+        self.num_envs = B
+        self.path = wp.array(p, dtype=float, device=self.device)
+        self.n_wp = wp.array(n, dtype=int, device=self.device)
+        self.progress = wp.zeros(B, dtype=int, device=self.device)
+        self._cmd = wp.zeros((B, 4), dtype=float, device=self.device)
+        self._done = wp.zeros(B, dtype=int, device=self.device)
+
+    def command(self, pose):
+        """pose (B, 4) [x, y, yaw, z] measured -> (command (B, 4), done (B,)), the input's kind."""
+        inc = as_warp_2d(pose, "pose", 4, device=self.device)
+        if inc.array.shape[0] != self.num_envs:
+            raise ValueError(f"pose: expected {self.num_envs} rows, got {inc.array.shape[0]}")
+        c = self.cfg
+        wp.launch(_k.follow_paths, dim=self.num_envs, device=self.device,
+                  inputs=[self.path, self.n_wp, inc.array, float(c.lookahead_m), float(c.vx[0]), float(c.vx[1]),
+                          float(c.vy_max), float(c.yaw_rate_max), float(c.kp_pos), float(c.kp_yaw),
+                          float(c.tol_pos_m), float(c.tol_yaw_rad)],
+                  outputs=[self.progress, self._cmd, self._done])
+        done = inc.out(self._done)
+        done = done.astype(bool) if isinstance(done, np.ndarray) else done
+        return inc.out(self._cmd), done

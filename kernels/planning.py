@@ -1,0 +1,300 @@
+"""Warp kernels of the trajectory-sampling planners and the base path follower.
+
+A candidate path of problem b, sample k is, for s in [0, 1] and each free variable j,
+
+    x_j(s) = start_j + s (goal_j - start_j) + sum_m sin((m + 1) pi s) c[b, k, m, j]
+
+(sine modes vanish at both ends, so every candidate starts and ends where it must, and the
+curve is smooth with analytic derivatives). Sample 0 of every problem is the current mean
+(the straight line on the first round): the best candidate is never lost.
+"""
+
+import warp as wp
+
+PI = wp.constant(3.14159265358979)
+
+
+@wp.kernel
+def sample_coeffs(mean: wp.array3d(dtype=float), sigma: wp.array(dtype=float), scale: float, seed: int,
+                  coeffs: wp.array4d(dtype=float)):
+    """coeffs[b, k] = mean[b] + N(0, (scale sigma_j / (m + 1))^2); k = 0 keeps the mean."""
+    b, k, m, j = wp.tid()
+    c = mean[b, m, j]
+    if k > 0:
+        state = wp.rand_init(seed, ((b * coeffs.shape[1] + k) * coeffs.shape[2] + m) * coeffs.shape[3] + j)
+        c = c + wp.randn(state) * scale * sigma[j] / float(m + 1)
+    coeffs[b, k, m, j] = c
+
+
+@wp.func
+def path_value(a: float, g: float, s: float, coeffs: wp.array4d(dtype=float), b: int, k: int, j: int) -> float:
+    x = a + s * (g - a)
+    for m in range(coeffs.shape[2]):
+        x += wp.sin(float(m + 1) * PI * s) * coeffs[b, k, m, j]
+    return x
+
+
+@wp.kernel
+def joint_paths(q_start: wp.array2d(dtype=float), q_goal: wp.array2d(dtype=float),
+                coeffs: wp.array4d(dtype=float), free_qadr: wp.array(dtype=int), lo: wp.array(dtype=float),
+                hi: wp.array(dtype=float), s_of: wp.array2d(dtype=float),
+                qpos: wp.array2d(dtype=float), violation: wp.array(dtype=float)):
+    """Row (b, k, t) of qpos = q_start[b] with the free joints on path k at s_of[b, t]; the
+    joint-limit excess [rad] goes to violation (the row itself is clamped into the limits)."""
+    b, k, t = wp.tid()
+    K = coeffs.shape[1]
+    T = s_of.shape[1]
+    row = (b * K + k) * T + t
+    for i in range(qpos.shape[1]):
+        qpos[row, i] = q_start[b, i]
+    s = s_of[b, t]
+    v = float(0.0)
+    for j in range(free_qadr.shape[0]):
+        a = free_qadr[j]
+        x = path_value(q_start[b, a], q_goal[b, a], s, coeffs, b, k, j)
+        v += wp.max(x - hi[j], 0.0) + wp.max(lo[j] - x, 0.0)
+        qpos[row, a] = wp.clamp(x, lo[j], hi[j])
+    violation[row] = v
+
+
+@wp.kernel
+def base_paths(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), coeffs: wp.array4d(dtype=float),
+               posture: wp.array2d(dtype=float), legged: int, adr: wp.array(dtype=int),
+               s_of: wp.array2d(dtype=float), qpos: wp.array2d(dtype=float), pose: wp.array2d(dtype=float)):
+    """Row (b, k, t): the posture of problem b with its base at path k's pose [x, y, yaw, z]
+    at s_of[b, t]. legged: base in the free joint (qpos 0..6, upright); else the slide/hinge
+    joints at adr = (x, y, z, yaw)."""
+    b, k, t = wp.tid()
+    K = coeffs.shape[1]
+    T = s_of.shape[1]
+    row = (b * K + k) * T + t
+    s = s_of[b, t]
+    x = path_value(start[b, 0], goal[b, 0], s, coeffs, b, k, 0)
+    y = path_value(start[b, 1], goal[b, 1], s, coeffs, b, k, 1)
+    yaw = path_value(start[b, 2], goal[b, 2], s, coeffs, b, k, 2)
+    z = start[b, 3] + s * (goal[b, 3] - start[b, 3])
+    for i in range(qpos.shape[1]):
+        qpos[row, i] = posture[b, i]
+    if legged != 0:
+        qpos[row, 0] = x
+        qpos[row, 1] = y
+        qpos[row, 2] = z
+        qpos[row, 3] = wp.cos(0.5 * yaw)
+        qpos[row, 4] = 0.0
+        qpos[row, 5] = 0.0
+        qpos[row, 6] = wp.sin(0.5 * yaw)
+    else:
+        qpos[row, adr[0]] = x
+        qpos[row, adr[1]] = y
+        qpos[row, adr[2]] = z
+        qpos[row, adr[3]] = yaw
+    pose[row, 0] = x
+    pose[row, 1] = y
+    pose[row, 2] = yaw
+    pose[row, 3] = z
+
+
+@wp.kernel
+def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=float),
+                  sphere_min: wp.array2d(dtype=float), row_env: wp.array(dtype=int), qpos: wp.array2d(dtype=float),
+                  free_qadr: wp.array(dtype=int), lever: wp.array(dtype=float), T: int, margin: float,
+                  resolution: float, seg_ok: wp.array(dtype=int)):
+    """seg_ok[r]: the segment from checked point r - 1 to r cannot hide a world collision.
+
+    Per sphere: it moved at most ``resolution`` (consecutive spheres overlap, nothing passes
+    between them), or both ends clear the world by margin + chord / 2 + sag, where the chord
+    is measured and sag <= lever * (sum |dx|)^2 / 8 bounds how far its arc bulges from the
+    chord (signed distance is 1-Lipschitz in the centre)."""
+    r = wp.tid()
+    if r % T == 0:
+        seg_ok[r] = 1
+        return
+    turn = float(0.0)
+    lev = float(0.0)
+    for j in range(free_qadr.shape[0]):
+        turn += wp.abs(qpos[r, free_qadr[j]] - qpos[r - 1, free_qadr[j]])
+        lev = wp.max(lev, lever[j])
+    sag = lev * turn * turn / 8.0
+    e = row_env[r]
+    ok = int(1)
+    for s in range(centers.shape[1]):
+        if radii[e, s] > 0.0:
+            chord = wp.length(centers[r, s] - centers[r - 1, s])
+            if chord > resolution:
+                if wp.min(sphere_min[r, s], sphere_min[r - 1, s]) < margin + 0.5 * chord + sag:
+                    ok = 0
+    seg_ok[r] = ok
+
+
+@wp.kernel
+def score_paths(min_dist: wp.array(dtype=float), cost: wp.array(dtype=float), violation: wp.array(dtype=float),
+                qpos: wp.array2d(dtype=float), free_qadr: wp.array(dtype=int), weight: wp.array(dtype=float),
+                seg_ok: wp.array(dtype=int), coeffs: wp.array4d(dtype=float), T: int, margin: float, smooth_weight: float,
+                collision_weight: float,
+                traj_min: wp.array2d(dtype=float), traj_score: wp.array2d(dtype=float),
+                traj_ok: wp.array2d(dtype=int)):
+    """Per candidate (b, k): minimum distance along it, feasibility and a score = weighted path
+    length + smoothness + collision cost.
+
+    Feasible: within limits, clear by ``margin`` at every checked point, and every segment
+    between checked points swept clear of the world (``seg_ok``, see segment_clear)."""
+    b, k = wp.tid()
+    K = coeffs.shape[1]
+    base = (b * K + k) * T
+    dmin = float(1.0e9)
+    length = float(0.0)
+    col = float(0.0)
+    viol = float(0.0)
+    swept = int(1)
+    for t in range(T):
+        r = base + t
+        dmin = wp.min(dmin, min_dist[r])
+        col += cost[r]
+        viol += violation[r]
+        if t > 0:
+            step = float(0.0)
+            for j in range(free_qadr.shape[0]):
+                d = qpos[r, free_qadr[j]] - qpos[r - 1, free_qadr[j]]
+                step += weight[j] * d * d
+            length += wp.sqrt(step)
+            if seg_ok[r] == 0:
+                swept = 0
+    smooth = float(0.0)
+    for m in range(coeffs.shape[2]):
+        for j in range(coeffs.shape[3]):
+            c = coeffs[b, k, m, j] * float(m + 1)
+            smooth += c * c
+    traj_min[b, k] = dmin
+    traj_score[b, k] = length + smooth_weight * smooth + collision_weight * col + 100.0 * viol
+    ok = int(0)
+    if dmin >= margin and viol <= 0.0 and swept == 1:
+        ok = 1
+    traj_ok[b, k] = ok
+
+
+@wp.kernel
+def select_best(traj_min: wp.array2d(dtype=float), traj_score: wp.array2d(dtype=float),
+                traj_ok: wp.array2d(dtype=int), coeffs: wp.array4d(dtype=float), k_offset: int,
+                best_score: wp.array(dtype=float), best_ok: wp.array(dtype=int), best_min: wp.array(dtype=float),
+                mean: wp.array3d(dtype=float)):
+    """Keep, per problem, the best candidate so far: feasible before infeasible, then by score
+    (infeasible ones by the largest clearance). Samples k_offset.. of a chunk."""
+    b = wp.tid()
+    K = traj_score.shape[1]
+    pick = int(-1)
+    ok = best_ok[b]
+    score = best_score[b]
+    dmin = best_min[b]
+    for k in range(K):
+        s = traj_score[b, k]
+        o = traj_ok[b, k]
+        better = False
+        if o > ok:
+            better = True
+        elif o == ok:
+            if o == 1:
+                better = s < score
+            else:
+                better = traj_min[b, k] > dmin
+        if better:
+            pick = k
+            ok = o
+            score = s
+            dmin = traj_min[b, k]
+    if pick >= 0:
+        best_score[b] = score
+        best_ok[b] = ok
+        best_min[b] = dmin
+        for m in range(mean.shape[1]):
+            for j in range(mean.shape[2]):
+                mean[b, m, j] = coeffs[b, pick, m, j]
+
+
+@wp.func
+def wrap_angle(a: float) -> float:
+    return wp.atan2(wp.sin(a), wp.cos(a))
+
+
+@wp.kernel
+def follow_paths(path: wp.array3d(dtype=float), n_wp: wp.array(dtype=int), pose: wp.array2d(dtype=float),
+                 lookahead: float, vx_min: float, vx_max: float, vy_max: float, yaw_rate_max: float,
+                 kp_pos: float, kp_yaw: float, tol_pos: float, tol_yaw: float,
+                 progress: wp.array(dtype=int), command: wp.array2d(dtype=float), done: wp.array(dtype=int)):
+    """Pure pursuit on waypoints [x, y, yaw, z] from the measured base pose [x, y, yaw, z]:
+    command [vx, vy (heading frame), yaw_rate, z] within the policy's ranges, done on arrival."""
+    e = wp.tid()
+    n = n_wp[e]
+    px = pose[e, 0]
+    py = pose[e, 1]
+    pyaw = pose[e, 2]
+    if n <= 0:
+        command[e, 0] = 0.0
+        command[e, 1] = 0.0
+        command[e, 2] = 0.0
+        command[e, 3] = pose[e, 3]
+        done[e] = 1
+        return
+    # Progress only moves forward: the closest waypoint at or after the last one.
+    p = progress[e]
+    best = float(1.0e9)
+    bi = p
+    for i in range(p, n):
+        dx = path[e, i, 0] - px
+        dy = path[e, i, 1] - py
+        d = dx * dx + dy * dy
+        if d < best:
+            best = d
+            bi = i
+        if d > best + 4.0 * lookahead * lookahead:
+            break
+    p = bi
+    progress[e] = p
+    # Target: the first waypoint a lookahead away, else the last.
+    ti = n - 1
+    for i in range(p, n):
+        dx = path[e, i, 0] - px
+        dy = path[e, i, 1] - py
+        if dx * dx + dy * dy >= lookahead * lookahead:
+            ti = i
+            break
+    lx = path[e, n - 1, 0] - px
+    ly = path[e, n - 1, 1] - py
+    dist_end = wp.sqrt(lx * lx + ly * ly)
+    yaw_end = wrap_angle(path[e, n - 1, 2] - pyaw)
+    if dist_end <= tol_pos and wp.abs(yaw_end) <= tol_yaw:
+        command[e, 0] = 0.0
+        command[e, 1] = 0.0
+        command[e, 2] = 0.0
+        command[e, 3] = path[e, n - 1, 3]
+        done[e] = 1
+        return
+    done[e] = 0
+    tx = path[e, ti, 0] - px
+    ty = path[e, ti, 1] - py
+    dt = wp.sqrt(tx * tx + ty * ty)
+    speed = wp.min(kp_pos * dist_end, vx_max)
+    vwx = float(0.0)
+    vwy = float(0.0)
+    if dt > 1.0e-6:
+        vwx = tx / dt * speed
+        vwy = ty / dt * speed
+    c = wp.cos(pyaw)
+    s = wp.sin(pyaw)
+    vx = c * vwx + s * vwy
+    vy = -s * vwx + c * vwy
+    # Scale (keeping the direction) into the trained command box.
+    f = float(1.0)
+    if vx > vx_max:
+        f = wp.min(f, vx_max / vx)
+    if vx < vx_min:
+        f = wp.min(f, vx_min / vx)
+    if wp.abs(vy) > vy_max:
+        f = wp.min(f, vy_max / wp.abs(vy))
+    yaw_t = path[e, ti, 2]
+    if ti == n - 1:
+        yaw_t = path[e, n - 1, 2]
+    wz = wp.clamp(kp_yaw * wrap_angle(yaw_t - pyaw), -yaw_rate_max, yaw_rate_max)
+    command[e, 0] = vx * f
+    command[e, 1] = vy * f
+    command[e, 2] = wz
+    command[e, 3] = path[e, ti, 3]

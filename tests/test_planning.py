@@ -1,0 +1,178 @@
+"""Motion planning (CPU device, small K): arm motions, base paths, the path follower."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from conftest import CPU
+from hmg_warp.collision import SphereCollision, World
+from hmg_warp.planning import (BasePathFollower, BasePlanCfg, FollowerCfg, PlanCfg, plan_base_path,
+                               plan_joint_motion)
+
+
+@pytest.fixture(scope="module")
+def col(g1_floating):
+    from hmg_warp.spheres import robot_spheres
+
+    return SphereCollision(g1_floating, robot_spheres(g1_floating, device=CPU), device=CPU)
+
+
+def _boxes(pos, half):
+    pos = np.asarray(pos, float)
+    return World.make(1, boxes=(pos, np.tile([1.0, 0, 0, 0], (len(pos), 1)), np.asarray(half, float)), device=CPU)
+
+
+def _base_configs(robot, poses):
+    """Floating-G1 configurations of base poses (N, 4) [x, y, yaw, z] in the standing posture."""
+    q = np.tile(robot.stand_qpos(), (len(poses), 1))
+    m = robot.model
+    for i, name in enumerate(("base_x", "base_y", "base_yaw", "base_z")):
+        q[:, m.joint(name).qposadr[0]] = poses[:, i]
+    return q
+
+
+def _dense_base_clearance(col, robot, waypoints, world, n=400):
+    """An independent check: the path resampled at n points (linear between waypoints)."""
+    T = waypoints.shape[0]
+    s = np.linspace(0, T - 1, n)
+    i = np.minimum(s.astype(int), T - 2)
+    f = (s - i)[:, None]
+    poses = waypoints[i] * (1 - f) + waypoints[i + 1] * f
+    q = _base_configs(robot, poses)
+    res = col.query(q.astype(np.float32), world)
+    return float(res.min_world.min())
+
+
+def test_base_path_goes_around_a_wall(g1_floating, col):
+    wall = _boxes([[1.0, 0.0, 0.5]], [[0.1, 0.6, 0.5]])
+    start = np.tile([0.0, 0.0, 0.0, 0.76], (2, 1))
+    goal = np.tile([2.0, 0.0, 0.0, 0.76], (2, 1))
+    straight = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=1, refine_rounds=0), collision=col,
+                              posture=g1_floating.stand_qpos())
+    assert not straight.success.any() and (straight.reason == 3).all()
+    res = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2),
+                         collision=col, posture=g1_floating.stand_qpos())
+    assert res.success.all() and (res.reason == 0).all()
+    for b in range(2):
+        wpts = res.waypoints[b]
+        np.testing.assert_allclose(wpts[0], start[b], atol=1e-5)
+        np.testing.assert_allclose(wpts[-1], goal[b], atol=1e-5)
+        assert np.abs(wpts[:, 1]).max() > 0.6  # it went around the wall's end
+        assert _dense_base_clearance(col, g1_floating, wpts, wall) > 0.0
+
+
+def test_base_goal_inside_a_closed_box_fails(g1_floating, col):
+    # Four walls around the goal: free inside, no way in.
+    walls = _boxes([[3.0, 1.0, 0.5], [3.0, -1.0, 0.5], [2.0, 0.0, 0.5], [4.0, 0.0, 0.5]],
+                   [[1.1, 0.1, 0.5], [1.1, 0.1, 0.5], [0.1, 1.1, 0.5], [0.1, 1.1, 0.5]])
+    res = plan_base_path(np.array([[0.0, 0.0, 0.0, 0.76]]), np.array([[3.0, 0.0, 0.0, 0.76]]), walls,
+                         BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=1), collision=col,
+                         posture=g1_floating.stand_qpos())
+    assert not res.success[0] and res.reason[0] == 3
+    # A goal inside an obstacle is reported as such.
+    res = plan_base_path(np.array([[0.0, 0.0, 0.0, 0.76]]), np.array([[2.0, 0.0, 0.0, 0.76]]), walls,
+                         BasePlanCfg(num_samples=4, refine_rounds=0), collision=col,
+                         posture=g1_floating.stand_qpos())
+    assert res.reason[0] == 2
+
+
+def _arm_problem(robot, col):
+    """Left hand from above a table to below the height of its front edge (configurations by IK)."""
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+
+    table = _boxes([[0.6, 0.1, 0.35]], [[0.3, 0.5, 0.35]])  # top at 0.70 m, front edge at x = 0.30 m
+    ik = WholeBodyIK(robot, IKCfg(), device=CPU, collision=col)
+    poses = np.array([[0.42, 0.22, 0.85, 1, 0, 0, 0], [0.27, 0.3, 0.6, 1, 0, 0, 0]])
+    sol = ik.solve(np.tile(robot.stand_qpos(), (2, 1)), {"left_hand": {"pose": poses, "rot_weight": 0.0}},
+                   free=("arms",), world=table)
+    assert sol.pos_err.max() < 0.03
+    la = robot.group_qpos["left_arm"]
+    qs, qg = np.tile(robot.stand_qpos(), (1, 1)), np.tile(robot.stand_qpos(), (1, 1))
+    qs[:, la], qg[:, la] = sol.q[0, la], sol.q[1, la]
+    return table, qs, qg
+
+
+def test_arm_motion_avoids_the_table_and_respects_limits(g1_floating, col):
+    table, qs, qg = _arm_problem(g1_floating, col)
+    straight = plan_joint_motion(qs, qg, "left_arm", table, PlanCfg(num_samples=1, refine_rounds=0), collision=col)
+    assert not straight.success[0] and straight.min_distance[0] < 0  # the straight line cuts the table
+    cfg = PlanCfg(num_samples=64, refine_rounds=2, vel_limit=1.0, acc_limit=4.0)
+    res = plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col)
+    assert res.success[0] and res.reason[0] == 0
+    n = int(res.length[0])
+    traj = res.traj[0, :n]
+    np.testing.assert_allclose(traj[0], qs[0], atol=1e-5)
+    np.testing.assert_allclose(traj[-1], qg[0], atol=1e-4)
+    # Independent dense check of the executed trajectory (every control tick, 4 substeps).
+    dense = col.query_trajectory(traj[None].astype(np.float32), table, substeps=4)
+    assert float(dense.traj_min_distance[0]) >= 0.0
+    # Only the left arm moves; limits on velocity and acceleration hold at the controller rate.
+    other = np.setdiff1d(np.arange(g1_floating.nq), g1_floating.group_qpos["left_arm"])
+    assert np.abs(traj[:, other] - qs[0, other]).max() < 1e-6
+    vel = np.diff(traj, axis=0) / cfg.dt_s
+    acc = np.diff(vel, axis=0) / cfg.dt_s
+    assert np.abs(vel).max() <= cfg.vel_limit * 1.02
+    assert np.abs(acc).max() <= cfg.acc_limit * 1.05
+    lo, hi = g1_floating.joint_limits()
+    la = g1_floating.group_qpos["left_arm"]
+    assert (traj[:, la] >= lo[la] - 1e-6).all() and (traj[:, la] <= hi[la] + 1e-6).all()
+
+
+def test_arm_start_in_collision_fails_with_that_reason(g1_floating, col):
+    table, qs, qg = _arm_problem(g1_floating, col)
+    inside = _boxes([[0.42, 0.22, 0.85]], [[0.05, 0.05, 0.05]])  # around the start hand
+    res = plan_joint_motion(qs, qg, "left_arm", inside, PlanCfg(num_samples=4, refine_rounds=0), collision=col)
+    assert res.reason[0] == 1 and not res.success[0]
+    with pytest.raises(ValueError, match="outside free_joints"):
+        q = qg.copy()
+        q[0, g1_floating.group_qpos["right_arm"][0]] += 0.3
+        plan_joint_motion(qs, q, "left_arm", table, collision=col)
+    with pytest.raises(ValueError, match="unknown groups"):
+        plan_joint_motion(qs, qg, "left_leg", table, collision=col)
+
+
+def test_follower_reference():
+    """The follower kernel against the same rules in numpy, on a straight path."""
+    path = np.zeros((3, 11, 4), np.float32)
+    path[:, :, 0] = np.linspace(0, 2, 11)
+    path[:, :, 3] = 0.7
+    f = BasePathFollower(path, FollowerCfg(lookahead_m=0.3), device=CPU)
+    pose = np.array([[0.0, 0.0, 0.0, 0.76], [1.0, 0.2, np.pi / 2, 0.7], [2.0, 0.0, 0.0, 0.7]], np.float32)
+    cmd, done = f.command(pose)
+    assert done.tolist() == [False, False, True]
+    # Env 0: forward at the capped speed, no turn.  Env 1: the path is to its right (heading +y).
+    np.testing.assert_allclose(cmd[0], [1.0, 0.0, 0.0, 0.7], atol=1e-5)
+    assert cmd[1, 1] < 0 and cmd[1, 2] < 0 and abs(cmd[1, 0]) <= 1.0 and abs(cmd[1, 1]) <= 0.4 + 1e-6
+    np.testing.assert_allclose(cmd[2], [0, 0, 0, 0.7], atol=1e-6)
+
+
+def test_follower_drives_the_floating_g1_around_an_obstacle(g1_floating, col):
+    from hmg_warp.control import FloatingBaseController
+    from hmg_warp.scene import g1_scene
+    from hmg_warp.sim import Sim, SimCfg
+
+    box = _boxes([[1.0, 0.0, 0.5]], [[0.2, 0.3, 0.5]])
+    start = np.array([[0.0, 0.0, 0.0, 0.76]])
+    goal = np.array([[2.0, 0.0, 0.0, 0.76]])
+    path = plan_base_path(start, goal, box, BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2),
+                          collision=col, posture=g1_floating.stand_qpos())
+    assert path.success[0]
+    sim = Sim(g1_scene(g1_floating), SimCfg(nworld=1, device=CPU, substeps=4))
+    ctl = FloatingBaseController(g1_floating, sim)
+    sim.reset()
+    ctl.reset_from_state()
+    follower = BasePathFollower(path, device=CPU)
+    visited, done = [], np.zeros(1, bool)
+    for _ in range(400):  # 8 s at 50 Hz
+        x, y, z, yaw = ctl.base_pose()[0]
+        pose = np.array([[x, y, yaw, z]], np.float32)
+        visited.append(pose[0])
+        cmd, done = follower.command(pose)
+        if done[0]:
+            break
+        ctl.set_command(cmd)
+        sim.step()
+    assert done[0], f"not at the goal after 8 s: {visited[-1]}"
+    assert np.hypot(*(visited[-1][:2] - goal[0, :2])) <= 0.05 + 1e-3
+    clear = col.query(_base_configs(g1_floating, np.array(visited)).astype(np.float32), box).min_world
+    assert float(np.min(clear)) > 0.0
