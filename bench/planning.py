@@ -1,0 +1,113 @@
+"""Benchmark: batched arm and base planning (issue 6), with the straight-line baseline in the same run.
+
+    python bench/planning.py [--batch 4096] [--samples 256] [--waypoints 32] [--out results.json]
+
+Arm: left-arm motions of the floating G1 between random in-limit configurations whose ends are
+collision-free, in front of a table with 19 boxes on it (20 objects). Base: random start/goal
+poses in a 6 m x 6 m room with 10 box obstacles, whole-body spheres in the standing posture.
+Rows: wall time per call (after a warm-up call of the same shape, host work included) and
+success rates of the planner and of the straight line (the DexMimicGen+ behaviour).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import warp as wp
+
+
+def table_scene(rng):
+    pos = [[0.65, 0.0, 0.35]]
+    half = [[0.3, 0.6, 0.35]]
+    for _ in range(19):
+        pos.append([rng.uniform(0.4, 0.9), rng.uniform(-0.5, 0.5), 0.75])
+        half.append(rng.uniform(0.02, 0.06, 3))
+    return np.array(pos), np.tile([1.0, 0, 0, 0], (20, 1)), np.array(half)
+
+
+def room_scene(rng):
+    pos = np.c_[rng.uniform(-2.5, 2.5, 10), rng.uniform(-2.5, 2.5, 10), np.full(10, 0.5)]
+    half = np.c_[rng.uniform(0.1, 0.4, 10), rng.uniform(0.1, 0.4, 10), np.full(10, 0.5)]
+    return pos, np.tile([1.0, 0, 0, 0], (10, 1)), half
+
+
+def timed(fn, device):
+    fn()  # compile + warm up
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    out = fn()
+    wp.synchronize_device(device)
+    return out, time.perf_counter() - t0
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=4096)
+    ap.add_argument("--samples", type=int, default=256)
+    ap.add_argument("--waypoints", type=int, default=32)
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    wp.config.log_level = wp.LOG_WARNING
+    from hmg_warp.collision import SphereCollision, World
+    from hmg_warp.planning import BasePlanCfg, PlanCfg, plan_base_path, plan_joint_motion
+    from hmg_warp.robot import G1
+    from hmg_warp.spheres import robot_spheres
+
+    dev = wp.get_device(a.device)
+    rng = np.random.default_rng(0)
+    robot = G1("floating")
+    col = SphereCollision(robot, robot_spheres(robot, device=dev), device=dev)
+    B = a.batch
+    rows = {"device": dev.name if dev.is_cuda else "cpu", "batch": B, "samples": a.samples, "waypoints": a.waypoints}
+
+    # -- arm ---------------------------------------------------------------------------------
+    table = World.make(1, boxes=table_scene(rng), planes=World.floor(), device=dev)
+    la = robot.group_qpos["left_arm"]
+    lo, hi = robot.joint_limits()
+    cand = np.tile(robot.stand_qpos(), (8 * B, 1))
+    cand[:, la] = rng.uniform(lo[la], hi[la], (8 * B, la.size))
+    free = col.query(cand.astype(np.float32), table).min_distance >= 0.0
+    pool = cand[free]
+    if len(pool) < 2:
+        raise SystemExit("no collision-free arm configurations sampled")
+    qs = pool[rng.integers(0, len(pool), B)]
+    qg = pool[rng.integers(0, len(pool), B)]
+    cfg = PlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, substeps=1)
+    line = PlanCfg(num_samples=1, num_waypoints=a.waypoints, substeps=1, refine_rounds=0)
+    res, t = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col), dev)
+    res0, t0 = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, line, collision=col), dev)
+    rows["arm"] = {"planner_ms": 1e3 * t, "planner_success": float(res.success.mean()),
+                   "straight_ms": 1e3 * t0, "straight_success": float(res0.success.mean()),
+                   "configs_checked": B * a.samples * a.waypoints * (cfg.refine_rounds + 1),
+                   "target_ms": 50.0, "target_success": 0.98}
+
+    # -- base --------------------------------------------------------------------------------
+    room = World.make(1, boxes=room_scene(rng), device=dev)
+    post = robot.stand_qpos()
+    st = np.c_[rng.uniform(-2.8, 2.8, (4 * B, 2)), rng.uniform(-np.pi, np.pi, 4 * B), np.full(4 * B, 0.76)]
+    qpost = np.tile(post, (4 * B, 1))
+    m = robot.model
+    for i, n in enumerate(("base_x", "base_y", "base_yaw", "base_z")):
+        qpost[:, m.joint(n).qposadr[0]] = st[:, i]
+    ok = col.query(qpost.astype(np.float32), room).min_world >= 0.05
+    pool = st[ok]
+    bs = pool[rng.integers(0, len(pool), B)]
+    bg = pool[rng.integers(0, len(pool), B)]
+    bcfg = BasePlanCfg(num_samples=a.samples, num_waypoints=a.waypoints)
+    bline = BasePlanCfg(num_samples=1, num_waypoints=a.waypoints, refine_rounds=0)
+    r, tb = timed(lambda: plan_base_path(bs, bg, room, bcfg, collision=col, posture=post), dev)
+    r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)
+    rows["base"] = {"planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
+                    "straight_ms": 1e3 * tb0, "straight_success": float(r0.success.mean()), "target_ms": 20.0}
+    print(json.dumps(rows, indent=1))
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
