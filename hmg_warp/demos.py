@@ -1,0 +1,249 @@
+"""Source demonstrations: the HDF5 format, a validating loader, a writer and a robomimic importer.
+
+A demo file (robomimic's layout, so its tools open it) holds ``/data/demo_<k>`` groups::
+
+    /data                          attrs: format="hmg_warp.demo", version=1, task, embodiment,
+                                          control_hz (50)
+    /data/demo_0                   attrs: num_samples=T, skills (JSON), precedence (JSON),
+                                          concurrency (JSON)
+        time                       (T,)        seconds
+        init/qpos                  (nq,)       full scene qpos at t = 0 (robot + props)
+        init/mocap_pos, mocap_quat (nmocap, 3), (nmocap, 4)   static prop poses (optional)
+        obs/joint_pos, joint_vel   (T, 29|17)  legs (legged only), waist, left arm, right arm
+        obs/base_pose              (T, 4)      x, y, yaw, z of the pelvis
+        obs/eef/<site>             (T, 7)      left_hand, right_hand: pos + quat wxyz (world)
+        obs/object/<name>          (T, 7)      every prop of the task (world)
+        actions/upper_body         (T, 17)     waist + arm joint targets [rad]
+        actions/base_command       (T, 4)      vx, vy, yaw_rate, z
+        actions/hands              (T, 2)      left, right finger opening [m]
+
+``skills`` is a list of {"name", "eef", "frame", "start", "end"} (steps, end exclusive), the
+segmentation of the demo into the task's skills; precedence/concurrency are lists of name pairs.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Demo", "DemoFormatError", "load", "save", "import_robomimic", "FORMAT", "VERSION"]
+
+FORMAT = "hmg_warp.demo"
+VERSION = 1
+EEFS = ("left_hand", "right_hand")
+EMBODIMENTS = ("legged", "floating")
+UPPER, LEGS = 17, 12
+
+
+class DemoFormatError(ValueError):
+    """A demo file that does not follow the format; the message names the field and the fix."""
+
+
+@dataclass
+class Demo:
+    task: str
+    embodiment: str
+    time: np.ndarray
+    init_qpos: np.ndarray
+    joint_pos: np.ndarray
+    joint_vel: np.ndarray
+    base_pose: np.ndarray
+    eef: dict[str, np.ndarray]
+    objects: dict[str, np.ndarray]
+    upper_body: np.ndarray
+    base_command: np.ndarray
+    hands: np.ndarray
+    skills: list[dict] = field(default_factory=list)
+    precedence: list[tuple[str, str]] = field(default_factory=list)
+    concurrency: list[tuple[str, str]] = field(default_factory=list)
+    init_mocap_pos: np.ndarray | None = None
+    init_mocap_quat: np.ndarray | None = None
+    control_hz: float = 50.0
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.time.shape[0])
+
+    def validate(self, where: str = "demo"):
+        """Raise DemoFormatError naming the first bad field."""
+        from hmg_warp.tasks.benchmark import TASKS
+
+        def bad(field_, msg):
+            raise DemoFormatError(f"{where}: {field_}: {msg}")
+
+        if self.task not in TASKS:
+            bad("task", f"unknown task {self.task!r}; tasks are {list(TASKS)}")
+        if self.embodiment not in EMBODIMENTS:
+            bad("embodiment", f"{self.embodiment!r}; expected one of {EMBODIMENTS}")
+        T = self.num_samples
+        if T < 2:
+            bad("time", f"{T} samples; a demo needs at least 2")
+        if not np.all(np.diff(self.time) > 0):
+            bad("time", "must increase strictly")
+        nj = UPPER + (LEGS if self.embodiment == "legged" else 0)
+        shapes = {"obs/joint_pos": (self.joint_pos, (T, nj)), "obs/joint_vel": (self.joint_vel, (T, nj)),
+                  "obs/base_pose": (self.base_pose, (T, 4)), "actions/upper_body": (self.upper_body, (T, UPPER)),
+                  "actions/base_command": (self.base_command, (T, 4)), "actions/hands": (self.hands, (T, 2))}
+        for e in EEFS:
+            if e not in self.eef:
+                bad(f"obs/eef/{e}", "missing")
+            shapes[f"obs/eef/{e}"] = (self.eef[e], (T, 7))
+        task = TASKS[self.task]
+        for p in task.placements:
+            if p.name not in self.objects:
+                bad(f"obs/object/{p.name}", f"missing (task {self.task} places {[q.name for q in task.placements]})")
+            shapes[f"obs/object/{p.name}"] = (self.objects[p.name], (T, 7))
+        for name, (a, shape) in shapes.items():
+            if a is None or tuple(np.shape(a)) != shape:
+                bad(name, f"expected shape {shape}, got {None if a is None else tuple(np.shape(a))}")
+            if not np.isfinite(a).all():
+                bad(name, "contains NaN or inf")
+        if self.init_qpos is None or np.ndim(self.init_qpos) != 1:
+            bad("init/qpos", "expected a (nq,) vector")
+        names = set()
+        for i, s in enumerate(self.skills):
+            for k in ("name", "eef", "frame", "start", "end"):
+                if k not in s:
+                    bad(f"skills[{i}]", f"missing key {k!r}")
+            if s["eef"] not in EEFS:
+                bad(f"skills[{i}].eef", f"{s['eef']!r}; expected one of {EEFS}")
+            if s["frame"] not in {p.name for p in task.placements}:
+                bad(f"skills[{i}].frame", f"{s['frame']!r} is not a prop of {self.task}")
+            if not 0 <= int(s["start"]) < int(s["end"]) <= T:
+                bad(f"skills[{i}]", f"segment [{s['start']}, {s['end']}) outside [0, {T}]")
+            names.add(s["name"])
+        for kind, pairs in (("precedence", self.precedence), ("concurrency", self.concurrency)):
+            for a, b in pairs:
+                if a not in names or b not in names:
+                    bad(kind, f"pair ({a}, {b}) names a skill that is not in skills")
+        return self
+
+
+def _get(g, key, where):
+    if key not in g:
+        raise DemoFormatError(f"{where}: {key}: missing")
+    return np.asarray(g[key][()])
+
+
+def load(path: str | pathlib.Path) -> list[Demo]:
+    """Every demo in ``path``, validated (DemoFormatError names the bad field)."""
+    import h5py
+
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such demo file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DemoFormatError(f"{path}: not a readable HDF5 file ({e}); was it truncated?") from e
+    with f:
+        if "data" not in f:
+            raise DemoFormatError(f"{path}: /data: missing (not a demo file)")
+        data = f["data"]
+        if data.attrs.get("format") != FORMAT:
+            raise DemoFormatError(f"{path}: /data.attrs['format']: expected {FORMAT!r}, got "
+                                  f"{data.attrs.get('format')!r}; robomimic files go through import_robomimic")
+        if int(data.attrs.get("version", -1)) != VERSION:
+            raise DemoFormatError(f"{path}: /data.attrs['version']: expected {VERSION}, got {data.attrs.get('version')}")
+        out = []
+        keys = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
+        if not keys:
+            raise DemoFormatError(f"{path}: /data: no demo_<k> groups")
+        for k in keys:
+            g, where = data[k], f"{path}:/data/{k}"
+            eef = {e: _get(g, f"obs/eef/{e}", where) for e in EEFS if f"obs/eef/{e}" in g}
+            objs = {n: np.asarray(g["obs/object"][n][()]) for n in g["obs/object"]} if "obs/object" in g else {}
+            js = lambda a: json.loads(g.attrs.get(a, "[]"))  # noqa: E731
+            d = Demo(task=str(data.attrs.get("task", "")), embodiment=str(data.attrs.get("embodiment", "")),
+                     time=_get(g, "time", where), init_qpos=_get(g, "init/qpos", where),
+                     joint_pos=_get(g, "obs/joint_pos", where), joint_vel=_get(g, "obs/joint_vel", where),
+                     base_pose=_get(g, "obs/base_pose", where), eef=eef, objects=objs,
+                     upper_body=_get(g, "actions/upper_body", where),
+                     base_command=_get(g, "actions/base_command", where), hands=_get(g, "actions/hands", where),
+                     skills=js("skills"), precedence=[tuple(p) for p in js("precedence")],
+                     concurrency=[tuple(p) for p in js("concurrency")],
+                     init_mocap_pos=np.asarray(g["init/mocap_pos"][()]) if "init/mocap_pos" in g else None,
+                     init_mocap_quat=np.asarray(g["init/mocap_quat"][()]) if "init/mocap_quat" in g else None,
+                     control_hz=float(data.attrs.get("control_hz", 50.0)))
+            out.append(d.validate(where))
+        return out
+
+
+def save(path: str | pathlib.Path, demos: list[Demo]):
+    """Write ``demos`` (one task and embodiment) to ``path``, atomically (a crash leaves no
+    half-written file)."""
+    import h5py
+
+    if not demos:
+        raise ValueError("demos: nothing to save")
+    for i, d in enumerate(demos):
+        d.validate(f"demos[{i}]")
+        if (d.task, d.embodiment) != (demos[0].task, demos[0].embodiment):
+            raise ValueError(f"demos[{i}]: {d.task}/{d.embodiment} differs from demos[0]; one task per file")
+    path = pathlib.Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        data.attrs.update({"format": FORMAT, "version": VERSION, "task": demos[0].task,
+                           "embodiment": demos[0].embodiment, "control_hz": demos[0].control_hz})
+        for k, d in enumerate(demos):
+            g = data.create_group(f"demo_{k}")
+            g.attrs["num_samples"] = d.num_samples
+            g.attrs["skills"] = json.dumps(d.skills)
+            g.attrs["precedence"] = json.dumps([list(p) for p in d.precedence])
+            g.attrs["concurrency"] = json.dumps([list(p) for p in d.concurrency])
+            g["time"] = d.time
+            g["init/qpos"] = d.init_qpos
+            if d.init_mocap_pos is not None:
+                g["init/mocap_pos"] = d.init_mocap_pos
+                g["init/mocap_quat"] = d.init_mocap_quat
+            for name, a in (("joint_pos", d.joint_pos), ("joint_vel", d.joint_vel), ("base_pose", d.base_pose)):
+                g[f"obs/{name}"] = a
+            for e, a in d.eef.items():
+                g[f"obs/eef/{e}"] = a
+            for n, a in d.objects.items():
+                g[f"obs/object/{n}"] = a
+            g["actions/upper_body"] = d.upper_body
+            g["actions/base_command"] = d.base_command
+            g["actions/hands"] = d.hands
+    tmp.replace(path)
+
+
+# robomimic key -> our field; override with ``keys=`` for your own obs names.
+ROBOMIMIC_KEYS = {
+    "joint_pos": "obs/joint_pos", "joint_vel": "obs/joint_vel", "base_pose": "obs/base_pose",
+    "eef/left_hand": "obs/left_hand_pose", "eef/right_hand": "obs/right_hand_pose",
+    "upper_body": "actions_upper_body", "base_command": "actions_base_command", "hands": "actions_hands",
+    "init_qpos": "states",
+}
+
+
+def import_robomimic(path: str | pathlib.Path, task: str, embodiment: str, keys: dict | None = None,
+                     objects: dict[str, str] | None = None, control_hz: float = 50.0) -> list[Demo]:
+    """Demos from a robomimic-style HDF5 file (``/data/demo_k`` with ``obs/*``, ``actions*`` and
+    ``states``). ``keys`` maps our fields to its dataset paths inside each demo (defaults in
+    ROBOMIMIC_KEYS; ``init_qpos`` takes row 0 of that dataset); ``objects`` maps prop names to
+    (T, 7) pose datasets. Skills are left empty (segment them before generating)."""
+    import h5py
+
+    k = {**ROBOMIMIC_KEYS, **(keys or {})}
+    out = []
+    with h5py.File(path, "r") as f:
+        if "data" not in f:
+            raise DemoFormatError(f"{path}: /data: missing (not a robomimic file)")
+        names = sorted((n for n in f["data"] if n.startswith("demo_")), key=lambda n: int(n.split("_")[1]))
+        for n in names:
+            g, where = f["data"][n], f"{path}:/data/{n}"
+            get = lambda field_: _get(g, k[field_], where)  # noqa: E731
+            T = get("joint_pos").shape[0]
+            d = Demo(task=task, embodiment=embodiment, time=np.arange(T) / control_hz,
+                     init_qpos=get("init_qpos")[0], joint_pos=get("joint_pos"), joint_vel=get("joint_vel"),
+                     base_pose=get("base_pose"), eef={e: get(f"eef/{e}") for e in EEFS},
+                     objects={o: _get(g, p, where) for o, p in (objects or {}).items()},
+                     upper_body=get("upper_body"), base_command=get("base_command"), hands=get("hands"),
+                     control_hz=control_hz)
+            out.append(d.validate(where))
+    return out

@@ -1,0 +1,78 @@
+"""The demo format: round trip, validation errors that name the field, robomimic import."""
+
+import h5py
+import numpy as np
+import pytest
+
+from hmg_warp.demos import Demo, DemoFormatError, import_robomimic, load, save
+
+
+def _demo(T=20, task="box_lift", embodiment="floating"):
+    rng = np.random.default_rng(0)
+    nj = 17 if embodiment == "floating" else 29
+    pose = lambda: np.c_[rng.normal(size=(T, 3)), np.tile([1.0, 0, 0, 0], (T, 1))]  # noqa: E731
+    return Demo(task=task, embodiment=embodiment, time=np.arange(T) / 50.0, init_qpos=rng.normal(size=60),
+                joint_pos=rng.normal(size=(T, nj)), joint_vel=rng.normal(size=(T, nj)),
+                base_pose=rng.normal(size=(T, 4)), eef={"left_hand": pose(), "right_hand": pose()},
+                objects={"table": pose(), "box": pose()}, upper_body=rng.normal(size=(T, 17)),
+                base_command=rng.normal(size=(T, 4)), hands=rng.uniform(0, 0.045, (T, 2)),
+                skills=[{"name": "grasp_left", "eef": "left_hand", "frame": "box", "start": 2, "end": 15},
+                        {"name": "grasp_right", "eef": "right_hand", "frame": "box", "start": 2, "end": 15}],
+                concurrency=[("grasp_left", "grasp_right")])
+
+
+def test_round_trip(tmp_path):
+    d = _demo()
+    save(tmp_path / "d.hdf5", [d, _demo(T=30)])
+    a, b = load(tmp_path / "d.hdf5")
+    assert a.task == "box_lift" and a.num_samples == 20 and b.num_samples == 30
+    np.testing.assert_array_equal(a.upper_body, d.upper_body)
+    np.testing.assert_array_equal(a.objects["box"], d.objects["box"])
+    assert a.skills == d.skills and a.concurrency == [("grasp_left", "grasp_right")]
+    assert not (tmp_path / "d.hdf5.tmp").exists()
+
+
+def test_errors_name_the_field(tmp_path):
+    d = _demo()
+    d.hands = d.hands[:, :1]
+    with pytest.raises(DemoFormatError, match="actions/hands: expected shape"):
+        d.validate()
+    d = _demo()
+    del d.objects["box"]
+    with pytest.raises(DemoFormatError, match="obs/object/box: missing"):
+        d.validate()
+    d = _demo(task="fly")
+    with pytest.raises(DemoFormatError, match="task: unknown task 'fly'"):
+        d.validate()
+    d = _demo()
+    d.skills[0]["end"] = 99
+    with pytest.raises(DemoFormatError, match=r"skills\[0\]: segment"):
+        d.validate()
+    # A file with a field deleted and a truncated file.
+    save(tmp_path / "ok.hdf5", [_demo()])
+    with h5py.File(tmp_path / "ok.hdf5", "a") as f:
+        del f["data/demo_0/obs/base_pose"]
+    with pytest.raises(DemoFormatError, match="obs/base_pose: missing"):
+        load(tmp_path / "ok.hdf5")
+    save(tmp_path / "t.hdf5", [_demo()])
+    raw = (tmp_path / "t.hdf5").read_bytes()
+    (tmp_path / "t.hdf5").write_bytes(raw[: len(raw) // 3])
+    with pytest.raises(DemoFormatError, match="not a readable HDF5 file"):
+        load(tmp_path / "t.hdf5")
+
+
+def test_robomimic_import(tmp_path):
+    d = _demo()
+    p = tmp_path / "rm.hdf5"
+    with h5py.File(p, "w") as f:
+        g = f.create_group("data/demo_0")
+        g["obs/joint_pos"], g["obs/joint_vel"], g["obs/base_pose"] = d.joint_pos, d.joint_vel, d.base_pose
+        g["obs/left_hand_pose"], g["obs/right_hand_pose"] = d.eef["left_hand"], d.eef["right_hand"]
+        g["obs/box_pose"], g["obs/table_pose"] = d.objects["box"], d.objects["table"]
+        g["actions_upper_body"], g["actions_base_command"], g["actions_hands"] = d.upper_body, d.base_command, d.hands
+        g["states"] = np.tile(d.init_qpos, (d.num_samples, 1))
+    (a,) = import_robomimic(p, "box_lift", "floating", objects={"box": "obs/box_pose", "table": "obs/table_pose"})
+    np.testing.assert_array_equal(a.joint_pos, d.joint_pos)
+    np.testing.assert_array_equal(a.init_qpos, d.init_qpos)
+    with pytest.raises(DemoFormatError, match="obs/object/table: missing"):
+        import_robomimic(p, "box_lift", "floating")
