@@ -1,5 +1,8 @@
 """Shared fixtures. Every Warp test runs on the CPU device; GPU tests skip without CUDA."""
 
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering (Mesa's software EGL); before mujoco loads
 
 import numpy as np
 import pytest

@@ -76,3 +76,29 @@ def test_robomimic_import(tmp_path):
     np.testing.assert_array_equal(a.init_qpos, d.init_qpos)
     with pytest.raises(DemoFormatError, match="obs/object/table: missing"):
         import_robomimic(p, "box_lift", "floating")
+
+
+SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[1] / "demos"
+
+
+def test_shipped_source_demos_replay_to_success():
+    """Every shipped demo loads, starts unsolved and succeeds when replayed open-loop."""
+    from hmg_warp.teleop import replay
+
+    files = sorted(SHIPPED.glob("*.hdf5"))
+    assert files, "no shipped demos"
+    for f in files:
+        for d in load(f):
+            assert d.skills, f"{f.name}: no skill segmentation"
+            assert replay(d), f"{f.name}: replay does not succeed"
+
+
+def test_render_writes_an_mp4(tmp_path):
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hmg_warp.render import render_demo
+
+    f = sorted(SHIPPED.glob("*.hdf5"))[0]
+    n = render_demo(f, tmp_path / "x.mp4", width=160, height=96, every=200)
+    assert n == 4 and (tmp_path / "x.mp4").stat().st_size > 1000

@@ -1,0 +1,270 @@
+"""A scripted teleoperator that records source demonstrations through the hybrid action interface.
+
+    python -m hmg_warp.teleop --task push_button --embodiment floating --out demos/
+
+It drives what a person with a VR rig would: hand pose targets (turned into waist/arm joint
+targets by the whole-body IK, torso + arms), a base velocity + height command (here from a
+path follower), and hand open/close, at 50 Hz control (4 physics steps of 5 ms). Every step
+records joint state, end-effector and object poses and the actions; the skill segmentation
+comes from the script's phases. :func:`replay` runs recorded actions open-loop from the
+recorded initial state and returns the task's success (the check every shipped demo passes).
+
+Scripts exist for the floating embodiment of ``push_button``; the other tasks (grasps, the
+legged embodiment through the leg policy) are still to come.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import warp as wp
+
+import hmg_warp.tasks as tasks
+from hmg_warp.demos import Demo, save
+from hmg_warp.robot import STAND_HEIGHT_M
+from hmg_warp.sim import SimCfg
+
+__all__ = ["Recorder", "replay", "record", "SCRIPTS"]
+
+CONTROL_HZ = 50.0
+SUBSTEPS = 4
+
+
+def _quat_of_mats(mats: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    out = np.zeros((mats.shape[0], 4))
+    for i, m in enumerate(mats):  # a handful of sites per step on the host (recording only)
+        mujoco.mju_mat2Quat(out[i], m.reshape(-1).astype(np.float64))
+    return out
+
+
+class Recorder:
+    """One env of a task on the CPU device, driven by hybrid actions and recorded."""
+
+    def __init__(self, task: str, embodiment: str = "floating", seed: int = 0):
+        from hmg_warp.control import FloatingBaseController
+
+        if embodiment != "floating":
+            raise NotImplementedError("embodiment='legged' needs the shipped leg policy (issue 3)")
+        self.env = tasks.make(task, 1, "cpu", embodiment, seed=seed,
+                              sim_cfg=SimCfg(nworld=1, device="cpu", substeps=SUBSTEPS, nconmax=128, njmax=512))
+        self.env.reset()
+        env, m, r = self.env, self.env.mjm, self.env.robot
+        self.base = FloatingBaseController(r, env.sim)
+        self.base.reset_from_state()
+        self.upper_qadr = np.concatenate([r.group_qpos[g] for g in ("waist", "left_arm", "right_arm")])
+        self.upper_dof = np.concatenate([r.group_dof[g] for g in ("waist", "left_arm", "right_arm")])
+        self.upper_act = np.concatenate([r.group_actuator[g] for g in ("waist", "left_arm", "right_arm")])
+        self.hand_act = np.array([r.group_actuator["left_hand"][0], r.group_actuator["right_hand"][0]])
+        self.sites = [r.site_id(s) for s in ("left_hand", "right_hand")]
+        self.init_qpos = env.sim.d.qpos.numpy()[0].astype(np.float64).copy()
+        self.init_mocap = (env.sim.d.mocap_pos.numpy()[0].copy(), env.sim.d.mocap_quat.numpy()[0].copy()) \
+            if m.nmocap else (None, None)
+        self.upper = self.init_qpos[self.upper_qadr].copy()
+        self.hands = np.full(2, 0.02)
+        self.command = np.array([0.0, 0.0, 0.0, STAND_HEIGHT_M])
+        self.rows: dict[str, list] = {k: [] for k in ("time", "joint_pos", "joint_vel", "base_pose", "left_hand",
+                                                     "right_hand", "upper_body", "base_command", "hands")}
+        self.objects = {p.name: [] for p in env.task.placements}
+        self.t = 0
+
+    # -- state -------------------------------------------------------------------------------
+    def qpos(self) -> np.ndarray:
+        return self.env.sim.d.qpos.numpy()[0]
+
+    def base_pose(self) -> np.ndarray:
+        x, y, z, yaw = self.base.base_pose()[0]
+        return np.array([x, y, yaw, z])
+
+    def site_pos(self, name: str) -> np.ndarray:
+        return self.env.sim.d.site_xpos.numpy()[0, self.env.robot.site_id(name)].astype(np.float64)
+
+    # -- one control step --------------------------------------------------------------------
+    def step(self, upper=None, command=None, hands=None):
+        if upper is not None:
+            self.upper = np.asarray(upper, np.float64)
+        if command is not None:
+            self.command = np.asarray(command, np.float64)
+        if hands is not None:
+            self.hands = np.asarray(hands, np.float64)
+        env, d = self.env, self.env.sim.d
+        d_np = {"qpos": d.qpos.numpy()[0], "qvel": d.qvel.numpy()[0]}
+        self.rows["time"].append(self.t / CONTROL_HZ)
+        self.rows["joint_pos"].append(d_np["qpos"][self.upper_qadr].copy())
+        self.rows["joint_vel"].append(d_np["qvel"][self.upper_dof].copy())
+        self.rows["base_pose"].append(self.base_pose())
+        xpos, xmat = d.site_xpos.numpy()[0], d.site_xmat.numpy()[0]
+        quats = _quat_of_mats(xmat[self.sites])
+        for k, s in enumerate(("left_hand", "right_hand")):
+            self.rows[s].append(np.r_[xpos[self.sites[k]], quats[k]])
+        bx, bq = d.xpos.numpy()[0], d.xquat.numpy()[0]
+        for name in self.objects:
+            b = env.body_id[name]
+            self.objects[name].append(np.r_[bx[b], bq[b]])
+        self.rows["upper_body"].append(self.upper.copy())
+        self.rows["base_command"].append(self.command.copy())
+        self.rows["hands"].append(self.hands.copy())
+        apply_actions(self, self.upper, self.command, self.hands)
+        self.t += 1
+
+    def demo(self, skills, precedence=(), concurrency=()) -> Demo:
+        R = {k: np.asarray(v, np.float64) for k, v in self.rows.items()}
+        return Demo(task=self.env.task.name, embodiment=self.env.embodiment, time=R["time"],
+                    init_qpos=self.init_qpos, joint_pos=R["joint_pos"], joint_vel=R["joint_vel"],
+                    base_pose=R["base_pose"], eef={"left_hand": R["left_hand"], "right_hand": R["right_hand"]},
+                    objects={k: np.asarray(v, np.float64) for k, v in self.objects.items()},
+                    upper_body=R["upper_body"], base_command=R["base_command"], hands=R["hands"],
+                    skills=list(skills), precedence=list(precedence), concurrency=list(concurrency),
+                    init_mocap_pos=self.init_mocap[0], init_mocap_quat=self.init_mocap[1], control_hz=CONTROL_HZ)
+
+
+def apply_actions(rec, upper, command, hands):
+    """Hybrid action -> controls, then one control step of physics."""
+    ctrl = rec.env.sim.d.ctrl.numpy()
+    ctrl[0, rec.upper_act] = upper
+    ctrl[0, rec.hand_act] = hands
+    rec.env.sim.d.ctrl.assign(ctrl)
+    rec.base.set_command(np.asarray(command, np.float32))
+    rec.env.sim.step()
+
+
+def replay(demo: Demo, seed: int = 0) -> bool:
+    """Open-loop replay of ``demo``'s actions from its initial state; True if the task succeeds."""
+    rec = Recorder(demo.task, demo.embodiment, seed=seed)
+    env = rec.env
+    env.sim.d.qpos.assign(demo.init_qpos[None].astype(np.float32))
+    env.sim.d.qvel.zero_()
+    if demo.init_mocap_pos is not None:
+        env.sim.d.mocap_pos.assign(demo.init_mocap_pos[None].astype(np.float32))
+        env.sim.d.mocap_quat.assign(demo.init_mocap_quat[None].astype(np.float32))
+    env.sim.kinematics()
+    rec.base.reset_from_state()
+    for t in range(demo.num_samples):
+        apply_actions(rec, demo.upper_body[t], demo.base_command[t], demo.hands[t])
+    env.sim.kinematics()
+    return bool(env.success()[0])
+
+
+# -- scripts --------------------------------------------------------------------------------------
+def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0):
+    """Base command from a straight-line path and the follower until the goal pose is reached."""
+    from hmg_warp.planning import BasePathFollower, FollowerCfg
+
+    start = rec.base_pose()
+    goal = np.r_[goal_xy_yaw, STAND_HEIGHT_M]
+    goal[2] = start[2] + np.arctan2(np.sin(goal[2] - start[2]), np.cos(goal[2] - start[2]))
+    path = np.linspace(start, goal, 40)[None].astype(np.float32)
+    f = BasePathFollower(path, FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03), device="cpu")
+    for _ in range(int(max_s * CONTROL_HZ)):
+        cmd, done = f.command(rec.base_pose()[None].astype(np.float32))
+        if done[0]:
+            break
+        rec.step(command=cmd[0])
+    for _ in range(int(0.5 * CONTROL_HZ)):  # settle
+        rec.step(command=np.array([0, 0, 0, STAND_HEIGHT_M]))
+
+
+def _reach(rec: Recorder, ik, site: str, target_pos, seconds: float, corrections: int = 6, along=None,
+           aim=None):
+    """Move ``site`` to ``target_pos`` (position only): the IK solution's joint targets,
+    interpolated over ``seconds``, then a few corrections of the commanded hand target by the
+    remaining error (as an operator closes the loop by eye: the arms' PD joints sag under
+    gravity). ``along``: a unit direction in which the error is not corrected (pushing into a
+    contact); ``aim``: the first commanded target (default: the target). Returns the last aim."""
+    target_pos = np.asarray(target_pos, np.float64)
+    aim = target_pos.copy() if aim is None else np.asarray(aim, np.float64)
+    sol = None
+    for k in range(corrections + 1):
+        q = rec.qpos()[None, : rec.env.robot.nq].astype(np.float64)
+        q[0, rec.upper_qadr] = rec.upper  # solve from the commanded posture
+        pose = np.r_[aim, 1.0, 0.0, 0.0, 0.0][None]
+        sol = ik.solve(q, {site: {"pose": pose, "rot_weight": 0.0}}, free=("arms", "waist"))
+        goal = sol.q[0, rec.upper_qadr]
+        start = rec.upper.copy()
+        n = max(1, int((seconds if k == 0 else 0.5) * CONTROL_HZ))
+        for i in range(1, n + 1):
+            a = 0.5 - 0.5 * np.cos(np.pi * i / n)
+            rec.step(upper=start + a * (goal - start))
+        for _ in range(int(0.5 * CONTROL_HZ)):  # let the arm settle before judging the error
+            rec.step()
+        err = target_pos - rec.site_pos(site)
+        if along is not None:
+            err = err - np.dot(err, along) * along
+        if np.linalg.norm(err) < 0.005:
+            break
+        aim = aim + err
+    return aim
+
+
+def script_push_button(rec: Recorder) -> Demo:
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+
+    env = rec.env
+    panel = env.layout["button_panel"][0]
+    px, py, yaw = panel[0], panel[1], panel[3]
+    c, s = np.cos(yaw), np.sin(yaw)
+    from hmg_warp.props import DIMS
+
+    d = DIMS["button_panel"]
+    front = np.array([px, py, d["panel_z"]]) + np.array([c, s, 0]) * (-d["panel"][0] / 2 - d["button_len"])
+    # Stand 0.45 m in front of the button, offset so the right hand is in line with it.
+    normal = np.array([c, s, 0.0])
+    side = np.array([-s, c, 0.0])
+    stand = front - 0.42 * normal + 0.2 * side
+    _walk_to(rec, np.r_[stand[:2], yaw])
+    ik = WholeBodyIK(env.robot, IKCfg(), device="cpu")
+    t0 = rec.t
+    rec.hands = np.zeros(2)  # close the hands: press with the fingertips
+    pre = 0.12
+    aim = _reach(rec, ik, "right_hand", front - pre * normal, 1.5)
+    _reach(rec, ik, "right_hand", front + 0.03 * normal, 1.0, corrections=2, along=normal,
+           aim=aim + (pre + 0.03) * normal)
+    for _ in range(int(0.4 * CONTROL_HZ)):
+        rec.step()
+    return rec.demo([{"name": "press", "eef": "right_hand", "frame": "button_panel", "start": t0, "end": rec.t}])
+
+
+SCRIPTS = {("push_button", "floating"): script_push_button}
+
+
+def record(task: str, embodiment: str = "floating", seed: int = 0) -> Demo:
+    key = (task, embodiment)
+    if key not in SCRIPTS:
+        raise NotImplementedError(f"no scripted teleoperator for {task}/{embodiment} yet; scripted: {list(SCRIPTS)}")
+    rec = Recorder(task, embodiment, seed)
+    demo = SCRIPTS[key](rec)
+    rec.env.sim.kinematics()
+    demo.meta_success = bool(rec.env.success()[0])
+    return demo
+
+
+@dataclass
+class Args:
+    task: str = "push_button"
+    embodiment: str = "floating"
+    seed: int = 0
+    out: str = "demos"
+
+
+def main(argv=None):
+    import tyro
+
+    wp.config.log_level = wp.LOG_WARNING
+    a = tyro.cli(Args, args=argv)
+    demo = record(a.task, a.embodiment, a.seed)
+    if not demo.meta_success:
+        raise SystemExit(f"{a.task}: the scripted demo did not succeed; not saved")
+    out = pathlib.Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{a.task}_{a.embodiment}.hdf5"
+    save(path, [demo])
+    print(f"{path}: {demo.num_samples} steps, success on record; replay success: {replay(demo, a.seed)}")
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main()
