@@ -169,7 +169,7 @@ def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0):
 
 
 def _reach(rec: Recorder, ik, site: str, target_pos, seconds: float, corrections: int = 6, along=None,
-           aim=None):
+           aim=None, quat=None, rot_weight: float = 0.0):
     """Move ``site`` to ``target_pos`` (position only): the IK solution's joint targets,
     interpolated over ``seconds``, then a few corrections of the commanded hand target by the
     remaining error (as an operator closes the loop by eye: the arms' PD joints sag under
@@ -181,8 +181,8 @@ def _reach(rec: Recorder, ik, site: str, target_pos, seconds: float, corrections
     for k in range(corrections + 1):
         q = rec.qpos()[None, : rec.env.robot.nq].astype(np.float64)
         q[0, rec.upper_qadr] = rec.upper  # solve from the commanded posture
-        pose = np.r_[aim, 1.0, 0.0, 0.0, 0.0][None]
-        sol = ik.solve(q, {site: {"pose": pose, "rot_weight": 0.0}}, free=("arms", "waist"))
+        pose = np.r_[aim, quat if quat is not None else (1.0, 0.0, 0.0, 0.0)][None]
+        sol = ik.solve(q, {site: {"pose": pose, "rot_weight": rot_weight}}, free=("arms", "waist"))
         goal = sol.q[0, rec.upper_qadr]
         start = rec.upper.copy()
         n = max(1, int((seconds if k == 0 else 0.5) * CONTROL_HZ))
