@@ -185,6 +185,11 @@ def save(path: str | pathlib.Path, demos: list[Demo]):
             raise ValueError(f"demos[{i}]: {d.task}/{d.embodiment} differs from demos[0]; one task per file")
     path = pathlib.Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
+
+    def put(g, name, a):
+        a = np.asarray(a)
+        g.create_dataset(name, data=a, compression="gzip" if a.size > 64 else None)
+
     with h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         data.attrs.update({"format": FORMAT, "version": VERSION, "task": demos[0].task,
@@ -195,20 +200,20 @@ def save(path: str | pathlib.Path, demos: list[Demo]):
             g.attrs["skills"] = json.dumps(d.skills)
             g.attrs["precedence"] = json.dumps([list(p) for p in d.precedence])
             g.attrs["concurrency"] = json.dumps([list(p) for p in d.concurrency])
-            g["time"] = d.time
-            g["init/qpos"] = d.init_qpos
+            put(g, "time", d.time)
+            put(g, "init/qpos", d.init_qpos)
             if d.init_mocap_pos is not None:
-                g["init/mocap_pos"] = d.init_mocap_pos
-                g["init/mocap_quat"] = d.init_mocap_quat
+                put(g, "init/mocap_pos", d.init_mocap_pos)
+                put(g, "init/mocap_quat", d.init_mocap_quat)
             for name, a in (("joint_pos", d.joint_pos), ("joint_vel", d.joint_vel), ("base_pose", d.base_pose)):
-                g[f"obs/{name}"] = a
+                put(g, f"obs/{name}", a)
             for e, a in d.eef.items():
-                g[f"obs/eef/{e}"] = a
+                put(g, f"obs/eef/{e}", a)
             for n, a in d.objects.items():
-                g[f"obs/object/{n}"] = a
-            g["actions/upper_body"] = d.upper_body
-            g["actions/base_command"] = d.base_command
-            g["actions/hands"] = d.hands
+                put(g, f"obs/object/{n}", a)
+            put(g, "actions/upper_body", d.upper_body)
+            put(g, "actions/base_command", d.base_command)
+            put(g, "actions/hands", d.hands)
     tmp.replace(path)
 
 

@@ -9,8 +9,8 @@ records joint state, end-effector and object poses and the actions; the skill se
 comes from the script's phases. :func:`replay` runs recorded actions open-loop from the
 recorded initial state and returns the task's success (the check every shipped demo passes).
 
-Scripts exist for the floating embodiment of ``push_button``; the other tasks (grasps, the
-legged embodiment through the leg policy) are still to come.
+Scripts exist for the floating embodiment of ``push_button`` and ``push_shelf_forward``; the
+other tasks (grasps) and the legged embodiment (through the leg policy) are still to come.
 """
 
 from __future__ import annotations
@@ -228,7 +228,42 @@ def script_push_button(rec: Recorder) -> Demo:
     return rec.demo([{"name": "press", "eef": "right_hand", "frame": "button_panel", "start": t0, "end": rec.t}])
 
 
-SCRIPTS = {("push_button", "floating"): script_push_button}
+def script_push_shelf_forward(rec: Recorder) -> Demo:
+    """Walk up to the cart, put both hands on the near edge of its top board, walk it forward
+    into the target zone (the operator watches the cart and stops in the zone)."""
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+    from hmg_warp.props import DIMS
+
+    env = rec.env
+    cart = env.layout["cart"][0]
+    d = DIMS["cart"]
+    yaw = cart[3]
+    c, s = np.cos(yaw), np.sin(yaw)
+    fwd, side = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
+    edge = np.array([cart[0], cart[1], d["top_z"] + d["base"][2] / 2]) - fwd * d["base"][0] / 2
+    _walk_to(rec, np.r_[(edge - 0.42 * fwd)[:2], yaw])
+    ik = WholeBodyIK(env.robot, IKCfg(), device="cpu")
+    t0 = rec.t
+    rec.hands = np.zeros(2)
+    for site, sgn in (("left_hand", 1.0), ("right_hand", -1.0)):
+        _reach(rec, ik, site, edge - 0.08 * fwd + sgn * 0.18 * side + np.array([0, 0, 0.02]), 1.0)
+    t1 = rec.t
+    zone = env.target_zone[0].numpy().astype(np.float64)
+    for _ in range(int(12 * CONTROL_HZ)):
+        p = env.object_pos("cart")[0].numpy()[:2]
+        left = np.dot(zone - p, fwd[:2])
+        if left < 0.03:
+            break
+        rec.step(command=np.array([min(0.3, 0.6 * left + 0.05), 0.0, 0.0, STAND_HEIGHT_M]))
+    for _ in range(int(1.0 * CONTROL_HZ)):
+        rec.step(command=np.array([0.0, 0.0, 0.0, STAND_HEIGHT_M]))
+    return rec.demo([{"name": "push_left", "eef": "left_hand", "frame": "cart", "start": t0, "end": rec.t},
+                     {"name": "push_right", "eef": "right_hand", "frame": "cart", "start": t1 - 1, "end": rec.t}],
+                    concurrency=[("push_left", "push_right")])
+
+
+SCRIPTS = {("push_button", "floating"): script_push_button,
+           ("push_shelf_forward", "floating"): script_push_shelf_forward}
 
 
 def record(task: str, embodiment: str = "floating", seed: int = 0) -> Demo:

@@ -108,6 +108,7 @@ def _add_shape(spec, body, prim, rel, name, collide):
         f = _friction(prim)
         if f is not None:
             g.friction = [f, 0.005, 0.0001]
+            g.priority = 1  # the prop's material decides against the floor (MuJoCo takes the max otherwise)
     else:
         g.contype = g.conaffinity = 0
         g.group = 2
