@@ -81,8 +81,10 @@ def _top(prop: str) -> float:
 
 # -- success predicates (batched torch over the sim state) ---------------------------------------
 def _lifted(obj: str, above: float):
+    """Lifted ``above`` its support and still upright (a knocked-over box lying on the table
+    raises its origin too; that is not a lift)."""
     def f(env):
-        return env.object_pos(obj)[:, 2] >= env.support_top(obj) + above
+        return (env.object_pos(obj)[:, 2] >= env.support_top(obj) + above) & _upright(env, obj, math.cos(math.radians(30)))
     return f
 
 
@@ -121,7 +123,7 @@ TASKS: dict[str, TaskDef] = {t.name: t for t in (
     TaskDef("box_lift_floor",
             (Placement("box", "box", (1.5, 0.0, 0.0), (0.2, 0.2, 0.3)),),
             (Skill("grasp_left", "left_hand", "box"), Skill("grasp_right", "right_hand", "box")),
-            concurrency=(("grasp_left", "grasp_right"),), success=lambda e: e.object_pos("box")[:, 2] >= 0.35),
+            concurrency=(("grasp_left", "grasp_right"),), success=_lifted("box", 0.35)),
     TaskDef("push_button",
             (Placement("button_panel", "button_panel", (2.0, 0.0, 0.0), (0.2, 0.3, 0.3)),),
             (Skill("press", "right_hand", "button_panel"),), success=_button_pressed),

@@ -99,6 +99,8 @@ def test_success_predicates_on_constructed_states(g1_floating):
     p = env.object_pos("box").clone()
     _set_free(env, "box", p + torch.tensor([0.0, 0.0, 0.2]))
     assert env.success().all()
+    _set_free(env, "box", p + torch.tensor([0.0, 0.0, 0.22]), (0.0, 1.0, 0.0, 0.0))  # upside down on the table
+    assert not env.success().any()
 
     env = tasks.make("push_button", 2, CPU, "floating", robot=g1_floating)
     env.reset()
