@@ -9,7 +9,7 @@ from hmg_warp.kernels import control as _k
 from hmg_warp.robot import BASE_JOINTS, G1
 from hmg_warp.sim import Sim
 
-__all__ = ["FloatingBaseController", "LocomotionPolicy"]
+__all__ = ["FloatingBaseController", "UpperBodyController", "LocomotionPolicy"]
 
 
 def __getattr__(name):  # LocomotionPolicy (torch) loads on first use
@@ -74,3 +74,38 @@ class FloatingBaseController:
         wp.launch(_k.floating_base_track, dim=self.sim.nworld, device=self.sim.device,
                   inputs=[self.command, self.sim.dt_s, self.z_rate_m_s, self._act_pos, self._act_vel],
                   outputs=[self.target, self.sim.ctrl])
+
+
+class UpperBodyController:
+    """Joint targets for the waist and arms with gravity compensation, batched (torch).
+
+    The G1's position actuators are soft (mjlab's gains: kp = armature (2 pi 10 Hz)^2), so an
+    outstretched arm sags by tenths of a radian under its own weight. ``ctrl(q_des)`` offsets
+    each target by the gravity (and Coriolis) torque the joint has to hold, read from
+    mujoco-warp's ``qfrc_bias`` of the last step: q_target = q_des + qfrc_bias / kp, the
+    position-target form of a gravity feed-forward. Returns (N, 17) targets for the waist + arm
+    actuators (robot.group_actuator order).
+    """
+
+    GROUPS = ("waist", "left_arm", "right_arm")
+
+    def __init__(self, robot: G1, sim: Sim):
+        import torch
+
+        self.sim = sim
+        dev = torch.device(wp.device_to_torch(sim.device))
+        m = sim.mjm
+        self.actuators = np.concatenate([robot.group_actuator[g] for g in self.GROUPS])
+        self.dofs = torch.as_tensor(np.concatenate([robot.group_dof[g] for g in self.GROUPS]), device=dev)
+        self.kp = torch.as_tensor(m.actuator_gainprm[self.actuators, 0], dtype=torch.float32, device=dev)
+        lo, hi = robot.joint_limits()
+        q = np.concatenate([robot.group_qpos[g] for g in self.GROUPS])
+        self.lo = torch.as_tensor(lo[q], dtype=torch.float32, device=dev)
+        self.hi = torch.as_tensor(hi[q], dtype=torch.float32, device=dev)
+        self._bias = wp.to_torch(sim.d.qfrc_bias)
+
+    def ctrl(self, q_des):
+        import torch
+
+        offset = self._bias[:, self.dofs] / self.kp
+        return torch.clamp(q_des + offset, self.lo - 0.3, self.hi + 0.3)

@@ -46,7 +46,7 @@ class Recorder:
     """One env of a task on the CPU device, driven by hybrid actions and recorded."""
 
     def __init__(self, task: str, embodiment: str = "floating", seed: int = 0):
-        from hmg_warp.control import FloatingBaseController
+        from hmg_warp.control import FloatingBaseController, UpperBodyController
 
         if embodiment != "floating":
             raise NotImplementedError("embodiment='legged' needs the shipped leg policy (issue 3)")
@@ -56,6 +56,7 @@ class Recorder:
         env, m, r = self.env, self.env.mjm, self.env.robot
         self.base = FloatingBaseController(r, env.sim)
         self.base.reset_from_state()
+        self.arms = UpperBodyController(r, env.sim)
         self.upper_qadr = np.concatenate([r.group_qpos[g] for g in ("waist", "left_arm", "right_arm")])
         self.upper_dof = np.concatenate([r.group_dof[g] for g in ("waist", "left_arm", "right_arm")])
         self.upper_act = np.concatenate([r.group_actuator[g] for g in ("waist", "left_arm", "right_arm")])
@@ -123,9 +124,10 @@ class Recorder:
 
 
 def apply_actions(rec, upper, command, hands):
-    """Hybrid action -> controls, then one control step of physics."""
+    """Hybrid action -> controls (upper body through the gravity-compensating joint
+    controller), then one control step of physics."""
     ctrl = rec.env.sim.d.ctrl.numpy()
-    ctrl[0, rec.upper_act] = upper
+    ctrl[0, rec.upper_act] = rec.arms.ctrl(torch.as_tensor(np.asarray(upper, np.float32))[None])[0].numpy()
     ctrl[0, rec.hand_act] = hands
     rec.env.sim.d.ctrl.assign(ctrl)
     rec.base.set_command(np.asarray(command, np.float32))
@@ -247,7 +249,6 @@ def script_push_shelf_forward(rec: Recorder) -> Demo:
     rec.hands = np.zeros(2)
     for site, sgn in (("left_hand", 1.0), ("right_hand", -1.0)):
         _reach(rec, ik, site, edge - 0.08 * fwd + sgn * 0.18 * side + np.array([0, 0, 0.02]), 1.0)
-    t1 = rec.t
     zone = env.target_zone[0].numpy().astype(np.float64)
     for _ in range(int(12 * CONTROL_HZ)):
         p = env.object_pos("cart")[0].numpy()[:2]
@@ -258,7 +259,7 @@ def script_push_shelf_forward(rec: Recorder) -> Demo:
     for _ in range(int(1.0 * CONTROL_HZ)):
         rec.step(command=np.array([0.0, 0.0, 0.0, STAND_HEIGHT_M]))
     return rec.demo([{"name": "push_left", "eef": "left_hand", "frame": "cart", "start": t0, "end": rec.t},
-                     {"name": "push_right", "eef": "right_hand", "frame": "cart", "start": t1 - 1, "end": rec.t}],
+                     {"name": "push_right", "eef": "right_hand", "frame": "cart", "start": t0, "end": rec.t}],
                     concurrency=[("push_left", "push_right")])
 
 
