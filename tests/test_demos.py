@@ -100,5 +100,6 @@ def test_render_writes_an_mp4(tmp_path):
     from hmg_warp.render import render_demo
 
     f = sorted(SHIPPED.glob("*.hdf5"))[0]
+    T = load(f)[0].num_samples
     n = render_demo(f, tmp_path / "x.mp4", width=160, height=96, every=200)
-    assert n == 4 and (tmp_path / "x.mp4").stat().st_size > 1000
+    assert n == -(-T // 200) and (tmp_path / "x.mp4").stat().st_size > 1000
