@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Demo", "DemoFormatError", "load", "save", "import_robomimic", "FORMAT", "VERSION"]
+__all__ = ["Demo", "DemoFormatError", "load", "save", "import_robomimic", "shipped", "resolve", "FORMAT", "VERSION"]
 
 FORMAT = "hmg_warp.demo"
 VERSION = 1
@@ -120,6 +120,27 @@ class Demo:
                 if a not in names or b not in names:
                     bad(kind, f"pair ({a}, {b}) names a skill that is not in skills")
         return self
+
+
+def shipped() -> dict[str, pathlib.Path]:
+    """The source demos that ship with hmg_warp: name (e.g. ``push_button_floating``) -> file."""
+    here = pathlib.Path(__file__).resolve().parent
+    for folder in (here.parent / "demos", here / "source_demos"):
+        files = sorted(folder.glob("*.hdf5"))
+        if files:
+            return {f.stem: f for f in files}
+    return {}
+
+
+def resolve(demo: str | pathlib.Path) -> pathlib.Path:
+    """A demo file path, or the name of a shipped demo."""
+    p = pathlib.Path(demo)
+    if p.is_file():
+        return p
+    ship = shipped()
+    if str(demo) in ship or p.stem in ship:
+        return ship[str(demo) if str(demo) in ship else p.stem]
+    raise FileNotFoundError(f"demo {demo!r}: no such file and no shipped demo of that name; shipped: {sorted(ship)}")
 
 
 def _get(g, key, where):

@@ -1,6 +1,6 @@
 """Generate demonstrations from one source demo, batched over environments (HumanoidMimicGen).
 
-    python -m hmg_warp.generate --demo demos/push_button_floating.hdf5 --num-envs 4096 --out data/push_button.hdf5
+    python -m hmg_warp.generate --demo push_button_floating --num-envs 4096 --out data/push_button.hdf5
 
 Per batch of environments (all in lockstep, each with its own freshly sampled layout):
 
@@ -74,7 +74,7 @@ def transform_poses(s, s0, a):
 
 @dataclass
 class GenerateCfg:
-    demo: str = "demos/push_button_floating.hdf5"
+    demo: str = "push_button_floating"  # a demo file or the name of a shipped one
     num_envs: int = 64
     num_episodes: int | None = None  # stop after this many successes (default: one batch)
     max_batches: int = 100
@@ -101,7 +101,9 @@ class Generator:
         from hmg_warp.spheres import robot_spheres
 
         self.cfg = cfg
-        demos = load(cfg.demo)
+        from hmg_warp.demos import resolve
+
+        demos = load(resolve(cfg.demo))
         self.src = demos[0]
         if self.src.embodiment != "floating":
             raise NotImplementedError("the legged embodiment needs the leg policy (issue 3); use a floating demo")

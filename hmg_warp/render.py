@@ -55,7 +55,9 @@ def render_demo(path, out, demo_index: int = 0, width: int = 640, height: int = 
     import hmg_warp.tasks as tasks
     from hmg_warp.demos import load
 
-    demos = load(path)
+    from hmg_warp.demos import resolve
+
+    demos = load(resolve(path))
     if not 0 <= demo_index < len(demos):
         raise IndexError(f"demo_index={demo_index}: {path} holds {len(demos)} demos")
     demo = demos[demo_index]
@@ -88,7 +90,7 @@ import tyro  # noqa: E402
 
 @dataclass
 class Args:
-    path: tyro.conf.Positional[str]  # demo file (HDF5)
+    path: tyro.conf.Positional[str]  # demo file (HDF5) or the name of a shipped demo
     out: str = "demo.mp4"
     demo: int = 0
     width: int = 640

@@ -93,6 +93,16 @@ def test_shipped_source_demos_replay_to_success():
             assert replay(d), f"{f.name}: replay does not succeed"
 
 
+def test_shipped_names_resolve():
+    from hmg_warp.demos import resolve, shipped
+
+    names = shipped()
+    assert "push_button_floating" in names
+    assert resolve("push_button_floating") == names["push_button_floating"]
+    with pytest.raises(FileNotFoundError, match="shipped"):
+        resolve("nope")
+
+
 def test_render_writes_an_mp4(tmp_path):
     import os
 

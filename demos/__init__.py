@@ -1,0 +1,1 @@
+"""The shipped source demonstrations (HDF5), installed as hmg_warp.source_demos."""
