@@ -38,38 +38,13 @@ import warp as wp
 
 import hmg_warp.tasks as tasks
 from hmg_warp.demos import Demo, load, save
-from hmg_warp.locomotion import quat_rotate
+from hmg_warp.poses import mats_to_quat, transform_poses
 from hmg_warp.robot import STAND_HEIGHT_M
 from hmg_warp.sim import SimCfg
 
-__all__ = ["GenerateCfg", "Generator", "generate"]
+__all__ = ["GenerateCfg", "Generator", "generate", "transform_poses"]
 
 CONTROL_HZ = 50.0
-
-
-def _qmul(a, b):
-    w1, x1, y1, z1 = a.unbind(-1)
-    w2, x2, y2, z2 = b.unbind(-1)
-    return torch.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
-
-
-def _qconj(q):
-    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], device=q.device, dtype=q.dtype)
-
-
-def transform_poses(s, s0, a):
-    """T = s inv(s0) a for poses (..., 7) [pos, quat wxyz]; s, s0 (N, 7), a (N, T, 7) or (N, 7)."""
-    rel = _qmul(s[:, 3:], _qconj(s0[:, 3:]))
-    squeeze = a.dim() == 2
-    a = a[:, None] if squeeze else a
-    n, T = a.shape[:2]
-    relT = rel[:, None].expand(n, T, 4).reshape(-1, 4)
-    d = (a[..., :3] - s0[:, None, :3]).reshape(-1, 3)
-    p = s[:, None, :3] + quat_rotate(relT, d).view(n, T, 3)
-    q = _qmul(relT, a[..., 3:].reshape(-1, 4)).view(n, T, 4)
-    out = torch.cat([p, q], -1)
-    return out[:, 0] if squeeze else out
 
 
 @dataclass
@@ -124,6 +99,10 @@ class Generator:
         self.upper_act = np.concatenate([r.group_actuator[g] for g in ("waist", "left_arm", "right_arm")])
         self.hand_act = np.array([r.group_actuator["left_hand"][0], r.group_actuator["right_hand"][0]])
         self.upper_dof = np.concatenate([r.group_dof[g] for g in ("waist", "left_arm", "right_arm")])
+        # The same index tables as device tensors, built once (the control loop indexes with them).
+        t = lambda a: torch.as_tensor(a, dtype=torch.long, device=self.dev)  # noqa: E731
+        self.upper_qadr_t, self.upper_dof_t = t(self.upper_qadr), t(self.upper_dof)
+        self.upper_act_t, self.hand_act_t = t(self.upper_act), t(self.hand_act)
         self.layers = self._layers()
         self.src_cmd_eef = self._commanded_eef()
 
@@ -161,12 +140,9 @@ class Generator:
         nrb = env.robot.model.nbody
         geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] >= nrb and m.geom_contype[g]]
         gx = env.sim.d.geom_xpos.numpy()[:, geoms]
-        gm = env.sim.d.geom_xmat.numpy()[:, geoms].reshape(-1, 3, 3)
+        quat = mats_to_quat(env.sim.d.geom_xmat.numpy()[:, geoms])
         import mujoco
 
-        quat = np.zeros((gm.shape[0], 4))
-        for i in range(gm.shape[0]):  # host conversion once per batch (setup, not the hot path)
-            mujoco.mju_mat2Quat(quat[i], gm[i].reshape(-1))
         half = np.array([m.geom_size[g] if int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_BOX)
                          else np.full(3, m.geom_rbound[g] * 0.75) for g in geoms])
         N = env.num_envs
@@ -181,9 +157,8 @@ class Generator:
 
     def _apply(self, upper, hands, cmd):
         ctrl = wp.to_torch(self.env.sim.d.ctrl)
-        ua = torch.as_tensor(self.upper_act, device=self.dev)
-        ctrl[:, ua] = self.arms.ctrl(upper.float())
-        ctrl[:, torch.as_tensor(self.hand_act, device=self.dev)] = hands.float()
+        ctrl[:, self.upper_act_t] = self.arms.ctrl(upper.float())
+        ctrl[:, self.hand_act_t] = hands.float()
         self.base.set_command(wp.from_torch(cmd.float().contiguous()))
         self.env.sim.step()
 
@@ -198,7 +173,7 @@ class Generator:
         self.base.reset_from_state()
         ok = torch.ones(N, dtype=torch.bool, device=dev)
         rec = _Recorder(self, N)
-        upper = env.qpos[:, torch.as_tensor(self.upper_qadr, device=dev)].clone()
+        upper = env.qpos[:, self.upper_qadr_t].clone()
         hands = torch.full((N, 2), 0.02, device=dev)
         hold = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=dev).expand(N, 4)
         stats = {}
@@ -237,7 +212,7 @@ class Generator:
                                               .expand(N, end - start, 7)) for e in eefs}
             q_now = env.qpos[:, : env.robot.nq].clone()
             q_cmd = q_now.clone()
-            q_cmd[:, torch.as_tensor(self.upper_qadr, device=dev)] = upper
+            q_cmd[:, self.upper_qadr_t] = upper
             sol = self.ik.solve(q_cmd.cpu().numpy(), {e: {"pose": targets_all[e][:, 0].cpu().numpy().astype(np.float64),
                                                           "rot_weight": 0.0} for e in eefs},
                                 free=cfg.track_groups, world=world, env=np.arange(N))
@@ -258,7 +233,7 @@ class Generator:
                 self._apply(upper, hands, hold)
             # 4. skill adaptation, step by step.
             q_track = q_cmd.clone()
-            q_track[:, torch.as_tensor(self.upper_qadr, device=dev)] = upper
+            q_track[:, self.upper_qadr_t] = upper
             corr = {e: torch.zeros(N, 3, device=dev) for e in eefs}
             sites = {e: env.robot.site_id(e) for e in eefs}
             site_xpos = wp.to_torch(env.sim.d.site_xpos)
@@ -272,7 +247,7 @@ class Generator:
                     corr[e] = (corr[e] + cfg.correction_gain * err).clamp(-cfg.correction_max_m, cfg.correction_max_m)
                     tg[e] = torch.cat([want[:, :3] + corr[e], want[:, 3:]], 1).contiguous()
                 q_track, _, _ = self.ik.track(q_track.contiguous(), tg, free=cfg.track_groups)
-                upper = q_track[:, torch.as_tensor(self.upper_qadr, device=dev)]
+                upper = q_track[:, self.upper_qadr_t]
                 hands = torch.as_tensor(src.hands[start + t], dtype=torch.float32, device=dev).expand(N, 2)
                 cmd = torch.as_tensor(src.base_command[start + t], dtype=torch.float32, device=dev).expand(N, 4)
                 noisy = upper + cfg.action_noise_rad * torch.randn_like(upper) if cfg.action_noise_rad else upper
@@ -308,13 +283,13 @@ class _Recorder:
         g, env = self.g, self.g.env
         d = env.sim.d
         qpos, qvel = env.qpos, env.qvel
-        self.rows["joint_pos"].append(qpos[:, torch.as_tensor(g.upper_qadr, device=g.dev)].cpu().numpy())
-        self.rows["joint_vel"].append(qvel[:, torch.as_tensor(g.upper_dof, device=g.dev)].cpu().numpy())
+        self.rows["joint_pos"].append(qpos[:, g.upper_qadr_t].cpu().numpy())
+        self.rows["joint_vel"].append(qvel[:, g.upper_dof_t].cpu().numpy())
         self.rows["base_pose"].append(g._base_pose().cpu().numpy())
         xpos = d.site_xpos.numpy()
         xmat = d.site_xmat.numpy()
         for k, s in enumerate(("left_hand", "right_hand")):
-            self.rows[s].append(np.concatenate([xpos[:, self.sites[k]], _mats_to_quat(xmat[:, self.sites[k]])], 1))
+            self.rows[s].append(np.concatenate([xpos[:, self.sites[k]], mats_to_quat(xmat[:, self.sites[k]])], 1))
         for name in self.objects:
             self.objects[name].append(torch.cat([env.object_pos(name), env.object_quat(name)], 1).cpu().numpy())
         self.rows["upper_body"].append(upper.cpu().numpy())
@@ -338,21 +313,6 @@ class _Recorder:
                             init_mocap_quat=None if self.init_mocap[1] is None else self.init_mocap[1][e],
                             control_hz=CONTROL_HZ))
         return out
-
-
-def _mats_to_quat(m: np.ndarray) -> np.ndarray:
-    """(N, 9) rotation matrices -> (N, 4) wxyz (vectorised, Shepperd's method)."""
-    m = m.reshape(-1, 3, 3)
-    t = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    w = np.sqrt(np.maximum(0.0, 1.0 + t)) / 2
-    x = np.sqrt(np.maximum(0.0, 1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2])) / 2
-    y = np.sqrt(np.maximum(0.0, 1.0 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2])) / 2
-    z = np.sqrt(np.maximum(0.0, 1.0 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2])) / 2
-    x = np.copysign(x, m[:, 2, 1] - m[:, 1, 2])
-    y = np.copysign(y, m[:, 0, 2] - m[:, 2, 0])
-    z = np.copysign(z, m[:, 1, 0] - m[:, 0, 1])
-    q = np.stack([w, x, y, z], 1)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 def generate(cfg: GenerateCfg) -> dict:

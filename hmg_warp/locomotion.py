@@ -28,32 +28,14 @@ import pathlib
 import numpy as np
 import torch
 
+from hmg_warp.poses import quat_rotate_inv
 from hmg_warp.robot import G1, STAND_HEIGHT_M
 
-__all__ = ["ObsLayout", "LocomotionPolicy", "quat_rotate", "quat_rotate_inv", "yaw_of",
-           "SHIPPED_POLICY", "COMMAND_NAMES", "FRAME_DIM"]
+__all__ = ["ObsLayout", "LocomotionPolicy", "SHIPPED_POLICY", "COMMAND_NAMES", "FRAME_DIM"]
 
 COMMAND_NAMES = ("vx", "vy", "yaw_rate", "z")
 FRAME_DIM = 3 + 3 + 29 + 29 + 12 + 4
 SHIPPED_POLICY = pathlib.Path(__file__).parent / "policies" / "g1_locomotion.pt"
-
-
-def quat_rotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Rotate ``v`` (N, 3) by unit quaternions ``q`` (N, 4, wxyz)."""
-    w, u = q[:, :1], q[:, 1:]
-    return v * (2.0 * w * w - 1.0) + 2.0 * w * torch.cross(u, v, dim=-1) + 2.0 * u * (u * v).sum(-1, keepdim=True)
-
-
-def quat_rotate_inv(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """Rotate ``v`` (N, 3) by the inverse of ``q`` (N, 4, wxyz)."""
-    w, u = q[:, :1], q[:, 1:]
-    return v * (2.0 * w * w - 1.0) - 2.0 * w * torch.cross(u, v, dim=-1) + 2.0 * u * (u * v).sum(-1, keepdim=True)
-
-
-def yaw_of(q: torch.Tensor) -> torch.Tensor:
-    """Heading angle (N,) of quaternions (N, 4, wxyz)."""
-    w, x, y, z = q.unbind(-1)
-    return torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 class ObsLayout:

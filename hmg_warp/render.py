@@ -23,6 +23,8 @@ __all__ = ["render_demo", "demo_qpos"]
 
 def demo_qpos(env, demo) -> np.ndarray:
     """(T, nq) scene configurations of a demo in a task env's model (one world)."""
+    from hmg_warp.poses import yaw_quat
+
     m, robot = env.mjm, env.robot
     T = demo.num_samples
     q = np.tile(demo.init_qpos, (T, 1)) if demo.init_qpos.shape[0] == m.nq else np.tile(m.qpos0, (T, 1))
@@ -32,7 +34,7 @@ def demo_qpos(env, demo) -> np.ndarray:
     x, y, yaw, z = demo.base_pose.T
     if robot.embodiment == "legged":
         q[:, 0], q[:, 1], q[:, 2] = x, y, z
-        q[:, 3:7] = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
+        q[:, 3:7] = yaw_quat(yaw)
     else:
         for n, v in (("base_x", x), ("base_y", y), ("base_z", z), ("base_yaw", yaw)):
             q[:, m.joint(n).qposadr[0]] = v

@@ -24,6 +24,7 @@ import warp as wp
 
 import hmg_warp.tasks as tasks
 from hmg_warp.demos import Demo, save
+from hmg_warp.poses import mats_to_quat
 from hmg_warp.robot import STAND_HEIGHT_M
 from hmg_warp.sim import SimCfg
 
@@ -31,15 +32,6 @@ __all__ = ["Recorder", "replay", "record", "SCRIPTS"]
 
 CONTROL_HZ = 50.0
 SUBSTEPS = 4
-
-
-def _quat_of_mats(mats: np.ndarray) -> np.ndarray:
-    import mujoco
-
-    out = np.zeros((mats.shape[0], 4))
-    for i, m in enumerate(mats):  # a handful of sites per step on the host (recording only)
-        mujoco.mju_mat2Quat(out[i], m.reshape(-1).astype(np.float64))
-    return out
 
 
 class Recorder:
@@ -99,7 +91,7 @@ class Recorder:
         self.rows["joint_vel"].append(d_np["qvel"][self.upper_dof].copy())
         self.rows["base_pose"].append(self.base_pose())
         xpos, xmat = d.site_xpos.numpy()[0], d.site_xmat.numpy()[0]
-        quats = _quat_of_mats(xmat[self.sites])
+        quats = mats_to_quat(xmat[self.sites])
         for k, s in enumerate(("left_hand", "right_hand")):
             self.rows[s].append(np.r_[xpos[self.sites[k]], quats[k]])
         bx, bq = d.xpos.numpy()[0], d.xquat.numpy()[0]

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from hmg_warp.locomotion import quat_rotate
+from hmg_warp.poses import quat_rotate, quat_rotate_inv, yaw_quat
 from hmg_warp.props import DIMS, prop_path
 from hmg_warp.robot import G1, STAND_HEIGHT_M
 from hmg_warp.scene import g1_scene_spec
@@ -118,7 +118,6 @@ def _box_in_shelf(env):
 
 
 _LIFT = 0.15  # target lift above the support [m]
-_box = Skill
 TASKS: dict[str, TaskDef] = {t.name: t for t in (
     TaskDef("box_lift_floor",
             (Placement("box", "box", (1.5, 0.0, 0.0), (0.2, 0.2, 0.3)),),
@@ -173,10 +172,6 @@ TASKS: dict[str, TaskDef] = {t.name: t for t in (
 def names() -> list[str]:
     """The nine task ids."""
     return list(TASKS)
-
-
-def _quat_z(yaw: np.ndarray) -> np.ndarray:
-    return np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], -1)
 
 
 class TaskEnv:
@@ -261,7 +256,7 @@ class TaskEnv:
         r = layout["robot"]
         if self.embodiment == "legged":
             q[:, 0:3] = r[:, 0:3]
-            q[:, 3:7] = _quat_z(r[:, 3])
+            q[:, 3:7] = yaw_quat(r[:, 3])
         else:
             for i, n in enumerate(("base_x", "base_y", "base_z")):
                 q[:, m.joint(n).qposadr[0]] = r[:, i]
@@ -273,11 +268,11 @@ class TaskEnv:
             b = self.body_id[p.name]
             if m.body_mocapid[b] >= 0:
                 mpos[:, m.body_mocapid[b]] = pose[:, :3]
-                mquat[:, m.body_mocapid[b]] = _quat_z(pose[:, 3])
+                mquat[:, m.body_mocapid[b]] = yaw_quat(pose[:, 3])
             else:
                 a = self._free_adr(p.name)
                 q[:, a:a + 3] = pose[:, :3]
-                q[:, a + 3:a + 7] = _quat_z(pose[:, 3])
+                q[:, a + 3:a + 7] = yaw_quat(pose[:, 3])
         ctrl = np.tile(self._stand_ctrl(), (N, 1))
         if self.embodiment == "floating":
             names = [m.actuator(i).name for i in range(m.nu)]
@@ -314,8 +309,6 @@ class TaskEnv:
 
     def local_pos(self, name: str, frame: str) -> torch.Tensor:
         """Position of ``name`` in the frame of prop ``frame``."""
-        from hmg_warp.locomotion import quat_rotate_inv
-
         return quat_rotate_inv(self.object_quat(frame), self.object_pos(name) - self.object_pos(frame))
 
     def support_top(self, name: str) -> torch.Tensor:

@@ -19,7 +19,8 @@ import torch
 import warp as wp
 from tensordict import TensorDict
 
-from hmg_warp.locomotion import FRAME_DIM, ObsLayout, quat_rotate, quat_rotate_inv, yaw_of
+from hmg_warp.locomotion import FRAME_DIM, ObsLayout
+from hmg_warp.poses import quat_rotate, quat_rotate_inv, yaw_of
 from hmg_warp.robot import G1, STAND_HEIGHT_M
 from hmg_warp.scene import g1_scene
 from hmg_warp.sim import Sim, SimCfg

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from hmg_warp.generate import GenerateCfg, _mats_to_quat, generate, transform_poses
+from hmg_warp.generate import GenerateCfg, generate
+from hmg_warp.poses import mats_to_quat, transform_poses
 
 
 def _pose_mat(p):
@@ -32,7 +33,7 @@ def test_mats_to_quat_matches_mujoco():
     q = rng.normal(size=(64, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     mats = np.stack([np.array([mujoco.mju_quat2Mat(m := np.zeros(9), qq), m][1]) for qq in q])
-    got = _mats_to_quat(mats)
+    got = mats_to_quat(mats)
     np.testing.assert_allclose(np.abs((got * q).sum(1)), 1.0, atol=1e-9)  # same rotation (q ~ -q)
 
 
