@@ -46,3 +46,14 @@ def random_upper_body(robot, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.nd
     q = stand.copy()
     q[:, adr] = rng.uniform(lo[adr], hi[adr], (n, len(adr)))
     return stand, q, adr
+
+
+def save_json(rows: dict, out: str | None, show: bool = False):
+    """Write a benchmark's figures to ``out`` (when given); ``show`` also prints them."""
+    import json
+
+    if show:
+        print(json.dumps(rows, indent=1))
+    if out:
+        with open(out, "w") as f:
+            json.dump(rows, f, indent=2)

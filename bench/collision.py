@@ -12,13 +12,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 
 import numpy as np
 import warp as wp
-from _common import random_upper_body, time_graph
+from _common import random_upper_body, time_graph, save_json
 
 
 @wp.kernel
@@ -136,9 +135,7 @@ def main():
     print(f"{'numpy brute force, 1 core (scaled to B)':<52}{cpu_s * 1e3:>8.1f} ms  (x{cpu_s / t_query:.0f})")
     print(f"target <= 1 ms: {'PASS' if t_query <= 1e-3 else 'FAIL'}; fit <= 10 s: "
           f"{'PASS' if fit_s <= 10 else 'FAIL'}; check err {err:.1e} m")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=2)
+    save_json(res, args.out)
 
 
 if __name__ == "__main__":

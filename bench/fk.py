@@ -9,7 +9,6 @@ and >= 20x faster than mj_kinematics on one CPU core, both measured in this run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -17,7 +16,7 @@ import time
 import mujoco
 import numpy as np
 import warp as wp
-from _common import time_graph
+from _common import time_graph, save_json
 
 
 def random_qpos(robot, n, seed=0):
@@ -94,9 +93,7 @@ def main():
     print(f"{'speed-up vs one core':<44}{cpu_batch_s / fk_s:>10.0f} x")
     print(f"target: <= 1 ms -> {'PASS' if fk_s <= 1e-3 else 'FAIL'}; >= 20x -> "
           f"{'PASS' if cpu_batch_s / fk_s >= 20 else 'FAIL'}; spot check err {err:.1e} m")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=2)
+    save_json(res, args.out)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ Success everywhere is judged by MuJoCo FK of the returned configurations (2 mm, 
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import tempfile
 import time
@@ -23,7 +22,7 @@ import time
 import mujoco
 import numpy as np
 import warp as wp
-from _common import random_upper_body
+from _common import random_upper_body, save_json
 
 
 def targets_from(robot, q):
@@ -250,9 +249,7 @@ def main():
             print(f"{name:<44}{res[tk]:>9.2f} ms{s:>10}")
     if "newton_error" in res:
         print("newton baseline failed:", res["newton_error"])
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=2)
+    save_json(res, args.out)
 
 
 if __name__ == "__main__":

@@ -12,11 +12,11 @@ success rates of the planner and of the straight line (the DexMimicGen+ behaviou
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
 import warp as wp
+from _common import save_json
 
 
 def table_scene(rng):
@@ -103,10 +103,7 @@ def main():
     r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)
     rows["base"] = {"planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
                     "straight_ms": 1e3 * tb0, "straight_success": float(r0.success.mean()), "target_ms": 20.0}
-    print(json.dumps(rows, indent=1))
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump(rows, f, indent=1)
+    save_json(rows, a.out, show=True)
 
 
 if __name__ == "__main__":

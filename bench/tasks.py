@@ -9,10 +9,10 @@ baseline in the same run. Target: >= 1M env-steps/s per scene on an H100/H200.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import warp as wp
+from _common import save_json
 
 
 def rate(sim, steps: int) -> float:
@@ -54,10 +54,7 @@ def main():
         print(f"{name:24s} {rows[name]:12,.0f} env-steps/s  ({rows[name] / rows['g1_alone']:.2f} x G1 alone)",
               flush=True)
         del env
-    print(json.dumps(rows, indent=1))
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump(rows, f, indent=1)
+    save_json(rows, a.out, show=True)
 
 
 if __name__ == "__main__":

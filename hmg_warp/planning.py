@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 import warp as wp
 
@@ -181,7 +182,7 @@ class _Sampler:
                                   float(cfg.collision_weight)],
                           outputs=[self.traj_min, self.traj_score, self.traj_ok])
                 wp.launch(_k.select_best, dim=self.B, device=d,
-                          inputs=[self.traj_min, self.traj_score, self.traj_ok, self.coeffs, 0],
+                          inputs=[self.traj_min, self.traj_score, self.traj_ok, self.coeffs],
                           outputs=[self.best_score, self.best_ok, self.best_min, self.mean])
         return self.mean.numpy(), self.best_ok.numpy().astype(bool), self.best_min.numpy(), self.best_score.numpy()
 
@@ -211,7 +212,7 @@ def _levers(collision, qadr) -> np.ndarray | float:
         root = int(m.body_rootid[1]) if m.nbody > 1 else 0
         return reach_from(root) + 0.05
     out = []
-    slide = int(__import__("mujoco").mjtJoint.mjJNT_SLIDE)
+    slide = int(mujoco.mjtJoint.mjJNT_SLIDE)
     for a in qadr:
         j = int(np.nonzero(m.jnt_qposadr == a)[0][0])
         if int(m.jnt_type[j]) == slide:

@@ -174,11 +174,11 @@ def score_paths(min_dist: wp.array(dtype=float), cost: wp.array(dtype=float), vi
 
 @wp.kernel
 def select_best(traj_min: wp.array2d(dtype=float), traj_score: wp.array2d(dtype=float),
-                traj_ok: wp.array2d(dtype=int), coeffs: wp.array4d(dtype=float), k_offset: int,
+                traj_ok: wp.array2d(dtype=int), coeffs: wp.array4d(dtype=float),
                 best_score: wp.array(dtype=float), best_ok: wp.array(dtype=int), best_min: wp.array(dtype=float),
                 mean: wp.array3d(dtype=float)):
     """Keep, per problem, the best candidate so far: feasible before infeasible, then by score
-    (infeasible ones by the largest clearance). Samples k_offset.. of a chunk."""
+    (infeasible ones by the largest clearance), over one chunk of samples."""
     b = wp.tid()
     K = traj_score.shape[1]
     pick = int(-1)

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import warp as wp
 
 from conftest import CPU
 from hmg_warp.collision import SphereCollision, World

@@ -237,7 +237,6 @@ def play(args: Play) -> dict:
     renderer = _Video(env, args.video) if args.video else None
     fallen = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
     err_sum = torch.zeros(env.num_envs, 4, device=env.device)
-    win_sum = torch.zeros(env.num_envs, 2, device=env.device)
     win_err = torch.zeros(env.num_envs, 2, device=env.device)
     n_win = 0
     vel_hist = []
