@@ -1,6 +1,6 @@
 """Generate demonstrations from one source demo, batched over environments (HumanoidMimicGen).
 
-    python -m hmg_warp.generate --demo push_button_floating --num-envs 4096 --out data/push_button.hdf5
+    python -m hmg_warp.generate --task push_button --num-envs 4096 --num-demos 1000 --out data/push_button
 
 Per batch of environments (all in lockstep, each with its own freshly sampled layout):
 
@@ -15,48 +15,67 @@ Per batch of environments (all in lockstep, each with its own freshly sampled la
    motion there, executed as joint targets;
 4. skill adaptation: for every step t of the segment, T_t[e] = s[f] inv(s0[f]) a_t[e] is tracked
    by the IK fast path (torso + arms, warm-started), hands and base commands replayed as
-   recorded (optionally with action noise);
-5. the task's success predicate decides; successful episodes are written in the demo format
-   (robomimic's HDF5 layout), failed ones discarded.
+   recorded (optionally with motion noise: a + eps executed, a stored);
+5. the task's success predicate decides; successful episodes are written as they finish
+   (:mod:`hmg_warp.datasets`: LeRobot v3 or robomimic HDF5), failed ones are counted by reason.
 
-a_t[e] are the source's achieved hand poses; joint targets go through the gravity-compensating
-:class:`~hmg_warp.control.UpperBodyController`, and the tracker adds a small integral
-correction on the measured hand position error (what is left of tracking errors). This version drives the floating
-embodiment (the legged one needs the leg policy of issue 3); one layer of skills per task is
-exercised by the shipped demos. Nothing loops over environments in Python.
+``--method dexmimicgen_plus`` is the paper's baseline: IK without collisions with the torso and
+arms free, a straight line to the base goal, linear joint interpolation to the IK solution, no
+planning. a_t[e] are the source's achieved hand poses; joint targets go through the
+gravity-compensating :class:`~hmg_warp.control.UpperBodyController`, and the tracker adds a small
+integral correction on the measured hand position error. This version drives the floating
+embodiment (the legged one needs the trained leg policy of issue 3). Nothing loops over
+environments in Python; every episode is recorded on the device and copied to the host once,
+when its batch ends.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 import pathlib
+import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
+from typing import Iterator, Literal
 
 import numpy as np
 import torch
 import warp as wp
 
 import hmg_warp.tasks as tasks
-from hmg_warp.demos import Demo, load, save
-from hmg_warp.poses import mats_to_quat, transform_poses
+from hmg_warp.demos import Demo, DemoFormatError, load, resolve, shipped
+from hmg_warp.poses import mats_to_quat, transform_poses, yaw_of
 from hmg_warp.robot import STAND_HEIGHT_M
 from hmg_warp.sim import SimCfg
 
-__all__ = ["GenerateCfg", "Generator", "generate", "transform_poses"]
+__all__ = ["GenerateCfg", "Generator", "Batch", "generate", "stream", "transform_poses", "FAILURES", "source_demo"]
 
 CONTROL_HZ = 50.0
+# Why an attempt was discarded (the first reason that applies); index 0 is success.
+FAILURES = ("base_plan_failed", "base_not_reached", "ik_exhausted", "arm_plan_failed", "fell", "physics_unstable",
+            "task_failed")
+_REASON = {n: i + 1 for i, n in enumerate(FAILURES)}
 
 
 @dataclass
 class GenerateCfg:
-    demo: str = "push_button_floating"  # a demo file or the name of a shipped one
-    num_envs: int = 64
-    num_episodes: int | None = None  # stop after this many successes (default: one batch)
-    max_batches: int = 100
-    out: str = "data/generated.hdf5"
+    task: str = "push_button"  # a task of hmg_warp.tasks.names(), or "all"
+    demo: str | None = None  # source demo file or shipped name (default: the shipped one of task + embodiment)
+    num_envs: int = 8
+    num_demos: int = 8  # successful demos to write per task
+    out: str = "data/generated"  # output folder (one sub-folder per task with --task all)
+    format: Literal["lerobot", "hdf5"] = "lerobot"
     device: str | None = None
     seed: int = 0
-    action_noise_rad: float = 0.0  # executed upper-body targets + N(0, sigma^2); stored without
+    embodiment: Literal["floating", "legged"] = "floating"
+    method: Literal["hmg", "dexmimicgen_plus"] = "hmg"
+    motion_noise: float = 0.01  # rad, sigma of the noise on executed upper-body targets (stored noise-free); 0 = off
+    init_noise: bool = True  # sample the robot's start pose around the nominal one (off: the nominal pose)
+    max_attempts: int | None = None  # stop after this many attempts (default: 20 x num-demos, at least one batch)
+    resume: bool = False  # continue the dataset in --out up to --num-demos
+    progress: bool = True
     base_samples: int = 64
     arm_samples: int = 64
     settle_s: float = 0.5
@@ -67,30 +86,94 @@ class GenerateCfg:
     correction_max_m: float = 0.08
     max_walk_s: float = 15.0
 
+    def validate(self):
+        """Raise ValueError naming the bad option and the fix."""
+        known = tasks.names()
+        if self.task != "all" and self.task not in known:
+            raise ValueError(f"--task {self.task!r}: unknown; tasks are {known} or 'all'")
+        for name in ("num_envs", "num_demos", "base_samples", "arm_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
+        if self.max_attempts is not None and self.max_attempts < 1:
+            raise ValueError(f"--max-attempts {self.max_attempts}: must be >= 1")
+        if self.motion_noise < 0:
+            raise ValueError(f"--motion-noise {self.motion_noise}: must be >= 0 (0 turns it off)")
+        if self.embodiment == "legged":
+            raise NotImplementedError("--embodiment legged: the generator needs the trained leg policy (issue 3), "
+                                      "which is not shipped yet; use --embodiment floating")
+        return self
+
+
+def source_demo(task: str, embodiment: str, demo: str | None = None) -> pathlib.Path:
+    """The source demo file for ``task``: ``demo`` (a file or shipped name), else the shipped
+    ``<task>_<embodiment>`` demo."""
+    if demo is not None:
+        return resolve(demo)
+    ship = shipped()
+    name = f"{task}_{embodiment}"
+    if name not in ship:
+        raise FileNotFoundError(f"--task {task}: no shipped {embodiment} source demo (shipped: {sorted(ship)}); "
+                                "record one (hmg_warp.teleop) and pass --demo FILE")
+    return ship[name]
+
+
+@dataclass
+class Batch:
+    """One finished batch: per env success and failure reason (0 = success, else 1 + index in
+    FAILURES), and every recorded stream as (N, T, ...) tensors on the generator's device."""
+
+    success: torch.Tensor
+    reason: torch.Tensor
+    data: dict[str, torch.Tensor]
+    skills: list[dict]
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+class _Clock:
+    """Wall time per phase; synchronises the device at phase boundaries so GPU work is billed
+    to the phase that launched it."""
+
+    def __init__(self, device):
+        self.device, self.t = device, {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        wp.synchronize_device(self.device)
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            wp.synchronize_device(self.device)
+            self.t[name] = self.t.get(name, 0.0) + time.perf_counter() - t0
+
 
 class Generator:
-    def __init__(self, cfg: GenerateCfg):
+    def __init__(self, cfg: GenerateCfg, demo_path=None):
         from hmg_warp.collision import SphereCollision
         from hmg_warp.control import FloatingBaseController, UpperBodyController
         from hmg_warp.ik import IKCfg, WholeBodyIK
         from hmg_warp.spheres import robot_spheres
 
         self.cfg = cfg
-        from hmg_warp.demos import resolve
-
-        demos = load(resolve(cfg.demo))
+        path = pathlib.Path(demo_path) if demo_path else source_demo(cfg.task, cfg.embodiment, cfg.demo)
+        demos = load(path)
         self.src = demos[0]
         if self.src.embodiment != "floating":
-            raise NotImplementedError("the legged embodiment needs the leg policy (issue 3); use a floating demo")
+            raise NotImplementedError(f"{path}: a legged demo; the legged embodiment needs the leg policy "
+                                      "(issue 3); use a floating demo")
+        if cfg.task != "all" and self.src.task != cfg.task:
+            raise ValueError(f"--demo {path}: a {self.src.task!r} demo, not {cfg.task!r}; pass a demo of that task")
         if not self.src.skills:
-            raise ValueError(f"demo {cfg.demo}: no skill segmentation")
+            raise DemoFormatError(f"{path}: skills: no skill segmentation; annotate the demo's skills first")
         self.env = tasks.make(self.src.task, cfg.num_envs, cfg.device, "floating", seed=cfg.seed,
                               sim_cfg=SimCfg(nworld=cfg.num_envs, device=cfg.device, substeps=4, nconmax=128,
                                              njmax=512))
         env = self.env
         self.dev = env.device
         self.wdev = env.sim.device
+        self.clock = _Clock(self.wdev)
         r = env.robot
+        self.props = [p.name for p in env.task.placements]
         self.base = FloatingBaseController(r, env.sim)
         self.arms = UpperBodyController(r, env.sim)
         self.col = SphereCollision(r, robot_spheres(r, device=self.wdev), device=self.wdev, num_envs=cfg.num_envs)
@@ -99,41 +182,29 @@ class Generator:
         self.upper_act = np.concatenate([r.group_actuator[g] for g in ("waist", "left_arm", "right_arm")])
         self.hand_act = np.array([r.group_actuator["left_hand"][0], r.group_actuator["right_hand"][0]])
         self.upper_dof = np.concatenate([r.group_dof[g] for g in ("waist", "left_arm", "right_arm")])
+        m = env.mjm
+        self.base_qadr = np.array([int(m.joint(n).qposadr[0]) for n in ("base_x", "base_y", "base_yaw", "base_z")])
         # The same index tables as device tensors, built once (the control loop indexes with them).
         t = lambda a: torch.as_tensor(a, dtype=torch.long, device=self.dev)  # noqa: E731
         self.upper_qadr_t, self.upper_dof_t = t(self.upper_qadr), t(self.upper_dof)
-        self.upper_act_t, self.hand_act_t = t(self.upper_act), t(self.hand_act)
+        self.upper_act_t, self.hand_act_t, self.base_qadr_t = t(self.upper_act), t(self.hand_act), t(self.base_qadr)
+        self.site_t = t([r.site_id(s) for s in ("left_hand", "right_hand")])
+        self.body_t = t([env.body_id[p] for p in self.props])
         self.layers = self._layers()
-        self.src_cmd_eef = self._commanded_eef()
 
     # -- source demo ------------------------------------------------------------------------
     def _layers(self):
-        """Skills grouped by start step: [(start, end, frame, [eef...])]."""
+        """Skills grouped by start step: [(start, end, frame, [skill...])]."""
         by = {}
         for s in self.src.skills:
             by.setdefault(int(s["start"]), []).append(s)
-        out = []
-        for start in sorted(by):
-            group = by[start]
-            out.append((start, max(int(s["end"]) for s in group), group[0]["frame"], [s["eef"] for s in group]))
-        return out
-
-    def _commanded_eef(self) -> dict[str, np.ndarray]:
-        """Hand poses of the commanded postures (recorded joint targets on the recorded base)."""
-        from hmg_warp.kinematics import fk_sites
-
-        r, d = self.env.robot, self.src
-        q = np.tile(r.stand_qpos(), (d.num_samples, 1))
-        q[:, self.upper_qadr] = d.upper_body
-        m = r.model
-        for i, n in enumerate(("base_x", "base_y", "base_yaw", "base_z")):
-            q[:, m.joint(n).qposadr[0]] = d.base_pose[:, i]
-        pos, quat = fk_sites(r, q, device="cpu")
-        return {e: np.c_[pos[:, r.site_id(e)], quat[:, r.site_id(e)]] for e in ("left_hand", "right_hand")}
+        return [(start, max(int(s["end"]) for s in by[start]), by[start][0]["frame"], by[start]) for start in sorted(by)]
 
     # -- helpers ----------------------------------------------------------------------------
     def _world(self):
         """The props of every env as collision boxes (their box geoms; other shapes by their boxes)."""
+        import mujoco
+
         from hmg_warp.collision import World
 
         m, env = self.env.mjm, self.env
@@ -141,8 +212,6 @@ class Generator:
         geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] >= nrb and m.geom_contype[g]]
         gx = env.sim.d.geom_xpos.numpy()[:, geoms]
         quat = mats_to_quat(env.sim.d.geom_xmat.numpy()[:, geoms])
-        import mujoco
-
         half = np.array([m.geom_size[g] if int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_BOX)
                          else np.full(3, m.geom_rbound[g] * 0.75) for g in geoms])
         N = env.num_envs
@@ -150,34 +219,54 @@ class Generator:
                           device=self.wdev)
 
     def _base_pose(self) -> torch.Tensor:
-        q = self.env.qpos
-        m = self.env.mjm
-        a = [int(m.joint(n).qposadr[0]) for n in ("base_x", "base_y", "base_yaw", "base_z")]
-        return q[:, a]
+        return self.env.qpos[:, self.base_qadr_t]
 
     def _apply(self, upper, hands, cmd):
         ctrl = wp.to_torch(self.env.sim.d.ctrl)
         ctrl[:, self.upper_act_t] = self.arms.ctrl(upper.float())
         ctrl[:, self.hand_act_t] = hands.float()
         self.base.set_command(wp.from_torch(cmd.float().contiguous()))
-        self.env.sim.step()
+        with self.clock("physics"):
+            self.env.sim.step()
+
+    def _unstable(self) -> torch.Tensor:
+        q, v = self.env.qpos, self.env.qvel
+        return ~torch.isfinite(q).all(1) | ~torch.isfinite(v).all(1) | (v.abs().max(1).values > 1e3)
+
+    def _reset(self, rng: np.random.Generator):
+        env = self.env
+        env.rng = rng
+        layout = env.sample_layout()
+        if not self.cfg.init_noise:
+            layout["robot"][:, [0, 1, 3]] = 0.0
+        env.reset(layout)
+        self.base.reset_from_state()
 
     # -- one batch --------------------------------------------------------------------------
-    def run_batch(self, rng: np.random.Generator) -> tuple[list[Demo], dict]:
-        cfg, env, src, dev = self.cfg, self.env, self.src, self.dev
+    def run_batch(self, rng: np.random.Generator) -> Batch:
+        cfg, env, src, dev, clock = self.cfg, self.env, self.src, self.dev, self.clock
         from hmg_warp.planning import (BasePathFollower, BasePlanCfg, FollowerCfg, PlanCfg, plan_base_path,
                                        plan_joint_motion)
 
+        hmg = cfg.method == "hmg"
         N = env.num_envs
-        env.reset()
-        self.base.reset_from_state()
-        ok = torch.ones(N, dtype=torch.bool, device=dev)
+        clock.t = {}
+        with clock("bookkeeping"):
+            self._reset(rng)
+        reason = torch.zeros(N, dtype=torch.long, device=dev)
+
+        def fail(mask, name):  # the first reason sticks
+            mask = torch.as_tensor(mask, device=dev).bool()
+            reason[(reason == 0) & mask] = _REASON[name]
+
         rec = _Recorder(self, N)
         upper = env.qpos[:, self.upper_qadr_t].clone()
         hands = torch.full((N, 2), 0.02, device=dev)
         hold = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=dev).expand(N, 4)
-        stats = {}
-        for (start, end, frame, eefs) in self.layers:
+        env_ids = np.arange(N)
+        skills = []
+        for (start, end, frame, layer_skills) in self.layers:
+            eefs = [s["eef"] for s in layer_skills]
             env.sim.kinematics()
             s_f = torch.cat([env.object_pos(frame), env.object_quat(frame)], 1)
             s0_f = torch.as_tensor(src.objects[frame][start], dtype=torch.float32, device=dev).expand(N, 7)
@@ -186,23 +275,28 @@ class Generator:
             base0 = torch.tensor([b0[0], b0[1], 0.0, np.cos(b0[2] / 2), 0, 0, np.sin(b0[2] / 2)],
                                  dtype=torch.float32, device=dev).expand(N, 7)
             bg = transform_poses(s_f, s0_f, base0)
-            w, x, y, z = bg[:, 3:].unbind(-1)
-            goal = torch.stack([bg[:, 0], bg[:, 1], torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)),
-                                torch.full_like(w, float(b0[3]))], 1)
-            world = self._world()
-            path = plan_base_path(self._base_pose().cpu().numpy(), goal.cpu().numpy(), world,
-                                  BasePlanCfg(num_samples=cfg.base_samples, seed=int(rng.integers(1 << 30))),
-                                  collision=self.col, posture=env.robot.stand_qpos())
-            ok &= torch.as_tensor(path.success, device=dev)
-            follower = BasePathFollower(path, FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03), device=self.wdev)
+            goal = torch.stack([bg[:, 0], bg[:, 1], yaw_of(bg[:, 3:]), torch.full_like(bg[:, 0], float(b0[3]))], 1)
+            with clock("planning"):
+                world = self._world()
+                start_pose = self._base_pose().cpu().numpy()
+                if hmg:
+                    path = plan_base_path(start_pose, goal.cpu().numpy(), world,
+                                          BasePlanCfg(num_samples=cfg.base_samples, seed=int(rng.integers(1 << 30))),
+                                          collision=self.col, posture=env.robot.stand_qpos())
+                    fail(~torch.as_tensor(path.success), "base_plan_failed")
+                    path = path.waypoints
+                else:
+                    path = _straight_base_path(start_pose, goal.cpu().numpy())
+                follower = BasePathFollower(path, FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03), device=self.wdev)
             for _ in range(int(cfg.max_walk_s * CONTROL_HZ)):
-                cmd, done = follower.command(self._base_pose().contiguous())
-                done = done.bool() if done.dtype != torch.bool else done
+                with clock("planning"):
+                    cmd, done = follower.command(self._base_pose().contiguous())
+                    done = done.bool()
                 if bool(done.all()):
                     break
                 rec.step(upper, hands, cmd)
                 self._apply(upper, hands, cmd)
-            ok &= done
+            fail(~done, "base_not_reached")
             for _ in range(int(cfg.settle_s * CONTROL_HZ)):
                 rec.step(upper, hands, hold)
                 self._apply(upper, hands, hold)
@@ -210,25 +304,32 @@ class Generator:
             targets_all = {e: transform_poses(s_f, s0_f, torch.as_tensor(src.eef[e][start:end],
                                                                            dtype=torch.float32, device=dev)
                                               .expand(N, end - start, 7)) for e in eefs}
-            q_now = env.qpos[:, : env.robot.nq].clone()
-            q_cmd = q_now.clone()
+            q_cmd = env.qpos[:, : env.robot.nq].clone()
             q_cmd[:, self.upper_qadr_t] = upper
-            sol = self.ik.solve(q_cmd.cpu().numpy(), {e: {"pose": targets_all[e][:, 0].cpu().numpy().astype(np.float64),
-                                                          "rot_weight": 0.0} for e in eefs},
-                                free=cfg.track_groups, world=world, env=np.arange(N))
-            ok &= torch.as_tensor(sol.success, device=dev)
-            q_goal = q_cmd.cpu().numpy().copy()
+            q_np = q_cmd.cpu().numpy()
+            free = cfg.track_groups if hmg else ("arms", "waist")
+            with clock("ik"):
+                sol = self.ik.solve(q_np, {e: {"pose": targets_all[e][:, 0].cpu().numpy().astype(np.float64),
+                                               "rot_weight": 0.0} for e in eefs},
+                                    free=free, world=world if hmg else None, env=env_ids)
+            fail(~torch.as_tensor(sol.success), "ik_exhausted")
+            q_goal = q_np.copy()
             q_goal[:, self.upper_qadr] = sol.q[:, self.upper_qadr]
-            plan = plan_joint_motion(q_cmd.cpu().numpy(), q_goal, ("arms", "waist"), world,
-                                     PlanCfg(num_samples=cfg.arm_samples, seed=int(rng.integers(1 << 30))),
-                                     collision=self.col, env=np.arange(N))
-            ok &= torch.as_tensor(plan.success, device=dev)
-            traj = torch.as_tensor(plan.traj[:, :, self.upper_qadr], dtype=torch.float32, device=dev)
-            lengths = torch.as_tensor(plan.length, device=dev).clamp(min=1)
+            with clock("planning"):
+                if hmg:
+                    plan = plan_joint_motion(q_np, q_goal, ("arms", "waist"), world,
+                                             PlanCfg(num_samples=cfg.arm_samples, seed=int(rng.integers(1 << 30))),
+                                             collision=self.col, env=env_ids)
+                    fail(~torch.as_tensor(plan.success), "arm_plan_failed")
+                    traj, lengths = plan.traj[:, :, self.upper_qadr], plan.length
+                else:
+                    traj, lengths = _linear_joint_path(q_np[:, self.upper_qadr], q_goal[:, self.upper_qadr])
+            traj = torch.as_tensor(traj, dtype=torch.float32, device=dev)
+            lengths_t = torch.as_tensor(lengths, dtype=torch.long, device=dev).clamp(min=1)
             hands = torch.as_tensor(src.hands[start], dtype=torch.float32, device=dev).expand(N, 2).clone()
-            for k in range(int(plan.length.max())):
-                idx = torch.minimum(torch.full_like(lengths, k), lengths - 1)
-                upper = traj[torch.arange(N, device=dev), idx]
+            rows = torch.arange(N, device=dev)
+            for k in range(int(np.max(lengths))):
+                upper = traj[rows, torch.clamp(lengths_t - 1, max=k)]
                 rec.step(upper, hands, hold)
                 self._apply(upper, hands, hold)
             # 4. skill adaptation, step by step.
@@ -237,6 +338,7 @@ class Generator:
             corr = {e: torch.zeros(N, 3, device=dev) for e in eefs}
             sites = {e: env.robot.site_id(e) for e in eefs}
             site_xpos = wp.to_torch(env.sim.d.site_xpos)
+            seg0 = rec.T
             for t in range(end - start):
                 # Track the achieved source hand path; an integral term on the position error
                 # makes up for the PD arms' sag (what the operator did by eye).
@@ -246,107 +348,263 @@ class Generator:
                     err = want[:, :3] - site_xpos[:, sites[e]]
                     corr[e] = (corr[e] + cfg.correction_gain * err).clamp(-cfg.correction_max_m, cfg.correction_max_m)
                     tg[e] = torch.cat([want[:, :3] + corr[e], want[:, 3:]], 1).contiguous()
-                q_track, _, _ = self.ik.track(q_track.contiguous(), tg, free=cfg.track_groups)
+                with clock("ik"):
+                    q_track, _, _ = self.ik.track(q_track.contiguous(), tg, free=free)
                 upper = q_track[:, self.upper_qadr_t]
                 hands = torch.as_tensor(src.hands[start + t], dtype=torch.float32, device=dev).expand(N, 2)
                 cmd = torch.as_tensor(src.base_command[start + t], dtype=torch.float32, device=dev).expand(N, 4)
-                noisy = upper + cfg.action_noise_rad * torch.randn_like(upper) if cfg.action_noise_rad else upper
+                noisy = upper + cfg.motion_noise * torch.randn_like(upper) if cfg.motion_noise else upper
                 rec.step(upper, hands, cmd)
                 self._apply(noisy, hands, cmd)
-            stats[f"layer_{start}"] = {"base_plan": float(path.success.mean()), "ik": float(sol.success.mean()),
-                                       "arm_plan": float(plan.success.mean())}
+            skills += [{**s, "start": seg0, "end": rec.T} for s in layer_skills]
+            fail(self._unstable(), "physics_unstable")
         for _ in range(int(cfg.settle_s * CONTROL_HZ)):
             rec.step(upper, hands, hold)
             self._apply(upper, hands, hold)
         env.sim.kinematics()
-        success = env.success() & ok
-        stats["success"] = float(success.float().mean())
-        return rec.demos(success.cpu().numpy()), stats
+        fail(self._unstable(), "physics_unstable")
+        fail(~env.success(), "task_failed")
+        with clock("bookkeeping"):
+            data = rec.tensors()
+        return Batch(success=reason == 0, reason=reason, data=data, skills=skills, timing=dict(clock.t))
 
-
-class _Recorder:
-    """Per-step observations and (noise-free) actions of every env, kept on the host."""
-
-    def __init__(self, gen: Generator, N: int):
-        self.g, self.N = gen, N
-        env = gen.env
-        self.init_qpos = env.sim.d.qpos.numpy().astype(np.float64).copy()
-        m = env.mjm
-        self.init_mocap = (env.sim.d.mocap_pos.numpy().copy(), env.sim.d.mocap_quat.numpy().copy()) if m.nmocap \
-            else (None, None)
-        self.rows = {k: [] for k in ("joint_pos", "joint_vel", "base_pose", "left_hand", "right_hand", "upper_body",
-                                     "base_command", "hands")}
-        self.objects = {p.name: [] for p in env.task.placements}
-        self.sites = [env.robot.site_id(s) for s in ("left_hand", "right_hand")]
-
-    def step(self, upper, hands, cmd):
-        g, env = self.g, self.g.env
-        d = env.sim.d
-        qpos, qvel = env.qpos, env.qvel
-        self.rows["joint_pos"].append(qpos[:, g.upper_qadr_t].cpu().numpy())
-        self.rows["joint_vel"].append(qvel[:, g.upper_dof_t].cpu().numpy())
-        self.rows["base_pose"].append(g._base_pose().cpu().numpy())
-        xpos = d.site_xpos.numpy()
-        xmat = d.site_xmat.numpy()
-        for k, s in enumerate(("left_hand", "right_hand")):
-            self.rows[s].append(np.concatenate([xpos[:, self.sites[k]], mats_to_quat(xmat[:, self.sites[k]])], 1))
-        for name in self.objects:
-            self.objects[name].append(torch.cat([env.object_pos(name), env.object_quat(name)], 1).cpu().numpy())
-        self.rows["upper_body"].append(upper.cpu().numpy())
-        self.rows["base_command"].append(cmd.cpu().numpy())
-        self.rows["hands"].append(hands.cpu().numpy())
-
-    def demos(self, success: np.ndarray) -> list[Demo]:
-        R = {k: np.stack(v, 1).astype(np.float64) for k, v in self.rows.items()}
-        O = {k: np.stack(v, 1).astype(np.float64) for k, v in self.objects.items()}
-        T = R["joint_pos"].shape[1]
-        g = self.g
+    def demos(self, batch: Batch, rows: torch.Tensor) -> list[Demo]:
+        """Host copies of the episodes ``rows`` of ``batch`` (one transfer per stream)."""
+        h = {k: v[rows].double().cpu().numpy() for k, v in batch.data.items()}
+        T = h["joint_pos"].shape[1]
         out = []
-        for e in np.nonzero(success)[0]:  # host-side packing of finished episodes
-            out.append(Demo(task=g.src.task, embodiment="floating", time=np.arange(T) / CONTROL_HZ,
-                            init_qpos=self.init_qpos[e], joint_pos=R["joint_pos"][e], joint_vel=R["joint_vel"][e],
-                            base_pose=R["base_pose"][e],
-                            eef={"left_hand": R["left_hand"][e], "right_hand": R["right_hand"][e]},
-                            objects={k: v[e] for k, v in O.items()}, upper_body=R["upper_body"][e],
-                            base_command=R["base_command"][e], hands=R["hands"][e],
-                            init_mocap_pos=None if self.init_mocap[0] is None else self.init_mocap[0][e],
-                            init_mocap_quat=None if self.init_mocap[1] is None else self.init_mocap[1][e],
+        for i in range(len(rows)):  # host-side packing of finished episodes for the writer
+            out.append(Demo(task=self.src.task, embodiment="floating", time=np.arange(T) / CONTROL_HZ,
+                            init_qpos=h["init_qpos"][i], joint_pos=h["joint_pos"][i], joint_vel=h["joint_vel"][i],
+                            base_pose=h["base_pose"][i],
+                            eef={"left_hand": h["eef"][i, :, 0], "right_hand": h["eef"][i, :, 1]},
+                            objects={p: h["objects"][i, :, j] for j, p in enumerate(self.props)},
+                            upper_body=h["upper_body"][i], base_command=h["base_command"][i], hands=h["hands"][i],
+                            skills=batch.skills, precedence=list(self.src.precedence),
+                            concurrency=list(self.src.concurrency),
+                            init_mocap_pos=h["init_mocap_pos"][i] if "init_mocap_pos" in h else None,
+                            init_mocap_quat=h["init_mocap_quat"][i] if "init_mocap_quat" in h else None,
                             control_hz=CONTROL_HZ))
         return out
 
 
+def _straight_base_path(start: np.ndarray, goal: np.ndarray, n: int = 16) -> np.ndarray:
+    """(B, n, 4) straight lines [x, y, yaw, z] from start to goal (yaw the short way round)."""
+    s = np.linspace(0.0, 1.0, n)[None, :, None]
+    d = goal - start
+    d[:, 2] = np.arctan2(np.sin(d[:, 2]), np.cos(d[:, 2]))
+    return (start[:, None] + s * d[:, None]).astype(np.float32)
+
+
+def _linear_joint_path(q0: np.ndarray, q1: np.ndarray, vel_rad_s: float = 1.0):
+    """Linear joint interpolation at ``vel_rad_s`` on the joint that moves most: (B, L, J), (B,)."""
+    dur = np.abs(q1 - q0).max(1) / vel_rad_s
+    lengths = np.maximum(np.ceil(dur * CONTROL_HZ).astype(np.int64), 1) + 1
+    L = int(lengths.max())
+    s = np.clip(np.arange(L)[None, :] / np.maximum(lengths[:, None] - 1, 1), 0.0, 1.0)[..., None]
+    return q0[:, None] + s * (q1 - q0)[:, None], lengths
+
+
+class _Recorder:
+    """Per-step observations and (noise-free) actions of every env, kept on the device."""
+
+    def __init__(self, gen: Generator, N: int):
+        self.g = gen
+        d = gen.env.sim.d
+        self.rows: dict[str, list] = {k: [] for k in ("joint_pos", "joint_vel", "base_pose", "eef", "objects",
+                                                      "upper_body", "base_command", "hands")}
+        self.init = {"init_qpos": wp.to_torch(d.qpos).clone()}
+        if gen.env.mjm.nmocap:
+            self.init.update(init_mocap_pos=wp.to_torch(d.mocap_pos).clone(),
+                             init_mocap_quat=wp.to_torch(d.mocap_quat).clone())
+        self.site_xpos, self.site_xmat = wp.to_torch(d.site_xpos), wp.to_torch(d.site_xmat)
+        self.T = 0
+
+    def step(self, upper, hands, cmd):
+        g, env = self.g, self.g.env
+        with g.clock("bookkeeping"):
+            r = self.rows
+            r["joint_pos"].append(env.qpos[:, g.upper_qadr_t])
+            r["joint_vel"].append(env.qvel[:, g.upper_dof_t])
+            r["base_pose"].append(g._base_pose())
+            N = env.num_envs
+            quat = mats_to_quat(self.site_xmat[:, g.site_t].reshape(-1, 9)).view(N, 2, 4)
+            r["eef"].append(torch.cat([self.site_xpos[:, g.site_t], quat], -1))
+            r["objects"].append(torch.cat([env.xpos[:, g.body_t], env.xquat[:, g.body_t]], -1))
+            r["upper_body"].append(upper.clone())
+            r["base_command"].append(cmd.clone())
+            r["hands"].append(hands.clone())
+            self.T += 1
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        out = {k: torch.stack(v, 1) for k, v in self.rows.items()}
+        out.update(self.init)
+        return out
+
+
+# -- runs ---------------------------------------------------------------------------------------
+def _write_json(path: pathlib.Path, obj):
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def _device_name(gen: Generator) -> str:
+    d = gen.wdev
+    return torch.cuda.get_device_name(d.ordinal) if d.is_cuda else f"cpu ({os.cpu_count()} cores)"
+
+
+def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
+    from hmg_warp.datasets import make_writer
+
+    task_cfg = GenerateCfg(**{**asdict(cfg), "task": task})
+    demo_path = source_demo(task, cfg.embodiment, cfg.demo)
+    load(demo_path)  # a bad source demo fails before anything is built
+    from hmg_warp.tasks.benchmark import TASKS
+
+    writer = make_writer(cfg.format, out, task, cfg.embodiment, [p.name for p in TASKS[task].placements],
+                         CONTROL_HZ, cfg.resume)
+    gen = Generator(task_cfg, demo_path)
+    stats_path = out / "stats.json"
+    prev = json.loads(stats_path.read_text()) if cfg.resume and stats_path.exists() else {}
+    attempts, successes = int(prev.get("attempts", 0)), int(prev.get("successes", 0))
+    failures = {n: int(prev.get("failures", {}).get(n, 0)) for n in FAILURES}
+    split = {k: float(v) for k, v in prev.get("time_split_s", {}).items()}
+    wall0 = float(prev.get("wall_s", 0.0))
+    max_attempts = cfg.max_attempts or max(20 * cfg.num_demos, cfg.num_envs)
+    # A resumed run draws new layouts: the stream depends on what is already written.
+    rng = np.random.default_rng([cfg.seed, writer.num_episodes, attempts])
+    t0 = time.time()
+    bar = _progress(cfg, task, writer.num_episodes)
+
+    def report():
+        wall = wall0 + time.time() - t0
+        return {"task": task, "embodiment": cfg.embodiment, "method": cfg.method, "format": cfg.format,
+                "source_demo": str(demo_path), "num_envs": cfg.num_envs, "attempts": attempts,
+                "successes": successes, "written": writer.num_episodes,
+                "dgsr": successes / attempts if attempts else 0.0, "failures": failures, "wall_s": wall,
+                "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
+                "time_split_s": split, "device": _device_name(gen), "cfg": asdict(cfg)}
+
+    while writer.num_episodes < cfg.num_demos and attempts < max_attempts:
+        batch = gen.run_batch(rng)
+        attempts += cfg.num_envs
+        counts = torch.bincount(batch.reason, minlength=len(FAILURES) + 1).cpu().numpy()
+        successes += int(counts[0])
+        for i, n in enumerate(FAILURES):
+            failures[n] += int(counts[i + 1])
+        rows = torch.nonzero(batch.success).flatten()[: cfg.num_demos - writer.num_episodes]
+        tw = time.perf_counter()
+        writer.write(gen.demos(batch, rows))
+        batch.timing["writing"] = time.perf_counter() - tw
+        for k, v in batch.timing.items():
+            split[k] = split.get(k, 0.0) + v
+        rep = report()
+        _write_json(stats_path, rep)
+        bar.update(len(rows), rep)
+    writer.close()
+    bar.close()
+    rep = report()
+    _write_json(stats_path, rep)
+    return rep
+
+
+class _progress:
+    """A tqdm bar of written demos with attempts, DGSR and demos/hour (a plain line per batch
+    when tqdm is missing or the bar is off)."""
+
+    def __init__(self, cfg: GenerateCfg, task: str, done: int):
+        self.bar = None
+        if cfg.progress:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=cfg.num_demos, initial=min(done, cfg.num_demos), desc=task, unit="demo",
+                                dynamic_ncols=True)
+            except ImportError:
+                pass
+
+    def update(self, n: int, rep: dict):
+        post = {"tried": rep["attempts"], "dgsr": f"{100 * rep['dgsr']:.0f}%", "demos/h": f"{rep['demos_per_hour']:.0f}"}
+        if self.bar is not None:
+            self.bar.update(n)
+            self.bar.set_postfix(post)
+        else:
+            print(f"{rep['task']}: {rep['written']} written, " + ", ".join(f"{k} {v}" for k, v in post.items()),
+                  flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
 def generate(cfg: GenerateCfg) -> dict:
+    """Run the generator; returns {task: stats} (the same figures as each task's stats.json)."""
+    cfg.validate()
     wp.config.log_level = wp.LOG_WARNING
+    out = pathlib.Path(cfg.out)
+    if cfg.task != "all":
+        return {cfg.task: _run_task(cfg, cfg.task, out)}
+    reports = {}
+    for task in tasks.names():
+        try:
+            source_demo(task, cfg.embodiment, None)
+        except FileNotFoundError as e:
+            reports[task] = {"task": task, "skipped": str(e)}
+            print(f"{task}: skipped ({e})", file=sys.stderr)
+            continue
+        reports[task] = _run_task(GenerateCfg(**{**asdict(cfg), "demo": None}), task, out / task)
+    _write_json(out / "stats_all.json", reports)
+    return reports
+
+
+def stream(cfg: GenerateCfg, num_batches: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
+    """Yield the successful episodes of every batch as torch tensors on the generator's device
+    (no host copy: ``wp.from_torch`` views them from Warp), for a trainer in the same process::
+
+        for ep in stream(GenerateCfg(task="push_button", num_envs=4096)):
+            loss = bc_loss(ep["observation.state"], ep["action"])   # (n, T, D) each
+
+    Keys: observation.state, observation.environment_state, action (the dataset's features) and
+    every raw stream (joint_pos, eef, objects, upper_body, base_command, hands, ...)."""
+    cfg.validate()
+    if cfg.task == "all":
+        raise ValueError("--task all: stream one task at a time")
     gen = Generator(cfg)
     rng = np.random.default_rng(cfg.seed)
-    want = cfg.num_episodes or 0
-    kept: list[Demo] = []
-    report = {"batches": [], "attempts": 0}
-    t0 = time.time()
-    for b in range(cfg.max_batches):
-        demos, stats = gen.run_batch(rng)
-        kept += demos
-        report["attempts"] += cfg.num_envs
-        report["batches"].append(stats)
-        print(f"batch {b}: {len(demos)}/{cfg.num_envs} successful ({stats}), {len(kept)} kept, "
-              f"{time.time() - t0:.0f}s", flush=True)
-        if len(kept) >= want:
-            break
-    if kept:
-        out = pathlib.Path(cfg.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        save(out, kept)
-    report["kept"] = len(kept)
-    report["success_rate"] = len(kept) / max(report["attempts"], 1)
-    report["seconds"] = time.time() - t0
-    return report
+    b = 0
+    while num_batches is None or b < num_batches:
+        batch = gen.run_batch(rng)
+        rows = torch.nonzero(batch.success).flatten()
+        d = {k: v[rows] for k, v in batch.data.items()}
+        n, T = d["joint_pos"].shape[:2]
+        d["observation.state"] = torch.cat([d["joint_pos"], d["joint_vel"], d["base_pose"],
+                                            d["eef"].reshape(n, T, -1)], -1)
+        d["observation.environment_state"] = d["objects"].reshape(n, T, -1)
+        d["action"] = torch.cat([d["upper_body"], d["base_command"], d["hands"]], -1)
+        yield d
+        b += 1
 
 
 def main(argv=None):
     import tyro
 
-    rep = generate(tyro.cli(GenerateCfg, args=argv))
-    print(f"kept {rep['kept']} of {rep['attempts']} ({100 * rep['success_rate']:.0f}%) in {rep['seconds']:.0f}s")
+    from hmg_warp.datasets import OutputError
+
+    cfg = tyro.cli(GenerateCfg, args=argv)
+    try:
+        reports = generate(cfg)
+    except (ValueError, FileNotFoundError, NotImplementedError, OutputError, DemoFormatError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    for task, rep in reports.items():
+        if "skipped" in rep:
+            continue
+        split = ", ".join(f"{k} {v:.1f}s" for k, v in sorted(rep["time_split_s"].items(), key=lambda kv: -kv[1]))
+        fails = ", ".join(f"{k} {v}" for k, v in rep["failures"].items() if v)
+        print(f"{task}: {rep['written']} written, {rep['successes']}/{rep['attempts']} successful "
+              f"(DGSR {100 * rep['dgsr']:.1f}%), {rep['demos_per_hour']:.0f} demos/h on {rep['device']}; "
+              f"failures: {fails or 'none'}; time: {split}")
 
 
 if __name__ == "__main__":

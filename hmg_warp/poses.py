@@ -1,7 +1,7 @@
 """Batched pose helpers (quaternions wxyz, MuJoCo's order): torch on any device, numpy on the host.
 
 torch: quat_mul, quat_conj, quat_rotate, quat_rotate_inv, yaw_of, transform_poses.
-numpy: yaw_quat (heading-only quaternions), mats_to_quat (rotation matrices, vectorised).
+numpy: yaw_quat (heading-only quaternions); both: mats_to_quat (rotation matrices, vectorised).
 """
 
 from __future__ import annotations
@@ -62,15 +62,21 @@ def yaw_quat(yaw: np.ndarray) -> np.ndarray:
     return np.stack([np.cos(yaw / 2), z, z, np.sin(yaw / 2)], -1)
 
 
-def mats_to_quat(m: np.ndarray) -> np.ndarray:
-    """(N, 9) or (N, 3, 3) rotation matrices -> (N, 4) unit quaternions (Shepperd's method)."""
-    m = np.asarray(m, dtype=np.float64).reshape(-1, 3, 3)
-    w = np.sqrt(np.maximum(0.0, 1.0 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2])) / 2
-    x = np.sqrt(np.maximum(0.0, 1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2])) / 2
-    y = np.sqrt(np.maximum(0.0, 1.0 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2])) / 2
-    z = np.sqrt(np.maximum(0.0, 1.0 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2])) / 2
-    x = np.copysign(x, m[:, 2, 1] - m[:, 1, 2])
-    y = np.copysign(y, m[:, 0, 2] - m[:, 2, 0])
-    z = np.copysign(z, m[:, 1, 0] - m[:, 0, 1])
-    q = np.stack([w, x, y, z], 1)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+def mats_to_quat(m):
+    """(N, 9) or (N, 3, 3) rotation matrices -> (N, 4) unit quaternions (Shepperd's method);
+    numpy in, float64 numpy out; a torch tensor in, a tensor of its dtype on its device out."""
+    if isinstance(m, torch.Tensor):
+        m, lib = m.reshape(-1, 3, 3), torch
+        relu = lambda a: a.clamp(min=0.0)  # noqa: E731
+    else:
+        m, lib = np.asarray(m, dtype=np.float64).reshape(-1, 3, 3), np
+        relu = lambda a: np.maximum(0.0, a)  # noqa: E731
+    w = lib.sqrt(relu(1.0 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2])) / 2
+    x = lib.sqrt(relu(1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2])) / 2
+    y = lib.sqrt(relu(1.0 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2])) / 2
+    z = lib.sqrt(relu(1.0 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2])) / 2
+    x = lib.copysign(x, m[:, 2, 1] - m[:, 1, 2])
+    y = lib.copysign(y, m[:, 0, 2] - m[:, 2, 0])
+    z = lib.copysign(z, m[:, 1, 0] - m[:, 0, 1])
+    q = lib.stack([w, x, y, z], 1)
+    return q / (q.norm(dim=1, keepdim=True) if lib is torch else np.linalg.norm(q, axis=1, keepdims=True))

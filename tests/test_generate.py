@@ -1,5 +1,7 @@
 """The generator: pose transforms against MuJoCo, and a small generation run on the CPU."""
 
+import json
+
 import mujoco
 import numpy as np
 import pytest
@@ -38,17 +40,50 @@ def test_mats_to_quat_matches_mujoco():
 
 
 def test_generate_push_button_on_cpu(tmp_path):
+    """A floating push_button run on the CPU: LeRobot output, stats.json, and every written
+    episode re-checked from the file: its recorded actions, replayed from its recorded initial
+    state, press the button."""
+    from hmg_warp.datasets import read_lerobot
     from hmg_warp.demos import load
+    from hmg_warp.teleop import replay
 
-    out = tmp_path / "gen.hdf5"
-    rep = generate(GenerateCfg(demo="demos/push_button_floating.hdf5", num_envs=2, device="cpu", out=str(out),
-                               base_samples=32, arm_samples=16, seed=1))
-    assert rep["kept"] >= 1, rep
-    demos = load(out)
-    assert len(demos) == rep["kept"] and demos[0].task == "push_button"
-    # A new layout: the panel is not where the source had it.
+    out = tmp_path / "gen"
+    cfg = GenerateCfg(task="push_button", num_envs=2, num_demos=1, device="cpu", out=str(out), base_samples=32,
+                      arm_samples=16, seed=1, motion_noise=0.0, format="hdf5", progress=False)
+    rep = generate(cfg)["push_button"]
+    assert rep["written"] == 1 and rep["successes"] >= 1 and rep["attempts"] == 2, rep
+    assert sum(rep["failures"].values()) == rep["attempts"] - rep["successes"]
+    assert set(rep["time_split_s"]) >= {"physics", "ik", "planning", "bookkeeping", "writing"}
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["written"] == 1 and stats["dgsr"] == rep["dgsr"]
+    demos = load(out / "demos.hdf5")
+    assert len(demos) == 1 and demos[0].task == "push_button" and demos[0].skills
     src = load("demos/push_button_floating.hdf5")[0]
+    # A new layout: the panel is not where the source had it.
     assert np.abs(demos[0].objects["button_panel"][0, :2] - src.objects["button_panel"][0, :2]).max() > 1e-3
+    assert replay(demos[0])
+
+    # Resume to two demos, LeRobot format this time in a fresh folder, then kill-free resume.
+    out2 = tmp_path / "gen2"
+    cfg2 = GenerateCfg(**{**cfg.__dict__, "out": str(out2), "format": "lerobot", "num_demos": 1, "seed": 2})
+    generate(cfg2)
+    cfg2.num_demos, cfg2.resume = 2, True
+    rep2 = generate(cfg2)["push_button"]
+    assert rep2["written"] == 2, rep2
+    data = read_lerobot(out2)
+    np.testing.assert_array_equal(data["index"], np.arange(len(data["index"])))
+    assert sorted(set(data["episode_index"].tolist())) == [0, 1]
+    # Two different episodes (the resumed run drew new layouts).
+    env0 = data["observation.environment_state"][data["episode_index"] == 0][0]
+    env1 = data["observation.environment_state"][data["episode_index"] == 1][0]
+    assert np.abs(env0 - env1).max() > 1e-4
+
+
+def test_dexmimicgen_plus_baseline_runs(tmp_path):
+    rep = generate(GenerateCfg(task="push_button", num_envs=2, num_demos=2, max_attempts=2, device="cpu",
+                               out=str(tmp_path / "b"), method="dexmimicgen_plus", progress=False))["push_button"]
+    assert rep["attempts"] == 2 and rep["method"] == "dexmimicgen_plus"
+    assert rep["failures"]["base_plan_failed"] == 0 and rep["failures"]["arm_plan_failed"] == 0  # it plans nothing
 
 
 def test_generate_rejects_a_legged_demo(tmp_path):
@@ -60,4 +95,53 @@ def test_generate_rejects_a_legged_demo(tmp_path):
     d.joint_vel = np.zeros((d.num_samples, 29))
     save(tmp_path / "legged.hdf5", [d])
     with pytest.raises(NotImplementedError, match="leg policy"):
-        generate(GenerateCfg(demo=str(tmp_path / "legged.hdf5"), num_envs=1, device="cpu"))
+        generate(GenerateCfg(demo=str(tmp_path / "legged.hdf5"), num_envs=1, device="cpu", out=str(tmp_path / "o")))
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--task", "juggle"], "unknown"),
+    (["--num-envs", "0"], "--num-envs 0"),
+    (["--embodiment", "legged"], "leg policy"),
+    (["--task", "box_lift"], "no shipped floating source demo"),
+])
+def test_cli_bad_input_exits_nonzero(args, match, capsys):
+    from hmg_warp.generate import main
+
+    with pytest.raises(SystemExit) as e:
+        main(args + ["--device", "cpu"])
+    assert e.value.code == 2
+    assert match in capsys.readouterr().err
+
+
+def test_cli_unwritable_out_and_corrupt_demo(tmp_path, capsys):
+    from hmg_warp.generate import main
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit) as e:
+        main(["--out", str(blocker / "sub"), "--device", "cpu", "--num-envs", "1"])
+    assert e.value.code == 2 and "not writable" in capsys.readouterr().err
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(open("demos/push_button_floating.hdf5", "rb").read()[:4096])
+    with pytest.raises(SystemExit) as e:
+        main(["--demo", str(bad), "--device", "cpu", "--num-envs", "1"])
+    assert e.value.code == 2 and "truncated" in capsys.readouterr().err
+
+
+def test_stream_feeds_a_trainer_on_the_device():
+    """stream() hands successful episodes to torch on the generator's device; the example
+    trainer learns from them."""
+    import importlib.util
+
+    from hmg_warp.generate import stream
+
+    ep = next(stream(GenerateCfg(task="push_button", num_envs=2, device="cpu", seed=1, base_samples=32,
+                                 arm_samples=16, progress=False), num_batches=1))
+    n, T = ep["action"].shape[:2]
+    assert n >= 1 and ep["action"].shape[2] == 23 and ep["observation.state"].shape == (n, T, 17 * 2 + 4 + 14)
+    assert ep["action"].device.type == "cpu" and torch.isfinite(ep["observation.state"]).all()
+    spec = importlib.util.spec_from_file_location("stream_bc", "train/stream_bc.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    net = mod.main(mod.Args(num_envs=2, batches=1, device="cpu", epochs_per_batch=20, minibatch=512, seed=1))
+    assert net is not None

@@ -1,0 +1,333 @@
+"""Dataset writers for generated demonstrations: LeRobot v3 (default) and robomimic HDF5.
+
+Both write episodes as they finish, each flush atomically (temporary file, then rename), so a
+killed run loses at most the episodes still in flight, and both reopen an existing output with
+``resume=True`` to continue where it stopped.
+
+LeRobot v3 layout (readable by pyarrow/pandas alone, and by ``lerobot.LeRobotDataset``)::
+
+    DIR/meta/info.json                      codebase_version v3.0, fps, features (dtype, shape, names)
+    DIR/meta/stats.json                     per feature min / max / mean / std / count
+    DIR/meta/tasks.parquet                  task, task_index
+    DIR/meta/episodes/chunk-000/file-K.parquet   episode_index, tasks, length, dataset_from_index,
+                                            dataset_to_index, data/chunk_index, data/file_index,
+                                            stats/<feature>/{min,max,mean,std,count}
+    DIR/data/chunk-000/file-K.parquet       one row per control step: observation.state,
+                                            observation.environment_state, action, timestamp,
+                                            frame_index, episode_index, index, task_index
+
+``action`` is [upper-body joint targets (17), base command vx, vy, yaw_rate, z (4), hand
+openings (2)]; ``observation.state`` is [joint positions, joint velocities, base x, y, yaw, z,
+left and right hand poses (pos + quat wxyz)]; ``observation.environment_state`` is every prop's
+pose. ``info.json`` names every entry. One data file per flush: a flush is one batch of
+finished episodes, so files stay large and few; a chunk holds up to 1000 files.
+
+The HDF5 writer keeps the demo format of :mod:`hmg_warp.demos` (robomimic's ``/data/demo_k``):
+every flush is one durable part file under ``DIR/hdf5_parts/``, merged into ``DIR/demos.hdf5``
+when the writer closes.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import pathlib
+
+import numpy as np
+
+from hmg_warp.demos import Demo, load, save
+from hmg_warp.robot import ARM_JOINTS, LEG_JOINTS, WAIST_JOINTS
+
+__all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "OutputError",
+           "FORMATS", "CHUNK_SIZE"]
+
+FORMATS = ("lerobot", "hdf5")
+CHUNK_SIZE = 1000
+_FILE = "chunk-{chunk:03d}/file-{file:03d}.parquet"
+
+
+class OutputError(ValueError):
+    """An output folder that cannot be written or resumed; the message says what to change."""
+
+
+def _joint_names(embodiment: str) -> list[str]:
+    upper = list(WAIST_JOINTS) + list(ARM_JOINTS["left"]) + list(ARM_JOINTS["right"])
+    return (list(LEG_JOINTS) if embodiment == "legged" else []) + upper
+
+
+def feature_names(embodiment: str, props: list[str]) -> dict[str, list[str]]:
+    """The names of every entry of the vector features, in order."""
+    joints = [j.removesuffix("_joint") for j in _joint_names(embodiment)]
+    pose = ("x", "y", "z", "qw", "qx", "qy", "qz")
+    upper = [j.removesuffix("_joint") for j in _joint_names("floating")]
+    return {
+        "observation.state": [f"{j}.pos" for j in joints] + [f"{j}.vel" for j in joints]
+        + ["base.x", "base.y", "base.yaw", "base.z"]
+        + [f"{h}.{c}" for h in ("left_hand", "right_hand") for c in pose],
+        "observation.environment_state": [f"{p}.{c}" for p in props for c in pose],
+        "action": [f"upper_body.{j}" for j in upper] + [f"base_command.{c}" for c in ("vx", "vy", "yaw_rate", "z")]
+        + ["hands.left", "hands.right"],
+    }
+
+
+def _columns(d: Demo, props: list[str]) -> dict[str, np.ndarray]:
+    state = np.concatenate([d.joint_pos, d.joint_vel, d.base_pose, d.eef["left_hand"], d.eef["right_hand"]], 1)
+    env = np.concatenate([d.objects[p] for p in props], 1) if props else np.zeros((d.num_samples, 0))
+    action = np.concatenate([d.upper_body, d.base_command, d.hands], 1)
+    return {"observation.state": state.astype(np.float32), "observation.environment_state": env.astype(np.float32),
+            "action": action.astype(np.float32)}
+
+
+def _write_atomic(path: pathlib.Path, write):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _check_writable(root: pathlib.Path):
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe = root / ".write_probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise OutputError(f"--out {root}: not writable ({e.strerror or e}); choose a folder you can write") from e
+
+
+class _Stats:
+    """Running min / max / mean / std / count of vector features (Chan's parallel update)."""
+
+    def __init__(self):
+        self.s: dict[str, dict] = {}
+
+    def add(self, name: str, n: int, mean, m2, lo, hi):
+        mean, m2, lo, hi = (np.asarray(a, dtype=np.float64) for a in (mean, m2, lo, hi))
+        if name not in self.s:
+            self.s[name] = {"n": n, "mean": mean, "m2": m2, "min": lo, "max": hi}
+            return
+        a = self.s[name]
+        tot = a["n"] + n
+        delta = mean - a["mean"]
+        a["mean"] = a["mean"] + delta * n / tot
+        a["m2"] = a["m2"] + m2 + delta ** 2 * a["n"] * n / tot
+        a["n"], a["min"], a["max"] = tot, np.minimum(a["min"], lo), np.maximum(a["max"], hi)
+
+    def add_array(self, name: str, x: np.ndarray):
+        x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+        mean = x.mean(0)
+        self.add(name, len(x), mean, ((x - mean) ** 2).sum(0), x.min(0), x.max(0))
+
+    def as_json(self) -> dict:
+        return {k: {"min": a["min"].tolist(), "max": a["max"].tolist(), "mean": a["mean"].tolist(),
+                    "std": np.sqrt(a["m2"] / max(a["n"], 1)).tolist(), "count": [int(a["n"])]}
+                for k, a in self.s.items()}
+
+
+class LeRobotWriter:
+    """Writes a LeRobot v3 dataset in ``root``, one data file per :meth:`write`."""
+
+    format = "lerobot"
+
+    def __init__(self, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool = False,
+                 robot_type: str = "unitree_g1"):
+        try:
+            importlib.import_module("pyarrow.parquet")
+        except ImportError as e:
+            raise OutputError("--format lerobot needs pyarrow: pip install pyarrow (or pass --format hdf5)") from e
+        self.root = pathlib.Path(root)
+        self.task, self.embodiment, self.props, self.fps = task, embodiment, list(props), float(fps)
+        self.robot_type = robot_type
+        self.names = feature_names(embodiment, self.props)
+        info = self.root / "meta" / "info.json"
+        if info.exists() and not resume:
+            raise OutputError(f"--out {self.root}: already holds a dataset; pass --resume to continue it or "
+                              "choose an empty folder")
+        _check_writable(self.root)
+        self.num_episodes, self.num_frames, self.next_file = 0, 0, 0
+        self.stats = _Stats()
+        if info.exists():
+            self._reopen(json.loads(info.read_text()))
+
+    # -- resume -----------------------------------------------------------------------------
+    def _reopen(self, info: dict):
+        import pyarrow.parquet as pq
+
+        feats = info.get("features", {})
+        for k, names in self.names.items():
+            have = feats.get(k, {}).get("names")
+            if have != names:
+                raise OutputError(f"--out {self.root}: meta/info.json: feature {k!r} has names {have}, this run "
+                                  f"writes {names} (another task or embodiment?); choose another folder")
+        ep_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        for f in ep_files:
+            t = pq.read_table(f).to_pydict()
+            self.num_episodes += len(t["episode_index"])
+            self.num_frames += int(sum(t["length"]))
+            for k in ("observation.state", "observation.environment_state", "action", "timestamp"):
+                for i in range(len(t["episode_index"])):
+                    n = int(t[f"stats/{k}/count"][i][0])
+                    std = np.asarray(t[f"stats/{k}/std"][i])
+                    self.stats.add(k, n, t[f"stats/{k}/mean"][i], std ** 2 * n, t[f"stats/{k}/min"][i],
+                                   t[f"stats/{k}/max"][i])
+            self.next_file = max(self.next_file, self._file_index(f) + 1)
+        # A data file whose episodes file never landed (killed between the two) holds no counted
+        # episode: remove it so the next flush can take its place.
+        for f in (self.root / "data").glob("chunk-*/file-*.parquet"):
+            if self._file_index(f) >= self.next_file:
+                f.unlink()
+        for f in self.root.rglob("*.tmp"):
+            f.unlink()
+
+    @staticmethod
+    def _file_index(f: pathlib.Path) -> int:
+        return int(f.parent.name.split("-")[1]) * CHUNK_SIZE + int(f.stem.split("-")[1])
+
+    def _path(self, kind: str, k: int) -> pathlib.Path:
+        rel = _FILE.format(chunk=k // CHUNK_SIZE, file=k % CHUNK_SIZE)
+        return self.root / ("data" if kind == "data" else "meta/episodes") / rel
+
+    # -- writing ----------------------------------------------------------------------------
+    def write(self, demos: list[Demo]) -> int:
+        """Append ``demos`` as one data file (+ its episodes file); returns how many were written."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not demos:
+            return 0
+        k = self.next_file
+        cols = {"observation.state": [], "observation.environment_state": [], "action": [], "timestamp": [],
+                "frame_index": [], "episode_index": [], "index": []}
+        eps = {"episode_index": [], "tasks": [], "length": [], "dataset_from_index": [], "dataset_to_index": [],
+               "data/chunk_index": [], "data/file_index": [], "meta/episodes/chunk_index": [],
+               "meta/episodes/file_index": []}
+        ep_stats: dict[str, list] = {}
+        start = self.num_frames
+        for i, d in enumerate(demos):
+            ep = self.num_episodes + i
+            T = d.num_samples
+            c = _columns(d, self.props)
+            c["timestamp"] = d.time.astype(np.float32)
+            for name, a in c.items():
+                cols[name].append(a)
+                s = _Stats()
+                s.add_array(name, a)
+                for stat, v in s.as_json()[name].items():
+                    ep_stats.setdefault(f"stats/{name}/{stat}", []).append(v)
+                self.stats.add_array(name, a)
+            cols["frame_index"].append(np.arange(T, dtype=np.int64))
+            cols["episode_index"].append(np.full(T, ep, dtype=np.int64))
+            cols["index"].append(start + np.arange(T, dtype=np.int64))
+            for key, v in (("episode_index", ep), ("tasks", [self._task_string()]), ("length", T),
+                           ("dataset_from_index", start), ("dataset_to_index", start + T),
+                           ("data/chunk_index", k // CHUNK_SIZE), ("data/file_index", k % CHUNK_SIZE),
+                           ("meta/episodes/chunk_index", k // CHUNK_SIZE), ("meta/episodes/file_index", k % CHUNK_SIZE)):
+                eps[key].append(v)
+            start += T
+        arrays = {}
+        for name, parts in cols.items():
+            a = np.concatenate(parts)
+            if a.ndim == 2:
+                arrays[name] = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), a.shape[1])
+            else:
+                arrays[name] = pa.array(a)
+        arrays["task_index"] = pa.array(np.zeros(len(arrays["index"]), dtype=np.int64))
+        table = pa.table(arrays)
+        _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p))
+        ep_table = pa.table({**eps, **ep_stats})
+        _write_atomic(self._path("episodes", k), lambda p: pq.write_table(ep_table, p))
+        self.next_file += 1
+        self.num_episodes += len(demos)
+        self.num_frames = start
+        self._write_meta()
+        return len(demos)
+
+    def _task_string(self) -> str:
+        return self.task.replace("_", " ")
+
+    def _write_meta(self):
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        feats = {k: {"dtype": "float32", "shape": [len(v)], "names": v} for k, v in self.names.items()}
+        feats.update({"timestamp": {"dtype": "float32", "shape": [1], "names": None},
+                      **{k: {"dtype": "int64", "shape": [1], "names": None}
+                         for k in ("frame_index", "episode_index", "index", "task_index")}})
+        info = {"codebase_version": "v3.0", "robot_type": self.robot_type, "total_episodes": self.num_episodes,
+                "total_frames": self.num_frames, "total_tasks": 1, "chunks_size": CHUNK_SIZE,
+                "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": self.fps,
+                "splits": {"train": f"0:{self.num_episodes}"},
+                "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
+                "features": feats, "hmg_warp": {"task": self.task, "embodiment": self.embodiment}}
+        meta = self.root / "meta"
+        _write_atomic(meta / "info.json", lambda p: p.write_text(json.dumps(info, indent=2)))
+        _write_atomic(meta / "stats.json", lambda p: p.write_text(json.dumps(self.stats.as_json(), indent=2)))
+        tasks = pa.table({"task_index": pa.array([0], pa.int64()), "task": [self._task_string()]})
+        _write_atomic(meta / "tasks.parquet", lambda p: pq.write_table(tasks, p))
+
+    def close(self):
+        if self.num_episodes:
+            self._write_meta()
+
+
+class HDF5Writer:
+    """robomimic-style HDF5 (the :mod:`hmg_warp.demos` format): durable part files while running,
+    ``DIR/demos.hdf5`` (every episode) after :meth:`close`."""
+
+    format = "hdf5"
+
+    def __init__(self, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool = False):
+        self.root = pathlib.Path(root)
+        self.parts = self.root / "hdf5_parts"
+        existing = sorted(self.parts.glob("part-*.hdf5")) if self.parts.exists() else []
+        if (existing or (self.root / "demos.hdf5").exists()) and not resume:
+            raise OutputError(f"--out {self.root}: already holds demos; pass --resume to continue or choose an "
+                              "empty folder")
+        _check_writable(self.root)
+        for f in self.parts.glob("*.tmp") if self.parts.exists() else []:
+            f.unlink()
+        self.num_episodes = sum(len(load(f)) for f in existing)
+        self.next_file = 1 + max((int(f.stem.split("-")[1]) for f in existing), default=-1)
+
+    def write(self, demos: list[Demo]) -> int:
+        if not demos:
+            return 0
+        self.parts.mkdir(parents=True, exist_ok=True)
+        save(self.parts / f"part-{self.next_file:05d}.hdf5", demos)
+        self.next_file += 1
+        self.num_episodes += len(demos)
+        return len(demos)
+
+    def close(self):
+        parts = sorted(self.parts.glob("part-*.hdf5")) if self.parts.exists() else []
+        if parts:
+            save(self.root / "demos.hdf5", [d for f in parts for d in load(f)])
+
+
+def make_writer(fmt: str, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool):
+    if fmt == "lerobot":
+        return LeRobotWriter(root, task, embodiment, props, fps, resume)
+    if fmt == "hdf5":
+        return HDF5Writer(root, task, embodiment, props, fps, resume)
+    raise OutputError(f"--format {fmt!r}: expected one of {FORMATS}")
+
+
+def read_lerobot(root) -> dict[str, np.ndarray]:
+    """Every data column of a LeRobot v3 dataset as numpy arrays (rows in index order)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    files = sorted(pathlib.Path(root, "data").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{root}: no data/chunk-*/file-*.parquet")
+    t = pa.concat_tables([pq.read_table(f) for f in files])
+    out = {}
+    for name in t.column_names:
+        col = t.column(name).combine_chunks()
+        if pa.types.is_fixed_size_list(col.type):
+            out[name] = col.flatten().to_numpy().reshape(len(col), col.type.list_size)
+        else:
+            out[name] = col.to_numpy()
+    order = np.argsort(out["index"], kind="stable")
+    return {k: v[order] for k, v in out.items()}

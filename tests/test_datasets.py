@@ -1,0 +1,108 @@
+"""Dataset writers: LeRobot v3 layout read back with pyarrow alone, durable flushes, resume."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from hmg_warp.datasets import HDF5Writer, LeRobotWriter, OutputError, feature_names, read_lerobot
+from hmg_warp.demos import load
+
+SRC = "demos/push_button_floating.hdf5"
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return load(SRC)[0]
+
+
+def _short(d, T, shift):
+    """A T-step copy of ``d`` with its streams offset by ``shift`` (distinct episodes)."""
+    import copy
+
+    e = copy.deepcopy(d)
+    for name in ("time", "joint_pos", "joint_vel", "base_pose", "upper_body", "base_command", "hands"):
+        setattr(e, name, getattr(e, name)[:T] + (0 if name == "time" else shift))
+    e.eef = {k: v[:T] for k, v in e.eef.items()}
+    e.objects = {k: v[:T] for k, v in e.objects.items()}
+    e.skills = []
+    return e
+
+
+def _writer(root, resume=False):
+    return LeRobotWriter(root, "push_button", "floating", ["button_panel"], 50.0, resume=resume)
+
+
+def test_lerobot_layout_round_trip(tmp_path, demo):
+    eps = [_short(demo, 30, 0.0), _short(demo, 20, 1.0), _short(demo, 25, 2.0)]
+    w = _writer(tmp_path)
+    w.write(eps[:2])
+    w.write(eps[2:])
+    w.close()
+    info = json.loads((tmp_path / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 50.0
+    assert info["total_episodes"] == 3 and info["total_frames"] == 75
+    names = feature_names("floating", ["button_panel"])
+    assert info["features"]["action"]["names"] == names["action"] and info["features"]["action"]["shape"] == [23]
+    assert len(names["observation.state"]) == 17 * 2 + 4 + 14
+    data = read_lerobot(tmp_path)
+    np.testing.assert_array_equal(data["index"], np.arange(75))
+    np.testing.assert_array_equal(data["episode_index"], np.repeat([0, 1, 2], [30, 20, 25]))
+    np.testing.assert_array_equal(data["frame_index"][30:50], np.arange(20))
+    want = np.concatenate([np.c_[e.upper_body, e.base_command, e.hands] for e in eps]).astype(np.float32)
+    np.testing.assert_array_equal(data["action"], want)
+    np.testing.assert_allclose(data["observation.state"][:30, :17], eps[0].joint_pos, atol=1e-6)
+    np.testing.assert_allclose(data["observation.environment_state"][:30], eps[0].objects["button_panel"], atol=1e-6)
+    # Episodes metadata points at the rows; stats are those of all rows.
+    ep = pq.read_table(tmp_path / "meta/episodes/chunk-000/file-001.parquet").to_pydict()
+    assert ep["episode_index"] == [2] and ep["dataset_from_index"] == [50] and ep["dataset_to_index"] == [75]
+    stats = json.loads((tmp_path / "meta/stats.json").read_text())
+    np.testing.assert_allclose(stats["action"]["mean"], want.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stats["action"]["std"], want.std(0), rtol=1e-4, atol=1e-6)
+    assert stats["action"]["count"] == [75]
+    assert pq.read_table(tmp_path / "meta/tasks.parquet").to_pydict()["task"] == ["push button"]
+
+
+def test_lerobot_resume_continues_without_duplicates(tmp_path, demo):
+    w = _writer(tmp_path)
+    w.write([_short(demo, 10, 0.0), _short(demo, 12, 1.0)])
+    with pytest.raises(OutputError, match="--resume"):
+        _writer(tmp_path)
+    # A kill between the data file and its episodes file leaves an orphan; resume drops it.
+    orphan = tmp_path / "data/chunk-000/file-001.parquet"
+    orphan.write_bytes((tmp_path / "data/chunk-000/file-000.parquet").read_bytes())
+    w2 = _writer(tmp_path, resume=True)
+    assert (w2.num_episodes, w2.num_frames) == (2, 22) and not orphan.exists()
+    w2.write([_short(demo, 8, 2.0)])
+    data = read_lerobot(tmp_path)
+    np.testing.assert_array_equal(data["index"], np.arange(30))
+    assert sorted(set(data["episode_index"].tolist())) == [0, 1, 2]
+    stats = json.loads((tmp_path / "meta/stats.json").read_text())
+    np.testing.assert_allclose(stats["action"]["mean"], data["action"].mean(0), rtol=1e-5, atol=1e-6)
+    assert stats["action"]["count"] == [30]
+
+
+def test_lerobot_rejects_another_embodiment_and_unwritable(tmp_path, demo):
+    _writer(tmp_path).write([_short(demo, 10, 0.0)])
+    with pytest.raises(OutputError, match="names"):
+        LeRobotWriter(tmp_path, "push_button", "legged", ["button_panel"], 50.0, resume=True)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(OutputError, match="not writable"):
+        _writer(blocker / "sub")
+
+
+def test_hdf5_writer_parts_merge_and_resume(tmp_path, demo):
+    w = HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0)
+    w.write([_short(demo, 10, 0.0)])
+    w.write([_short(demo, 11, 1.0)])
+    assert not (tmp_path / "demos.hdf5").exists()  # parts are durable; the merge comes at close
+    w2 = HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0, resume=True)
+    assert w2.num_episodes == 2
+    w2.write([_short(demo, 12, 2.0)])
+    w2.close()
+    got = load(tmp_path / "demos.hdf5")
+    assert [d.num_samples for d in got] == [10, 11, 12]
+    with pytest.raises(OutputError, match="--resume"):
+        HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0)
