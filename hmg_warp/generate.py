@@ -4,8 +4,9 @@
 
 Per batch of environments (all in lockstep, each with its own freshly sampled layout):
 
-1. the source demo's skills are grouped into layers (skills that start together); per layer,
-   with f the layer's reference object and e each active end-effector:
+1. the source demo's skills are scheduled into layers (:func:`hmg_warp.skills.skill_layers`:
+   concurrency merged, precedence as a DAG); per layer, with e each active end-effector and
+   f its skill's reference object (the base goal follows the first skill's):
 2. locomotion: the source's base pose at the layer's start, moved with the object
    (s[f] inv(s0[f]) base0), is the base goal; a collision-free base path is planned
    (:func:`hmg_warp.planning.plan_base_path`, whole-body spheres against the props) and
@@ -194,11 +195,17 @@ class Generator:
 
     # -- source demo ------------------------------------------------------------------------
     def _layers(self):
-        """Skills grouped by start step: [(start, end, frame, [skill...])]."""
-        by = {}
-        for s in self.src.skills:
-            by.setdefault(int(s["start"]), []).append(s)
-        return [(start, max(int(s["end"]) for s in by[start]), by[start][0]["frame"], by[start]) for start in sorted(by)]
+        """The demo's skills scheduled by :func:`hmg_warp.skills.skill_layers` (precedence and
+        concurrency): [(start, end, [skill...])], the layer spanning its skills' segments."""
+        from hmg_warp.skills import skill_layers
+
+        by_name = {s["name"]: s for s in self.src.skills}
+        layers = skill_layers({n: s["eef"] for n, s in by_name.items()}, self.src.precedence, self.src.concurrency)
+        out = []
+        for layer in layers:
+            sk = [by_name[n] for n in layer]
+            out.append((min(int(s["start"]) for s in sk), max(int(s["end"]) for s in sk), sk))
+        return out
 
     # -- helpers ----------------------------------------------------------------------------
     def _world(self):
@@ -265,11 +272,16 @@ class Generator:
         hold = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=dev).expand(N, 4)
         env_ids = np.arange(N)
         skills = []
-        for (start, end, frame, layer_skills) in self.layers:
+        for (start, end, layer_skills) in self.layers:
             eefs = [s["eef"] for s in layer_skills]
             env.sim.kinematics()
-            s_f = torch.cat([env.object_pos(frame), env.object_quat(frame)], 1)
-            s0_f = torch.as_tensor(src.objects[frame][start], dtype=torch.float32, device=dev).expand(N, 7)
+            # Each skill's targets move with its own reference object; the base goal with the first's.
+            frames = {s["frame"] for s in layer_skills}
+            now = {f: torch.cat([env.object_pos(f), env.object_quat(f)], 1) for f in frames}
+            then = {f: torch.as_tensor(src.objects[f][start], dtype=torch.float32, device=dev).expand(N, 7)
+                    for f in frames}
+            frame_of = {s["eef"]: s["frame"] for s in layer_skills}
+            s_f, s0_f = now[layer_skills[0]["frame"]], then[layer_skills[0]["frame"]]
             # 2. locomotion to the moved base pose.
             b0 = src.base_pose[start]
             base0 = torch.tensor([b0[0], b0[1], 0.0, np.cos(b0[2] / 2), 0, 0, np.sin(b0[2] / 2)],
@@ -301,9 +313,9 @@ class Generator:
                 rec.step(upper, hands, hold)
                 self._apply(upper, hands, hold)
             # 3. arm motion to the first targets.
-            targets_all = {e: transform_poses(s_f, s0_f, torch.as_tensor(src.eef[e][start:end],
-                                                                           dtype=torch.float32, device=dev)
-                                              .expand(N, end - start, 7)) for e in eefs}
+            targets_all = {e: transform_poses(now[frame_of[e]], then[frame_of[e]],
+                                              torch.as_tensor(src.eef[e][start:end], dtype=torch.float32,
+                                                              device=dev).expand(N, end - start, 7)) for e in eefs}
             q_cmd = env.qpos[:, : env.robot.nq].clone()
             q_cmd[:, self.upper_qadr_t] = upper
             q_np = q_cmd.cpu().numpy()

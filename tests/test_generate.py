@@ -1,6 +1,7 @@
 """The generator: pose transforms against MuJoCo, and a small generation run on the CPU."""
 
 import json
+import sys
 
 import mujoco
 import numpy as np
@@ -142,6 +143,8 @@ def test_stream_feeds_a_trainer_on_the_device():
     assert ep["action"].device.type == "cpu" and torch.isfinite(ep["observation.state"]).all()
     spec = importlib.util.spec_from_file_location("stream_bc", "train/stream_bc.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["stream_bc"] = mod
     spec.loader.exec_module(mod)
-    net = mod.main(mod.Args(num_envs=2, batches=1, device="cpu", epochs_per_batch=20, minibatch=512, seed=1))
-    assert net is not None
+    net = mod.train([ep], mod.Args(epochs_per_batch=200, minibatch=512))
+    x = torch.cat([ep["observation.state"], ep["observation.environment_state"]], -1).flatten(0, 1)
+    assert net(((x - x.mean(0)) / x.std(0).clamp(min=1e-3)).float()).shape == (len(x), 23)

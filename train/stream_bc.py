@@ -31,11 +31,11 @@ class Args:
     save: str | None = None  # write the trained MLP here (torch.save)
 
 
-def main(a: Args):
+def train(episodes, a: Args):
+    """Fit the MLP on an iterable of episode batches (``stream``'s dicts); returns it."""
     torch.manual_seed(a.seed)
-    cfg = GenerateCfg(task=a.task, num_envs=a.num_envs, device=a.device, seed=a.seed, progress=False)
     net, opt, norm = None, None, None
-    for b, ep in enumerate(stream(cfg, num_batches=a.batches)):
+    for b, ep in enumerate(episodes):
         n = ep["action"].shape[0]
         if n == 0:
             print(f"batch {b}: no successful episode")
@@ -61,6 +61,11 @@ def main(a: Args):
     if a.save and net is not None:
         torch.save({"model": net.state_dict(), "mean": norm[0], "std": norm[1]}, a.save)
     return net
+
+
+def main(a: Args):
+    cfg = GenerateCfg(task=a.task, num_envs=a.num_envs, device=a.device, seed=a.seed, progress=False)
+    return train(stream(cfg, num_batches=a.batches), a)
 
 
 if __name__ == "__main__":
