@@ -151,8 +151,8 @@ class _Clock:
 class Generator:
     def __init__(self, cfg: GenerateCfg, demo_path=None):
         from hmg_warp.collision import SphereCollision
-        from hmg_warp.control import FloatingBaseController, UpperBodyController
         from hmg_warp.ik import IKCfg, WholeBodyIK
+        from hmg_warp.observe import HybridActuator, StateReader
         from hmg_warp.spheres import robot_spheres
 
         self.cfg = cfg
@@ -174,23 +174,12 @@ class Generator:
         self.wdev = env.sim.device
         self.clock = _Clock(self.wdev)
         r = env.robot
-        self.props = [p.name for p in env.task.placements]
-        self.base = FloatingBaseController(r, env.sim)
-        self.arms = UpperBodyController(r, env.sim)
+        self.obs, self.act = StateReader(env), HybridActuator(env)
+        self.props = self.obs.props
+        self.base = self.act.base
         self.col = SphereCollision(r, robot_spheres(r, device=self.wdev), device=self.wdev, num_envs=cfg.num_envs)
         self.ik = WholeBodyIK(r, IKCfg(), device=self.wdev, collision=self.col)
-        self.upper_qadr = np.concatenate([r.group_qpos[g] for g in ("waist", "left_arm", "right_arm")])
-        self.upper_act = np.concatenate([r.group_actuator[g] for g in ("waist", "left_arm", "right_arm")])
-        self.hand_act = np.array([r.group_actuator["left_hand"][0], r.group_actuator["right_hand"][0]])
-        self.upper_dof = np.concatenate([r.group_dof[g] for g in ("waist", "left_arm", "right_arm")])
-        m = env.mjm
-        self.base_qadr = np.array([int(m.joint(n).qposadr[0]) for n in ("base_x", "base_y", "base_yaw", "base_z")])
-        # The same index tables as device tensors, built once (the control loop indexes with them).
-        t = lambda a: torch.as_tensor(a, dtype=torch.long, device=self.dev)  # noqa: E731
-        self.upper_qadr_t, self.upper_dof_t = t(self.upper_qadr), t(self.upper_dof)
-        self.upper_act_t, self.hand_act_t, self.base_qadr_t = t(self.upper_act), t(self.hand_act), t(self.base_qadr)
-        self.site_t = t([r.site_id(s) for s in ("left_hand", "right_hand")])
-        self.body_t = t([env.body_id[p] for p in self.props])
+        self.upper_qadr, self.upper_qadr_t = self.obs.upper_qadr, self.obs.upper_qadr_t
         self.layers = self._layers()
 
     # -- source demo ------------------------------------------------------------------------
@@ -226,13 +215,10 @@ class Generator:
                           device=self.wdev)
 
     def _base_pose(self) -> torch.Tensor:
-        return self.env.qpos[:, self.base_qadr_t]
+        return self.obs.base_pose()
 
     def _apply(self, upper, hands, cmd):
-        ctrl = wp.to_torch(self.env.sim.d.ctrl)
-        ctrl[:, self.upper_act_t] = self.arms.ctrl(upper.float())
-        ctrl[:, self.hand_act_t] = hands.float()
-        self.base.set_command(wp.from_torch(cmd.float().contiguous()))
+        self.act.set(upper, hands, cmd)
         with self.clock("physics"):
             self.env.sim.step()
 
@@ -429,20 +415,17 @@ class _Recorder:
         if gen.env.mjm.nmocap:
             self.init.update(init_mocap_pos=wp.to_torch(d.mocap_pos).clone(),
                              init_mocap_quat=wp.to_torch(d.mocap_quat).clone())
-        self.site_xpos, self.site_xmat = wp.to_torch(d.site_xpos), wp.to_torch(d.site_xmat)
         self.T = 0
 
     def step(self, upper, hands, cmd):
-        g, env = self.g, self.g.env
+        g, o = self.g, self.g.obs
         with g.clock("bookkeeping"):
             r = self.rows
-            r["joint_pos"].append(env.qpos[:, g.upper_qadr_t])
-            r["joint_vel"].append(env.qvel[:, g.upper_dof_t])
-            r["base_pose"].append(g._base_pose())
-            N = env.num_envs
-            quat = mats_to_quat(self.site_xmat[:, g.site_t].reshape(-1, 9)).view(N, 2, 4)
-            r["eef"].append(torch.cat([self.site_xpos[:, g.site_t], quat], -1))
-            r["objects"].append(torch.cat([env.xpos[:, g.body_t], env.xquat[:, g.body_t]], -1))
+            r["joint_pos"].append(o.joint_pos())
+            r["joint_vel"].append(o.joint_vel())
+            r["base_pose"].append(o.base_pose())
+            r["eef"].append(o.eef())
+            r["objects"].append(o.objects())
             r["upper_body"].append(upper.clone())
             r["base_command"].append(cmd.clone())
             r["hands"].append(hands.clone())
