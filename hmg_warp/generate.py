@@ -12,8 +12,9 @@ Per batch of environments (all in lockstep, each with its own freshly sampled la
    (:func:`hmg_warp.planning.plan_base_path`, whole-body spheres against the props) and
    followed by :class:`~hmg_warp.planning.BasePathFollower` on the floating base controller;
 3. arm motion: the whole-body IK solves the layer's first targets T[e] = s[f] inv(s0[f]) a0[e]
-   (torso + arms), and :func:`~hmg_warp.planning.plan_joint_motion` plans the collision-free
-   motion there, executed as joint targets;
+   (torso + arms) from several seeds; its best ``ik_candidates`` solutions (the paper's batch Q,
+   best first) are checked and planned to by :func:`~hmg_warp.planning.plan_joint_motion` in
+   one batched call, and each env executes the collision-free motion to its first feasible one;
 4. skill adaptation: for every step t of the segment, T_t[e] = s[f] inv(s0[f]) a_t[e] is tracked
    by the IK fast path (torso + arms, warm-started), hands and base commands replayed as
    recorded (optionally with motion noise: a + eps executed, a stored);
@@ -79,6 +80,7 @@ class GenerateCfg:
     progress: bool = True
     base_samples: int = 64
     arm_samples: int = 64
+    ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
     settle_s: float = 0.5
     correction_gain: float = 0.05  # per control step, on the hand position error
     # Joint groups the IK moves for a skill: the arms (the waist holds the whole torso and
@@ -92,7 +94,7 @@ class GenerateCfg:
         known = tasks.names()
         if self.task != "all" and self.task not in known:
             raise ValueError(f"--task {self.task!r}: unknown; tasks are {known} or 'all'")
-        for name in ("num_envs", "num_demos", "base_samples", "arm_samples"):
+        for name in ("num_envs", "num_demos", "base_samples", "arm_samples", "ik_candidates"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
         if self.max_attempts is not None and self.max_attempts < 1:
@@ -238,8 +240,7 @@ class Generator:
     # -- one batch --------------------------------------------------------------------------
     def run_batch(self, rng: np.random.Generator) -> Batch:
         cfg, env, src, dev, clock = self.cfg, self.env, self.src, self.dev, self.clock
-        from hmg_warp.planning import (BasePathFollower, BasePlanCfg, FollowerCfg, PlanCfg, plan_base_path,
-                                       plan_joint_motion)
+        from hmg_warp.planning import BasePathFollower, BasePlanCfg, FollowerCfg, plan_base_path
 
         hmg = cfg.method == "hmg"
         N = env.num_envs
@@ -310,18 +311,15 @@ class Generator:
                 sol = self.ik.solve(q_np, {e: {"pose": targets_all[e][:, 0].cpu().numpy().astype(np.float64),
                                                "rot_weight": 0.0} for e in eefs},
                                     free=free, world=world if hmg else None, env=env_ids)
-            fail(~torch.as_tensor(sol.success), "ik_exhausted")
-            q_goal = q_np.copy()
-            q_goal[:, self.upper_qadr] = sol.q[:, self.upper_qadr]
             with clock("planning"):
                 if hmg:
-                    plan = plan_joint_motion(q_np, q_goal, ("arms", "waist"), world,
-                                             PlanCfg(num_samples=cfg.arm_samples, seed=int(rng.integers(1 << 30))),
-                                             collision=self.col, env=env_ids)
-                    fail(~torch.as_tensor(plan.success), "arm_plan_failed")
-                    traj, lengths = plan.traj[:, :, self.upper_qadr], plan.length
+                    traj, lengths, ik_ok, plan_ok = self._plan_to_candidates(q_np, sol, targets_all, eefs, world,
+                                                                             env_ids, rng)
+                    fail(~torch.as_tensor(ik_ok), "ik_exhausted")
+                    fail(~torch.as_tensor(plan_ok), "arm_plan_failed")
                 else:
-                    traj, lengths = _linear_joint_path(q_np[:, self.upper_qadr], q_goal[:, self.upper_qadr])
+                    fail(~torch.as_tensor(sol.success), "ik_exhausted")
+                    traj, lengths = _linear_joint_path(q_np[:, self.upper_qadr], sol.q[:, self.upper_qadr])
             traj = torch.as_tensor(traj, dtype=torch.float32, device=dev)
             lengths_t = torch.as_tensor(lengths, dtype=torch.long, device=dev).clamp(min=1)
             hands = torch.as_tensor(src.hands[start], dtype=torch.float32, device=dev).expand(N, 2).clone()
@@ -365,6 +363,35 @@ class Generator:
         with clock("bookkeeping"):
             data = rec.tensors()
         return Batch(success=reason == 0, reason=reason, data=data, skills=skills, timing=dict(clock.t))
+
+    def _plan_to_candidates(self, q_np, sol, targets_all, eefs, world, env_ids, rng):
+        """Algorithm 1's loop over the IK batch Q, all at once: the best ``ik_candidates``
+        solutions of every env (best first) are checked for reaching the targets and planned to
+        in one batched call; each env takes its first feasible one. Returns (traj (N, L, 17),
+        lengths (N,), any candidate reaches (N,), a reaching one was planned (N,))."""
+        from hmg_warp.kinematics import fk_sites
+        from hmg_warp.planning import PlanCfg, plan_joint_motion
+
+        cfg, r = self.cfg, self.env.robot
+        N = q_np.shape[0]
+        K = max(1, min(cfg.ik_candidates, sol.q_all.shape[1]))
+        cand = np.repeat(q_np[:, None], K, 1)
+        cand[:, :, self.upper_qadr] = sol.q_all[:, :K][:, :, self.upper_qadr]
+        cand = cand.reshape(N * K, -1)
+        pos, _ = fk_sites(r, cand, device=self.wdev)
+        err = np.zeros(N * K)
+        for e in eefs:
+            want = np.repeat(targets_all[e][:, 0, :3].cpu().numpy(), K, 0)
+            err = np.maximum(err, np.linalg.norm(pos[:, r.site_id(e)] - want, axis=1))
+        reach = (err <= self.ik.cfg.pos_tol_m * 1.5).reshape(N, K)
+        reach[:, 0] |= sol.success  # the solver's own verdict on its best
+        plan = plan_joint_motion(np.repeat(q_np, K, 0), cand, ("arms", "waist"), world,
+                                 PlanCfg(num_samples=cfg.arm_samples, seed=int(rng.integers(1 << 30))),
+                                 collision=self.col, env=np.repeat(env_ids, K))
+        feasible = reach & plan.success.reshape(N, K)
+        first = np.argmax(feasible, 1)  # the first feasible candidate (0 when none: the env fails anyway)
+        pick = np.arange(N) * K + first
+        return (plan.traj[pick][:, :, self.upper_qadr], plan.length[pick], reach.any(1), feasible.any(1))
 
     def demos(self, batch: Batch, rows: torch.Tensor) -> list[Demo]:
         """Host copies of the episodes ``rows`` of ``batch`` (one transfer per stream)."""
