@@ -110,3 +110,22 @@ def test_wilson_interval():
     lo, hi = wilson_interval(89, 100)
     assert 0.81 < lo < 0.82 and 0.93 < hi < 0.95
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+
+
+def test_table1_runs_resumes_and_writes_the_table(tmp_path):
+    from hmg_warp.experiments import Table1Cfg, main, table1
+
+    cfg = Table1Cfg(out=str(tmp_path), tasks=("push_button",), cells=("source", "hmg"), num_demos=1, num_envs=2,
+                    train_steps=20, batch_size=128, eval_envs=2, device="cpu", arch="mlp")
+    res = table1(cfg)
+    assert set(res["push_button"]) == {"source", "hmg"} and res["push_button"]["hmg"]["trials"] == 2
+    md = (tmp_path / "table1.md").read_text()
+    assert "| push_button |" in md and "average" in md
+    rows = (tmp_path / "table1.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("task,cell")
+    stamp = (tmp_path / "push_button" / "hmg" / "eval.json").stat().st_mtime_ns
+    table1(cfg)  # every cell done: nothing is recomputed
+    assert (tmp_path / "push_button" / "hmg" / "eval.json").stat().st_mtime_ns == stamp
+    with pytest.raises(SystemExit) as e:
+        main(["table1", "--out", str(tmp_path), "--tasks", "box_lift"])
+    assert e.value.code == 2
