@@ -349,43 +349,61 @@ class WholeBodyIK:
         inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
         B = inc.array.shape[0]
         sites, tpos, tquat, wpos, wrot = self._targets(targets, B)
-        st = self._state(B, 1, len(sites))
         mask = self.stage_mask(free)
         d = self.device
-        tp = wp.array(tpos, dtype=wp.vec3, device=d)
-        tq = wp.array(tquat, dtype=wp.vec4, device=d)
-        wpw = wp.array(wpos, dtype=float, device=d)
-        wrw = wp.array(wrot, dtype=float, device=d)
-        free_w = wp.array(mask, dtype=int, device=d)
-        target_site = wp.array(sites, dtype=int, device=d)
+        # Buffers of this shape live across calls (the generator calls this every control step).
+        cache = self.__dict__.setdefault("_track_ws", {})
+        key = (B, tuple(int(v) for v in sites), tuple(int(v) for v in mask))
+        ws = cache.get(key)
+        if ws is None:
+            if len(cache) >= 4:
+                cache.pop(next(iter(cache)))
+            ws = cache[key] = {"st": self._state(B, 1, len(sites)),
+                               "tp": wp.zeros((B, len(sites)), dtype=wp.vec3, device=d),
+                               "tq": wp.zeros((B, len(sites)), dtype=wp.vec4, device=d),
+                               "wpw": wp.zeros((B, len(sites)), dtype=float, device=d),
+                               "wrw": wp.zeros((B, len(sites)), dtype=float, device=d),
+                               "free": wp.array(mask, dtype=int, device=d),
+                               "site": wp.array(sites, dtype=int, device=d),
+                               "loco_seed": wp.zeros((B, 4), dtype=float, device=d)}
+        st, free_w, target_site = ws["st"], ws["free"], ws["site"]
+        tp, tq, wpw, wrw = ws["tp"], ws["tq"], ws["wpw"], ws["wrw"]
+        tp.assign(tpos)
+        tq.assign(tquat)
+        wpw.assign(wpos)
+        wrw.assign(wrot)
         loco = int(mask[self.var_group == "locomotion"].any())
         wp.launch(_k.ik_seed, dim=B, device=d,
                   inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi, self.var_noise,
                           free_w, 1, 0, float(self.cfg.lambda0), inc.array, st["row_problem"], st["active"],
-                          wp.zeros((B, 4), dtype=float, device=d), 0],
+                          ws["loco_seed"], 0],
                   outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
         for _ in range(int(iterations)):
             self._evaluate(st, st["x"], inc.array, loco, target_site, tp, tq, wpw, wrw)
             self._step(st, free_w)
         self._evaluate(st, st["best_x"], inc.array, loco, target_site, tp, tq, wpw, wrw)
-        return inc.out(st["qpos"]), inc.out(st["perr"]), inc.out(st["rerr"])
+        # Copies: the buffers are reused by the next call (which may get this result as its q).
+        return inc.out(wp.clone(st["qpos"])), inc.out(wp.clone(st["perr"])), inc.out(wp.clone(st["rerr"]))
 
     def _state(self, P, K, T):
         d, R, nx, nv = self.device, P * K, self.nx, self.model.nv
         st = {"row_problem": wp.array(np.repeat(np.arange(P, dtype=np.int32), K), dtype=int, device=d),
               "active": wp.array(np.ones(R, np.int32), dtype=int, device=d),
               "x": wp.zeros((R, nx), dtype=float, device=d)}
-        for k in ("best_x", "dx", "g", "gb"):
-            st[k] = wp.zeros((R, nx), dtype=float, device=d)
+        # The normal equations and their factorisation keep the row index last: one thread per
+        # row walks nx^2 entries, so neighbouring threads read neighbouring words (coalesced).
+        st["best_x"] = wp.zeros((R, nx), dtype=float, device=d)
+        for k in ("dx", "g", "gb"):
+            st[k] = wp.zeros((nx, R), dtype=float, device=d)
         for k in ("best_cost", "lam", "cost", "perr", "rerr"):
             st[k] = wp.zeros(R, dtype=float, device=d)
         for k in ("H", "Hb", "A"):
-            st[k] = wp.zeros((R, nx, nx), dtype=float, device=d)
+            st[k] = wp.zeros((nx, nx, R), dtype=float, device=d)
         st["qpos"] = wp.zeros((R, self.model.nq), dtype=float, device=d)
         st["fk"] = self.kin.buffers(R)
         st["jacp"] = wp.zeros((R, T, 3, nv), dtype=float, device=d)
         st["jacr"] = wp.zeros((R, T, 3, nv), dtype=float, device=d)
-        st["jx"] = wp.zeros((R, T, 6, nx), dtype=float, device=d)
+        st["jx"] = wp.zeros((T, 6, nx, R), dtype=float, device=d)
         return st
 
     def _evaluate(self, st, xx, q0w, loco, target_site, tp, tq, wpw, wrw):
@@ -397,7 +415,7 @@ class WholeBodyIK:
                   outputs=[st["qpos"]])
         self.kin.launch_fk(st["qpos"], fk)
         self.kin.launch_jacobians(fk, target_site, st["jacp"], st["jacr"])
-        wp.launch(_k.ik_var_jacobian, dim=(R, target_site.shape[0], self.nx), device=d,
+        wp.launch(_k.ik_var_jacobian, dim=(target_site.shape[0], self.nx, R), device=d,
                   inputs=[self.var_kind, self.var_dof, int(self.free_base), fk.body_quat, st["jacp"], st["jacr"]],
                   outputs=[st["jx"]])
         wp.launch(_k.ik_normal_equations, dim=R, device=d,

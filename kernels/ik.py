@@ -135,18 +135,18 @@ def ik_var_jacobian(
     jacp: wp.array4d(dtype=float),  # (R, T, 3, nv)
     jacr: wp.array4d(dtype=float),
     # Out:
-    jx_out: wp.array4d(dtype=float),  # (R, T, 6, nx): position rows, then rotation rows
+    jx_out: wp.array4d(dtype=float),  # (T, 6, nx, R): position rows, then rotation rows; rows last (coalesced)
 ):
     """Jacobian of each target w.r.t. one IK variable: a dof column, or for the yaw of a
     free base the world-z turn expressed in its body-frame angular dofs."""
-    r, t, v = wp.tid()
+    t, v, r = wp.tid()
     ez = _pelvis_z_in_body(body_quat[r, 1])
     kind = var_kind[v]
     d = var_dof[v]
     for k in range(3):
-        jx_out[r, t, k, v] = _dof_to_var(kind, free_base, ez, jacp[r, t, k, 3], jacp[r, t, k, 4], jacp[r, t, k, 5],
+        jx_out[t, k, v, r] = _dof_to_var(kind, free_base, ez, jacp[r, t, k, 3], jacp[r, t, k, 4], jacp[r, t, k, 5],
                                          jacp[r, t, k, d])
-        jx_out[r, t, 3 + k, v] = _dof_to_var(kind, free_base, ez, jacr[r, t, k, 3], jacr[r, t, k, 4],
+        jx_out[t, 3 + k, v, r] = _dof_to_var(kind, free_base, ez, jacr[r, t, k, 3], jacr[r, t, k, 4],
                                              jacr[r, t, k, 5], jacr[r, t, k, d])
 
 
@@ -157,14 +157,14 @@ def ik_normal_equations(
     site_pos: wp.array2d(dtype=wp.vec3),  # (R, nsite) from FK
     site_quat: wp.array2d(dtype=wp.vec4),  # (R, nsite) wxyz
     target_site: wp.array(dtype=int),  # (T,) site index of each target slot
-    jx: wp.array4d(dtype=float),  # (R, T, 6, nx) from ik_var_jacobian
+    jx: wp.array4d(dtype=float),  # (T, 6, nx, R) from ik_var_jacobian
     target_pos: wp.array2d(dtype=wp.vec3),  # (P, T)
     target_quat: wp.array2d(dtype=wp.vec4),  # (P, T) wxyz
     w_pos: wp.array2d(dtype=float),  # (P, T); 0 = target inactive
     w_rot: wp.array2d(dtype=float),  # (P, T); 0 = orientation free
     # Out:
-    H_out: wp.array3d(dtype=float),  # (R, nx, nx) J^T W J (upper triangle)
-    g_out: wp.array2d(dtype=float),  # (R, nx) J^T W r
+    H_out: wp.array3d(dtype=float),  # (nx, nx, R) J^T W J (upper triangle); rows last (coalesced)
+    g_out: wp.array2d(dtype=float),  # (nx, R) J^T W r
     cost_out: wp.array(dtype=float),  # (R,) r^T W r
     pos_err_out: wp.array(dtype=float),  # (R,) max over active targets [m]
     rot_err_out: wp.array(dtype=float),  # (R,) max over active targets with orientation [rad]
@@ -172,11 +172,11 @@ def ik_normal_equations(
     """Residuals of every target of a row and the Gauss-Newton normal equations in x."""
     r = wp.tid()
     p = row_problem[r]
-    nx = jx.shape[3]
+    nx = jx.shape[2]
     for a in range(nx):
-        g_out[r, a] = 0.0
+        g_out[a, r] = 0.0
         for b in range(nx):
-            H_out[r, a, b] = 0.0
+            H_out[a, b, r] = 0.0
     cost = float(0.0)
     perr = float(0.0)
     rerr = float(0.0)
@@ -194,13 +194,13 @@ def ik_normal_equations(
                 rerr = wp.max(rerr, wp.length(er))
             cost += wpos * wp.dot(ep, ep) + wrot * wp.dot(er, er)
             for a in range(nx):
-                ja_p = wp.vec3(jx[r, t, 0, a], jx[r, t, 1, a], jx[r, t, 2, a])
-                ja_r = wp.vec3(jx[r, t, 3, a], jx[r, t, 4, a], jx[r, t, 5, a])
-                g_out[r, a] = g_out[r, a] + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
+                ja_p = wp.vec3(jx[t, 0, a, r], jx[t, 1, a, r], jx[t, 2, a, r])
+                ja_r = wp.vec3(jx[t, 3, a, r], jx[t, 4, a, r], jx[t, 5, a, r])
+                g_out[a, r] = g_out[a, r] + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
                 for b in range(a, nx):
-                    jb_p = wp.vec3(jx[r, t, 0, b], jx[r, t, 1, b], jx[r, t, 2, b])
-                    jb_r = wp.vec3(jx[r, t, 3, b], jx[r, t, 4, b], jx[r, t, 5, b])
-                    H_out[r, a, b] = H_out[r, a, b] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
+                    jb_p = wp.vec3(jx[t, 0, b, r], jx[t, 1, b, r], jx[t, 2, b, r])
+                    jb_r = wp.vec3(jx[t, 3, b, r], jx[t, 4, b, r], jx[t, 5, b, r])
+                    H_out[a, b, r] = H_out[a, b, r] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
     cost_out[r] = cost
     pos_err_out[r] = perr
     rot_err_out[r] = rerr
@@ -215,7 +215,7 @@ def ik_lm_step(
     # In:
     free: wp.array(dtype=int),  # (nx,) 1 = variable free in this stage
     active: wp.array(dtype=int),  # (R,) 0 = frozen row (its problem is solved)
-    H: wp.array3d(dtype=float),  # trial normal equations (at x)
+    H: wp.array3d(dtype=float),  # (nx, nx, R) trial normal equations (at x)
     g: wp.array2d(dtype=float),
     cost: wp.array(dtype=float),
     # In/Out:
@@ -225,9 +225,9 @@ def ik_lm_step(
     H_best: wp.array3d(dtype=float),
     g_best: wp.array2d(dtype=float),
     lam: wp.array(dtype=float),
-    A: wp.array3d(dtype=float),  # (R, nx, nx) scratch for the factorisation
+    A: wp.array3d(dtype=float),  # (nx, nx, R) scratch for the factorisation
     # Out:
-    dx: wp.array2d(dtype=float),  # (R, nx) scratch
+    dx: wp.array2d(dtype=float),  # (nx, R) scratch
 ):
     """One Levenberg-Marquardt iteration: accept or reject the trial, then a damped step
     (H + lam (diag H + 1e-6)) dx = g over the free variables, clamped to the limits."""
@@ -241,9 +241,9 @@ def ik_lm_step(
         best_cost[r] = cost[r]
         for a in range(nx):
             best_x[r, a] = x[r, a]
-            g_best[r, a] = g[r, a]
+            g_best[a, r] = g[a, r]
             for b in range(nx):
-                H_best[r, a, b] = H[r, a, b]
+                H_best[a, b, r] = H[a, b, r]
         lam[r] = wp.max(lam[r] * 0.3, 1.0e-6)
     else:
         lam[r] = wp.min(lam[r] * 5.0, 1.0e6)
@@ -254,50 +254,50 @@ def ik_lm_step(
             v = float(0.0)
             if free[a] != 0 and free[b] != 0:
                 if b >= a:
-                    v = H_best[r, a, b]
+                    v = H_best[a, b, r]
                 else:
-                    v = H_best[r, b, a]
-            A[r, a, b] = v
+                    v = H_best[b, a, r]
+            A[a, b, r] = v
         if free[a] != 0:
-            A[r, a, a] = A[r, a, a] * (1.0 + l) + l * 1.0e-3 + 1.0e-9
-            dx[r, a] = g_best[r, a]
+            A[a, a, r] = A[a, a, r] * (1.0 + l) + l * 1.0e-3 + 1.0e-9
+            dx[a, r] = g_best[a, r]
         else:
-            A[r, a, a] = 1.0
-            dx[r, a] = 0.0
+            A[a, a, r] = 1.0
+            dx[a, r] = 0.0
     # In-place Cholesky (lower) and two triangular solves.
     for j in range(nx):
-        s = A[r, j, j]
+        s = A[j, j, r]
         for k in range(j):
-            s -= A[r, j, k] * A[r, j, k]
+            s -= A[j, k, r] * A[j, k, r]
         s = wp.sqrt(wp.max(s, 1.0e-12))
-        A[r, j, j] = s
+        A[j, j, r] = s
         for i in range(j + 1, nx):
-            t = A[r, i, j]
+            t = A[i, j, r]
             for k in range(j):
-                t -= A[r, i, k] * A[r, j, k]
-            A[r, i, j] = t / s
+                t -= A[i, k, r] * A[j, k, r]
+            A[i, j, r] = t / s
     for i in range(nx):
-        t = dx[r, i]
+        t = dx[i, r]
         for k in range(i):
-            t -= A[r, i, k] * dx[r, k]
-        dx[r, i] = t / A[r, i, i]
+            t -= A[i, k, r] * dx[k, r]
+        dx[i, r] = t / A[i, i, r]
     for ii in range(nx):
         i = nx - 1 - ii
-        t = dx[r, i]
+        t = dx[i, r]
         for k in range(i + 1, nx):
-            t -= A[r, k, i] * dx[r, k]
-        dx[r, i] = t / A[r, i, i]
+            t -= A[k, i, r] * dx[k, r]
+        dx[i, r] = t / A[i, i, r]
     # Trust region on the step size, then the limits.
     n2 = float(0.0)
     for a in range(nx):
-        n2 += dx[r, a] * dx[r, a]
+        n2 += dx[a, r] * dx[a, r]
     sc = float(1.0)
     if n2 > max_step * max_step:
         sc = max_step / wp.sqrt(n2)
     for a in range(nx):
         v = best_x[r, a]
         if free[a] != 0:
-            v = wp.clamp(v + sc * dx[r, a], var_lo[a], var_hi[a])
+            v = wp.clamp(v + sc * dx[a, r], var_lo[a], var_hi[a])
         x[r, a] = v
 
 
@@ -384,8 +384,8 @@ def ik_add_collision(
     for a in range(nx):
         ga = _dof_to_var(var_kind[a], free_base, ez, col_grad[r, 3], col_grad[r, 4], col_grad[r, 5],
                          col_grad[r, var_dof[a]])
-        g[r, a] = g[r, a] - 0.5 * weight * ga
+        g[a, r] = g[a, r] - 0.5 * weight * ga
         for b in range(a, nx):
             gb = _dof_to_var(var_kind[b], free_base, ez, col_grad[r, 3], col_grad[r, 4], col_grad[r, 5],
                              col_grad[r, var_dof[b]])
-            H[r, a, b] = H[r, a, b] + scale * weight * ga * gb
+            H[a, b, r] = H[a, b, r] + scale * weight * ga * gb

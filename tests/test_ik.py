@@ -189,6 +189,27 @@ def test_tracking_fast_path_follows_a_moving_target(g1_floating, ik_floating):
     assert np.abs(q[:, base] - robot.stand_qpos()[base]).max() < 1e-6
 
 
+def test_tracking_reuses_buffers_without_aliasing_results(g1_floating, ik_floating):
+    """Repeated track calls of one shape use cached buffers: results match a fresh solver and
+    an earlier result is not overwritten by the next call (torch in, torch out)."""
+    import torch
+
+    robot = g1_floating
+    q = torch.as_tensor(np.tile(robot.stand_qpos(), (8, 1)), dtype=torch.float32)
+    t0 = hand_targets(robot, q.numpy().astype(np.float64))
+    t1 = {s: v.copy() for s, v in t0.items()}
+    t1["right_hand"][:, 2] += 0.05
+    a, _, _ = ik_floating.track(q, t1)
+    a_copy = a.clone()
+    b, _, _ = ik_floating.track(a, t0)  # the last result as input, the same shape
+    torch.testing.assert_close(a, a_copy)
+    fresh = WholeBodyIK(robot, IKCfg(), device=CPU)
+    fa, _, _ = fresh.track(q, t1)
+    fb, _, _ = fresh.track(fa.clone(), t0)
+    torch.testing.assert_close(a, fa, atol=1e-6, rtol=0)
+    torch.testing.assert_close(b, fb, atol=1e-6, rtol=0)
+
+
 def _problems(robot, ik, n, seed):
     q0, q = reachable_configs(robot, ik, n, seed)
     return q0, hand_targets(robot, q)
