@@ -498,6 +498,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
     rng = np.random.default_rng([cfg.seed, writer.num_episodes, attempts])
     t0 = time.time()
     bar = _progress(cfg, task, writer.num_episodes)
+    util = _GpuUtil(gen.wdev)
 
     def report():
         wall = wall0 + time.time() - t0
@@ -506,7 +507,8 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
                 "successes": successes, "written": writer.num_episodes,
                 "dgsr": successes / attempts if attempts else 0.0, "failures": failures, "wall_s": wall,
                 "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
-                "time_split_s": split, "device": _device_name(gen), "cfg": asdict(cfg)}
+                "time_split_s": split, "device": _device_name(gen), "gpu_util_mean": util.mean(),
+                "cfg": asdict(cfg)}
 
     while writer.num_episodes < cfg.num_demos and attempts < max_attempts:
         batch = gen.run_batch(rng)
@@ -526,9 +528,43 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
         bar.update(len(rows), rep)
     writer.close()
     bar.close()
+    util.stop()
     rep = report()
     _write_json(stats_path, rep)
     return rep
+
+
+class _GpuUtil:
+    """Mean GPU utilisation (NVML, sampled every 0.5 s in a thread) over a run; None on the
+    CPU or without nvidia-ml-py."""
+
+    def __init__(self, device):
+        self.samples, self._stop = [], None
+        if not device.is_cuda:
+            return
+        try:
+            import threading
+
+            import pynvml
+
+            pynvml.nvmlInit()
+            h = pynvml.nvmlDeviceGetHandleByIndex(device.ordinal)
+        except Exception:  # no NVML here: report None
+            return
+        self._stop = threading.Event()
+
+        def run():
+            while not self._stop.wait(0.5):
+                self.samples.append(pynvml.nvmlDeviceGetUtilizationRates(h).gpu)
+
+        threading.Thread(target=run, daemon=True).start()
+
+    def mean(self):
+        return float(np.mean(self.samples)) if self.samples else None
+
+    def stop(self):
+        if self._stop is not None:
+            self._stop.set()
 
 
 class _progress:
@@ -624,8 +660,9 @@ def main(argv=None):
             continue
         split = ", ".join(f"{k} {v:.1f}s" for k, v in sorted(rep["time_split_s"].items(), key=lambda kv: -kv[1]))
         fails = ", ".join(f"{k} {v}" for k, v in rep["failures"].items() if v)
+        util = f", GPU utilisation {rep['gpu_util_mean']:.0f}%" if rep.get("gpu_util_mean") is not None else ""
         print(f"{task}: {rep['written']} written, {rep['successes']}/{rep['attempts']} successful "
-              f"(DGSR {100 * rep['dgsr']:.1f}%), {rep['demos_per_hour']:.0f} demos/h on {rep['device']}; "
+              f"(DGSR {100 * rep['dgsr']:.1f}%), {rep['demos_per_hour']:.0f} demos/h on {rep['device']}{util}; "
               f"failures: {fails or 'none'}; time: {split}")
 
 
