@@ -1,15 +1,24 @@
 #!/usr/bin/env bash
 # Everything that waits for the GPU, ordered by value, for one warm machine (after the
-# gpu-bundle install): the leg policy (train or RESUME, then eval), then the benchmarks.
-#   MINUTES=8 bash bench/gpu_next.sh            # first call
-#   RESUME=/tmp/loco/model_<it>.pt MINUTES=8 bash bench/gpu_next.sh   # later calls, same machine
+# gpu-bundle install). Each step has its own timeout and writes under $OUT as it finishes, so
+# a call stopped early still brings back what ran.
+#   STEPS="ik loco" MINUTES=5 bash bench/gpu_next.sh
+#   RESUME=/tmp/loco/model_<it>.pt STEPS=loco MINUTES=8 bash bench/gpu_next.sh   # same machine
+# Steps: ik (issue 5, re-measures the coalesced IK layout), loco (issue 3: train or RESUME, then
+# eval), generate (issue 8: DGSR and demos/h, HMG vs DexMimicGen+), planning (issue 6),
+# collision (issue 4), tasks (issue 7).
 set -uo pipefail
 export PYTHONUNBUFFERED=1 HMG_G1_DIR=${HMG_G1_DIR:-/tmp/gpu-data/g1} HMG_CACHE_DIR=/tmp/hmg-cache
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-PLAY=1 bash bench/gpu_issue3.sh 2>&1 | tail -60
-if [ -n "${BENCH:-}" ]; then
-  python bench/collision.py --out "$OUT/collision.json" 2>&1 | tail -20
-  python bench/ik.py --out "$OUT/ik.json" 2>&1 | tail -20
-  python bench/planning.py --out "$OUT/planning.json" 2>&1 | tail -30
-  python bench/tasks.py --out "$OUT/tasks.json" 2>&1 | tail -15
-fi
+nvidia-smi -L
+for step in ${STEPS:-ik loco generate planning collision tasks}; do
+  case $step in
+    ik) timeout "${IK_S:-200}" python bench/ik.py --out "$OUT/ik.json" > "$OUT/ik.log" 2>&1; tail -12 "$OUT/ik.log" ;;
+    loco) PLAY=1 bash bench/gpu_issue3.sh 2>&1 | tail -40 ;;
+    generate) timeout "${GEN_S:-300}" python bench/generate.py --num-envs "${GEN_ENVS:-4096}" \
+        --num-demos "${GEN_DEMOS:-4096}" --out "$OUT/generate.json" > "$OUT/generate.log" 2>&1; tail -8 "$OUT/generate.log" ;;
+    planning) timeout "${PLAN_S:-240}" python bench/planning.py --out "$OUT/planning.json" > "$OUT/planning.log" 2>&1; tail -15 "$OUT/planning.log" ;;
+    collision) timeout 120 python bench/collision.py --out "$OUT/collision.json" > "$OUT/collision.log" 2>&1; tail -12 "$OUT/collision.log" ;;
+    tasks) timeout 200 python bench/tasks.py --out "$OUT/tasks.json" > "$OUT/tasks.log" 2>&1; tail -12 "$OUT/tasks.log" ;;
+  esac
+done

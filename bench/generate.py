@@ -1,0 +1,62 @@
+"""Generator throughput and DGSR on the GPU: HMG and DexMimicGen+ side by side per task.
+
+    python bench/generate.py --num-envs 4096 --num-demos 4096 --tasks push_button push_shelf_forward
+
+For each task (those with a shipped source demo by default) and method it runs
+``hmg_warp.generate`` into a fresh folder under --work and records the run's stats.json
+(attempts, successes, DGSR, failure histogram, demos/hour, time split, GPU utilisation).
+The first batch of a process compiles kernels; ``--warmup`` runs one small batch first so the
+timed runs measure steady state (compile time is reported separately).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import shutil
+import time
+
+from _common import save_json
+
+
+def main():
+    import hmg_warp.tasks as tasks
+    from hmg_warp.demos import shipped
+    from hmg_warp.generate import GenerateCfg, generate
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--num-envs", type=int, default=4096)
+    ap.add_argument("--num-demos", type=int, default=4096)
+    ap.add_argument("--max-attempts", type=int, default=None)
+    ap.add_argument("--tasks", nargs="*", default=None)
+    ap.add_argument("--methods", nargs="*", default=["hmg", "dexmimicgen_plus"])
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--work", default="/tmp/bench_generate")
+    ap.add_argument("--warmup", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    have = [t for t in tasks.names() if f"{t}_floating" in shipped()]
+    todo = a.tasks or have
+    work = pathlib.Path(a.work)
+    shutil.rmtree(work, ignore_errors=True)
+    res = {"command": "python bench/generate.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items()
+                                                            if v is not None), "runs": {}}
+    for t in todo:
+        for m in a.methods:
+            if a.warmup:
+                t0 = time.time()
+                generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=1, max_attempts=a.num_envs,
+                                     device=a.device, method=m, out=str(work / f"warm_{t}_{m}"), progress=False))
+                res.setdefault("warmup_s", {})[f"{t}/{m}"] = time.time() - t0
+            rep = generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=a.num_demos,
+                                       max_attempts=a.max_attempts, device=a.device, method=m,
+                                       out=str(work / f"{t}_{m}"), progress=False))[t]
+            res["runs"][f"{t}/{m}"] = rep
+            print(f"{t:20s} {m:18s} DGSR {100 * rep['dgsr']:5.1f}% ({rep['successes']}/{rep['attempts']}) "
+                  f"{rep['demos_per_hour']:10.0f} demos/h  GPU {rep.get('gpu_util_mean')}  "
+                  f"split {({k: round(v, 1) for k, v in rep['time_split_s'].items()})}", flush=True)
+    save_json(res, a.out)
+
+
+if __name__ == "__main__":
+    main()
