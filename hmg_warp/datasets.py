@@ -39,8 +39,8 @@ import numpy as np
 from hmg_warp.demos import Demo, load, save
 from hmg_warp.robot import ARM_JOINTS, LEG_JOINTS, WAIST_JOINTS
 
-__all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "OutputError",
-           "FORMATS", "CHUNK_SIZE"]
+__all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "merge", "OutputError",
+           "FORMATS", "CHUNK_SIZE", "MERGE_IGNORED"]
 
 FORMATS = ("lerobot", "hdf5")
 CHUNK_SIZE = 1000
@@ -131,14 +131,14 @@ class LeRobotWriter:
     format = "lerobot"
 
     def __init__(self, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool = False,
-                 robot_type: str = "unitree_g1"):
+                 robot_type: str = "unitree_g1", config: dict | None = None):
         try:
             importlib.import_module("pyarrow.parquet")
         except ImportError as e:
             raise OutputError("--format lerobot needs pyarrow: pip install pyarrow (or pass --format hdf5)") from e
         self.root = pathlib.Path(root)
         self.task, self.embodiment, self.props, self.fps = task, embodiment, list(props), float(fps)
-        self.robot_type = robot_type
+        self.robot_type, self.config = robot_type, dict(config or {})
         self.names = feature_names(embodiment, self.props)
         info = self.root / "meta" / "info.json"
         if info.exists() and not resume:
@@ -189,12 +189,24 @@ class LeRobotWriter:
         return self.root / ("data" if kind == "data" else "meta/episodes") / rel
 
     # -- writing ----------------------------------------------------------------------------
-    def write(self, demos: list[Demo]) -> int:
-        """Append ``demos`` as one data file (+ its episodes file); returns how many were written."""
+    def write(self, demos: list[Demo], extra: dict[str, list] | None = None) -> int:
+        """Append ``demos`` as one data file (+ its episodes file); ``extra``: more per-episode
+        columns for the episodes file (e.g. the generator's batch and env index). Returns how
+        many were written."""
+        episodes = []
+        for d in demos:
+            c = _columns(d, self.props)
+            c["timestamp"] = d.time.astype(np.float32)
+            episodes.append(c)
+        return self.write_columns(episodes, extra)
+
+    def write_columns(self, episodes: list[dict[str, np.ndarray]], extra: dict[str, list] | None = None) -> int:
+        """Append episodes given as their feature columns (observation.state,
+        observation.environment_state, action, timestamp: (T, ...) each)."""
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        if not demos:
+        if not episodes:
             return 0
         k = self.next_file
         cols = {"observation.state": [], "observation.environment_state": [], "action": [], "timestamp": [],
@@ -204,12 +216,11 @@ class LeRobotWriter:
                "meta/episodes/file_index": []}
         ep_stats: dict[str, list] = {}
         start = self.num_frames
-        for i, d in enumerate(demos):
+        for i, c in enumerate(episodes):
             ep = self.num_episodes + i
-            T = d.num_samples
-            c = _columns(d, self.props)
-            c["timestamp"] = d.time.astype(np.float32)
-            for name, a in c.items():
+            T = len(c["timestamp"])
+            for name in ("observation.state", "observation.environment_state", "action", "timestamp"):
+                a = c[name]
                 cols[name].append(a)
                 s = _Stats()
                 s.add_array(name, a)
@@ -235,13 +246,16 @@ class LeRobotWriter:
         arrays["task_index"] = pa.array(np.zeros(len(arrays["index"]), dtype=np.int64))
         table = pa.table(arrays)
         _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p))
-        ep_table = pa.table({**eps, **ep_stats})
+        for key, v in (extra or {}).items():
+            if len(v) != len(episodes):
+                raise ValueError(f"extra[{key!r}]: {len(v)} values for {len(episodes)} episodes")
+        ep_table = pa.table({**eps, **ep_stats, **(extra or {})})
         _write_atomic(self._path("episodes", k), lambda p: pq.write_table(ep_table, p))
         self.next_file += 1
-        self.num_episodes += len(demos)
+        self.num_episodes += len(episodes)
         self.num_frames = start
         self._write_meta()
-        return len(demos)
+        return len(episodes)
 
     def _task_string(self) -> str:
         return self.task.replace("_", " ")
@@ -259,7 +273,8 @@ class LeRobotWriter:
                 "data_files_size_in_mb": 100, "video_files_size_in_mb": 200, "fps": self.fps,
                 "splits": {"train": f"0:{self.num_episodes}"},
                 "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "video_path": None,
-                "features": feats, "hmg_warp": {"task": self.task, "embodiment": self.embodiment}}
+                "features": feats,
+                "hmg_warp": {"task": self.task, "embodiment": self.embodiment, "config": self.config}}
         meta = self.root / "meta"
         _write_atomic(meta / "info.json", lambda p: p.write_text(json.dumps(info, indent=2)))
         _write_atomic(meta / "stats.json", lambda p: p.write_text(json.dumps(self.stats.as_json(), indent=2)))
@@ -277,7 +292,8 @@ class HDF5Writer:
 
     format = "hdf5"
 
-    def __init__(self, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool = False):
+    def __init__(self, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool = False,
+                 config: dict | None = None):
         self.root = pathlib.Path(root)
         self.parts = self.root / "hdf5_parts"
         existing = sorted(self.parts.glob("part-*.hdf5")) if self.parts.exists() else []
@@ -290,7 +306,7 @@ class HDF5Writer:
         self.num_episodes = sum(len(load(f)) for f in existing)
         self.next_file = 1 + max((int(f.stem.split("-")[1]) for f in existing), default=-1)
 
-    def write(self, demos: list[Demo]) -> int:
+    def write(self, demos: list[Demo], extra: dict[str, list] | None = None) -> int:
         if not demos:
             return 0
         self.parts.mkdir(parents=True, exist_ok=True)
@@ -305,11 +321,12 @@ class HDF5Writer:
             save(self.root / "demos.hdf5", [d for f in parts for d in load(f)])
 
 
-def make_writer(fmt: str, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool):
+def make_writer(fmt: str, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool,
+                config: dict | None = None):
     if fmt == "lerobot":
-        return LeRobotWriter(root, task, embodiment, props, fps, resume)
+        return LeRobotWriter(root, task, embodiment, props, fps, resume, config=config)
     if fmt == "hdf5":
-        return HDF5Writer(root, task, embodiment, props, fps, resume)
+        return HDF5Writer(root, task, embodiment, props, fps, resume, config=config)
     raise OutputError(f"--format {fmt!r}: expected one of {FORMATS}")
 
 
@@ -321,7 +338,125 @@ def read_lerobot(root) -> dict[str, np.ndarray]:
     files = sorted(pathlib.Path(root, "data").glob("chunk-*/file-*.parquet"))
     if not files:
         raise FileNotFoundError(f"{root}: no data/chunk-*/file-*.parquet")
-    t = pa.concat_tables([pq.read_table(f) for f in files])
+    out = _table_numpy(pa.concat_tables([pq.read_table(f) for f in files]))
+    order = np.argsort(out["index"], kind="stable")
+    return {k: v[order] for k, v in out.items()}
+
+
+# Generator options that may differ between the shards of one run.
+MERGE_IGNORED = ("out", "resume", "progress", "device", "shard", "num_demos", "max_attempts")
+
+
+def merge(inputs, out, num_episodes: int | None = None) -> int:
+    """Combine the LeRobot shard datasets ``inputs`` (``generate --shard I/N``) into one dataset
+    at ``out``: episodes ordered by (generator batch, env), so N shards give the dataset one
+    process with the same seed would; ``num_episodes`` keeps the first ones. Shards of different
+    runs are refused, naming the differing field. Returns the number of episodes written."""
+    import pyarrow.parquet as pq
+
+    roots = [pathlib.Path(r) for r in inputs]
+    if not roots:
+        raise OutputError("merge: no input datasets")
+    infos = []
+    for r in roots:
+        f = r / "meta" / "info.json"
+        if not f.is_file():
+            raise OutputError(f"merge: {r}: no meta/info.json (not a LeRobot dataset)")
+        infos.append(json.loads(f.read_text()))
+    base = infos[0]
+    shards = set()
+    for r, inf in zip(roots, infos):
+        for key in ("fps", "robot_type", "codebase_version"):
+            if inf.get(key) != base.get(key):
+                raise OutputError(f"merge: {r}: {key} is {inf.get(key)!r}, {roots[0]} has {base.get(key)!r}")
+        for k in ("observation.state", "observation.environment_state", "action"):
+            if inf["features"].get(k) != base["features"].get(k):
+                raise OutputError(f"merge: {r}: feature {k!r} differs from {roots[0]}")
+        h0, h = base.get("hmg_warp", {}), inf.get("hmg_warp", {})
+        for key in ("task", "embodiment"):
+            if h.get(key) != h0.get(key):
+                raise OutputError(f"merge: {r}: {key} is {h.get(key)!r}, {roots[0]} has {h0.get(key)!r}")
+        c0, c = h0.get("config", {}), h.get("config", {})
+        for key in sorted(set(c0) | set(c)):
+            if key not in MERGE_IGNORED and c.get(key) != c0.get(key):
+                raise OutputError(f"merge: {r}: config field {key!r} is {c.get(key)!r}, {roots[0]} has "
+                                  f"{c0.get(key)!r}; merge only the shards of one run")
+        shard = c.get("shard") or "0/1"
+        if shard in shards:
+            raise OutputError(f"merge: {r}: shard {shard} given twice")
+        shards.add(shard)
+    # Every episode: its sort key and where its rows are.
+    records = []
+    for si, r in enumerate(roots):
+        for f in sorted((r / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+            t = pq.read_table(f).to_pydict()
+            n = len(t["episode_index"])
+            batch = t.get("hmg/batch", [0] * n)
+            env = t.get("hmg/env", t["episode_index"])
+            for i in range(n):
+                records.append((int(batch[i]), int(env[i]), si, int(t["data/chunk_index"][i]),
+                                int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
+                                int(t["dataset_to_index"][i])))
+    records.sort()
+    if num_episodes is not None:
+        records = records[:num_episodes]
+    _check_batches_covered(roots, records)
+    h0 = base.get("hmg_warp", {})
+    props = [n.rsplit(".", 1)[0] for n in base["features"]["observation.environment_state"]["names"][::7]]
+    cfg = {k: v for k, v in h0.get("config", {}).items() if k != "shard"}
+    w = LeRobotWriter(out, h0.get("task", "task"), h0.get("embodiment", "floating"), props, base["fps"],
+                      robot_type=base.get("robot_type", "unitree_g1"), config=cfg)
+    cache: dict = {}
+
+    def rows(si, chunk, file):
+        key = (si, chunk, file)
+        if key not in cache:
+            cache.clear()
+            path = roots[si] / "data" / _FILE.format(chunk=chunk, file=file)
+            d = _table_numpy(pq.read_table(path))
+            cache[key] = (d, int(d["index"][0]) if len(d["index"]) else 0)
+        return cache[key]
+
+    group, meta = [], {"hmg/batch": [], "hmg/env": []}
+    for (batch, env, si, chunk, file, lo, hi) in records:
+        d, first = rows(si, chunk, file)
+        sl = slice(lo - first, hi - first)
+        group.append({k: d[k][sl] for k in ("observation.state", "observation.environment_state", "action",
+                                             "timestamp")})
+        meta["hmg/batch"].append(batch)
+        meta["hmg/env"].append(env)
+        if len(group) == 256:
+            w.write_columns(group, meta)
+            group, meta = [], {"hmg/batch": [], "hmg/env": []}
+    w.write_columns(group, meta)
+    w.close()
+    return w.num_episodes
+
+
+def _check_batches_covered(roots, records):
+    """A merged prefix must not skip a batch that its shard never ran (a shard stopped early)."""
+    if not records:
+        return
+    ran = {}
+    for r in roots:
+        st = r / "stats.json"
+        if not st.is_file():
+            return  # not written by the generator: nothing to check against
+        rep = json.loads(st.read_text())
+        i, n = (int(x) for x in (rep.get("cfg", {}).get("shard") or "0/1").split("/"))
+        ran[i] = (n, int(rep.get("next_batch_k", 0)))
+    top = records[-1][0]
+    for g in range(top + 1):
+        n = next(iter(ran.values()))[0]
+        i = g % n
+        if i not in ran or g // n >= ran[i][1]:
+            raise OutputError(f"merge: batch {g} (shard {i}/{n}) was never run but later batches are kept; resume "
+                              f"that shard with --resume and a larger --num-demos, or pass a smaller --num-episodes")
+
+
+def _table_numpy(t) -> dict[str, np.ndarray]:
+    import pyarrow as pa
+
     out = {}
     for name in t.column_names:
         col = t.column(name).combine_chunks()
@@ -329,5 +464,28 @@ def read_lerobot(root) -> dict[str, np.ndarray]:
             out[name] = col.flatten().to_numpy().reshape(len(col), col.type.list_size)
         else:
             out[name] = col.to_numpy()
-    order = np.argsort(out["index"], kind="stable")
-    return {k: v[order] for k, v in out.items()}
+    return out
+
+
+def main(argv=None):
+    """``python -m hmg_warp.datasets merge OUT IN [IN ...] [--num-episodes N]``."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m hmg_warp.datasets")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    m = sub.add_parser("merge", help="combine generator shards into one LeRobot dataset")
+    m.add_argument("out")
+    m.add_argument("inputs", nargs="+")
+    m.add_argument("--num-episodes", type=int, default=None)
+    a = ap.parse_args(argv)
+    try:
+        n = merge(a.inputs, a.out, a.num_episodes)
+    except (OutputError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print(f"{a.out}: {n} episodes from {len(a.inputs)} datasets")
+
+
+if __name__ == "__main__":
+    main()

@@ -77,6 +77,7 @@ class GenerateCfg:
     init_noise: bool = True  # sample the robot's start pose around the nominal one (off: the nominal pose)
     max_attempts: int | None = None  # stop after this many attempts (default: 20 x num-demos, at least one batch)
     resume: bool = False  # continue the dataset in --out up to --num-demos
+    shard: str | None = None  # "I/N": run batches I, I+N, ... (merge shards with python -m hmg_warp.datasets merge)
     progress: bool = True
     base_samples: int = 64
     arm_samples: int = 64
@@ -99,12 +100,26 @@ class GenerateCfg:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
         if self.max_attempts is not None and self.max_attempts < 1:
             raise ValueError(f"--max-attempts {self.max_attempts}: must be >= 1")
+        if self.shard is not None:
+            _parse_shard(self.shard)
         if self.motion_noise < 0:
             raise ValueError(f"--motion-noise {self.motion_noise}: must be >= 0 (0 turns it off)")
         if self.embodiment == "legged":
             raise NotImplementedError("--embodiment legged: the generator needs the trained leg policy (issue 3), "
                                       "which is not shipped yet; use --embodiment floating")
         return self
+
+
+def _parse_shard(shard: str | None) -> tuple[int, int]:
+    if shard is None:
+        return 0, 1
+    try:
+        i, n = (int(v) for v in shard.split("/"))
+    except ValueError:
+        i, n = -1, 0
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard {shard!r}: expected I/N with 0 <= I < N, e.g. 0/4")
+    return i, n
 
 
 def source_demo(task: str, embodiment: str, demo: str | None = None) -> pathlib.Path:
@@ -254,6 +269,7 @@ class Generator:
             reason[(reason == 0) & mask] = _REASON[name]
 
         rec = _Recorder(self, N)
+        noise_gen = torch.Generator(device=dev).manual_seed(int(rng.integers(1 << 62)))
         upper = env.qpos[:, self.upper_qadr_t].clone()
         hands = torch.full((N, 2), 0.02, device=dev)
         hold = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=dev).expand(N, 4)
@@ -349,7 +365,8 @@ class Generator:
                 upper = q_track[:, self.upper_qadr_t]
                 hands = torch.as_tensor(src.hands[start + t], dtype=torch.float32, device=dev).expand(N, 2)
                 cmd = torch.as_tensor(src.base_command[start + t], dtype=torch.float32, device=dev).expand(N, 4)
-                noisy = upper + cfg.motion_noise * torch.randn_like(upper) if cfg.motion_noise else upper
+                noisy = (upper + cfg.motion_noise * torch.randn(upper.shape, generator=noise_gen, device=dev)
+                         if cfg.motion_noise else upper)
                 rec.step(upper, hands, cmd)
                 self._apply(noisy, hands, cmd)
             skills += [{**s, "start": seg0, "end": rec.T} for s in layer_skills]
@@ -485,7 +502,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
     from hmg_warp.tasks.benchmark import TASKS
 
     writer = make_writer(cfg.format, out, task, cfg.embodiment, [p.name for p in TASKS[task].placements],
-                         CONTROL_HZ, cfg.resume)
+                         CONTROL_HZ, cfg.resume, config=asdict(task_cfg))
     gen = Generator(task_cfg, demo_path)
     stats_path = out / "stats.json"
     prev = json.loads(stats_path.read_text()) if cfg.resume and stats_path.exists() else {}
@@ -494,8 +511,12 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
     split = {k: float(v) for k, v in prev.get("time_split_s", {}).items()}
     wall0 = float(prev.get("wall_s", 0.0))
     max_attempts = cfg.max_attempts or max(20 * cfg.num_demos, cfg.num_envs)
-    # A resumed run draws new layouts: the stream depends on what is already written.
-    rng = np.random.default_rng([cfg.seed, writer.num_episodes, attempts])
+    # Batch g draws everything from default_rng([seed, g]): a resumed run continues with the
+    # next batch (the dataset an uninterrupted run writes), and shard I/N runs g = I, I+N, ...
+    shard_i, shard_n = _parse_shard(cfg.shard)
+    next_k = int(prev.get("next_batch_k", 0))
+    # A shard writes whole batches (the merge takes the first num_demos in batch order).
+    quota = cfg.num_demos if shard_n == 1 else -(-cfg.num_demos // shard_n)
     t0 = time.time()
     bar = _progress(cfg, task, writer.num_episodes)
     util = _GpuUtil(gen.wdev)
@@ -508,18 +529,23 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
                 "dgsr": successes / attempts if attempts else 0.0, "failures": failures, "wall_s": wall,
                 "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
                 "time_split_s": split, "device": _device_name(gen), "gpu_util_mean": util.mean(),
-                "cfg": asdict(cfg)}
+                "next_batch_k": next_k, "cfg": asdict(cfg)}
 
-    while writer.num_episodes < cfg.num_demos and attempts < max_attempts:
-        batch = gen.run_batch(rng)
+    while writer.num_episodes < quota and attempts < max_attempts:
+        g = shard_i + shard_n * next_k
+        batch = gen.run_batch(np.random.default_rng([cfg.seed, g]))
+        next_k += 1
         attempts += cfg.num_envs
         counts = torch.bincount(batch.reason, minlength=len(FAILURES) + 1).cpu().numpy()
         successes += int(counts[0])
         for i, n in enumerate(FAILURES):
             failures[n] += int(counts[i + 1])
-        rows = torch.nonzero(batch.success).flatten()[: cfg.num_demos - writer.num_episodes]
+        rows = torch.nonzero(batch.success).flatten()
+        if shard_n == 1:
+            rows = rows[: cfg.num_demos - writer.num_episodes]
         tw = time.perf_counter()
-        writer.write(gen.demos(batch, rows))
+        env_rows = rows.cpu().tolist()
+        writer.write(gen.demos(batch, rows), extra={"hmg/batch": [g] * len(env_rows), "hmg/env": env_rows})
         batch.timing["writing"] = time.perf_counter() - tw
         for k, v in batch.timing.items():
             split[k] = split.get(k, 0.0) + v

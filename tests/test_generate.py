@@ -148,3 +148,31 @@ def test_stream_feeds_a_trainer_on_the_device():
     net = mod.train([ep], mod.Args(epochs_per_batch=200, minibatch=512))
     x = torch.cat([ep["observation.state"], ep["observation.environment_state"]], -1).flatten(0, 1)
     assert net(((x - x.mean(0)) / x.std(0).clamp(min=1e-3)).float()).shape == (len(x), 23)
+
+
+def test_shards_merge_into_the_single_process_dataset(tmp_path):
+    """Two shards (batches 0 and 1) merged give exactly what one process with the same seed
+    writes; shards of another run are refused, naming the field."""
+    import shutil
+
+    from hmg_warp.datasets import OutputError, merge, read_lerobot
+
+    kw = dict(task="push_button", num_envs=2, num_demos=3, device="cpu", seed=3, base_samples=32, arm_samples=16,
+              progress=False)
+    generate(GenerateCfg(out=str(tmp_path / "one"), **kw))
+    for i in range(2):
+        generate(GenerateCfg(out=str(tmp_path / f"s{i}"), shard=f"{i}/2", **kw))
+    n = merge([tmp_path / "s1", tmp_path / "s0"], tmp_path / "merged", num_episodes=3)
+    one, merged = read_lerobot(tmp_path / "one"), read_lerobot(tmp_path / "merged")
+    assert n == 3 and len(set(one["episode_index"].tolist())) == 3
+    for k in ("action", "observation.state", "observation.environment_state", "episode_index", "index"):
+        np.testing.assert_array_equal(one[k], merged[k], err_msg=k)
+    other = tmp_path / "other"
+    shutil.copytree(tmp_path / "s1", other)
+    info = json.loads((other / "meta/info.json").read_text())
+    info["hmg_warp"]["config"]["seed"] = 4
+    (other / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(OutputError, match="'seed'"):
+        merge([tmp_path / "s0", other], tmp_path / "bad")
+    with pytest.raises(ValueError, match="--shard"):
+        GenerateCfg(shard="2/2").validate()
