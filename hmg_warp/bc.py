@@ -79,11 +79,9 @@ def load_dataset(root, horizon: int) -> dict:
                      torch.as_tensor(d["observation.environment_state"], dtype=torch.float32)).numpy()
     act = d["action"].astype(np.float32)
     # Chunk targets: actions t .. t+H-1 of the same episode (the last one repeated at its end).
-    last = np.zeros_like(ep)
-    change = np.r_[np.nonzero(np.diff(ep))[0], len(ep) - 1]
+    change = np.r_[np.nonzero(np.diff(ep))[0], len(ep) - 1]  # last frame of every episode
     starts = np.r_[0, change[:-1] + 1]
-    for a, b in zip(starts, change):  # per episode bounds (a few hundred episodes), not per frame
-        last[a:b + 1] = b
+    last = change[np.cumsum(np.r_[0, np.diff(ep) != 0])]  # each frame's episode end
     idx = np.minimum(np.arange(len(ep))[:, None] + np.arange(horizon)[None], last[:, None])
     return {"obs": obs, "chunk": act[idx], "episode": ep, "fps": float(info.get("fps", 50.0)),
             "task": info.get("hmg_warp", {}).get("task"), "max_len": int(np.max(change - starts + 1)),
@@ -309,10 +307,13 @@ class _Video:
     def __init__(self, env, path: str, size=(480, 640)):
         import mujoco
 
+        from hmg_warp.render import tracking_camera
+
         self.env, self.path = env, path
         self.m = env.mjm
         self.d = mujoco.MjData(self.m)
         self.r = mujoco.Renderer(self.m, *size)
+        self.cam = tracking_camera(self.m)
 
     def frame(self):
         import mujoco
@@ -322,11 +323,7 @@ class _Video:
             self.d.mocap_pos[:] = self.env.sim.d.mocap_pos.numpy()[0]
             self.d.mocap_quat[:] = self.env.sim.d.mocap_quat.numpy()[0]
         mujoco.mj_forward(self.m, self.d)
-        cam = mujoco.MjvCamera()
-        cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
-        cam.trackbodyid = self.m.body("pelvis").id
-        cam.distance, cam.elevation, cam.azimuth = 3.5, -20.0, 210.0
-        self.r.update_scene(self.d, cam)
+        self.r.update_scene(self.d, self.cam)
         return self.r.render()
 
     def save(self, frames):

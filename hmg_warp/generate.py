@@ -193,7 +193,6 @@ class Generator:
         r = env.robot
         self.obs, self.act = StateReader(env), HybridActuator(env)
         self.props = self.obs.props
-        self.base = self.act.base
         self.col = SphereCollision(r, robot_spheres(r, device=self.wdev), device=self.wdev, num_envs=cfg.num_envs)
         self.ik = WholeBodyIK(r, IKCfg(), device=self.wdev, collision=self.col)
         self.upper_qadr, self.upper_qadr_t = self.obs.upper_qadr, self.obs.upper_qadr_t
@@ -250,7 +249,7 @@ class Generator:
         if not self.cfg.init_noise:
             layout["robot"][:, [0, 1, 3]] = 0.0
         env.reset(layout)
-        self.base.reset_from_state()
+        self.act.reset()
 
     # -- one batch --------------------------------------------------------------------------
     def run_batch(self, rng: np.random.Generator) -> Batch:

@@ -351,27 +351,21 @@ class WholeBodyIK:
         sites, tpos, tquat, wpos, wrot = self._targets(targets, B)
         mask = self.stage_mask(free)
         d = self.device
-        # Buffers of this shape live across calls (the generator calls this every control step).
-        cache = self.__dict__.setdefault("_track_ws", {})
-        key = (B, tuple(int(v) for v in sites), tuple(int(v) for v in mask))
-        ws = cache.get(key)
-        if ws is None:
-            if len(cache) >= 4:
-                cache.pop(next(iter(cache)))
-            ws = cache[key] = {"st": self._state(B, 1, len(sites)),
-                               "tp": wp.zeros((B, len(sites)), dtype=wp.vec3, device=d),
-                               "tq": wp.zeros((B, len(sites)), dtype=wp.vec4, device=d),
-                               "wpw": wp.zeros((B, len(sites)), dtype=float, device=d),
-                               "wrw": wp.zeros((B, len(sites)), dtype=float, device=d),
-                               "free": wp.array(mask, dtype=int, device=d),
-                               "site": wp.array(sites, dtype=int, device=d),
-                               "loco_seed": wp.zeros((B, 4), dtype=float, device=d)}
-        st, free_w, target_site = ws["st"], ws["free"], ws["site"]
-        tp, tq, wpw, wrw = ws["tp"], ws["tq"], ws["wpw"], ws["wrw"]
+        # The solve's workspace of this shape (one seed): buffers live across calls (the
+        # generator calls this every control step).
+        ws = self._workspace(B, 1, len(sites), None)
+        st, tp, tq, wpw, wrw = ws["st"], ws["tp"], ws["tq"], ws["wpw"], ws["wrw"]
+        key = tuple(int(v) for v in mask)
+        free_w = ws["free"].get(key)
+        if free_w is None:
+            free_w = ws["free"][key] = wp.array(mask.astype(np.int32), dtype=int, device=d)
+        target_site = ws["target_site"]
+        target_site.assign(np.asarray(sites, np.int32))
         tp.assign(tpos)
         tq.assign(tquat)
         wpw.assign(wpos)
         wrw.assign(wrot)
+        st["active"].fill_(1)
         loco = int(mask[self.var_group == "locomotion"].any())
         wp.launch(_k.ik_seed, dim=B, device=d,
                   inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi, self.var_noise,

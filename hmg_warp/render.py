@@ -18,7 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-__all__ = ["render_demo", "demo_qpos"]
+__all__ = ["render_demo", "demo_qpos", "tracking_camera"]
 
 
 def demo_qpos(env, demo) -> np.ndarray:
@@ -49,15 +49,24 @@ def demo_qpos(env, demo) -> np.ndarray:
     return q
 
 
+def tracking_camera(m):
+    """A camera that follows the pelvis from behind-left, a little above."""
+    import mujoco
+
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    cam.trackbodyid = m.body("pelvis").id
+    cam.distance, cam.elevation, cam.azimuth = 3.5, -20.0, 210.0
+    return cam
+
+
 def render_demo(path, out, demo_index: int = 0, width: int = 640, height: int = 360, every: int = 1) -> int:
     """Write ``out`` (mp4); returns the number of frames."""
     import imageio.v2 as imageio
     import mujoco
 
     import hmg_warp.tasks as tasks
-    from hmg_warp.demos import load
-
-    from hmg_warp.demos import resolve
+    from hmg_warp.demos import load, resolve
 
     demos = load(resolve(path))
     if not 0 <= demo_index < len(demos):
@@ -71,10 +80,7 @@ def render_demo(path, out, demo_index: int = 0, width: int = 640, height: int = 
         d.mocap_quat[:] = demo.init_mocap_quat
     qs = demo_qpos(env, demo)
     renderer = mujoco.Renderer(m, height=height, width=width)
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
-    cam.trackbodyid = m.body("pelvis").id
-    cam.distance, cam.elevation, cam.azimuth = 3.5, -20.0, 210.0
+    cam = tracking_camera(m)
     frames = 0
     with imageio.get_writer(str(out), fps=max(1, int(round(demo.control_hz / every))), macro_block_size=1) as w:
         for t in range(0, demo.num_samples, every):

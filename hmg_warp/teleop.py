@@ -38,7 +38,7 @@ class Recorder:
     """One env of a task on the CPU device, driven by hybrid actions and recorded."""
 
     def __init__(self, task: str, embodiment: str = "floating", seed: int = 0):
-        from hmg_warp.control import FloatingBaseController, UpperBodyController
+        from hmg_warp.observe import HybridActuator, StateReader
 
         if embodiment != "floating":
             raise NotImplementedError("embodiment='legged' needs the shipped leg policy (issue 3)")
@@ -46,13 +46,11 @@ class Recorder:
                               sim_cfg=SimCfg(nworld=1, device="cpu", substeps=SUBSTEPS, nconmax=128, njmax=512))
         self.env.reset()
         env, m, r = self.env, self.env.mjm, self.env.robot
-        self.base = FloatingBaseController(r, env.sim)
-        self.base.reset_from_state()
-        self.arms = UpperBodyController(r, env.sim)
-        self.upper_qadr = np.concatenate([r.group_qpos[g] for g in ("waist", "left_arm", "right_arm")])
-        self.upper_dof = np.concatenate([r.group_dof[g] for g in ("waist", "left_arm", "right_arm")])
-        self.upper_act = np.concatenate([r.group_actuator[g] for g in ("waist", "left_arm", "right_arm")])
-        self.hand_act = np.array([r.group_actuator["left_hand"][0], r.group_actuator["right_hand"][0]])
+        obs = StateReader(env)
+        self.act = HybridActuator(env)  # the generator's and the evaluation's action path
+        self.act.reset()
+        self.base = self.act.base
+        self.upper_qadr, self.upper_dof = obs.upper_qadr, obs.upper_dof
         self.sites = [r.site_id(s) for s in ("left_hand", "right_hand")]
         self.init_qpos = env.sim.d.qpos.numpy()[0].astype(np.float64).copy()
         self.init_mocap = (env.sim.d.mocap_pos.numpy()[0].copy(), env.sim.d.mocap_quat.numpy()[0].copy()) \
@@ -118,12 +116,8 @@ class Recorder:
 def apply_actions(rec, upper, command, hands):
     """Hybrid action -> controls (upper body through the gravity-compensating joint
     controller), then one control step of physics."""
-    ctrl = rec.env.sim.d.ctrl.numpy()
-    ctrl[0, rec.upper_act] = rec.arms.ctrl(torch.as_tensor(np.asarray(upper, np.float32))[None])[0].numpy()
-    ctrl[0, rec.hand_act] = hands
-    rec.env.sim.d.ctrl.assign(ctrl)
-    rec.base.set_command(np.asarray(command, np.float32))
-    rec.env.sim.step()
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float32))[None]  # noqa: E731
+    rec.act.apply(t(upper), t(hands), t(command))
 
 
 def replay(demo: Demo, seed: int = 0) -> bool:
@@ -136,7 +130,7 @@ def replay(demo: Demo, seed: int = 0) -> bool:
         env.sim.d.mocap_pos.assign(demo.init_mocap_pos[None].astype(np.float32))
         env.sim.d.mocap_quat.assign(demo.init_mocap_quat[None].astype(np.float32))
     env.sim.kinematics()
-    rec.base.reset_from_state()
+    rec.act.reset()
     for t in range(demo.num_samples):
         apply_actions(rec, demo.upper_body[t], demo.base_command[t], demo.hands[t])
     env.sim.kinematics()
