@@ -186,10 +186,12 @@ def train(cfg: PolicyCfg) -> dict:
     Returns {"first_loss", "last_loss", "checkpoint", ...}."""
     from torch.utils.tensorboard import SummaryWriter
 
+    from hmg_warp.distributed import torchrun_rank
+
     if cfg.horizon < 1 or cfg.steps < 1 or cfg.batch_size < 1:
         raise ValueError("--horizon, --steps and --batch-size must be >= 1")
-    dev = torch.device(cfg.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    torch.manual_seed(cfg.seed)
+    rank, world, dev = torchrun_rank(cfg.device)
+    torch.manual_seed(cfg.seed)  # the same initial weights on every rank
     data = load_dataset(cfg.data, cfg.horizon)
     obs = torch.as_tensor(data["obs"], device=dev)
     chunk = torch.as_tensor(data["chunk"], device=dev)
@@ -198,11 +200,16 @@ def train(cfg: PolicyCfg) -> dict:
     obs_n = (obs - norm["obs_mean"]) / norm["obs_std"]
     chunk_n = (chunk - norm["act_mean"]) / norm["act_std"]
     model = make_policy(cfg.arch, obs.shape[1], cfg.horizon, cfg.width, cfg.depth).to(dev)
+    step_loss = _Loss(model)
+    if world > 1:  # torchrun: DDP, each rank samples its own share of the frames
+        step_loss = nn.parallel.DistributedDataParallel(step_loss, device_ids=[dev.index] if dev.type == "cuda" else None)
+        obs_n, chunk_n = obs_n[rank::world], chunk_n[rank::world]
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     out = pathlib.Path(cfg.out)
+    main_rank = rank == 0
     out.mkdir(parents=True, exist_ok=True)
-    tb = SummaryWriter(str(out))
+    tb = SummaryWriter(str(out)) if main_rank else None
     meta = {"task": data["task"], "obs_dim": int(obs.shape[1]), "fps": data["fps"], "max_len": data["max_len"],
             "num_episodes": data["num_episodes"], "num_frames": int(len(obs))}
     amp = dev.type == "cuda"
@@ -210,25 +217,39 @@ def train(cfg: PolicyCfg) -> dict:
     for step in range(1, cfg.steps + 1):
         idx = torch.randint(0, len(obs_n), (min(cfg.batch_size, len(obs_n)),), device=dev)
         with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=amp):
-            loss = model.loss(obs_n[idx], chunk_n[idx])
+            loss = step_loss(obs_n[idx], chunk_n[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         sched.step()
         losses.append(float(loss.detach()))  # small model: the sync is cheap next to the step
-        if step % cfg.log_every == 0 or step == 1:
+        if main_rank and (step % cfg.log_every == 0 or step == 1):
             tb.add_scalar("loss", losses[-1], step)
             tb.add_scalar("lr", sched.get_last_lr()[0], step)
-        if step % cfg.save_every == 0 or step == cfg.steps:
+        if main_rank and (step % cfg.save_every == 0 or step == cfg.steps):
             _save(out / "policy.pt", model, norm, cfg, meta, step)
-    tb.close()
     k = max(1, min(50, len(losses) // 10))
     rep = {"first_loss": float(np.mean(losses[:k])), "last_loss": float(np.mean(losses[-k:])),
            "checkpoint": str(out / "policy.pt"), "steps": cfg.steps, "seconds": time.time() - t0,
-           "device": str(dev), **meta}
-    (out / "train.json").write_text(json.dumps(rep, indent=2))
+           "device": str(dev), "world_size": world, **meta}
+    if main_rank:
+        tb.close()
+        (out / "train.json").write_text(json.dumps(rep, indent=2))
+    if world > 1:
+        torch.distributed.barrier()
     return rep
+
+
+class _Loss(nn.Module):
+    """The policy's training loss as a forward pass (what DDP hooks its gradient all-reduce on)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, obs, chunk):
+        return self.model.loss(obs, chunk)
 
 
 def load_policy(path, device=None):

@@ -146,6 +146,7 @@ class LeRobotWriter:
                               "choose an empty folder")
         _check_writable(self.root)
         self.num_episodes, self.num_frames, self.next_file = 0, 0, 0
+        self._last_batch = None
         self.stats = _Stats()
         if info.exists():
             self._reopen(json.loads(info.read_text()))
@@ -165,6 +166,8 @@ class LeRobotWriter:
             t = pq.read_table(f).to_pydict()
             self.num_episodes += len(t["episode_index"])
             self.num_frames += int(sum(t["length"]))
+            if t.get("hmg/batch"):
+                self._last_batch = max(self._last_batch or 0, max(int(g) for g in t["hmg/batch"]))
             for k in ("observation.state", "observation.environment_state", "action", "timestamp"):
                 for i in range(len(t["episode_index"])):
                     n = int(t[f"stats/{k}/count"][i][0])
@@ -179,6 +182,10 @@ class LeRobotWriter:
                 f.unlink()
         for f in self.root.rglob("*.tmp"):
             f.unlink()
+
+    def last_batch(self) -> int | None:
+        """The highest generator batch (``hmg/batch``) among the episodes found on resume."""
+        return self._last_batch
 
     @staticmethod
     def _file_index(f: pathlib.Path) -> int:
@@ -305,12 +312,21 @@ class HDF5Writer:
             f.unlink()
         self.num_episodes = sum(len(load(f)) for f in existing)
         self.next_file = 1 + max((int(f.stem.split("-")[1]) for f in existing), default=-1)
+        # part-<n>-b<batch>.hdf5: the highest generator batch of the part, for resume
+        batches = [int(f.stem.split("-b")[1]) for f in existing if "-b" in f.stem]
+        self._last_batch = max(batches) if batches else None
+
+    def last_batch(self) -> int | None:
+        """The highest generator batch among the parts found on resume."""
+        return self._last_batch
 
     def write(self, demos: list[Demo], extra: dict[str, list] | None = None) -> int:
+        """Append ``demos`` as one part file; of ``extra`` only ``hmg/batch`` is kept (in the name)."""
         if not demos:
             return 0
         self.parts.mkdir(parents=True, exist_ok=True)
-        save(self.parts / f"part-{self.next_file:05d}.hdf5", demos)
+        tag = f"-b{max(extra['hmg/batch'])}" if extra and extra.get("hmg/batch") else ""
+        save(self.parts / f"part-{self.next_file:05d}{tag}.hdf5", demos)
         self.next_file += 1
         self.num_episodes += len(demos)
         return len(demos)
@@ -344,7 +360,8 @@ def read_lerobot(root) -> dict[str, np.ndarray]:
 
 
 # Generator options that may differ between the shards of one run.
-MERGE_IGNORED = ("out", "resume", "progress", "device", "shard", "num_demos", "max_attempts")
+MERGE_IGNORED = ("out", "resume", "progress", "device", "shard", "num_demos", "max_attempts", "ray", "ray_address",
+                 "num_gpus", "num_shards", "ray_retries")
 
 
 def merge(inputs, out, num_episodes: int | None = None) -> int:

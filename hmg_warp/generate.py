@@ -89,19 +89,31 @@ class GenerateCfg:
     track_groups: tuple[str, ...] = ("arms",)
     correction_max_m: float = 0.08
     max_walk_s: float = 15.0
+    # Ray (hmg_warp.distributed): shards over a cluster's GPUs, merged into --out at the end.
+    ray: bool = False  # run --num-shards shards as Ray tasks (pip install hmg_warp[ray])
+    ray_address: str | None = None  # an existing cluster ("auto", "ray://host:10001"); default: start a local one
+    num_gpus: int = 1  # GPUs the Ray run uses
+    num_shards: int | None = None  # default: one per GPU (2 shards on --num-gpus 1 share that GPU)
+    ray_retries: int = 3  # restarts of a shard whose worker dies (each resumes what the shard wrote)
 
     def validate(self):
         """Raise ValueError naming the bad option and the fix."""
         known = tasks.names()
         if self.task != "all" and self.task not in known:
             raise ValueError(f"--task {self.task!r}: unknown; tasks are {known} or 'all'")
-        for name in ("num_envs", "num_demos", "base_samples", "arm_samples", "ik_candidates"):
+        for name in ("num_envs", "num_demos", "base_samples", "arm_samples", "ik_candidates", "num_gpus"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
         if self.max_attempts is not None and self.max_attempts < 1:
             raise ValueError(f"--max-attempts {self.max_attempts}: must be >= 1")
         if self.shard is not None:
             _parse_shard(self.shard)
+        if self.ray and self.shard is not None:
+            raise ValueError("--ray with --shard: the Ray launcher assigns the shards itself; drop --shard")
+        if self.num_shards is not None and self.num_shards < 1:
+            raise ValueError(f"--num-shards {self.num_shards}: must be >= 1")
+        if self.ray_retries < 0:
+            raise ValueError(f"--ray-retries {self.ray_retries}: must be >= 0")
         if self.motion_noise < 0:
             raise ValueError(f"--motion-noise {self.motion_noise}: must be >= 0 (0 turns it off)")
         if self.embodiment == "legged":
@@ -492,7 +504,7 @@ def _device_name(gen: Generator) -> str:
     return torch.cuda.get_device_name(d.ordinal) if d.is_cuda else f"cpu ({os.cpu_count()} cores)"
 
 
-def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
+def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> dict:
     from hmg_warp.datasets import make_writer
 
     task_cfg = GenerateCfg(**{**asdict(cfg), "task": task})
@@ -514,6 +526,11 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
     # next batch (the dataset an uninterrupted run writes), and shard I/N runs g = I, I+N, ...
     shard_i, shard_n = _parse_shard(cfg.shard)
     next_k = int(prev.get("next_batch_k", 0))
+    # A run killed between a batch's episodes and its stats.json: the episodes files say which
+    # batches landed, so none is written twice.
+    last = writer.last_batch()
+    if last is not None:
+        next_k = max(next_k, (last - shard_i) // shard_n + 1)
     # A shard writes whole batches (the merge takes the first num_demos in batch order).
     quota = cfg.num_demos if shard_n == 1 else -(-cfg.num_demos // shard_n)
     t0 = time.time()
@@ -551,6 +568,8 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path) -> dict:
         rep = report()
         _write_json(stats_path, rep)
         bar.update(len(rows), rep)
+        if on_batch is not None:
+            on_batch(task, rep)
     writer.close()
     bar.close()
     util.stop()
@@ -621,13 +640,19 @@ class _progress:
             self.bar.close()
 
 
-def generate(cfg: GenerateCfg) -> dict:
-    """Run the generator; returns {task: stats} (the same figures as each task's stats.json)."""
+def generate(cfg: GenerateCfg, on_batch=None) -> dict:
+    """Run the generator; returns {task: stats} (the same figures as each task's stats.json).
+    ``on_batch(task, stats)`` is called after every batch; ``cfg.ray`` runs it on Ray
+    (:func:`hmg_warp.distributed.run_ray`)."""
     cfg.validate()
+    if cfg.ray:
+        from hmg_warp.distributed import run_ray
+
+        return run_ray(cfg)
     wp.config.log_level = wp.LOG_WARNING
     out = pathlib.Path(cfg.out)
     if cfg.task != "all":
-        return {cfg.task: _run_task(cfg, cfg.task, out)}
+        return {cfg.task: _run_task(cfg, cfg.task, out, on_batch)}
     reports = {}
     for task in tasks.names():
         try:
@@ -636,7 +661,7 @@ def generate(cfg: GenerateCfg) -> dict:
             reports[task] = {"task": task, "skipped": str(e)}
             print(f"{task}: skipped ({e})", file=sys.stderr)
             continue
-        reports[task] = _run_task(GenerateCfg(**{**asdict(cfg), "demo": None}), task, out / task)
+        reports[task] = _run_task(GenerateCfg(**{**asdict(cfg), "demo": None}), task, out / task, on_batch)
     _write_json(out / "stats_all.json", reports)
     return reports
 
@@ -677,7 +702,7 @@ def main(argv=None):
     cfg = tyro.cli(GenerateCfg, args=argv)
     try:
         reports = generate(cfg)
-    except (ValueError, FileNotFoundError, NotImplementedError, OutputError, DemoFormatError) as e:
+    except (ValueError, FileNotFoundError, NotImplementedError, OutputError, DemoFormatError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     for task, rep in reports.items():

@@ -9,6 +9,10 @@ rsl-rl's full report in ``<log-dir>/train.log`` and tensorboard files in ``<log-
 ``--max-minutes`` stops after the iteration that crosses the budget and saves a checkpoint,
 so a long run can be split into several short GPU calls; ``--resume`` continues it exactly
 (weights, optimiser, normaliser, iteration count, curriculum level).
+
+Several GPUs: ``torchrun --nproc-per-node G train/locomotion.py --num-envs 4096`` runs rsl-rl's
+multi-GPU PPO, every rank with its own ``--num-envs`` envs (seed + rank), gradients all-reduced,
+logs and checkpoints from rank 0 (on the CPU the ranks use gloo).
 """
 
 from __future__ import annotations
@@ -65,14 +69,24 @@ def _default_device() -> str:
 
 
 class _Runner:
-    """OnPolicyRunner with the env's curriculum in checkpoints and a one-line live log."""
+    """OnPolicyRunner with the env's curriculum in checkpoints and a one-line live log (rank 0)."""
 
     def __init__(self, env: LocomotionEnv, cfg: dict, log_dir: pathlib.Path, device: str):
         from rsl_rl.runners import OnPolicyRunner
 
+        from hmg_warp.distributed import torchrun_rank
+
         class Runner(OnPolicyRunner):
             def save(self, path, infos=None):
                 super().save(path, {**(infos or {}), "env": env.state_dict()})
+
+            def _configure_multi_gpu(self):
+                # rsl-rl's own set-up insists on NCCL; torchrun_rank also gives gloo on the CPU.
+                rank, world, _ = torchrun_rank(self.device)
+                self.gpu_world_size, self.is_distributed = world, world > 1
+                self.gpu_global_rank, self.gpu_local_rank = rank, int(os.environ.get("LOCAL_RANK", "0"))
+                self.cfg["multi_gpu"] = ({"global_rank": rank, "local_rank": self.gpu_local_rank, "world_size": world}
+                                         if world > 1 else None)
 
         self.env = env
         self.log_dir = log_dir
@@ -82,6 +96,8 @@ class _Runner:
         self.t0 = time.time()
 
         def log(**kw):
+            if self.runner.logger.disable_logs:
+                return original(**kw)
             means = {}
             for key in ("/track/vx_err", "/track/vy_err", "/track/yaw_rate_err", "/track/z_err",
                         "/curriculum/upper_body_level", "/fall_rate_per_step"):
@@ -92,7 +108,7 @@ class _Runner:
                 original(**kw)
             with open(log_dir / "train.log", "a") as f:
                 f.write(buf.getvalue())
-            steps = cfg["num_steps_per_env"] * env.num_envs
+            steps = cfg["num_steps_per_env"] * env.num_envs * self.runner.gpu_world_size
             fps = steps / max(kw["collect_time"] + kw["learn_time"], 1e-9)
             rew = statistics.mean(logger.rewbuffer) if logger.rewbuffer else float("nan")
             eplen = statistics.mean(logger.lenbuffer) if logger.lenbuffer else float("nan")
@@ -104,6 +120,10 @@ class _Runner:
                   f"{time.time() - self.t0:6.0f}s", flush=True)
 
         logger.log = log
+
+    @property
+    def is_main(self) -> bool:
+        return self.runner.gpu_global_rank == 0
 
     def load(self, path: str):
         infos = self.runner.load(path, map_location=str(self.env.device))
@@ -132,8 +152,13 @@ class Train:
 
 
 def train(args: Train) -> pathlib.Path:
-    device = args.device or _default_device()
-    torch.manual_seed(args.seed)
+    from hmg_warp.distributed import all_ranks_agree, torchrun_rank
+
+    rank, world, dev = torchrun_rank(args.device or _default_device())
+    device = str(dev)
+    torch.manual_seed(args.seed + rank)
+    if world > 1 and not (args.log_dir or args.resume):
+        raise ValueError("torchrun: pass --log-dir (every rank must name the same run folder)")
     if args.log_dir:
         log_dir = pathlib.Path(args.log_dir)
     elif args.resume:
@@ -141,23 +166,26 @@ def train(args: Train) -> pathlib.Path:
     else:
         log_dir = ROOT / "logs" / "locomotion" / datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     log_dir.mkdir(parents=True, exist_ok=True)
-    env = LocomotionEnv(LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed))
+    env = LocomotionEnv(LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed + rank))
     cfg = ppo_cfg(args.save_interval)
     runner = _Runner(env, cfg, log_dir, device)
     fresh = True
     if args.resume:
         runner.load(args.resume)
         fresh = False
-        print(f"resumed {args.resume} at iteration {runner.iteration}, "
-              f"curriculum level {float(env.level):.2f}", flush=True)
+        if runner.is_main:
+            print(f"resumed {args.resume} at iteration {runner.iteration}, "
+                  f"curriculum level {float(env.level):.2f}", flush=True)
     start = time.time()
     while True:
         done_it = runner.iteration + (0 if fresh else 1)
         left = args.max_iterations - done_it
         if left <= 0:
             break
-        if args.max_minutes is not None and time.time() - start > 60 * args.max_minutes:
-            print(f"time budget of {args.max_minutes} min reached at iteration {runner.iteration}", flush=True)
+        over = args.max_minutes is not None and time.time() - start > 60 * args.max_minutes
+        if all_ranks_agree(over, dev):  # every rank stops after the same iteration
+            if runner.is_main:
+                print(f"time budget of {args.max_minutes} min reached at iteration {runner.iteration}", flush=True)
             break
         # A resumed runner's current_learning_iteration is the last finished one; go on after it.
         if not fresh:
@@ -165,10 +193,13 @@ def train(args: Train) -> pathlib.Path:
         runner.runner.learn(min(args.chunk, left), init_at_random_ep_len=fresh)
         fresh = False
     final = log_dir / f"model_{runner.iteration}.pt"
-    runner.runner.save(str(final))
-    print(f"saved {final}", flush=True)
-    if args.export:
-        export(runner.runner, env, log_dir / "exported")
+    if runner.is_main:
+        runner.runner.save(str(final))
+        print(f"saved {final}", flush=True)
+        if args.export:
+            export(runner.runner, env, log_dir / "exported")
+    if world > 1:
+        torch.distributed.barrier()
     return final
 
 

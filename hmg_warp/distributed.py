@@ -1,0 +1,198 @@
+"""Scaling past one GPU: sharded generation on Ray, and the process group of torchrun trainers.
+
+    python -m hmg_warp.generate --ray --num-gpus 8 --task push_button --num-demos 100000 --out data/pb
+    python -m hmg_warp.generate --ray --ray-address auto ...        # an existing (multi-node) cluster
+
+Shard ``I`` of ``N`` runs the generator's batches ``I, I+N, ...`` (``generate --shard I/N``)
+into ``OUT/shards/shard-I``; a shard whose worker dies is restarted by Ray and resumes from what
+it already wrote (no batch is written twice); at the end the shards are merged into ``OUT``
+(``hmg_warp.datasets.merge``), which is the dataset one process with the same seed writes.
+``OUT`` must be on a filesystem every node sees. Ray is an optional extra: ``pip install
+hmg_warp[ray]``.
+
+Trainers (``train/locomotion.py``, ``train/policy.py``) call :func:`torchrun_rank`, which under
+``torchrun --nproc-per-node G`` joins the process group (NCCL on CUDA, gloo on the CPU).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import time
+from dataclasses import asdict, replace
+
+import torch
+
+from hmg_warp.generate import FAILURES, GenerateCfg, _progress, _write_json, generate
+
+
+def torchrun_rank(device: str | torch.device | None = None) -> tuple[int, int, torch.device]:
+    """``(rank, world_size, device)`` of this process. Under torchrun (``WORLD_SIZE`` > 1) it joins
+    the process group once: NCCL with ``cuda:LOCAL_RANK`` on CUDA, gloo on the CPU."""
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, dev
+    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    if dev.type == "cuda":
+        dev = torch.device("cuda", local)
+        torch.cuda.set_device(dev)
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo", rank=rank, world_size=world)
+    return rank, world, dev
+
+
+def all_ranks_agree(flag: bool, device: torch.device) -> bool:
+    """True on every rank when ``flag`` is true on any (a stop decision all ranks take together);
+    ``flag`` itself without a process group."""
+    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        return flag
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+    return bool(t.item() > 0)
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError("--ray needs Ray: pip install 'hmg_warp[ray]' (or pip install 'ray>=2.40')") from e
+    return ray
+
+
+def shard_dir(out: pathlib.Path, i: int) -> pathlib.Path:
+    return out / "shards" / f"shard-{i:03d}"
+
+
+def _shard_cfg(cfg: GenerateCfg, i: int, n: int) -> GenerateCfg:
+    # Every start of a shard resumes its folder: a retried worker continues where it died.
+    return replace(cfg, ray=False, shard=f"{i}/{n}", out=str(shard_dir(pathlib.Path(cfg.out), i)), resume=True,
+                   progress=False)
+
+
+def _run_shard(cfg_dict: dict, i: int, n: int, progress) -> dict:
+    """Body of one Ray task: the generator on shard ``i/n``, reporting every batch to ``progress``."""
+    cfg = _shard_cfg(GenerateCfg(**cfg_dict), i, n)
+    import ray
+
+    ray.get(progress.started.remote(i, os.getpid()))
+    return generate(cfg, on_batch=lambda task, rep: progress.update.remote(i, task, rep))
+
+
+class _ProgressState:
+    """What the shards reported: the latest stats per (shard, task) and each shard's starts."""
+
+    def __init__(self):
+        self.reports: dict[tuple[int, str], dict] = {}
+        self.starts: dict[int, list[int]] = {}
+
+    def started(self, shard: int, pid: int):
+        self.starts.setdefault(shard, []).append(pid)
+
+    def update(self, shard: int, task: str, rep: dict):
+        self.reports[(shard, task)] = rep
+
+    def snapshot(self) -> dict:
+        return {"reports": dict(self.reports), "starts": {k: list(v) for k, v in self.starts.items()}}
+
+
+def run_ray(cfg: GenerateCfg) -> dict:
+    """Run ``cfg`` as ``cfg.num_shards`` (default ``cfg.num_gpus``) shards on Ray and merge them
+    into ``cfg.out``; returns ``{task: stats}`` like :func:`hmg_warp.generate.generate`."""
+    from hmg_warp import tasks
+    from hmg_warp.datasets import OutputError, merge
+
+    cfg.validate()
+    if cfg.format != "lerobot":
+        raise ValueError("--ray: --format hdf5 is not merged across shards; use --format lerobot")
+    ray = _ray()
+    out = pathlib.Path(cfg.out)
+    n = cfg.num_shards or cfg.num_gpus
+    if (out / "shards").exists() and not cfg.resume:
+        raise OutputError(f"--out {out}: holds shards of an earlier run; pass --resume to continue it or choose "
+                          "an empty folder")
+    started_here = not ray.is_initialized()
+    if started_here:
+        local = {"include_dashboard": False} if cfg.ray_address is None else {}
+        ray.init(address=cfg.ray_address, log_to_driver=False, **local,
+                 runtime_env={"env_vars": {k: v for k, v in os.environ.items()
+                                           if k.startswith(("HMG_", "WARP_"))}})
+    t0 = time.time()
+    try:
+        gpus = 0.0 if cfg.device == "cpu" else cfg.num_gpus / n
+        if gpus and ray.cluster_resources().get("GPU", 0) < cfg.num_gpus:
+            raise ValueError(f"--num-gpus {cfg.num_gpus}: the Ray cluster has "
+                             f"{ray.cluster_resources().get('GPU', 0):g} GPUs; pass a smaller --num-gpus or "
+                             "--device cpu")
+        import uuid
+
+        progress = ray.remote(num_cpus=0)(_ProgressState).options(name=f"hmg_progress-{uuid.uuid4().hex[:8]}").remote()
+        task = ray.remote(_run_shard).options(num_gpus=gpus, num_cpus=1, max_retries=cfg.ray_retries)
+        pending = [task.remote(asdict(cfg), i, n, progress) for i in range(n)]
+        refs = list(pending)
+        names = tasks.names() if cfg.task == "all" else [cfg.task]
+        bar = _progress(cfg, cfg.task if cfg.task != "all" else f"all ({len(names)} tasks)", 0)
+        if bar.bar is not None and cfg.task == "all":
+            bar.bar.total = cfg.num_demos * len(names)
+        shown, restarts = 0, 0
+        while pending:
+            _, pending = ray.wait(pending, timeout=1.0)
+            snap = ray.get(progress.snapshot.remote())
+            rep = _combine(snap["reports"].values(), cfg, t0)
+            rep["task"] = cfg.task
+            done = min(rep["written"], bar.bar.total if bar.bar is not None else rep["written"])
+            if done != shown or sum(len(v) - 1 for v in snap["starts"].values()) != restarts:
+                restarts = sum(len(v) - 1 for v in snap["starts"].values())
+                if bar.bar is not None:
+                    bar.bar.set_description(f"{cfg.task} x{n} shards" + (f", {restarts} restarted" if restarts else ""))
+                bar.update(done - shown, rep)
+                shown = done
+        shard_reports = ray.get(refs)  # raises a shard's error once its retries are spent
+        starts = ray.get(progress.snapshot.remote())["starts"]
+        bar.close()
+    finally:
+        if started_here:
+            ray.shutdown()
+    reports = {}
+    for name in names:
+        sub = (lambda p: p / name) if cfg.task == "all" else (lambda p: p)
+        shards = [sub(shard_dir(out, i)) for i in range(n)
+                  if "skipped" not in shard_reports[i].get(name, {}) and (sub(shard_dir(out, i)) / "meta").exists()]
+        if not shards:
+            reports[name] = shard_reports[0].get(name, {"task": name, "skipped": "no shard wrote a dataset"})
+            continue
+        dest = sub(out)
+        if (dest / "meta" / "info.json").exists():  # a resumed run re-merges
+            import shutil
+
+            for p in ("meta", "data"):
+                shutil.rmtree(dest / p, ignore_errors=True)
+        merged = merge(shards, dest, num_episodes=cfg.num_demos)
+        rep = _combine([r[name] for r in shard_reports], cfg, t0)
+        rep.update(task=name, written=merged, shards=n, ray_address=cfg.ray_address,
+                   restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},
+                   demos_per_hour=merged / rep["wall_s"] * 3600 if rep["wall_s"] > 0 else 0.0)
+        _write_json(dest / "stats.json", rep)
+        reports[name] = rep
+    if cfg.task == "all":
+        _write_json(out / "stats_all.json", reports)
+    return reports
+
+
+def _combine(reps, cfg: GenerateCfg, t0: float) -> dict:
+    """Shard stats summed into one run's (wall time: the launcher's)."""
+    reps = [r for r in reps if "skipped" not in r]
+    wall = time.time() - t0
+    att = sum(r["attempts"] for r in reps)
+    suc = sum(r["successes"] for r in reps)
+    written = sum(r["written"] for r in reps)
+    split: dict[str, float] = {}
+    for r in reps:
+        for k, v in r["time_split_s"].items():
+            split[k] = split.get(k, 0.0) + v
+    return {"attempts": att, "successes": suc, "written": written, "dgsr": suc / att if att else 0.0,
+            "failures": {f: sum(r["failures"].get(f, 0) for r in reps) for f in FAILURES}, "wall_s": wall,
+            "demos_per_hour": written / wall * 3600 if wall > 0 else 0.0, "time_split_s": split,
+            "device": sorted({r["device"] for r in reps}), "embodiment": cfg.embodiment, "method": cfg.method,
+            "num_envs": cfg.num_envs, "cfg": json.loads(json.dumps(asdict(cfg)))}

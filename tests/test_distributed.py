@@ -1,0 +1,110 @@
+"""Scaling out on the CPU: Ray shards with a killed worker, and both trainers under torchrun (gloo)."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import pathlib
+
+import numpy as np
+import pytest
+
+from hmg_warp.generate import GenerateCfg, generate
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+KW = dict(task="push_button", num_envs=1, num_demos=4, device="cpu", seed=5, base_samples=32, arm_samples=16,
+          progress=False)
+
+
+def _kill_first_shard_after_one_batch(stop: threading.Event, killed: list):
+    """Find the launcher's progress actor, wait for shard 0's first batch, SIGKILL its worker."""
+    import ray
+
+    actor = None
+    while not stop.is_set() and not killed:
+        if actor is None:
+            names = [a for a in ray.util.list_named_actors() if a.startswith("hmg_progress")]
+            actor = ray.get_actor(names[0]) if names else None
+        if actor is not None:
+            snap = ray.get(actor.snapshot.remote())
+            if any(s == 0 for s, _ in snap["reports"]) and snap["starts"].get(0):
+                os.kill(snap["starts"][0][-1], signal.SIGKILL)
+                killed.append(snap["starts"][0][-1])
+        time.sleep(0.2)
+
+
+def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path):
+    """2 CPU shards on a local Ray cluster, shard 0's worker killed after its first batch: Ray
+    restarts it, it resumes, and the merged dataset is the single-process one (no duplicates)."""
+    ray = pytest.importorskip("ray")
+    from hmg_warp.datasets import read_lerobot
+
+    generate(GenerateCfg(out=str(tmp_path / "one"), **KW))
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {k: v for k, v in os.environ.items() if k.startswith(("HMG_", "WARP_"))}})
+    stop, killed = threading.Event(), []
+    killer = threading.Thread(target=_kill_first_shard_after_one_batch, args=(stop, killed), daemon=True)
+    killer.start()
+    try:
+        rep = generate(GenerateCfg(out=str(tmp_path / "ray"), ray=True, num_shards=2, **KW))["push_button"]
+    finally:
+        stop.set()
+        killer.join(5)
+        ray.shutdown()
+    assert killed, "the worker of shard 0 was never killed"
+    assert rep["restarts"] == {"0": 1}, rep["restarts"]
+    one, merged = read_lerobot(tmp_path / "one"), read_lerobot(tmp_path / "ray")
+    assert rep["written"] == 4 and len(np.unique(merged["episode_index"])) == 4
+    for k in ("action", "observation.state", "observation.environment_state", "episode_index", "index"):
+        np.testing.assert_array_equal(one[k], merged[k], err_msg=k)
+    import pyarrow.parquet as pq
+
+    eps = [pq.read_table(f).to_pydict() for f in sorted((tmp_path / "ray/meta/episodes").rglob("*.parquet"))]
+    keys = [(b, e) for t in eps for b, e in zip(t["hmg/batch"], t["hmg/env"])]
+    assert len(keys) == len(set(keys)) == 4
+
+
+def test_ray_refuses_bad_options(tmp_path):
+    with pytest.raises(ValueError, match="--shard"):
+        GenerateCfg(ray=True, shard="0/2").validate()
+    with pytest.raises(ValueError, match="--num-gpus"):
+        GenerateCfg(ray=True, num_gpus=0).validate()
+
+
+def _torchrun(args, tmp_path, timeout=900):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", *args]
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    return r.stdout + r.stderr
+
+
+def test_torchrun_trains_both_policies_on_two_cpu_ranks(tmp_path):
+    """torchrun --nproc-per-node 2 on the CPU (gloo): one PPO iteration of the leg policy, a few
+    DDP steps of the BC policy; rank 0 alone writes checkpoints and the ranks end in step."""
+    import torch
+
+    from hmg_warp.datasets import LeRobotWriter
+    from hmg_warp.demos import load
+
+    run = tmp_path / "loco"
+    out = _torchrun(["train/locomotion.py", "--num-envs", "4", "--max-iterations", "1", "--device", "cpu",
+                     "--log-dir", str(run), "--chunk", "1", "--no-export"], tmp_path)
+    assert "Synchronizing parameters for rank 1" in out, out[-2000:]
+    ckpt = torch.load(run / "model_0.pt", weights_only=False)
+    assert ckpt["iter"] == 0 and ckpt["infos"]["env"] is not None
+    assert out.count("it     0 |") == 1  # one live line per iteration (rank 0 only)
+
+    data = tmp_path / "ds"
+    LeRobotWriter(data, "push_button", "floating", ["button_panel"], 50.0).write(
+        load(ROOT / "demos/push_button_floating.hdf5"))
+    _torchrun(["train/policy.py", "--data", str(data), "--out", str(tmp_path / "bc"), "--steps", "4",
+               "--batch-size", "64", "--width", "64", "--depth", "2", "--horizon", "4", "--device", "cpu",
+               "--arch", "mlp"], tmp_path)
+    import json
+
+    rep = json.loads((tmp_path / "bc" / "train.json").read_text())
+    assert rep["world_size"] == 2 and rep["steps"] == 4
+    assert (tmp_path / "bc" / "policy.pt").is_file()
