@@ -410,10 +410,11 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
             n = len(t["episode_index"])
             batch = t.get("hmg/batch", [0] * n)
             env = t.get("hmg/env", t["episode_index"])
+            source = t.get("hmg/source", [0] * n)
             for i in range(n):
                 records.append((int(batch[i]), int(env[i]), si, int(t["data/chunk_index"][i]),
                                 int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
-                                int(t["dataset_to_index"][i])))
+                                int(t["dataset_to_index"][i]), int(source[i])))
     records.sort()
     if num_episodes is not None:
         records = records[:num_episodes]
@@ -434,17 +435,18 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
             cache[key] = (d, int(d["index"][0]) if len(d["index"]) else 0)
         return cache[key]
 
-    group, meta = [], {"hmg/batch": [], "hmg/env": []}
-    for (batch, env, si, chunk, file, lo, hi) in records:
+    keys = ("hmg/batch", "hmg/env", "hmg/source")
+    group, meta = [], {k: [] for k in keys}
+    for (batch, env, si, chunk, file, lo, hi, source) in records:
         d, first = rows(si, chunk, file)
         sl = slice(lo - first, hi - first)
         group.append({k: d[k][sl] for k in ("observation.state", "observation.environment_state", "action",
                                              "timestamp")})
-        meta["hmg/batch"].append(batch)
-        meta["hmg/env"].append(env)
+        for k, v in zip(keys, (batch, env, source)):
+            meta[k].append(v)
         if len(group) == 256:
             w.write_columns(group, meta)
-            group, meta = [], {"hmg/batch": [], "hmg/env": []}
+            group, meta = [], {k: [] for k in keys}
     w.write_columns(group, meta)
     w.close()
     return w.num_episodes

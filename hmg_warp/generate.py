@@ -147,6 +147,64 @@ def source_demo(task: str, embodiment: str, demo: str | None = None) -> pathlib.
     return ship[name]
 
 
+def source_demos(task: str, embodiment: str, demo: str | None = None) -> list[pathlib.Path]:
+    """The source demo files: ``demo`` as a comma-separated list of files or shipped names (each
+    file may hold several demos), else the shipped ``<task>_<embodiment>`` demo."""
+    if demo is None or "," not in demo:
+        return [source_demo(task, embodiment, demo)]
+    return [source_demo(task, embodiment, d.strip()) for d in demo.split(",") if d.strip()]
+
+
+class _Sources:
+    """Several source demos of one task, each env drawing one per episode (paper: "the source
+    demonstration is selected per episode"): the demos' streams stacked and padded with their
+    last frame, so a batch gathers its envs' segments in one indexing op."""
+
+    def __init__(self, demos: list[tuple[str, Demo]]):
+        first_where, first = demos[0]
+        key = lambda d: (sorted((s["name"], s["eef"], s["frame"]) for s in d.skills),  # noqa: E731
+                         sorted(map(tuple, d.precedence)), sorted(map(tuple, d.concurrency)))
+        for where, d in demos[1:]:
+            if key(d) != key(first):
+                raise DemoFormatError(f"--demo {where}: skills (names, hands, frames, precedence, concurrency) "
+                                      f"differ from {first_where}; every source demo of a run needs the same "
+                                      "skill graph")
+        self.names = [w for w, _ in demos]
+        self.num = len(demos)
+        T = max(len(d.time) for _, d in demos)
+
+        def stack(get):
+            out = []
+            for _, d in demos:
+                a = np.asarray(get(d), dtype=np.float32)
+                out.append(np.concatenate([a, np.repeat(a[-1:], T - len(a), 0)]) if len(a) < T else a)
+            return np.stack(out)
+
+        self.base_pose = stack(lambda d: d.base_pose)
+        self.hands = stack(lambda d: d.hands)
+        self.base_command = stack(lambda d: d.base_command)
+        self.eef = {e: stack(lambda d, e=e: d.eef[e]) for e in first.eef}
+        self.objects = {f: stack(lambda d, f=f: d.objects[f]) for f in first.objects}
+        self.span = {s["name"]: np.array([[int(x["start"]), int(x["end"])] for _, d in demos
+                                          for x in d.skills if x["name"] == s["name"]]) for s in first.skills}
+
+    def layer_span(self, names: list[str], pick: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per env: the (start, end) frames of the layer of skills ``names`` in its demo."""
+        sp = np.stack([self.span[n] for n in names])  # (skills, demos, 2)
+        return sp[:, :, 0].min(0)[pick], sp[:, :, 1].max(0)[pick]
+
+    @staticmethod
+    def at(a: np.ndarray, pick: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """``a[pick[i], t[i]]`` per env."""
+        return a[pick, t]
+
+    @staticmethod
+    def segment(a: np.ndarray, pick: np.ndarray, start: np.ndarray, end: np.ndarray, length: int) -> np.ndarray:
+        """(N, length, ...) frames ``start ..`` of each env's demo, held at its ``end - 1``."""
+        t = np.minimum(start[:, None] + np.arange(length)[None], end[:, None] - 1)
+        return a[pick[:, None], t]
+
+
 @dataclass
 class Batch:
     """One finished batch: per env success and failure reason (0 = success, else 1 + index in
@@ -155,7 +213,9 @@ class Batch:
     success: torch.Tensor
     reason: torch.Tensor
     data: dict[str, torch.Tensor]
-    skills: list[dict]
+    skills: list[dict]  # the layers' skills with their start step (the same for every env)
+    skill_end: dict[str, np.ndarray] = field(default_factory=dict)  # per skill, each env's end step
+    source: np.ndarray | None = None  # per env, the index of its source demo
     timing: dict[str, float] = field(default_factory=dict)
 
 
@@ -185,16 +245,22 @@ class Generator:
         from hmg_warp.spheres import robot_spheres
 
         self.cfg = cfg
-        path = pathlib.Path(demo_path) if demo_path else source_demo(cfg.task, cfg.embodiment, cfg.demo)
-        demos = load(path)
-        self.src = demos[0]
-        if self.src.embodiment != "floating":
-            raise NotImplementedError(f"{path}: a legged demo; the legged embodiment needs the leg policy "
-                                      "(issue 3); use a floating demo")
-        if cfg.task != "all" and self.src.task != cfg.task:
-            raise ValueError(f"--demo {path}: a {self.src.task!r} demo, not {cfg.task!r}; pass a demo of that task")
-        if not self.src.skills:
-            raise DemoFormatError(f"{path}: skills: no skill segmentation; annotate the demo's skills first")
+        paths = [pathlib.Path(p) for p in demo_path] if isinstance(demo_path, (list, tuple)) else (
+            [pathlib.Path(demo_path)] if demo_path else source_demos(cfg.task, cfg.embodiment, cfg.demo))
+        demos = []
+        for path in paths:
+            for i, d in enumerate(load(path)):
+                where = f"{path} (demo {i})"
+                if d.embodiment != "floating":
+                    raise NotImplementedError(f"{where}: a legged demo; the legged embodiment needs the leg policy "
+                                              "(issue 3); use a floating demo")
+                if cfg.task != "all" and d.task != cfg.task:
+                    raise ValueError(f"--demo {where}: a {d.task!r} demo, not {cfg.task!r}; pass demos of that task")
+                if not d.skills:
+                    raise DemoFormatError(f"{where}: skills: no skill segmentation; annotate the demo's skills first")
+                demos.append((where, d))
+        self.src = demos[0][1]
+        self.sources = _Sources(demos)
         self.env = tasks.make(self.src.task, cfg.num_envs, cfg.device, "floating", seed=cfg.seed,
                               sim_cfg=SimCfg(nworld=cfg.num_envs, device=cfg.device, substeps=4, nconmax=128,
                                              njmax=512))
@@ -265,7 +331,7 @@ class Generator:
 
     # -- one batch --------------------------------------------------------------------------
     def run_batch(self, rng: np.random.Generator) -> Batch:
-        cfg, env, src, dev, clock = self.cfg, self.env, self.src, self.dev, self.clock
+        cfg, env, dev, clock = self.cfg, self.env, self.dev, self.clock
         from hmg_warp.planning import BasePathFollower, BasePlanCfg, FollowerCfg, plan_base_path
 
         hmg = cfg.method == "hmg"
@@ -281,27 +347,33 @@ class Generator:
 
         rec = _Recorder(self, N)
         noise_gen = torch.Generator(device=dev).manual_seed(int(rng.integers(1 << 62)))
+        S = self.sources
+        pick = rng.integers(S.num, size=N) if S.num > 1 else np.zeros(N, dtype=np.int64)
+        f32 = lambda a: torch.as_tensor(a, dtype=torch.float32, device=dev)  # noqa: E731
         upper = env.qpos[:, self.upper_qadr_t].clone()
         hands = torch.full((N, 2), 0.02, device=dev)
         hold = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=dev).expand(N, 4)
         env_ids = np.arange(N)
         skills = []
-        for (start, end, layer_skills) in self.layers:
+        skill_end = {}
+        for (_, _, layer_skills) in self.layers:
             eefs = [s["eef"] for s in layer_skills]
+            start, end = S.layer_span([s["name"] for s in layer_skills], pick)  # per env, in its demo
+            L = end - start
+            Lmax = int(L.max())
             env.sim.kinematics()
             # Each skill's targets move with its own reference object; the base goal with the first's.
             frames = {s["frame"] for s in layer_skills}
             now = {f: torch.cat([env.object_pos(f), env.object_quat(f)], 1) for f in frames}
-            then = {f: torch.as_tensor(src.objects[f][start], dtype=torch.float32, device=dev).expand(N, 7)
-                    for f in frames}
+            then = {f: f32(S.at(S.objects[f], pick, start)) for f in frames}
             frame_of = {s["eef"]: s["frame"] for s in layer_skills}
             s_f, s0_f = now[layer_skills[0]["frame"]], then[layer_skills[0]["frame"]]
             # 2. locomotion to the moved base pose.
-            b0 = src.base_pose[start]
-            base0 = torch.tensor([b0[0], b0[1], 0.0, np.cos(b0[2] / 2), 0, 0, np.sin(b0[2] / 2)],
-                                 dtype=torch.float32, device=dev).expand(N, 7)
+            b0 = S.at(S.base_pose, pick, start).astype(np.float64)  # (N, 4) x, y, yaw, z
+            zero = np.zeros(N)
+            base0 = f32(np.stack([b0[:, 0], b0[:, 1], zero, np.cos(b0[:, 2] / 2), zero, zero, np.sin(b0[:, 2] / 2)], 1))
             bg = transform_poses(s_f, s0_f, base0)
-            goal = torch.stack([bg[:, 0], bg[:, 1], yaw_of(bg[:, 3:]), torch.full_like(bg[:, 0], float(b0[3]))], 1)
+            goal = torch.stack([bg[:, 0], bg[:, 1], yaw_of(bg[:, 3:]), f32(b0[:, 3])], 1)
             with clock("planning"):
                 world = self._world()
                 start_pose = self._base_pose().cpu().numpy()
@@ -328,8 +400,7 @@ class Generator:
                 self._apply(upper, hands, hold)
             # 3. arm motion to the first targets.
             targets_all = {e: transform_poses(now[frame_of[e]], then[frame_of[e]],
-                                              torch.as_tensor(src.eef[e][start:end], dtype=torch.float32,
-                                                              device=dev).expand(N, end - start, 7)) for e in eefs}
+                                              f32(S.segment(S.eef[e], pick, start, end, Lmax))) for e in eefs}
             q_cmd = env.qpos[:, : env.robot.nq].clone()
             q_cmd[:, self.upper_qadr_t] = upper
             q_np = q_cmd.cpu().numpy()
@@ -349,7 +420,10 @@ class Generator:
                     traj, lengths = _linear_joint_path(q_np[:, self.upper_qadr], sol.q[:, self.upper_qadr])
             traj = torch.as_tensor(traj, dtype=torch.float32, device=dev)
             lengths_t = torch.as_tensor(lengths, dtype=torch.long, device=dev).clamp(min=1)
-            hands = torch.as_tensor(src.hands[start], dtype=torch.float32, device=dev).expand(N, 2).clone()
+            hands = f32(S.at(S.hands, pick, start))
+            seg_hands = f32(S.segment(S.hands, pick, start, end, Lmax))
+            seg_cmd = f32(S.segment(S.base_command, pick, start, end, Lmax))
+            active = torch.arange(Lmax, device=dev)[None] < f32(L)[:, None]  # (N, Lmax): inside its segment
             rows = torch.arange(N, device=dev)
             for k in range(int(np.max(lengths))):
                 upper = traj[rows, torch.clamp(lengths_t - 1, max=k)]
@@ -362,7 +436,7 @@ class Generator:
             sites = {e: env.robot.site_id(e) for e in eefs}
             site_xpos = wp.to_torch(env.sim.d.site_xpos)
             seg0 = rec.T
-            for t in range(end - start):
+            for t in range(Lmax):
                 # Track the achieved source hand path; an integral term on the position error
                 # makes up for the PD arms' sag (what the operator did by eye).
                 tg = {}
@@ -374,13 +448,14 @@ class Generator:
                 with clock("ik"):
                     q_track, _, _ = self.ik.track(q_track.contiguous(), tg, free=free)
                 upper = q_track[:, self.upper_qadr_t]
-                hands = torch.as_tensor(src.hands[start + t], dtype=torch.float32, device=dev).expand(N, 2)
-                cmd = torch.as_tensor(src.base_command[start + t], dtype=torch.float32, device=dev).expand(N, 4)
+                hands = seg_hands[:, t]
+                cmd = torch.where(active[:, t, None], seg_cmd[:, t], hold)  # stand once its segment ended
                 noisy = (upper + cfg.motion_noise * torch.randn(upper.shape, generator=noise_gen, device=dev)
                          if cfg.motion_noise else upper)
                 rec.step(upper, hands, cmd)
                 self._apply(noisy, hands, cmd)
-            skills += [{**s, "start": seg0, "end": rec.T} for s in layer_skills]
+            skills += [{**s, "start": seg0} for s in layer_skills]
+            skill_end.update({s["name"]: seg0 + L for s in layer_skills})
             fail(self._unstable(), "physics_unstable")
         for _ in range(int(cfg.settle_s * CONTROL_HZ)):
             rec.step(upper, hands, hold)
@@ -390,7 +465,8 @@ class Generator:
         fail(~env.success(), "task_failed")
         with clock("bookkeeping"):
             data = rec.tensors()
-        return Batch(success=reason == 0, reason=reason, data=data, skills=skills, timing=dict(clock.t))
+        return Batch(success=reason == 0, reason=reason, data=data, skills=skills, skill_end=skill_end,
+                     source=pick, timing=dict(clock.t))
 
     def _plan_to_candidates(self, q_np, sol, targets_all, eefs, world, env_ids, rng):
         """Algorithm 1's loop over the IK batch Q, all at once: the best ``ik_candidates``
@@ -426,14 +502,15 @@ class Generator:
         h = {k: v[rows].double().cpu().numpy() for k, v in batch.data.items()}
         T = h["joint_pos"].shape[1]
         out = []
-        for i in range(len(rows)):  # host-side packing of finished episodes for the writer
+        for i, r in enumerate(rows.cpu().tolist()):  # host-side packing of finished episodes for the writer
             out.append(Demo(task=self.src.task, embodiment="floating", time=np.arange(T) / CONTROL_HZ,
                             init_qpos=h["init_qpos"][i], joint_pos=h["joint_pos"][i], joint_vel=h["joint_vel"][i],
                             base_pose=h["base_pose"][i],
                             eef={"left_hand": h["eef"][i, :, 0], "right_hand": h["eef"][i, :, 1]},
                             objects={p: h["objects"][i, :, j] for j, p in enumerate(self.props)},
                             upper_body=h["upper_body"][i], base_command=h["base_command"][i], hands=h["hands"][i],
-                            skills=batch.skills, precedence=list(self.src.precedence),
+                            skills=[{**sk, "end": int(batch.skill_end[sk["name"]][r])} for sk in batch.skills],
+                            precedence=list(self.src.precedence),
                             concurrency=list(self.src.concurrency),
                             init_mocap_pos=h["init_mocap_pos"][i] if "init_mocap_pos" in h else None,
                             init_mocap_quat=h["init_mocap_quat"][i] if "init_mocap_quat" in h else None,
@@ -508,8 +585,9 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
     from hmg_warp.datasets import make_writer
 
     task_cfg = GenerateCfg(**{**asdict(cfg), "task": task})
-    demo_path = source_demo(task, cfg.embodiment, cfg.demo)
-    load(demo_path)  # a bad source demo fails before anything is built
+    demo_path = source_demos(task, cfg.embodiment, cfg.demo)
+    for f in demo_path:
+        load(f)  # a bad source demo fails before anything is built
     from hmg_warp.tasks.benchmark import TASKS
 
     writer = make_writer(cfg.format, out, task, cfg.embodiment, [p.name for p in TASKS[task].placements],
@@ -540,7 +618,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
     def report():
         wall = wall0 + time.time() - t0
         return {"task": task, "embodiment": cfg.embodiment, "method": cfg.method, "format": cfg.format,
-                "source_demo": str(demo_path), "num_envs": cfg.num_envs, "attempts": attempts,
+                "source_demo": ",".join(map(str, demo_path)), "num_envs": cfg.num_envs, "attempts": attempts,
                 "successes": successes, "written": writer.num_episodes,
                 "dgsr": successes / attempts if attempts else 0.0, "failures": failures, "wall_s": wall,
                 "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
@@ -561,7 +639,8 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
             rows = rows[: cfg.num_demos - writer.num_episodes]
         tw = time.perf_counter()
         env_rows = rows.cpu().tolist()
-        writer.write(gen.demos(batch, rows), extra={"hmg/batch": [g] * len(env_rows), "hmg/env": env_rows})
+        writer.write(gen.demos(batch, rows), extra={"hmg/batch": [g] * len(env_rows), "hmg/env": env_rows,
+                                                    "hmg/source": batch.source[env_rows].tolist()})
         batch.timing["writing"] = time.perf_counter() - tw
         for k, v in batch.timing.items():
             split[k] = split.get(k, 0.0) + v

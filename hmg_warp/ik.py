@@ -264,11 +264,12 @@ class WholeBodyIK:
         return np.where(w.any(1)[:, None], guess, base)
 
     # -- input handling --------------------------------------------------------------------
-    def _targets(self, targets, B):
+    def _target_specs(self, targets):
+        """[(site id, name, pose, mask, pos weight, rot weight)] of a targets dict."""
         m = self.model
         if not isinstance(targets, dict) or not targets:
             raise ValueError("targets: expected a non-empty dict site name -> (B, 7) poses")
-        sites, pos, quat, wpos, wrot = [], [], [], [], []
+        out = []
         for name, spec in targets.items():
             sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, name)
             if sid < 0:
@@ -284,6 +285,37 @@ class WholeBodyIK:
                 pose, mask = spec
             else:
                 pose = spec
+            out.append((sid, name, pose, mask, pw, rw))
+        return out
+
+    @staticmethod
+    def _is_torch(x) -> bool:
+        return type(x).__module__.startswith("torch")
+
+    def _targets_torch(self, specs, B):
+        """Torch targets stay on their device (the tracking fast path, every control step):
+        quaternions are normalised there, without the host-side checks of :meth:`_targets`."""
+        import torch
+
+        sites, pos, quat, wpos, wrot = [], [], [], [], []
+        for sid, name, pose, mask, pw, rw in specs:
+            if tuple(pose.shape) != (B, 7):
+                raise ValueError(f"targets[{name!r}]: expected shape ({B}, 7) = pos + quat wxyz, got "
+                                 f"{tuple(pose.shape)}")
+            pose = pose.float()
+            act = torch.ones(B, device=pose.device) if mask is None else torch.as_tensor(
+                mask, dtype=torch.float32, device=pose.device).reshape(-1)
+            sites.append(sid)
+            pos.append(pose[:, :3])
+            quat.append(pose[:, 3:] / pose[:, 3:].norm(dim=1, keepdim=True).clamp(min=1e-12))
+            wpos.append(torch.as_tensor(pw, dtype=torch.float32, device=pose.device).expand(B) * (act > 0))
+            wrot.append(torch.as_tensor(rw, dtype=torch.float32, device=pose.device).expand(B) * (act > 0))
+        st = lambda a: torch.stack(a, 1).contiguous()  # noqa: E731
+        return np.array(sites, np.int32), st(pos), st(quat), st(wpos), st(wrot)
+
+    def _targets(self, targets, B):
+        sites, pos, quat, wpos, wrot = [], [], [], [], []
+        for sid, name, pose, mask, pw, rw in self._target_specs(targets):
             pose = np.asarray(pose, np.float64)
             if pose.shape != (B, 7):
                 raise ValueError(f"targets[{name!r}]: expected shape ({B}, 7) = pos + quat wxyz, got {pose.shape}")
@@ -348,7 +380,9 @@ class WholeBodyIK:
         in the input's array kind."""
         inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
         B = inc.array.shape[0]
-        sites, tpos, tquat, wpos, wrot = self._targets(targets, B)
+        specs = self._target_specs(targets)
+        on_device = all(self._is_torch(sp[2]) for sp in specs)
+        sites, tpos, tquat, wpos, wrot = (self._targets_torch(specs, B) if on_device else self._targets(targets, B))
         mask = self.stage_mask(free)
         d = self.device
         # The solve's workspace of this shape (one seed): buffers live across calls (the
@@ -361,10 +395,11 @@ class WholeBodyIK:
             free_w = ws["free"][key] = wp.array(mask.astype(np.int32), dtype=int, device=d)
         target_site = ws["target_site"]
         target_site.assign(np.asarray(sites, np.int32))
-        tp.assign(tpos)
-        tq.assign(tquat)
-        wpw.assign(wpos)
-        wrw.assign(wrot)
+        for dst, src in ((tp, tpos), (tq, tquat), (wpw, wpos), (wrw, wrot)):
+            if on_device:  # device to device, no host round trip
+                wp.copy(dst, wp.from_torch(src.to(wp.device_to_torch(d)).contiguous(), dtype=dst.dtype))
+            else:
+                dst.assign(src)
         st["active"].fill_(1)
         loco = int(mask[self.var_group == "locomotion"].any())
         wp.launch(_k.ik_seed, dim=B, device=d,

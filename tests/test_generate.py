@@ -176,3 +176,54 @@ def test_shards_merge_into_the_single_process_dataset(tmp_path):
         merge([tmp_path / "s0", other], tmp_path / "bad")
     with pytest.raises(ValueError, match="--shard"):
         GenerateCfg(shard="2/2").validate()
+
+
+def _cut(d, T: int):
+    """``d`` ending at frame T (its last skill shortened to end there)."""
+    import copy
+
+    e = copy.deepcopy(d)
+    for k in ("time", "joint_pos", "joint_vel", "base_pose", "upper_body", "base_command", "hands"):
+        setattr(e, k, getattr(e, k)[:T])
+    e.eef = {k: v[:T] for k, v in e.eef.items()}
+    e.objects = {k: v[:T] for k, v in e.objects.items()}
+    e.skills = [{**s, "end": min(int(s["end"]), T)} for s in e.skills]
+    return e
+
+
+def test_several_source_demos_drawn_per_episode(tmp_path):
+    """Two source demos of different lengths in one file: each env draws one, its skill
+    segment has its demo's length, the episodes file records the source; demos with another
+    skill graph are refused, naming the file."""
+    import pyarrow.parquet as pq
+
+    from hmg_warp.demos import load, save
+    from hmg_warp.generate import Generator
+
+    d = load("demos/push_button_floating.hdf5")[0]
+    short = _cut(d, len(d.time) - 60)
+    save(tmp_path / "two.hdf5", [d, short])
+    cfg = GenerateCfg(task="push_button", num_envs=4, num_demos=4, max_attempts=4, device="cpu", seed=2,
+                      base_samples=32, arm_samples=16, progress=False, demo=str(tmp_path / "two.hdf5"),
+                      out=str(tmp_path / "out"))
+    gen = Generator(cfg)
+    batch = gen.run_batch(np.random.default_rng([2, 0]))
+    assert set(batch.source.tolist()) == {0, 1}, batch.source
+    seg = {s["name"]: s for s in d.skills}["press"]
+    ends = batch.skill_end["press"] - batch.skills[0]["start"]
+    np.testing.assert_array_equal(ends, np.where(batch.source == 0, seg["end"] - seg["start"],
+                                                 seg["end"] - seg["start"] - 60))
+    assert int(batch.success.sum()) >= 2, batch.reason
+    rows = torch.nonzero(batch.success).flatten()
+    for dm, r in zip(gen.demos(batch, rows), rows.tolist()):
+        assert dm.skills[0]["end"] == int(batch.skill_end["press"][r])
+    rep = generate(cfg)["push_button"]
+    eps = pq.read_table(next((tmp_path / "out/meta/episodes").rglob("*.parquet"))).to_pydict()
+    assert len(eps["hmg/source"]) == rep["written"] and set(eps["hmg/source"]) <= {0, 1}
+    other = _cut(d, len(d.time))
+    other.skills = [{**other.skills[0], "name": "poke"}]
+    save(tmp_path / "other.hdf5", [other])
+    from hmg_warp.demos import DemoFormatError
+
+    with pytest.raises(DemoFormatError, match="other.hdf5.*same skill graph"):
+        Generator(GenerateCfg(**{**cfg.__dict__, "demo": f"{tmp_path / 'two.hdf5'},{tmp_path / 'other.hdf5'}"}))

@@ -226,7 +226,8 @@ class Play:
     settle_s: float = 2.0  # after each command change, not scored
     payload_kg: float = 2.0
     upper_body_level: float | None = None  # default: the level the policy's training curriculum reached
-    window_s: float = 1.0  # velocity errors also reported on means over this window (one gait cycle)
+    window_s: float = 1.0  # velocity and yaw-rate errors also reported on means over this window (a gait cycle:
+    # the pelvis sways and twists within a step, so its instantaneous velocities oscillate around the mean)
     video: str | None = None  # render env 0 to this mp4
     json_out: str | None = None
     seed: int = 1
@@ -268,7 +269,7 @@ def play(args: Play) -> dict:
     renderer = _Video(env, args.video) if args.video else None
     fallen = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
     err_sum = torch.zeros(env.num_envs, 4, device=env.device)
-    win_err = torch.zeros(env.num_envs, 2, device=env.device)
+    win_err = torch.zeros(env.num_envs, 3, device=env.device)
     n_win = 0
     vel_hist = []
     for t in range(steps):
@@ -281,7 +282,7 @@ def play(args: Play) -> dict:
         policy.reset(done)
         if t >= settle:
             err_sum += env.errors
-            vel_hist.append(env.errors_signed[:, :2].clone())
+            vel_hist.append(env.errors_signed[:, :3].clone())
             if len(vel_hist) == win:
                 win_err += torch.stack(vel_hist).mean(0).abs()
                 n_win += 1
@@ -297,7 +298,7 @@ def play(args: Play) -> dict:
               "num_envs": env.num_envs, "seconds": args.seconds, "payload_kg_each_hand": args.payload_kg,
               "upper_body_level": level, "fall_rate": float(fallen.float().mean()),
               "mean_abs_err": dict(zip(("vx", "vy", "yaw_rate", "z"), per_env[alive].mean(0).tolist())),
-              "mean_abs_err_window": dict(zip(("vx", "vy"), (win_err[alive] / max(n_win, 1)).mean(0).tolist())),
+              "mean_abs_err_window": dict(zip(("vx", "vy", "yaw_rate"), (win_err[alive] / max(n_win, 1)).mean(0).tolist())),
               "window_s": args.window_s, "per_command": []}
     for i, c in enumerate(grid.tolist()):
         sel = (torch.arange(env.num_envs, device=env.device) % grid.shape[0]) == i
@@ -305,13 +306,14 @@ def play(args: Play) -> dict:
         report["per_command"].append({
             "command": dict(zip(("vx", "vy", "yaw_rate", "z"), c)),
             "fall_rate": float(fallen[sel].float().mean()),
-            "mean_abs_err": per_env[ok].mean(0).tolist() if ok.any() else None})
+            "mean_abs_err": per_env[ok].mean(0).tolist() if ok.any() else None,
+            "mean_abs_err_window": (win_err[ok] / max(n_win, 1)).mean(0).tolist() if ok.any() else None})
     print(json.dumps({k: v for k, v in report.items() if k != "per_command"}, indent=1))
-    print("per command [vx vy yaw z] -> fall rate, |err| vx vy yaw z")
+    print(f"per command [vx vy yaw z] -> fall rate, |err| vx vy yaw z | over {args.window_s:g} s windows: vx vy yaw")
     for row in report["per_command"]:
-        e = row["mean_abs_err"]
+        e, ew = row["mean_abs_err"], row["mean_abs_err_window"]
         c = row["command"]
-        es = " ".join(f"{x:.3f}" for x in e) if e else "-"
+        es = " ".join(f"{x:.3f}" for x in e) + " | " + " ".join(f"{x:.3f}" for x in ew) if e else "-"
         print(f"  [{c['vx']:+.1f} {c['vy']:+.1f} {c['yaw_rate']:+.1f} {c['z']:.2f}] -> {row['fall_rate']:.3f}, {es}")
     if args.json_out:
         pathlib.Path(args.json_out).write_text(json.dumps(report, indent=1))
