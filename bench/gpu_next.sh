@@ -4,6 +4,7 @@
 # a call stopped early still brings back what ran.
 #   STEPS="ik loco" MINUTES=5 bash bench/gpu_next.sh
 #   RESUME=/tmp/loco/model_<it>.pt STEPS=loco MINUTES=8 bash bench/gpu_next.sh   # same machine
+# loco resumes the committed checkpoint (train/checkpoints/) unless RESUME is set ('' = fresh).
 # Steps: ik (issue 5, re-measures the coalesced IK layout), loco (issue 3: train or RESUME, then
 # eval), generate (issue 8: DGSR and demos/h, HMG vs DexMimicGen+), planning (issue 6),
 # collision (issue 4), tasks (issue 7).
@@ -14,7 +15,7 @@ nvidia-smi -L
 for step in ${STEPS:-ik loco generate planning collision tasks}; do
   case $step in
     ik) timeout "${IK_S:-200}" python bench/ik.py --out "$OUT/ik.json" > "$OUT/ik.log" 2>&1; tail -12 "$OUT/ik.log" ;;
-    loco) PLAY=1 bash bench/gpu_issue3.sh 2>&1 | tail -40 ;;
+    loco) RESUME=${RESUME-train/checkpoints/g1_locomotion_it449.pt} PLAY=1 bash bench/gpu_issue3.sh 2>&1 | tail -40 ;;
     generate) timeout "${GEN_S:-300}" python bench/generate.py --num-envs "${GEN_ENVS:-4096}" \
         --num-demos "${GEN_DEMOS:-4096}" --out "$OUT/generate.json" > "$OUT/generate.log" 2>&1; tail -8 "$OUT/generate.log" ;;
     planning) timeout "${PLAN_S:-240}" python bench/planning.py --out "$OUT/planning.json" > "$OUT/planning.log" 2>&1; tail -15 "$OUT/planning.log" ;;

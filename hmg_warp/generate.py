@@ -55,6 +55,7 @@ from hmg_warp.sim import SimCfg
 __all__ = ["GenerateCfg", "Generator", "Batch", "generate", "stream", "transform_poses", "FAILURES", "source_demo"]
 
 CONTROL_HZ = 50.0
+FALL_HEIGHT_M = 0.3  # legged: a pelvis lower than this has fallen (the deepest squat is 0.45 m)
 # Why an attempt was discarded (the first reason that applies); index 0 is success.
 FAILURES = ("base_plan_failed", "base_not_reached", "ik_exhausted", "arm_plan_failed", "fell", "physics_unstable",
             "task_failed")
@@ -71,7 +72,8 @@ class GenerateCfg:
     format: Literal["lerobot", "hdf5"] = "lerobot"
     device: str | None = None
     seed: int = 0
-    embodiment: Literal["floating", "legged"] = "floating"
+    embodiment: Literal["floating", "legged"] = "floating"  # legged: the legs walk by the RL leg policy
+    leg_policy: str | None = None  # legged: an exported leg policy (default: the shipped one)
     method: Literal["hmg", "dexmimicgen_plus"] = "hmg"
     motion_noise: float = 0.01  # rad, sigma of the noise on executed upper-body targets (stored noise-free); 0 = off
     init_noise: bool = True  # sample the robot's start pose around the nominal one (off: the nominal pose)
@@ -116,9 +118,9 @@ class GenerateCfg:
             raise ValueError(f"--ray-retries {self.ray_retries}: must be >= 0")
         if self.motion_noise < 0:
             raise ValueError(f"--motion-noise {self.motion_noise}: must be >= 0 (0 turns it off)")
-        if self.embodiment == "legged":
-            raise NotImplementedError("--embodiment legged: the generator needs the trained leg policy (issue 3), "
-                                      "which is not shipped yet; use --embodiment floating")
+        if self.leg_policy is not None and not pathlib.Path(self.leg_policy).is_file():
+            raise ValueError(f"--leg-policy {self.leg_policy}: no such file; pass an exported policy.pt "
+                             "(train/locomotion.py writes <run>/exported/policy.pt) or drop it for the shipped one")
         return self
 
 
@@ -141,6 +143,8 @@ def source_demo(task: str, embodiment: str, demo: str | None = None) -> pathlib.
         return resolve(demo)
     ship = shipped()
     name = f"{task}_{embodiment}"
+    if name not in ship and f"{task}_floating" in ship:
+        name = f"{task}_floating"  # what a demo gives the generator (hand, object and base paths) fits both
     if name not in ship:
         raise FileNotFoundError(f"--task {task}: no shipped {embodiment} source demo (shipped: {sorted(ship)}); "
                                 "record one (hmg_warp.teleop) and pass --demo FILE")
@@ -251,9 +255,6 @@ class Generator:
         for path in paths:
             for i, d in enumerate(load(path)):
                 where = f"{path} (demo {i})"
-                if d.embodiment != "floating":
-                    raise NotImplementedError(f"{where}: a legged demo; the legged embodiment needs the leg policy "
-                                              "(issue 3); use a floating demo")
                 if cfg.task != "all" and d.task != cfg.task:
                     raise ValueError(f"--demo {where}: a {d.task!r} demo, not {cfg.task!r}; pass demos of that task")
                 if not d.skills:
@@ -261,7 +262,7 @@ class Generator:
                 demos.append((where, d))
         self.src = demos[0][1]
         self.sources = _Sources(demos)
-        self.env = tasks.make(self.src.task, cfg.num_envs, cfg.device, "floating", seed=cfg.seed,
+        self.env = tasks.make(self.src.task, cfg.num_envs, cfg.device, cfg.embodiment, seed=cfg.seed,
                               sim_cfg=SimCfg(nworld=cfg.num_envs, device=cfg.device, substeps=4, nconmax=128,
                                              njmax=512))
         env = self.env
@@ -269,7 +270,8 @@ class Generator:
         self.wdev = env.sim.device
         self.clock = _Clock(self.wdev)
         r = env.robot
-        self.obs, self.act = StateReader(env), HybridActuator(env)
+        self.obs, self.act = StateReader(env), HybridActuator(env, cfg.leg_policy)
+        self.fallen = torch.zeros(cfg.num_envs, dtype=torch.bool, device=self.dev)
         self.props = self.obs.props
         self.col = SphereCollision(r, robot_spheres(r, device=self.wdev), device=self.wdev, num_envs=cfg.num_envs)
         self.ik = WholeBodyIK(r, IKCfg(), device=self.wdev, collision=self.col)
@@ -312,9 +314,14 @@ class Generator:
         return self.obs.base_pose()
 
     def _apply(self, upper, hands, cmd):
-        self.act.set(upper, hands, cmd)
+        with self.clock("policy" if self.act.legged else "physics"):
+            self.act.set(upper, hands, cmd)
         with self.clock("physics"):
             self.env.sim.step()
+        if self.act.legged:  # the pelvis below FALL_HEIGHT_M or tipped past 60 degrees
+            q = self.env.qpos
+            up = 1.0 - 2.0 * (q[:, 4] ** 2 + q[:, 5] ** 2)  # z of the pelvis' z axis
+            self.fallen |= (q[:, 2] < FALL_HEIGHT_M) | (up < 0.5)
 
     def _unstable(self) -> torch.Tensor:
         q, v = self.env.qpos, self.env.qvel
@@ -328,6 +335,7 @@ class Generator:
             layout["robot"][:, [0, 1, 3]] = 0.0
         env.reset(layout)
         self.act.reset()
+        self.fallen.zero_()
 
     # -- one batch --------------------------------------------------------------------------
     def run_batch(self, rng: np.random.Generator) -> Batch:
@@ -385,7 +393,10 @@ class Generator:
                     path = path.waypoints
                 else:
                     path = _straight_base_path(start_pose, goal.cpu().numpy())
-                follower = BasePathFollower(path, FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03), device=self.wdev)
+                # The floating base tracks its command exactly; the legs (the RL policy) to a few cm
+                # and degrees, and the arm IK starts from wherever the base arrived.
+                tol = FollowerCfg() if self.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
+                follower = BasePathFollower(path, tol, device=self.wdev)
             for _ in range(int(cfg.max_walk_s * CONTROL_HZ)):
                 with clock("planning"):
                     cmd, done = follower.command(self._base_pose().contiguous())
@@ -394,6 +405,7 @@ class Generator:
                     break
                 rec.step(upper, hands, cmd)
                 self._apply(upper, hands, cmd)
+            fail(self.fallen, "fell")
             fail(~done, "base_not_reached")
             for _ in range(int(cfg.settle_s * CONTROL_HZ)):
                 rec.step(upper, hands, hold)
@@ -462,6 +474,7 @@ class Generator:
             self._apply(upper, hands, hold)
         env.sim.kinematics()
         fail(self._unstable(), "physics_unstable")
+        fail(self.fallen, "fell")
         fail(~env.success(), "task_failed")
         with clock("bookkeeping"):
             data = rec.tensors()
@@ -503,7 +516,7 @@ class Generator:
         T = h["joint_pos"].shape[1]
         out = []
         for i, r in enumerate(rows.cpu().tolist()):  # host-side packing of finished episodes for the writer
-            out.append(Demo(task=self.src.task, embodiment="floating", time=np.arange(T) / CONTROL_HZ,
+            out.append(Demo(task=self.src.task, embodiment=self.cfg.embodiment, time=np.arange(T) / CONTROL_HZ,
                             init_qpos=h["init_qpos"][i], joint_pos=h["joint_pos"][i], joint_vel=h["joint_vel"][i],
                             base_pose=h["base_pose"][i],
                             eef={"left_hand": h["eef"][i, :, 0], "right_hand": h["eef"][i, :, 1]},

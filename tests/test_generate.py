@@ -87,22 +87,18 @@ def test_dexmimicgen_plus_baseline_runs(tmp_path):
     assert rep["failures"]["base_plan_failed"] == 0 and rep["failures"]["arm_plan_failed"] == 0  # it plans nothing
 
 
-def test_generate_rejects_a_legged_demo(tmp_path):
-    from hmg_warp.demos import load, save
+def test_legged_runs_use_the_floating_source_demo():
+    """A demo gives the generator hand, object and base paths, which fit both embodiments: a
+    legged run without a legged demo takes the floating one."""
+    from hmg_warp.generate import source_demo
 
-    d = load("demos/push_button_floating.hdf5")[0]
-    d.embodiment = "legged"
-    d.joint_pos = np.zeros((d.num_samples, 29))
-    d.joint_vel = np.zeros((d.num_samples, 29))
-    save(tmp_path / "legged.hdf5", [d])
-    with pytest.raises(NotImplementedError, match="leg policy"):
-        generate(GenerateCfg(demo=str(tmp_path / "legged.hdf5"), num_envs=1, device="cpu", out=str(tmp_path / "o")))
+    assert source_demo("push_button", "legged").name == "push_button_floating.hdf5"
 
 
 @pytest.mark.parametrize("args, match", [
     (["--task", "juggle"], "unknown"),
     (["--num-envs", "0"], "--num-envs 0"),
-    (["--embodiment", "legged"], "leg policy"),
+    (["--embodiment", "legged", "--leg-policy", "/no/policy.pt"], "--leg-policy"),
     (["--task", "box_lift"], "no shipped floating source demo"),
 ])
 def test_cli_bad_input_exits_nonzero(args, match, capsys):
@@ -227,3 +223,19 @@ def test_several_source_demos_drawn_per_episode(tmp_path):
 
     with pytest.raises(DemoFormatError, match="other.hdf5.*same skill graph"):
         Generator(GenerateCfg(**{**cfg.__dict__, "demo": f"{tmp_path / 'two.hdf5'},{tmp_path / 'other.hdf5'}"}))
+
+
+def test_legged_generator_walks_with_the_leg_policy():
+    """--embodiment legged: the shipped leg policy walks the G1 towards its base goal in the
+    generator's loop; episodes record all 29 joints; every attempt has one outcome."""
+    from hmg_warp.generate import FAILURES, Generator
+
+    gen = Generator(GenerateCfg(task="push_button", embodiment="legged", num_envs=2, device="cpu", seed=0,
+                                base_samples=32, arm_samples=16, progress=False, max_walk_s=4.0, settle_s=0.2))
+    batch = gen.run_batch(np.random.default_rng([0, 0]))
+    base = batch.data["base_pose"]  # (N, T, 4) x, y, yaw, z
+    walk = base[:, : int(4.0 * 50)]
+    assert (walk[:, -1, 0] - walk[:, 0, 0]).min() > 0.5, walk[:, [0, -1]]  # the panel is ~2 m ahead
+    assert walk[..., 3].min() > 0.6  # upright while walking
+    assert batch.data["joint_pos"].shape[2] == 29 and "policy" in batch.timing
+    assert ((batch.reason >= 0) & (batch.reason <= len(FAILURES))).all()
