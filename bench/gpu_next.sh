@@ -7,7 +7,8 @@
 # loco resumes the committed checkpoint (train/checkpoints/) unless RESUME is set ('' = fresh).
 # Steps: ik (issue 5, re-measures the coalesced IK layout), loco (issue 3: train or RESUME, then
 # eval), generate (issue 8: DGSR and demos/h, HMG vs DexMimicGen+), planning (issue 6),
-# collision (issue 4), tasks (issue 7).
+# collision (issue 4), tasks (issue 7), ray (issue 10: needs Ray in the bundle; build it from
+# a pyproject whose dependencies include ray).
 set -uo pipefail
 export PYTHONUNBUFFERED=1 HMG_G1_DIR=${HMG_G1_DIR:-/tmp/gpu-data/g1} HMG_CACHE_DIR=/tmp/hmg-cache
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -20,6 +21,7 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
         --num-demos "${GEN_DEMOS:-4096}" --out "$OUT/generate.json" > "$OUT/generate.log" 2>&1; tail -8 "$OUT/generate.log" ;;
     planning) timeout "${PLAN_S:-240}" python bench/planning.py --out "$OUT/planning.json" > "$OUT/planning.log" 2>&1; tail -15 "$OUT/planning.log" ;;
     collision) timeout 120 python bench/collision.py --out "$OUT/collision.json" > "$OUT/collision.log" 2>&1; tail -12 "$OUT/collision.log" ;;
+    ray) timeout "${RAY_S:-400}" python bench/ray_overhead.py --out "$OUT/ray_overhead.json" > "$OUT/ray.log" 2>&1; tail -4 "$OUT/ray.log" ;;
     tasks) timeout 200 python bench/tasks.py --out "$OUT/tasks.json" > "$OUT/tasks.log" 2>&1; tail -12 "$OUT/tasks.log" ;;
   esac
 done
