@@ -85,6 +85,7 @@ class LocomotionCfg:
     upper_body_s: tuple[float, float] = (1.0, 2.0)
     curriculum_start: float = 0.1
     curriculum_step: float = 0.1  # level change per num_envs episodes, up when tracked, down on falls
+    curriculum_vel_err: float = 0.4  # m/s: an episode's mean planar velocity error that counts as tracked
     curriculum: bool = True
     payload_kg: tuple[float, float] = (0.0, 3.0)  # at each hand, per episode
     push_s: tuple[float, float] = (5.0, 10.0)
@@ -368,12 +369,8 @@ class LocomotionEnv(_VecEnv):
         time_out = self.episode_length_buf >= self.max_episode_length
         done = fell | time_out
 
-        # Curriculum of the upper-body range: episodes that end tracking well widen it, falls narrow it.
         if c.curriculum:
-            survived = time_out & ~fell & (self.episode_length_buf >= self.max_episode_length // 2)
-            good = survived & (self.ep_vel_err / self.episode_length_buf.clamp(min=1) < 0.25)
-            delta = (good.float().sum() - fell.float().sum()) * (c.curriculum_step / self.num_envs)
-            self.level = (self.level + delta).clamp(0.0, 1.0)
+            self._update_curriculum(time_out, fell)
 
         # Timers: commands, upper-body targets, pushes.
         self.command_timer = self.command_timer - dt
@@ -389,6 +386,17 @@ class LocomotionEnv(_VecEnv):
         self._observe(done)
         self.extras = {"time_outs": time_out & ~fell, "log": self._log(fell, done)}
         return self.get_observations(), rew, done, self.extras
+
+    def _update_curriculum(self, time_out: torch.Tensor, fell: torch.Tensor):
+        """The upper-body range: episodes that end tracking well widen it, falls narrow it.
+        "Well" is a mean planar velocity error under ``curriculum_vel_err`` m/s over the episode.
+        The instantaneous error includes the pelvis' sway within each step, so a tighter
+        threshold (0.25 in the first H100 run) was never met and the level stayed at 0."""
+        c = self.cfg
+        survived = time_out & ~fell & (self.episode_length_buf >= self.max_episode_length // 2)
+        good = survived & (self.ep_vel_err / self.episode_length_buf.clamp(min=1) < c.curriculum_vel_err)
+        delta = (good.float().sum() - fell.float().sum()) * (c.curriculum_step / self.num_envs)
+        self.level = (self.level + delta).clamp(0.0, 1.0)
 
     def _rewards(self):
         c, w, dt = self.cfg, self.cfg.rewards, self.dt

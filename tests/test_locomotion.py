@@ -58,6 +58,29 @@ def test_commands_and_randomisation_stay_in_range(env):
         LocomotionEnv(LocomotionCfg(num_envs=1, device=CPU, z=(0.5, 0.9)), robot=env.robot)
 
 
+def test_curriculum_widens_on_tracked_episodes_and_narrows_on_falls(env):
+    """Episodes that time out with a mean velocity error under the threshold raise the level
+    by curriculum_step per num_envs episodes; falls lower it; poorly tracked ones leave it."""
+    saved = (env.level.clone(), env.episode_length_buf.clone(), env.ep_vel_err.clone())
+    try:
+        T, n = env.max_episode_length, env.num_envs
+        env.level.fill_(0.5)
+        env.episode_length_buf[:] = T
+        env.ep_vel_err[:] = (env.cfg.curriculum_vel_err - 0.05) * T
+        all_, none = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
+        env._update_curriculum(all_, none)
+        assert float(env.level) == pytest.approx(0.5 + env.cfg.curriculum_step)
+        env.ep_vel_err[:] = (env.cfg.curriculum_vel_err + 0.05) * T
+        env._update_curriculum(all_, none)
+        assert float(env.level) == pytest.approx(0.5 + env.cfg.curriculum_step)
+        env._update_curriculum(none, all_)
+        assert float(env.level) == pytest.approx(0.5)
+    finally:
+        env.level.copy_(saved[0])
+        env.episode_length_buf.copy_(saved[1])
+        env.ep_vel_err.copy_(saved[2])
+
+
 def test_policy_frame_matches_env(env, tmp_path):
     """LocomotionPolicy computes the observation exactly as the training env does."""
     from hmg_warp.locomotion import ObsLayout
