@@ -8,7 +8,10 @@
 # Steps: ik (issue 5, re-measures the coalesced IK layout), loco (issue 3: train or RESUME, then
 # eval), generate (issue 8: DGSR and demos/h, HMG vs DexMimicGen+), planning (issue 6),
 # collision (issue 4), tasks (issue 7), ray (issue 10: needs Ray in the bundle; build it from
-# a pyproject whose dependencies include ray).
+# a pyproject whose dependencies include ray):
+#   mkdir /tmp/proj && cd /tmp/proj && git init -q && sed -e '/imageio-ffmpeg/d' \
+#     -e 's/^    "tqdm>=4.60",/    "tqdm>=4.60", "ray>=2.40",/' /work/main/pyproject.toml > pyproject.toml \
+#     && ../shared/tools/gpu-bundle --project /tmp/proj --data <g1 dir>:g1
 set -uo pipefail
 export PYTHONUNBUFFERED=1 HMG_G1_DIR=${HMG_G1_DIR:-/tmp/gpu-data/g1} HMG_CACHE_DIR=/tmp/hmg-cache
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
