@@ -121,10 +121,10 @@ def run_ray(cfg: GenerateCfg) -> dict:
     t0 = time.time()
     try:
         gpus = 0.0 if cfg.device == "cpu" else cfg.num_gpus / n
-        if gpus and ray.cluster_resources().get("GPU", 0) < cfg.num_gpus:
-            raise ValueError(f"--num-gpus {cfg.num_gpus}: the Ray cluster has "
-                             f"{ray.cluster_resources().get('GPU', 0):g} GPUs; pass a smaller --num-gpus or "
-                             "--device cpu")
+        have = ray.cluster_resources().get("GPU", 0)
+        if gpus and have < cfg.num_gpus:
+            raise ValueError(f"--num-gpus {cfg.num_gpus}: the Ray cluster has {have:g} GPUs; pass a smaller "
+                             "--num-gpus or --device cpu")
         import uuid
 
         progress = ray.remote(num_cpus=0)(_ProgressState).options(name=f"hmg_progress-{uuid.uuid4().hex[:8]}").remote()
@@ -132,22 +132,20 @@ def run_ray(cfg: GenerateCfg) -> dict:
         pending = [task.remote(asdict(cfg), i, n, progress) for i in range(n)]
         refs = list(pending)
         names = tasks.names() if cfg.task == "all" else [cfg.task]
-        bar = _progress(cfg, cfg.task if cfg.task != "all" else f"all ({len(names)} tasks)", 0)
-        if bar.bar is not None and cfg.task == "all":
-            bar.bar.total = cfg.num_demos * len(names)
+        bar = _progress(cfg, cfg.task, 0, total=cfg.num_demos * len(names))
         shown, restarts = 0, 0
         while pending:
             _, pending = ray.wait(pending, timeout=1.0)
             snap = ray.get(progress.snapshot.remote())
-            rep = _combine(snap["reports"].values(), cfg, t0)
-            rep["task"] = cfg.task
-            done = min(rep["written"], bar.bar.total if bar.bar is not None else rep["written"])
-            if done != shown or sum(len(v) - 1 for v in snap["starts"].values()) != restarts:
-                restarts = sum(len(v) - 1 for v in snap["starts"].values())
+            rep = {**_combine(snap["reports"].values(), cfg, t0), "task": cfg.task}
+            done = min(rep["written"], bar.total)
+            now_restarts = sum(len(v) - 1 for v in snap["starts"].values())
+            if (done, now_restarts) != (shown, restarts):
                 if bar.bar is not None:
-                    bar.bar.set_description(f"{cfg.task} x{n} shards" + (f", {restarts} restarted" if restarts else ""))
+                    bar.bar.set_description(f"{cfg.task} x{n} shards"
+                                            + (f", {now_restarts} restarted" if now_restarts else ""))
                 bar.update(done - shown, rep)
-                shown = done
+                shown, restarts = done, now_restarts
         shard_reports = ray.get(refs)  # raises a shard's error once its retries are spent
         starts = ray.get(progress.snapshot.remote())["starts"]
         bar.close()

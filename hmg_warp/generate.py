@@ -48,6 +48,7 @@ import warp as wp
 
 import hmg_warp.tasks as tasks
 from hmg_warp.demos import Demo, DemoFormatError, load, resolve, shipped
+from hmg_warp.locomotion import has_fallen
 from hmg_warp.poses import mats_to_quat, transform_poses, yaw_of
 from hmg_warp.robot import STAND_HEIGHT_M
 from hmg_warp.sim import SimCfg
@@ -55,7 +56,6 @@ from hmg_warp.sim import SimCfg
 __all__ = ["GenerateCfg", "Generator", "Batch", "generate", "stream", "transform_poses", "FAILURES", "source_demo"]
 
 CONTROL_HZ = 50.0
-FALL_HEIGHT_M = 0.3  # legged: a pelvis lower than this has fallen (the deepest squat is 0.45 m)
 # Why an attempt was discarded (the first reason that applies); index 0 is success.
 FAILURES = ("base_plan_failed", "base_not_reached", "ik_exhausted", "arm_plan_failed", "fell", "physics_unstable",
             "task_failed")
@@ -173,7 +173,6 @@ class _Sources:
                 raise DemoFormatError(f"--demo {where}: skills (names, hands, frames, precedence, concurrency) "
                                       f"differ from {first_where}; every source demo of a run needs the same "
                                       "skill graph")
-        self.names = [w for w, _ in demos]
         self.num = len(demos)
         T = max(len(d.time) for _, d in demos)
 
@@ -196,11 +195,6 @@ class _Sources:
         """Per env: the (start, end) frames of the layer of skills ``names`` in its demo."""
         sp = np.stack([self.span[n] for n in names])  # (skills, demos, 2)
         return sp[:, :, 0].min(0)[pick], sp[:, :, 1].max(0)[pick]
-
-    @staticmethod
-    def at(a: np.ndarray, pick: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """``a[pick[i], t[i]]`` per env."""
-        return a[pick, t]
 
     @staticmethod
     def segment(a: np.ndarray, pick: np.ndarray, start: np.ndarray, end: np.ndarray, length: int) -> np.ndarray:
@@ -281,16 +275,12 @@ class Generator:
     # -- source demo ------------------------------------------------------------------------
     def _layers(self):
         """The demo's skills scheduled by :func:`hmg_warp.skills.skill_layers` (precedence and
-        concurrency): [(start, end, [skill...])], the layer spanning its skills' segments."""
+        concurrency): [[skill...]] per layer (each env's frames of a layer: :meth:`_Sources.layer_span`)."""
         from hmg_warp.skills import skill_layers
 
         by_name = {s["name"]: s for s in self.src.skills}
         layers = skill_layers({n: s["eef"] for n, s in by_name.items()}, self.src.precedence, self.src.concurrency)
-        out = []
-        for layer in layers:
-            sk = [by_name[n] for n in layer]
-            out.append((min(int(s["start"]) for s in sk), max(int(s["end"]) for s in sk), sk))
-        return out
+        return [[by_name[n] for n in layer] for layer in layers]
 
     # -- helpers ----------------------------------------------------------------------------
     def _world(self):
@@ -318,10 +308,8 @@ class Generator:
             self.act.set(upper, hands, cmd)
         with self.clock("physics"):
             self.env.sim.step()
-        if self.act.legged:  # the pelvis below FALL_HEIGHT_M or tipped past 60 degrees
-            q = self.env.qpos
-            up = 1.0 - 2.0 * (q[:, 4] ** 2 + q[:, 5] ** 2)  # z of the pelvis' z axis
-            self.fallen |= (q[:, 2] < FALL_HEIGHT_M) | (up < 0.5)
+        if self.act.legged:  # the leg policy's training criterion
+            self.fallen |= has_fallen(self.env.qpos)
 
     def _unstable(self) -> torch.Tensor:
         q, v = self.env.qpos, self.env.qvel
@@ -364,7 +352,7 @@ class Generator:
         env_ids = np.arange(N)
         skills = []
         skill_end = {}
-        for (_, _, layer_skills) in self.layers:
+        for layer_skills in self.layers:
             eefs = [s["eef"] for s in layer_skills]
             start, end = S.layer_span([s["name"] for s in layer_skills], pick)  # per env, in its demo
             L = end - start
@@ -373,11 +361,11 @@ class Generator:
             # Each skill's targets move with its own reference object; the base goal with the first's.
             frames = {s["frame"] for s in layer_skills}
             now = {f: torch.cat([env.object_pos(f), env.object_quat(f)], 1) for f in frames}
-            then = {f: f32(S.at(S.objects[f], pick, start)) for f in frames}
+            then = {f: f32(S.objects[f][pick, start]) for f in frames}
             frame_of = {s["eef"]: s["frame"] for s in layer_skills}
             s_f, s0_f = now[layer_skills[0]["frame"]], then[layer_skills[0]["frame"]]
             # 2. locomotion to the moved base pose.
-            b0 = S.at(S.base_pose, pick, start).astype(np.float64)  # (N, 4) x, y, yaw, z
+            b0 = S.base_pose[pick, start].astype(np.float64)  # (N, 4) x, y, yaw, z
             zero = np.zeros(N)
             base0 = f32(np.stack([b0[:, 0], b0[:, 1], zero, np.cos(b0[:, 2] / 2), zero, zero, np.sin(b0[:, 2] / 2)], 1))
             bg = transform_poses(s_f, s0_f, base0)
@@ -432,7 +420,7 @@ class Generator:
                     traj, lengths = _linear_joint_path(q_np[:, self.upper_qadr], sol.q[:, self.upper_qadr])
             traj = torch.as_tensor(traj, dtype=torch.float32, device=dev)
             lengths_t = torch.as_tensor(lengths, dtype=torch.long, device=dev).clamp(min=1)
-            hands = f32(S.at(S.hands, pick, start))
+            hands = f32(S.hands[pick, start])
             seg_hands = f32(S.segment(S.hands, pick, start, end, Lmax))
             seg_cmd = f32(S.segment(S.base_command, pick, start, end, Lmax))
             active = torch.arange(Lmax, device=dev)[None] < f32(L)[:, None]  # (N, Lmax): inside its segment
@@ -707,13 +695,14 @@ class _progress:
     """A tqdm bar of written demos with attempts, DGSR and demos/hour (a plain line per batch
     when tqdm is missing or the bar is off)."""
 
-    def __init__(self, cfg: GenerateCfg, task: str, done: int):
+    def __init__(self, cfg: GenerateCfg, task: str, done: int, total: int | None = None):
         self.bar = None
+        self.total = total = total or cfg.num_demos
         if cfg.progress:
             try:
                 from tqdm import tqdm
 
-                self.bar = tqdm(total=cfg.num_demos, initial=min(done, cfg.num_demos), desc=task, unit="demo",
+                self.bar = tqdm(total=total, initial=min(done, total), desc=task, unit="demo",
                                 dynamic_ncols=True)
             except ImportError:
                 pass

@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 import warp as wp
 
-from hmg_warp._arrays import as_warp_2d
+from hmg_warp._arrays import _is_torch, as_warp_2d
 from hmg_warp.kernels import ik as _k
 from hmg_warp.kinematics import Kinematics
 from hmg_warp.robot import G1, STAND_HEIGHT_M
@@ -288,10 +288,6 @@ class WholeBodyIK:
             out.append((sid, name, pose, mask, pw, rw))
         return out
 
-    @staticmethod
-    def _is_torch(x) -> bool:
-        return type(x).__module__.startswith("torch")
-
     def _targets_torch(self, specs, B):
         """Torch targets stay on their device (the tracking fast path, every control step):
         quaternions are normalised there, without the host-side checks of :meth:`_targets`."""
@@ -313,9 +309,9 @@ class WholeBodyIK:
         st = lambda a: torch.stack(a, 1).contiguous()  # noqa: E731
         return np.array(sites, np.int32), st(pos), st(quat), st(wpos), st(wrot)
 
-    def _targets(self, targets, B):
+    def _targets(self, targets, B, specs=None):
         sites, pos, quat, wpos, wrot = [], [], [], [], []
-        for sid, name, pose, mask, pw, rw in self._target_specs(targets):
+        for sid, name, pose, mask, pw, rw in specs or self._target_specs(targets):
             pose = np.asarray(pose, np.float64)
             if pose.shape != (B, 7):
                 raise ValueError(f"targets[{name!r}]: expected shape ({B}, 7) = pos + quat wxyz, got {pose.shape}")
@@ -381,8 +377,9 @@ class WholeBodyIK:
         inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
         B = inc.array.shape[0]
         specs = self._target_specs(targets)
-        on_device = all(self._is_torch(sp[2]) for sp in specs)
-        sites, tpos, tquat, wpos, wrot = (self._targets_torch(specs, B) if on_device else self._targets(targets, B))
+        on_device = all(_is_torch(sp[2]) for sp in specs)
+        sites, tpos, tquat, wpos, wrot = (self._targets_torch(specs, B) if on_device
+                                          else self._targets(targets, B, specs))
         mask = self.stage_mask(free)
         d = self.device
         # The solve's workspace of this shape (one seed): buffers live across calls (the

@@ -31,11 +31,20 @@ import torch
 from hmg_warp.poses import quat_rotate_inv
 from hmg_warp.robot import G1, STAND_HEIGHT_M
 
-__all__ = ["ObsLayout", "LocomotionPolicy", "SHIPPED_POLICY", "COMMAND_NAMES", "FRAME_DIM"]
+__all__ = ["ObsLayout", "LocomotionPolicy", "SHIPPED_POLICY", "COMMAND_NAMES", "FRAME_DIM", "has_fallen"]
 
 COMMAND_NAMES = ("vx", "vy", "yaw_rate", "z")
 FRAME_DIM = 3 + 3 + 29 + 29 + 12 + 4
 SHIPPED_POLICY = pathlib.Path(__file__).parent / "policies" / "g1_locomotion.pt"
+FALL_HEIGHT_M = 0.3  # a pelvis lower than this has fallen (the deepest squat command is 0.45 m)
+FALL_TILT_COS = 0.5  # ... or one whose z axis is tipped past 60 degrees from vertical
+
+
+def has_fallen(qpos: torch.Tensor, height_m: float = FALL_HEIGHT_M, tilt_cos: float = FALL_TILT_COS) -> torch.Tensor:
+    """(N,) bool: the legged G1 of each world has fallen (pelvis height and tilt from ``qpos``)."""
+    quat = qpos[:, 3:7]
+    down = torch.tensor([0.0, 0.0, -1.0], device=qpos.device).expand(quat.shape[0], 3)
+    return (qpos[:, 2] < height_m) | (-quat_rotate_inv(quat, down)[:, 2] < tilt_cos)
 
 
 class ObsLayout:

@@ -19,7 +19,7 @@ import torch
 import warp as wp
 from tensordict import TensorDict
 
-from hmg_warp.locomotion import FRAME_DIM, ObsLayout
+from hmg_warp.locomotion import FALL_HEIGHT_M, FALL_TILT_COS, FRAME_DIM, ObsLayout, has_fallen
 from hmg_warp.poses import quat_rotate, quat_rotate_inv, yaw_of
 from hmg_warp.robot import G1, STAND_HEIGHT_M
 from hmg_warp.scene import g1_scene
@@ -105,8 +105,8 @@ class LocomotionCfg:
     noise_joint_pos: float = 0.01
     noise_joint_vel: float = 1.5
     # Falls.
-    fall_height_m: float = 0.3
-    fall_tilt_cos: float = 0.5  # pelvis z axis below this cosine to vertical
+    fall_height_m: float = FALL_HEIGHT_M
+    fall_tilt_cos: float = FALL_TILT_COS  # pelvis z axis below this cosine to vertical
     rewards: RewardCfg = field(default_factory=RewardCfg)
     # Physics sizes per world.
     nconmax: int = 96
@@ -432,7 +432,7 @@ class LocomotionEnv(_VecEnv):
         limits = ((lq - self.leg_soft_hi).clamp(min=0) + (self.leg_soft_lo - lq).clamp(min=0)).sum(1)
         hip = ((lq - self.layout.leg_default)[:, self.hip_idx] ** 2).sum(1)
 
-        fell = (q[:, 2] < c.fall_height_m) | (-grav[:, 2] < c.fall_tilt_cos)
+        fell = has_fallen(q, c.fall_height_m, c.fall_tilt_cos)
         fell |= ~torch.isfinite(q).all(1) | ~torch.isfinite(v).all(1)
         terms = {
             "lin_vel": w.lin_vel * torch.exp(-e_v / 0.25),
