@@ -39,7 +39,7 @@ class RewardCfg:
 
     lin_vel: float = 1.0  # exp(-|v_xy - cmd|^2 / 0.25), heading frame
     lin_vel_fine: float = 1.0  # exp(-|v_xy - cmd|^2 / 0.02)
-    yaw_rate: float = 0.5  # exp(-e^2 / 0.25)
+    yaw_rate: float = 1.0  # exp(-e^2 / 0.25); 0.5 left the first policy not turning (|err| 0.92 at +-1 rad/s)
     yaw_rate_fine: float = 0.5  # exp(-e^2 / 0.04)
     height: float = 0.5  # exp(-e^2 / 0.04)
     height_fine: float = 1.0  # exp(-e^2 / 0.0025)
