@@ -27,7 +27,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--num-envs", type=int, default=4096)
     ap.add_argument("--num-demos", type=int, default=4096)
-    ap.add_argument("--max-attempts", type=int, default=None)
+    ap.add_argument("--max-attempts", type=int, default=None,
+                    help="per run; default 2 batches or 2 x --num-demos, whichever is more (a baseline at 0%% stops)")
     ap.add_argument("--tasks", nargs="*", default=None)
     ap.add_argument("--methods", nargs="*", default=["hmg", "dexmimicgen_plus"])
     ap.add_argument("--device", default=None)
@@ -35,6 +36,8 @@ def main():
     ap.add_argument("--warmup", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
+    if a.max_attempts is None:
+        a.max_attempts = max(2 * a.num_envs, 2 * a.num_demos)
     have = [t for t in tasks.names() if f"{t}_floating" in shipped()]
     todo = a.tasks or have
     work = pathlib.Path(a.work)
