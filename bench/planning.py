@@ -1,6 +1,6 @@
 """Benchmark: batched arm and base planning (issue 6), with the straight-line baseline in the same run.
 
-    python bench/planning.py [--batch 4096] [--samples 256] [--waypoints 32] [--out results.json]
+    python bench/planning.py [--batch 4096] [--samples 256] [--waypoints 32] [--no-straight-first] [--out results.json]
 
 Arm: left-arm motions of the floating G1 between random in-limit configurations whose ends are
 collision-free, in front of a table with 19 boxes on it (20 objects). Base: random start/goal
@@ -49,6 +49,8 @@ def main():
     ap.add_argument("--samples", type=int, default=256)
     ap.add_argument("--waypoints", type=int, default=32)
     ap.add_argument("--device", default=None)
+    ap.add_argument("--straight-first", action=argparse.BooleanOptionalAction, default=True,
+                    help="sample only where the straight line collides (--no-straight-first: every problem)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
@@ -62,7 +64,8 @@ def main():
     robot = G1("floating")
     col = SphereCollision(robot, robot_spheres(robot, device=dev), device=dev)
     B = a.batch
-    rows = {"device": dev.name if dev.is_cuda else "cpu", "batch": B, "samples": a.samples, "waypoints": a.waypoints}
+    rows = {"device": dev.name if dev.is_cuda else "cpu", "batch": B, "samples": a.samples, "waypoints": a.waypoints,
+            "straight_first": a.straight_first}
 
     # -- arm ---------------------------------------------------------------------------------
     table = World.make(1, boxes=table_scene(rng), planes=World.floor(), device=dev)
@@ -76,7 +79,7 @@ def main():
         raise SystemExit("no collision-free arm configurations sampled")
     qs = pool[rng.integers(0, len(pool), B)]
     qg = pool[rng.integers(0, len(pool), B)]
-    cfg = PlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, substeps=1)
+    cfg = PlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, substeps=1, straight_first=a.straight_first)
     line = PlanCfg(num_samples=1, num_waypoints=a.waypoints, substeps=1, refine_rounds=0)
     res, t = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col), dev)
     res0, t0 = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, line, collision=col), dev)
@@ -97,7 +100,7 @@ def main():
     pool = st[ok]
     bs = pool[rng.integers(0, len(pool), B)]
     bg = pool[rng.integers(0, len(pool), B)]
-    bcfg = BasePlanCfg(num_samples=a.samples, num_waypoints=a.waypoints)
+    bcfg = BasePlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, straight_first=a.straight_first)
     bline = BasePlanCfg(num_samples=1, num_waypoints=a.waypoints, refine_rounds=0)
     r, tb = timed(lambda: plan_base_path(bs, bg, room, bcfg, collision=col, posture=post), dev)
     r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)

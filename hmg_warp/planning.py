@@ -13,7 +13,10 @@ configurations in batched sphere-collision launches (robot self + world for arm 
 the whole-body spheres in the walking posture against the world for base paths), keep the
 best collision-free one and refine it by a few rounds of resampling around it with a
 shrinking spread (CEM style, the best is never lost). Nothing loops over problems in Python:
-the loops are over sampling rounds and memory-bounded chunks of samples.
+the loops are over sampling rounds and memory-bounded chunks of samples. With
+``straight_first`` (the default) the straight line is checked for every problem first and only
+the problems where it collides are sampled: a clear straight line is taken as it is, so most
+easy motions cost one candidate instead of K x rounds.
 
 Failure is reported, not hidden: ``reason`` is 0 (solved), 1 (start in collision),
 2 (goal in collision) or 3 (no collision-free candidate found).
@@ -21,7 +24,7 @@ Failure is reported, not hidden: ``reason`` is 0 (solved), 1 (start in collision
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import mujoco
 import numpy as np
@@ -56,6 +59,7 @@ class PlanCfg:
     dt_s: float = 0.02  # controller rate of the time-parametrised output
     vel_limit: float = 1.0  # rad/s, every free joint
     acc_limit: float = 4.0  # rad/s^2
+    straight_first: bool = True  # sample only where the straight line collides
     seed: int = 0
 
 
@@ -93,6 +97,7 @@ class BasePlanCfg:
     smooth_weight: float = 0.05
     collision_weight: float = 10.0
     max_rows: int = 1 << 20
+    straight_first: bool = True  # sample only where the straight line collides
     seed: int = 0
 
 
@@ -230,6 +235,29 @@ def _endpoint_clearance(collision, q, world, env, self_collision=None) -> np.nda
     return buf.min_all.numpy().copy()
 
 
+def _straight_first(plan, cfg, rows, env, B, collision):
+    """``plan(cfg, idx, env)`` on the straight line (one candidate, one round) for all B
+    problems, then with ``cfg`` (K samples) on the rows whose straight line collides (reason 3);
+    their results are written back into the first result. Arrays with a time axis of another
+    length (the arm trajectory) are padded with their last row."""
+    env_np = _env(env, B, collision)
+    first = plan(replace(cfg, num_samples=1, refine_rounds=0, straight_first=False), rows, env_np)
+    redo = np.nonzero(first.reason == 3)[0]
+    if redo.size == 0 or cfg.num_samples <= 1 and cfg.refine_rounds == 0:
+        return first
+    rest = plan(replace(cfg, straight_first=False), rows[redo], env_np[redo])
+    for f in fields(first):
+        a, b = getattr(first, f.name), getattr(rest, f.name)
+        if a.ndim >= 2 and a.shape[1] != b.shape[1]:
+            L = max(a.shape[1], b.shape[1])
+            pad = lambda x: np.concatenate([x, np.repeat(x[:, -1:], L - x.shape[1], axis=1)], axis=1)  # noqa: E731
+            a, b = pad(a), pad(b)
+        a = a.copy()
+        a[redo] = b
+        setattr(first, f.name, a)
+    return first
+
+
 def _env(env, B, collision):
     e = np.zeros(B, np.int32) if env is None else np.asarray(env, np.int32).reshape(-1)
     if e.shape != (B,) or (B and (e.min() < 0 or e.max() >= collision.num_envs)):
@@ -254,6 +282,11 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
     for v in ("vel_limit", "acc_limit", "dt_s"):
         if not getattr(cfg, v) > 0:
             raise ValueError(f"PlanCfg.{v}={getattr(cfg, v)}: must be > 0")
+    if cfg.straight_first:
+        qs_np, qg_np = qs.numpy(), qg.numpy()
+        return _straight_first(lambda c, i, e: plan_joint_motion(qs_np[i], qg_np[i], free_joints, world, c,
+                                                                 collision=collision, env=e),
+                               cfg, np.arange(B), env, B, collision)
     env_np = _env(env, B, collision)
     qadr = _group_qadr(robot, free_joints)
     nf = qadr.size
@@ -363,6 +396,11 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     post = np.broadcast_to(post, (B, robot.model.nq)) if post.ndim == 1 else post
     if post.shape != (B, robot.model.nq):
         raise ValueError(f"posture: expected ({B}, {robot.model.nq}) or ({robot.model.nq},), got {post.shape}")
+    if cfg.straight_first:
+        st_np, gl_np = st.numpy(), gl.numpy()
+        return _straight_first(lambda c, i, e: plan_base_path(st_np[i], gl_np[i], world, c, collision=collision,
+                                                              posture=post[i], env=e),
+                               cfg, np.arange(B), env, B, collision)
     env_np = _env(env, B, collision)
     legged = robot.embodiment == "legged"
     m = robot.model

@@ -60,6 +60,35 @@ def test_base_path_goes_around_a_wall(g1_floating, col):
         assert _dense_base_clearance(col, g1_floating, wpts, wall) > 0.0
 
 
+def test_straight_first_samples_only_where_the_line_collides(g1_floating, col):
+    """Row 0 is clear (the straight line is taken as it is), row 1 is blocked by the wall (sampled);
+    the same rows planned without straight_first agree on success."""
+    wall = _boxes([[1.0, 0.0, 0.5]], [[0.1, 0.6, 0.5]])
+    start = np.array([[0.0, 2.0, 0.0, 0.76], [0.0, 0.0, 0.0, 0.76]])
+    goal = np.array([[2.0, 2.0, 0.0, 0.76], [2.0, 0.0, 0.0, 0.76]])
+    post = g1_floating.stand_qpos()
+    cfg = BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2)
+    fast = plan_base_path(start, goal, wall, cfg, collision=col, posture=post)
+    line = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=1, num_waypoints=32, refine_rounds=0),
+                          collision=col, posture=post)
+    full = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2,
+                                                         straight_first=False), collision=col, posture=post)
+    assert fast.success.all() and full.success.all() and line.success.tolist() == [True, False]
+    np.testing.assert_allclose(fast.waypoints[0], line.waypoints[0], atol=1e-6)
+    np.testing.assert_allclose(fast.waypoints[0, :, 0], np.linspace(0, 2, 32), atol=1e-5)
+    assert np.abs(fast.waypoints[1, :, 1]).max() > 0.6  # row 1 went around the wall
+    assert _dense_base_clearance(col, g1_floating, fast.waypoints[1], wall) > 0.0
+    assert fast.cost[0] == pytest.approx(line.cost[0])
+    # Arm: the straight-first result of a blocked motion is a sampled, collision-free one whose
+    # trajectory (padded to the batch's longest) ends at the goal.
+    table, qs, qg = _arm_problem(g1_floating, col)
+    res = plan_joint_motion(np.r_[qs, qs], np.r_[qg, qs], "left_arm", table, PlanCfg(num_samples=32, refine_rounds=1),
+                            collision=col)
+    assert res.success.all() and res.traj.shape[1] >= int(res.length.max())
+    np.testing.assert_allclose(res.traj[0, -1], qg[0], atol=1e-4)
+    np.testing.assert_allclose(res.traj[1], np.repeat(qs, res.traj.shape[1], 0), atol=1e-5)  # no motion: stays
+
+
 def test_base_goal_inside_a_closed_box_fails(g1_floating, col):
     # Four walls around the goal: free inside, no way in.
     walls = _boxes([[3.0, 1.0, 0.5], [3.0, -1.0, 0.5], [2.0, 0.0, 0.5], [4.0, 0.0, 0.5]],
