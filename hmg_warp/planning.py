@@ -235,17 +235,17 @@ def _endpoint_clearance(collision, q, world, env, self_collision=None) -> np.nda
     return buf.min_all.numpy().copy()
 
 
-def _straight_first(plan, cfg, rows, env, B, collision):
-    """``plan(cfg, idx, env)`` on the straight line (one candidate, one round) for all B
+def _straight_first(plan, cfg, env, B, collision):
+    """``plan(cfg, rows, env)`` on the straight line (one candidate, one round) for all B
     problems, then with ``cfg`` (K samples) on the rows whose straight line collides (reason 3);
     their results are written back into the first result. Arrays with a time axis of another
     length (the arm trajectory) are padded with their last row."""
     env_np = _env(env, B, collision)
-    first = plan(replace(cfg, num_samples=1, refine_rounds=0, straight_first=False), rows, env_np)
+    first = plan(replace(cfg, num_samples=1, refine_rounds=0, straight_first=False), np.arange(B), env_np)
     redo = np.nonzero(first.reason == 3)[0]
     if redo.size == 0 or cfg.num_samples <= 1 and cfg.refine_rounds == 0:
         return first
-    rest = plan(replace(cfg, straight_first=False), rows[redo], env_np[redo])
+    rest = plan(replace(cfg, straight_first=False), redo, env_np[redo])
     for f in fields(first):
         a, b = getattr(first, f.name), getattr(rest, f.name)
         if a.ndim >= 2 and a.shape[1] != b.shape[1]:
@@ -286,7 +286,7 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
         qs_np, qg_np = qs.numpy(), qg.numpy()
         return _straight_first(lambda c, i, e: plan_joint_motion(qs_np[i], qg_np[i], free_joints, world, c,
                                                                  collision=collision, env=e),
-                               cfg, np.arange(B), env, B, collision)
+                               cfg, env, B, collision)
     env_np = _env(env, B, collision)
     qadr = _group_qadr(robot, free_joints)
     nf = qadr.size
@@ -400,7 +400,7 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
         st_np, gl_np = st.numpy(), gl.numpy()
         return _straight_first(lambda c, i, e: plan_base_path(st_np[i], gl_np[i], world, c, collision=collision,
                                                               posture=post[i], env=e),
-                               cfg, np.arange(B), env, B, collision)
+                               cfg, env, B, collision)
     env_np = _env(env, B, collision)
     legged = robot.embodiment == "legged"
     m = robot.model
