@@ -39,8 +39,13 @@ class RewardCfg:
 
     lin_vel: float = 1.0  # exp(-|v_xy - cmd|^2 / 0.25), heading frame
     lin_vel_fine: float = 1.0  # exp(-|v_xy - cmd|^2 / 0.02)
-    yaw_rate: float = 1.0  # exp(-e^2 / 0.25); 0.5 left the first policy not turning (|err| 0.92 at +-1 rad/s)
+    yaw_rate: float = 1.0  # exp(-e^2 / 0.25), e = filtered yaw rate - command
     yaw_rate_fine: float = 0.5  # exp(-e^2 / 0.04)
+    # The pelvis twists with every step (yaw-rate std 0.4-0.9 rad/s while walking), so the
+    # instantaneous error rarely fell inside the kernels above: the it-849 policy (yaw rewarded on
+    # the raw rate) ignored the yaw command and spun at +0.6 rad/s under every command. The yaw
+    # terms now score a first-order low-pass of the yaw rate with this time constant.
+    yaw_filter_s: float = 0.5
     height: float = 0.5  # exp(-e^2 / 0.04)
     height_fine: float = 1.0  # exp(-e^2 / 0.0025)
     lin_vel_z: float = -1.0
@@ -232,6 +237,7 @@ class LocomotionEnv(_VecEnv):
         self.foot_pos_prev = z(2, 3)
         self.hist = z(self.cfg.history, FRAME_DIM)
         self.ep_vel_err = z()
+        self.yaw_rate_filt = z()  # low-passed world yaw rate of the pelvis (RewardCfg.yaw_filter_s)
         self.level = torch.full((), float(self.cfg.curriculum_start), device=dev)
         self.extras: dict = {}
         self._reward_sums: dict[str, torch.Tensor] = {}
@@ -315,7 +321,7 @@ class LocomotionEnv(_VecEnv):
         self.ub_to = torch.where(m1, self.upper_default, self.ub_to)
         self._sample_upper_body(mask)
         self.push_timer = torch.where(mask, self._rand(lo_hi=c.push_s), self.push_timer)
-        for buf in ("actions", "last_actions", "applied", "air_time", "ep_vel_err"):
+        for buf in ("actions", "last_actions", "applied", "air_time", "ep_vel_err", "yaw_rate_filt"):
             setattr(self, buf, torch.where(mask.view(-1, *[1] * (getattr(self, buf).dim() - 1)), 0.0,
                                            getattr(self, buf)))
         self.contact = torch.where(m1, True, self.contact)
@@ -407,9 +413,10 @@ class LocomotionEnv(_VecEnv):
         cy, sy = torch.cos(yaw), torch.sin(yaw)
         v_head = torch.stack([cy * v[:, 0] + sy * v[:, 1], -sy * v[:, 0] + cy * v[:, 1]], dim=1)
         w_world = quat_rotate(quat, v[:, 3:6])
+        self.yaw_rate_filt += dt / (w.yaw_filter_s + dt) * (w_world[:, 2] - self.yaw_rate_filt)
         cmd = self.command
         e_v = ((v_head - cmd[:, :2]) ** 2).sum(1)
-        e_w = (w_world[:, 2] - cmd[:, 2]) ** 2
+        e_w = (self.yaw_rate_filt - cmd[:, 2]) ** 2
         e_z = (q[:, 2] - cmd[:, 3]) ** 2
         self.errors_signed = torch.cat([v_head - cmd[:, :2], (w_world[:, 2] - cmd[:, 2])[:, None],
                                         (q[:, 2] - cmd[:, 3])[:, None]], dim=1)

@@ -58,6 +58,29 @@ def test_commands_and_randomisation_stay_in_range(env):
         LocomotionEnv(LocomotionCfg(num_envs=1, device=CPU, z=(0.5, 0.9)), robot=env.robot)
 
 
+def test_yaw_reward_scores_the_low_passed_yaw_rate(env):
+    """The yaw terms score a first-order low-pass of the pelvis' world yaw rate (the raw rate
+    twists with every step); the filter starts at zero in a fresh episode."""
+    from hmg_warp.poses import quat_rotate
+
+    env.reset_all()
+    assert float(env.yaw_rate_filt.abs().max()) == 0.0
+    w = env.cfg.rewards
+    a = env.dt / (w.yaw_filter_s + env.dt)
+    ref = torch.zeros(env.num_envs)
+    torch.manual_seed(0)
+    for _ in range(4):
+        env.step(0.3 * torch.randn(env.num_envs, 12))
+        rate = quat_rotate(env.qpos[:, 3:7], env.qvel[:, 3:6])[:, 2]
+        ref = ref + a * (rate - ref)
+    assert torch.allclose(env.yaw_rate_filt, ref, atol=1e-6)
+    assert float(ref.abs().max()) > 1e-4  # the test moved the pelvis
+    e = (ref - env.command[:, 2]) ** 2
+    assert float(env._reward_sums["yaw_rate"]) == pytest.approx(float((w.yaw_rate * torch.exp(-e / 0.25)).mean()),
+                                                                 rel=1e-5)
+    assert torch.allclose(env.errors_signed[:, 2], rate - env.command[:, 2])  # reported errors stay raw
+
+
 def test_curriculum_widens_on_tracked_episodes_and_narrows_on_falls(env):
     """Episodes that time out with a mean velocity error under the threshold raise the level
     by curriculum_step per num_envs episodes; falls lower it; poorly tracked ones leave it."""
