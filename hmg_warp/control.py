@@ -79,8 +79,8 @@ class FloatingBaseController:
 class UpperBodyController:
     """Joint targets for the waist and arms with gravity compensation, batched (torch).
 
-    The G1's position actuators are soft (mjlab's gains: kp = armature (2 pi 10 Hz)^2), so an
-    outstretched arm sags by tenths of a radian under its own weight. ``ctrl(q_des)`` offsets
+    The G1's position actuators are soft (kp = armature (2 pi 20 Hz)^2 on the waist and arms), so
+    an outstretched arm sags by about a tenth of a radian under its own weight. ``ctrl(q_des)`` offsets
     each target by the gravity (and Coriolis) torque the joint has to hold, read from
     mujoco-warp's ``qfrc_bias`` of the last step: q_target = q_des + qfrc_bias / kp, the
     position-target form of a gravity feed-forward. Returns (N, 17) targets for the waist + arm

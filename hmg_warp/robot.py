@@ -3,8 +3,9 @@
 Built with ``mujoco.MjSpec`` from mjlab's MJCF (see :mod:`hmg_warp.assets`):
 
 * position actuators on all 29 body joints, gains from the motor classes: the armature is
-  the motor's reflected rotor inertia, ``kp = armature * (2*pi*10 Hz)^2`` and damping ratio 2
-  (a naive kp without armature is unstable at dt = 5 ms);
+  the motor's reflected rotor inertia, ``kp = armature * wn^2`` and damping ratio 2 (a naive kp
+  without armature is unstable at dt = 5 ms), wn = 2 pi 10 Hz on the legs (mjlab's rule) and
+  2 pi 20 Hz on the waist and arms (they carry payloads);
 * a two-finger parallel gripper on each wrist-yaw link: two fingers on opposing slide joints
   coupled by a joint equality, one position actuator per hand;
 * sites ``left_hand``/``right_hand`` (grasp frame between the fingers: x along the fingers,
@@ -30,10 +31,16 @@ import numpy as np
 from hmg_warp.assets import g1_dir
 
 __all__ = ["G1", "MotorClass", "MOTORS", "JOINT_MOTOR", "LEG_JOINTS", "WAIST_JOINTS",
-           "ARM_JOINTS", "STAND_POSE", "STAND_HEIGHT_M", "EMBODIMENTS"]
+           "ARM_JOINTS", "STAND_POSE", "STAND_HEIGHT_M", "EMBODIMENTS", "NATURAL_FREQ_RAD_S",
+           "UPPER_NATURAL_FREQ_RAD_S"]
 
 EMBODIMENTS = ("legged", "floating")
-NATURAL_FREQ_RAD_S = 2.0 * math.pi * 10.0
+NATURAL_FREQ_RAD_S = 2.0 * math.pi * 10.0  # legs (mjlab's rule; the leg policy is trained on it)
+# Waist and arms: twice as stiff. At 10 Hz the shoulders have kp 14 Nm/rad and a 1 kg drill held
+# at arm's length tilted the hand by 34-53 degrees while lifting (the gravity feed-forward knows
+# the arm, not the payload); at 20 Hz by 12 degrees. 20 Hz is still well inside the 5 ms
+# implicit step (w dt = 0.63) and close to the 40-60 Nm/rad arm gains used on the real robot.
+UPPER_NATURAL_FREQ_RAD_S = 2.0 * math.pi * 20.0
 DAMPING_RATIO = 2.0
 
 
@@ -54,13 +61,13 @@ class MotorClass:
     effort_limit: float
     velocity_limit: float
 
-    @property
-    def kp(self) -> float:
-        return self.armature * NATURAL_FREQ_RAD_S ** 2
+    def kp(self, wn: float = NATURAL_FREQ_RAD_S) -> float:
+        """Stiffness [Nm/rad] for the natural frequency ``wn`` [rad/s]."""
+        return self.armature * wn ** 2
 
-    @property
-    def kd(self) -> float:
-        return 2.0 * DAMPING_RATIO * self.armature * NATURAL_FREQ_RAD_S
+    def kd(self, wn: float = NATURAL_FREQ_RAD_S) -> float:
+        """Damping [Nm s/rad] at ``DAMPING_RATIO`` for the natural frequency ``wn``."""
+        return 2.0 * DAMPING_RATIO * self.armature * wn
 
 
 # Unitree's rotor inertias and gear stages per motor (as in mjlab's G1 constants).
@@ -346,7 +353,8 @@ def build_g1_spec(folder: pathlib.Path, embodiment: str = "legged") -> mujoco.Mj
         spec.joint(name).armature = motor.armature
         act = spec.add_actuator(name=name.removesuffix("_joint"), target=name,
                                 trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        act.set_to_position(kp=motor.kp, kv=motor.kd)
+        wn = NATURAL_FREQ_RAD_S if name in LEG_JOINTS else UPPER_NATURAL_FREQ_RAD_S
+        act.set_to_position(kp=motor.kp(wn), kv=motor.kd(wn))
         act.forcelimited = True
         act.forcerange = [-motor.effort_limit, motor.effort_limit]
         act.inheritrange = 1.0  # ctrlrange = joint range

@@ -9,8 +9,9 @@ records joint state, end-effector and object poses and the actions; the skill se
 comes from the script's phases. :func:`replay` runs recorded actions open-loop from the
 recorded initial state and returns the task's success (the check every shipped demo passes).
 
-Scripts exist for the floating embodiment of ``push_button`` and ``push_shelf_forward``; the
-other tasks (grasps) and the legged embodiment (through the leg policy) are still to come.
+Scripts exist for the floating embodiment of ``push_button``, ``push_shelf_forward`` and
+``drill_lift``; the other tasks and the legged embodiment (through the leg policy) are still to
+come.
 """
 
 from __future__ import annotations
@@ -25,13 +26,14 @@ import warp as wp
 import hmg_warp.tasks as tasks
 from hmg_warp.demos import Demo, save
 from hmg_warp.poses import mats_to_quat
-from hmg_warp.robot import STAND_HEIGHT_M
+from hmg_warp.robot import FINGER_OPEN_M, STAND_HEIGHT_M
 from hmg_warp.sim import SimCfg
 
 __all__ = ["Recorder", "replay", "record", "SCRIPTS"]
 
 CONTROL_HZ = 50.0
 SUBSTEPS = 4
+_HAND_REST_M = 0.02  # the opening of a hand that is not grasping
 
 
 class Recorder:
@@ -56,7 +58,7 @@ class Recorder:
         self.init_mocap = (env.sim.d.mocap_pos.numpy()[0].copy(), env.sim.d.mocap_quat.numpy()[0].copy()) \
             if m.nmocap else (None, None)
         self.upper = self.init_qpos[self.upper_qadr].copy()
-        self.hands = np.full(2, 0.02)
+        self.hands = np.full(2, _HAND_REST_M)
         self.command = np.array([0.0, 0.0, 0.0, STAND_HEIGHT_M])
         self.rows: dict[str, list] = {k: [] for k in ("time", "joint_pos", "joint_vel", "base_pose", "left_hand",
                                                      "right_hand", "upper_body", "base_command", "hands")}
@@ -249,8 +251,56 @@ def script_push_shelf_forward(rec: Recorder) -> Demo:
                     concurrency=[("push_left", "push_right")])
 
 
+def _to_world(base, local):
+    """A point given in the base's heading frame (x forward, y left, z absolute) -> world."""
+    c, s = np.cos(base[2]), np.sin(base[2])
+    return np.array([base[0] + c * local[0] - s * local[1], base[1] + s * local[0] + c * local[1], local[2]])
+
+
+def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.42, side: float = 0.18):
+    """Raise the open right hand above table height (so the arm never sweeps under the table
+    edge), walk up to the drill, bring the hand in level with the heading from 12 cm behind the
+    handle, close on it. Returns (handle centre, last aim, hand quaternion, segment start)."""
+    from hmg_warp.poses import yaw_quat
+    from hmg_warp.props import DIMS
+
+    d = DIMS["drill"]
+    drill = rec.env.object_pos("drill")[0].numpy().astype(np.float64)
+    handle = drill + np.array([0.0, 0.0, d["battery"][2] + d["handle"][2] / 2])
+    c, s = np.cos(heading), np.sin(heading)
+    fwd, left = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
+    base = rec.base_pose()
+    open_right = np.array([_HAND_REST_M, FINGER_OPEN_M])
+    rec.hands = open_right
+    _reach(rec, ik, "right_hand", _to_world(base, (0.25, -0.2, 0.9)), 1.0, quat=yaw_quat(base[2]), rot_weight=1.0,
+           corrections=1)
+    _walk_to(rec, np.r_[(handle - stand_back * fwd + side * left)[:2], heading])
+    t0 = rec.t
+    quat = yaw_quat(heading)
+    aim = _reach(rec, ik, "right_hand", handle - 0.12 * fwd, 1.5, quat=quat, rot_weight=1.0)
+    aim = _reach(rec, ik, "right_hand", handle, 1.0, quat=quat, rot_weight=1.0, aim=aim + 0.12 * fwd, corrections=3)
+    for _ in range(int(0.6 * CONTROL_HZ)):
+        rec.step(hands=np.array([_HAND_REST_M, 0.0]))
+    return handle, aim, quat, t0
+
+
+def script_drill_lift(rec: Recorder) -> Demo:
+    """Walk to the table, grasp the drill's handle with the right hand, lift it 22 cm."""
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+
+    heading = rec.env.layout["table"][0][3]
+    ik = WholeBodyIK(rec.env.robot, IKCfg(), device="cpu")
+    handle, aim, quat, t0 = _grasp_drill(rec, ik, heading)
+    up = np.array([0.0, 0.0, 0.22])
+    _reach(rec, ik, "right_hand", handle + up, 1.5, quat=quat, rot_weight=1.0, aim=aim + up, corrections=3)
+    for _ in range(int(1.0 * CONTROL_HZ)):
+        rec.step()
+    return rec.demo([{"name": "grasp", "eef": "right_hand", "frame": "drill", "start": t0, "end": rec.t}])
+
+
 SCRIPTS = {("push_button", "floating"): script_push_button,
-           ("push_shelf_forward", "floating"): script_push_shelf_forward}
+           ("push_shelf_forward", "floating"): script_push_shelf_forward,
+           ("drill_lift", "floating"): script_drill_lift}
 
 
 def record(task: str, embodiment: str = "floating", seed: int = 0) -> Demo:

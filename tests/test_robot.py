@@ -33,9 +33,9 @@ def test_groups_and_sites(g1_legged, g1_floating):
 
 def test_gains_follow_the_motor_classes(g1_legged):
     m = g1_legged.model
-    wn = 2 * math.pi * 10.0
     limits = set()
     for name in LEG_JOINTS + WAIST_JOINTS + ARM_JOINTS["left"] + ARM_JOINTS["right"]:
+        wn = 2 * math.pi * (10.0 if name in LEG_JOINTS else 20.0)  # legs 10 Hz, waist and arms 20 Hz
         motor = MOTORS[JOINT_MOTOR[name]]
         a = m.actuator(name.removesuffix("_joint"))
         j = m.joint(name)
@@ -168,8 +168,8 @@ def test_palms_hold_a_2kg_box_squeezed_between_them(g1_floating):
     """The G1 palms (their geometry, friction, condim, solver options) squeezing a 2 kg box
     with 25 N each (a 5020 shoulder gives ~80 N at 0.3 m) keep it within 5 mm for 1.5 s.
 
-    The arms are replaced by force-driven slides: with mjlab's 10 Hz arm gains, holding a
-    payload squarely is the joint controller's job (payload feed-forward), not the hand's.
+    The arms are replaced by force-driven slides: holding a payload squarely is the
+    joint controller's job (payload feed-forward), not the hand's.
     """
     m = g1_floating.model
     palm = m.geom("left_palm_collision")
