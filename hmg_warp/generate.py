@@ -86,9 +86,11 @@ class GenerateCfg:
     ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
     settle_s: float = 0.5
     correction_gain: float = 0.05  # per control step, on the hand position error
-    # Joint groups the IK moves for a skill: the arms (the waist holds the whole torso and
-    # saturates its motors when it leans; add "waist" for tasks that need the reach).
-    track_groups: tuple[str, ...] = ("arms",)
+    # Joint groups the IK moves for a skill. Default: the task's ("arms"; "arms", "waist" for the
+    # drill grasps, which lean to reach: drill_lift on the CPU, 2 envs, gave 0/2 with the arms
+    # alone and 2/2 with the waist; the waist holds the whole torso and saturates its motors when
+    # it leans without need, so it is not on everywhere).
+    track_groups: tuple[str, ...] | None = None
     correction_max_m: float = 0.08
     max_walk_s: float = 15.0
     # Ray (hmg_warp.distributed): shards over a cluster's GPUs, merged into --out at the end.
@@ -184,6 +186,7 @@ class _Sources:
             return np.stack(out)
 
         self.base_pose = stack(lambda d: d.base_pose)
+        self.upper_body = stack(lambda d: d.upper_body)
         self.hands = stack(lambda d: d.hands)
         self.base_command = stack(lambda d: d.base_command)
         self.eef = {e: stack(lambda d, e=e: d.eef[e]) for e in first.eef}
@@ -269,8 +272,10 @@ class Generator:
         self.props = self.obs.props
         self.col = SphereCollision(r, robot_spheres(r, device=self.wdev), device=self.wdev, num_envs=cfg.num_envs)
         self.ik = WholeBodyIK(r, IKCfg(), device=self.wdev, collision=self.col)
+        self.sphere_bodies = [r.model.body(int(b)).name for b in np.unique(self.col.sphere_body_np)]
         self.upper_qadr, self.upper_qadr_t = self.obs.upper_qadr, self.obs.upper_qadr_t
         self.layers = self._layers()
+        self.track_groups = cfg.track_groups or tuple(env.task.params.get("track_groups", ("arms",)))
 
     # -- source demo ------------------------------------------------------------------------
     def _layers(self):
@@ -364,6 +369,20 @@ class Generator:
             then = {f: f32(S.objects[f][pick, start]) for f in frames}
             frame_of = {s["eef"]: s["frame"] for s in layer_skills}
             s_f, s0_f = now[layer_skills[0]["frame"]], then[layer_skills[0]["frame"]]
+            # 1. the source's walking posture, taken in place: the operator may have set the arms
+            # before walking (drill_lift raises the open hand above table height so the arm never
+            # sweeps under the table edge); the generated robot does the same, then plans its base
+            # path with that posture.
+            carry, carry_len = _linear_joint_path(upper.cpu().numpy(), S.upper_body[pick, start].astype(np.float64))
+            carry, carry_len = f32(carry), torch.as_tensor(carry_len, device=dev)
+            hands = f32(S.hands[pick, start])
+            rows = torch.arange(N, device=dev)
+            for k in range(int(carry_len.max())):
+                upper = carry[rows, torch.clamp(carry_len - 1, max=k)]
+                rec.step(upper, hands, hold)
+                self._apply(upper, hands, hold)
+            posture = np.tile(env.robot.stand_qpos(), (N, 1))
+            posture[:, self.upper_qadr] = upper.cpu().numpy()
             # 2. locomotion to the moved base pose.
             b0 = S.base_pose[pick, start].astype(np.float64)  # (N, 4) x, y, yaw, z
             zero = np.zeros(N)
@@ -376,7 +395,7 @@ class Generator:
                 if hmg:
                     path = plan_base_path(start_pose, goal.cpu().numpy(), world,
                                           BasePlanCfg(num_samples=cfg.base_samples, seed=int(rng.integers(1 << 30))),
-                                          collision=self.col, posture=env.robot.stand_qpos())
+                                          collision=self.col, posture=posture)
                     fail(~torch.as_tensor(path.success), "base_plan_failed")
                     path = path.waypoints
                 else:
@@ -404,7 +423,7 @@ class Generator:
             q_cmd = env.qpos[:, : env.robot.nq].clone()
             q_cmd[:, self.upper_qadr_t] = upper
             q_np = q_cmd.cpu().numpy()
-            free = cfg.track_groups if hmg else ("arms", "waist")
+            free = self.track_groups if hmg else ("arms", "waist")
             with clock("ik"):
                 sol = self.ik.solve(q_np, {e: {"pose": targets_all[e][:, 0].cpu().numpy().astype(np.float64),
                                                "rot_weight": 0.0} for e in eefs},
@@ -490,9 +509,12 @@ class Generator:
             err = np.maximum(err, np.linalg.norm(pos[:, r.site_id(e)] - want, axis=1))
         reach = (err <= self.ik.cfg.pos_tol_m * 1.5).reshape(N, K)
         reach[:, 0] |= sol.success  # the solver's own verdict on its best
-        plan = plan_joint_motion(np.repeat(q_np, K, 0), cand, ("arms", "waist"), world,
-                                 PlanCfg(num_samples=cfg.arm_samples, seed=int(rng.integers(1 << 30))),
-                                 collision=self.col, env=np.repeat(env_ids, K))
+        # The robot stands where it is: spheres that already touch a prop there (a hand under the
+        # table's edge; the model is conservative) shrink until they clear it, for this plan only.
+        with self.col.shrink_in_collision(q_np, world, self.sphere_bodies):
+            plan = plan_joint_motion(np.repeat(q_np, K, 0), cand, ("arms", "waist"), world,
+                                     PlanCfg(num_samples=cfg.arm_samples, seed=int(rng.integers(1 << 30))),
+                                     collision=self.col, env=np.repeat(env_ids, K))
         feasible = reach & plan.success.reshape(N, K)
         first = np.argmax(feasible, 1)  # the first feasible candidate (0 when none: the env fails anyway)
         pick = np.arange(N) * K + first

@@ -257,23 +257,25 @@ def _to_world(base, local):
     return np.array([base[0] + c * local[0] - s * local[1], base[1] + s * local[0] + c * local[1], local[2]])
 
 
-def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.42, side: float = 0.18):
+def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, side: float = 0.18):
     """Raise the open right hand above table height (so the arm never sweeps under the table
     edge), walk up to the drill, bring the hand in level with the heading from 12 cm behind the
-    handle, close on it. Returns (handle centre, last aim, hand quaternion, segment start)."""
+    handle, close on its middle. Returns (grip point, last aim, hand quaternion, segment start)."""
     from hmg_warp.poses import yaw_quat
     from hmg_warp.props import DIMS
 
     d = DIMS["drill"]
     drill = rec.env.object_pos("drill")[0].numpy().astype(np.float64)
-    handle = drill + np.array([0.0, 0.0, d["battery"][2] + d["handle"][2] / 2])
+    handle = drill + np.array([0.0, 0.0, d["battery"][2] + 0.5 * d["handle"][2]])
     c, s = np.cos(heading), np.sin(heading)
     fwd, left = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
     base = rec.base_pose()
     open_right = np.array([_HAND_REST_M, FINGER_OPEN_M])
     rec.hands = open_right
-    _reach(rec, ik, "right_hand", _to_world(base, (0.25, -0.2, 0.9)), 1.0, quat=yaw_quat(base[2]), rot_weight=1.0,
-           corrections=1)
+    # (0.3 m ahead, 0.3 m right: the sphere model keeps 12 mm between arm and torso there, so the
+    # generator's planners start clear)
+    _reach(rec, ik, "right_hand", _to_world(base, (0.3, -0.3, 0.9)), 1.0, quat=yaw_quat(base[2]),
+           rot_weight=1.0, corrections=1)
     _walk_to(rec, np.r_[(handle - stand_back * fwd + side * left)[:2], heading])
     t0 = rec.t
     quat = yaw_quat(heading)

@@ -118,6 +118,7 @@ def _box_in_shelf(env):
 
 
 _LIFT = 0.15  # target lift above the support [m]
+_LEAN = {"track_groups": ("arms", "waist")}  # the generator's skill IK may lean to reach the drill
 TASKS: dict[str, TaskDef] = {t.name: t for t in (
     TaskDef("box_lift_floor",
             (Placement("box", "box", (1.5, 0.0, 0.0), (0.2, 0.2, 0.3)),),
@@ -138,14 +139,14 @@ TASKS: dict[str, TaskDef] = {t.name: t for t in (
             params={"zone_offset": (1.0, 0.0), "zone_r": 0.25}),
     TaskDef("drill_lift",
             (Placement("table", "table", (1.8, 0.0, 0.0), (0.2, 0.2, 0.2)),
-             Placement("drill", "drill", (-0.2, 0.0, math.pi / 2), (0.08, 0.15, 0.5), on="table")),
-            (Skill("grasp", "right_hand", "drill"),), success=_lifted("drill", _LIFT)),
+             Placement("drill", "drill", (-0.32, 0.0, math.pi / 2), (0.05, 0.15, 0.5), on="table")),
+            (Skill("grasp", "right_hand", "drill"),), success=_lifted("drill", _LIFT), params=_LEAN),
     TaskDef("drill_pnp",
             (Placement("table1", "table", (1.5, -0.8, 0.0), (0.1, 0.1, 0.1)),
              Placement("table2", "table", (1.5, 0.8, 0.0), (0.1, 0.1, 0.1)),
-             Placement("drill", "drill", (-0.2, 0.0, math.pi / 2), (0.08, 0.15, 0.5), on="table1")),
+             Placement("drill", "drill", (-0.32, 0.0, math.pi / 2), (0.05, 0.15, 0.5), on="table1")),
             (Skill("grasp", "right_hand", "drill"), Skill("place", "right_hand", "table2")),
-            precedence=(("grasp", "place"),), success=_drill_on_table2),
+            precedence=(("grasp", "place"),), success=_drill_on_table2, params=_LEAN),
     TaskDef("box_table_to_shelf",
             (Placement("table", "table", (1.5, -0.8, 0.0), (0.1, 0.1, 0.1)),
              Placement("shelf", "shelf", (1.5, 0.9, 0.0), (0.1, 0.1, 0.1)),
@@ -157,15 +158,15 @@ TASKS: dict[str, TaskDef] = {t.name: t for t in (
             concurrency=(("pick_left", "pick_right"), ("place_left", "place_right")), success=_box_in_shelf),
     TaskDef("pick_drill_from_holder",
             (Placement("table", "table", (1.8, 0.0, 0.0), (0.2, 0.2, 0.2)),
-             Placement("holder", "holder", (-0.2, 0.0, 0.0), (0.08, 0.15, 0.3), on="table"),
+             Placement("holder", "holder", (-0.32, 0.0, 0.0), (0.05, 0.15, 0.3), on="table"),
              Placement("drill", "drill", (0.0, 0.0, 0.0), on="holder")),
             (Skill("grasp", "right_hand", "drill"),),
-            success=_lifted("drill", DIMS["holder"]["wall_h"] + _LIFT)),
+            success=_lifted("drill", DIMS["holder"]["wall_h"] + _LIFT), params=_LEAN),
     TaskDef("drill_lift_obstacle",
             (Placement("table", "table", (2.8, 0.0, 0.0), (0.2, 0.2, 0.2)),
              Placement("obstacle", "obstacle_shelf", (1.4, 0.0, 0.0), (0.1, 0.3, 0.2)),
-             Placement("drill", "drill", (-0.2, 0.0, math.pi / 2), (0.08, 0.15, 0.5), on="table")),
-            (Skill("grasp", "right_hand", "drill"),), success=_lifted("drill", _LIFT)),
+             Placement("drill", "drill", (-0.32, 0.0, math.pi / 2), (0.05, 0.15, 0.5), on="table")),
+            (Skill("grasp", "right_hand", "drill"),), success=_lifted("drill", _LIFT), params=_LEAN),
 )}
 
 

@@ -80,6 +80,22 @@ def test_generate_push_button_on_cpu(tmp_path):
     assert np.abs(env0 - env1).max() > 1e-4
 
 
+def test_generate_drill_lift_grasps_and_lifts(tmp_path):
+    """drill_lift from its source demo (raise the open hand, walk, grasp the handle, lift): the
+    generator takes the source's walking posture before it walks, plans around the table from
+    there, leans with the waist to reach, and the written episode replays to a lift."""
+    from hmg_warp.demos import load
+    from hmg_warp.teleop import replay
+
+    out = tmp_path / "drill"
+    rep = generate(GenerateCfg(task="drill_lift", num_envs=2, num_demos=1, max_attempts=2, device="cpu",
+                               out=str(out), format="hdf5", progress=False))["drill_lift"]
+    assert rep["written"] == 1, rep
+    demo = load(out / "demos.hdf5")[0]
+    assert demo.objects["drill"][-1, 2] - demo.objects["drill"][0, 2] > 0.15
+    assert replay(demo)
+
+
 def test_dexmimicgen_plus_baseline_runs(tmp_path):
     rep = generate(GenerateCfg(task="push_button", num_envs=2, num_demos=2, max_attempts=2, device="cpu",
                                out=str(tmp_path / "b"), method="dexmimicgen_plus", progress=False))["push_button"]
