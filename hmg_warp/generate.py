@@ -439,11 +439,9 @@ class Generator:
                     traj, lengths = _linear_joint_path(q_np[:, self.upper_qadr], sol.q[:, self.upper_qadr])
             traj = torch.as_tensor(traj, dtype=torch.float32, device=dev)
             lengths_t = torch.as_tensor(lengths, dtype=torch.long, device=dev).clamp(min=1)
-            hands = f32(S.hands[pick, start])
             seg_hands = f32(S.segment(S.hands, pick, start, end, Lmax))
             seg_cmd = f32(S.segment(S.base_command, pick, start, end, Lmax))
             active = torch.arange(Lmax, device=dev)[None] < f32(L)[:, None]  # (N, Lmax): inside its segment
-            rows = torch.arange(N, device=dev)
             for k in range(int(np.max(lengths))):
                 upper = traj[rows, torch.clamp(lengths_t - 1, max=k)]
                 rec.step(upper, hands, hold)
