@@ -25,7 +25,7 @@ import warp as wp
 
 import hmg_warp.tasks as tasks
 from hmg_warp.demos import Demo, save
-from hmg_warp.poses import mats_to_quat
+from hmg_warp.poses import mats_to_quat, quat_mul, quat_rotate, yaw_quat
 from hmg_warp.robot import FINGER_OPEN_M, STAND_HEIGHT_M
 from hmg_warp.sim import SimCfg
 
@@ -261,7 +261,6 @@ def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, si
     """Raise the open right hand above table height (so the arm never sweeps under the table
     edge), walk up to the drill, bring the hand in level with the heading from 12 cm behind the
     handle, close on its middle. Returns (grip point, last aim, hand quaternion, segment start)."""
-    from hmg_warp.poses import yaw_quat
     from hmg_warp.props import DIMS
 
     d = DIMS["drill"]
@@ -300,9 +299,65 @@ def script_drill_lift(rec: Recorder) -> Demo:
     return rec.demo([{"name": "grasp", "eef": "right_hand", "frame": "drill", "start": t0, "end": rec.t}])
 
 
+def script_drill_pnp(rec: Recorder) -> Demo:
+    """Grasp the drill on table 1, lift it 12 cm, walk sideways to the same spot at table 2,
+    lower it onto the top (1.5 cm above, the hand lets go and it drops upright), open, pull the
+    hand back and up."""
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+
+    env = rec.env
+    t1, t2 = env.layout["table1"][0], env.layout["table2"][0]
+    ik = WholeBodyIK(env.robot, IKCfg(), device="cpu")
+    handle, aim, quat, t0 = _grasp_drill(rec, ik, t1[3])
+    up = np.array([0.0, 0.0, 0.12])
+    aim = _reach(rec, ik, "right_hand", handle + up, 1.2, quat=quat, rot_weight=1.0, aim=aim + up, corrections=2)
+    grasp_end = rec.t
+    # The handle's place point: its offset from table 1, carried to table 2 (same heading).
+    c1, s1 = np.cos(t1[3]), np.sin(t1[3])
+    rel = handle[:2] - t1[:2]
+    local = np.array([c1 * rel[0] + s1 * rel[1], -s1 * rel[0] + c1 * rel[1]])
+    c2, s2 = np.cos(t2[3]), np.sin(t2[3])
+    place = np.r_[t2[:2] + np.array([c2 * local[0] - s2 * local[1], s2 * local[0] + c2 * local[1]]), handle[2]]
+    base = rec.base_pose()
+    _walk_to(rec, np.r_[base[:2] + (place[:2] - handle[:2]), base[2] + (t2[3] - t1[3])])
+    t1_place = rec.t
+    fwd = np.array([np.cos(t2[3]), np.sin(t2[3]), 0.0])
+    # The drill pitches forward in the grasp (its body is ahead of the handle): pitch the hand
+    # back until the drill stands upright, as an operator would by eye.
+    drop = np.array([0.0, 0.0, 0.015])
+    pitch = 0.0
+    aim = aim + (place - handle)
+    for _ in range(3):
+        u = quat_rotate(torch.as_tensor(env.object_quat("drill")[:1]), torch.tensor([[0.0, 0.0, 1.0]]))[0].numpy()
+        tilt = np.arctan2(np.dot(u, fwd), u[2])
+        if abs(tilt) < np.radians(3):
+            break
+        pitch -= tilt
+        quat = quat_mul(torch.as_tensor(yaw_quat(t2[3])),
+                        torch.tensor([np.cos(pitch / 2), 0.0, np.sin(pitch / 2), 0.0], dtype=torch.float64)).numpy()
+        aim = _reach(rec, ik, "right_hand", place + up, 0.8, quat=quat, rot_weight=1.0, aim=aim, corrections=1)
+    aim = _reach(rec, ik, "right_hand", place + drop, 1.2, quat=quat, rot_weight=1.0, aim=aim - up + drop,
+                 corrections=2)
+    # Let the table take the load (aim at where the hand is, 1 cm lower), so the arm does not
+    # spring up when the fingers open; open; pull the hand straight back, then up.
+    rest = rec.site_pos("right_hand") - np.array([0.0, 0.0, 0.01])
+    _reach(rec, ik, "right_hand", rest, 1.0, quat=quat, rot_weight=1.0, corrections=0)
+    for _ in range(int(0.6 * CONTROL_HZ)):
+        rec.step(hands=np.array([_HAND_REST_M, FINGER_OPEN_M]))
+    _reach(rec, ik, "right_hand", rest - 0.15 * fwd, 1.0, quat=quat, rot_weight=1.0, corrections=0)
+    _reach(rec, ik, "right_hand", rest - 0.15 * fwd + np.array([0.0, 0.0, 0.12]), 0.8, quat=yaw_quat(t2[3]),
+           rot_weight=1.0, corrections=0)
+    for _ in range(int(1.0 * CONTROL_HZ)):
+        rec.step()
+    return rec.demo([{"name": "grasp", "eef": "right_hand", "frame": "drill", "start": t0, "end": grasp_end},
+                     {"name": "place", "eef": "right_hand", "frame": "table2", "start": t1_place, "end": rec.t}],
+                    precedence=[("grasp", "place")])
+
+
 SCRIPTS = {("push_button", "floating"): script_push_button,
            ("push_shelf_forward", "floating"): script_push_shelf_forward,
-           ("drill_lift", "floating"): script_drill_lift}
+           ("drill_lift", "floating"): script_drill_lift,
+           ("drill_pnp", "floating"): script_drill_pnp}
 
 
 def record(task: str, embodiment: str = "floating", seed: int = 0) -> Demo:
