@@ -275,6 +275,9 @@ class Generator:
         self.sphere_bodies = [r.model.body(int(b)).name for b in np.unique(self.col.sphere_body_np)]
         self.upper_qadr, self.upper_qadr_t = self.obs.upper_qadr, self.obs.upper_qadr_t
         self.layers = self._layers()
+        m = env.mjm
+        self.movable = {p.name for p in env.task.placements if m.body_jntnum[m.body(p.name).id] > 0}
+        self._prop_spheres: dict = {}
         self.track_groups = cfg.track_groups or tuple(env.task.params.get("track_groups", ("arms",)))
 
     # -- source demo ------------------------------------------------------------------------
@@ -288,8 +291,10 @@ class Generator:
         return [[by_name[n] for n in layer] for layer in layers]
 
     # -- helpers ----------------------------------------------------------------------------
-    def _world(self):
-        """The props of every env as collision boxes (their box geoms; other shapes by their boxes)."""
+    def _world(self, carried=None):
+        """The props of every env as collision boxes (their box geoms; other shapes by their
+        boxes). ``carried`` {prop: (N,) bool}: props held in a hand (their spheres ride on it,
+        :meth:`_hold`), left out of those envs' worlds."""
         import mujoco
 
         from hmg_warp.collision import World
@@ -302,8 +307,49 @@ class Generator:
         half = np.array([m.geom_size[g] if int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_BOX)
                          else np.full(3, m.geom_rbound[g] * 0.75) for g in geoms])
         N = env.num_envs
-        return World.make(N, boxes=(gx, quat.reshape(N, len(geoms), 4), np.broadcast_to(half, gx.shape)),
-                          device=self.wdev)
+        half = np.array(np.broadcast_to(half, gx.shape))
+        for prop, envs in (carried or {}).items():
+            cols = m.geom_bodyid[geoms] == m.body(prop).id
+            gx[np.ix_(envs, cols)] = (0.0, 0.0, -100.0)
+            half[np.ix_(envs, cols)] = 0.0
+        return World.make(N, boxes=(gx, quat.reshape(N, len(geoms), 4), half), device=self.wdev)
+
+    def _hold(self, last_frame: dict, hands: torch.Tensor) -> dict:
+        """The props the robot carries into a layer: hand ``e`` holds the movable prop its last
+        skill acted on while it stays closed (opening < 1 cm). Their sphere models ride on the
+        hand (collision ``attach``) for this layer's plans; returns {prop: (N,) bool}."""
+        from scipy.spatial.transform import Rotation
+
+        from hmg_warp.spheres import body_collision_mesh, object_spheres
+
+        N = self.env.num_envs
+        for side in ("left", "right"):
+            self.col.detach(side, np.arange(N))
+        closed = (hands < 0.01).cpu().numpy()
+        carried = {}
+        for eef, prop in last_frame.items():
+            side = eef.split("_")[0]
+            envs = np.flatnonzero(closed[:, 0 if side == "left" else 1])
+            if prop not in self.movable or side not in ("left", "right") or len(envs) == 0:
+                continue
+            if prop not in self._prop_spheres:
+                mesh = body_collision_mesh(self.env.mjm, self.env.mjm.body(prop).id)
+                self._prop_spheres[prop] = object_spheres(mesh, 16, device=self.wdev)
+            sph = self._prop_spheres[prop]
+            hb = self.col.hand_body[side]
+            xq = lambda q: Rotation.from_quat(np.asarray(q, np.float64)[:, [1, 2, 3, 0]]).as_matrix()  # noqa: E731
+            R_h = xq(self.env.sim.d.xquat.numpy()[envs, hb])
+            p_h = self.env.sim.d.xpos.numpy()[envs, hb].astype(np.float64)
+            R_o = xq(self.env.object_quat(prop)[envs].cpu().numpy())
+            p_o = self.env.object_pos(prop)[envs].cpu().numpy().astype(np.float64)
+            T = np.tile(np.eye(4), (len(envs), 1, 1))
+            T[:, :3, :3] = np.einsum("eji,ejk->eik", R_h, R_o)
+            T[:, :3, 3] = np.einsum("eji,ej->ei", R_h, p_o - p_h)
+            self.col.attach(side, envs, sph.centers, sph.radii, T)
+            mask = carried.get(prop, np.zeros(N, bool))
+            mask[envs] = True
+            carried[prop] = mask
+        return carried
 
     def _base_pose(self) -> torch.Tensor:
         return self.obs.base_pose()
@@ -333,7 +379,7 @@ class Generator:
     # -- one batch --------------------------------------------------------------------------
     def run_batch(self, rng: np.random.Generator) -> Batch:
         cfg, env, dev, clock = self.cfg, self.env, self.dev, self.clock
-        from hmg_warp.planning import BasePathFollower, BasePlanCfg, FollowerCfg, plan_base_path
+        from hmg_warp.planning import BasePathFollower, BasePlanCfg, FollowerCfg, clear_base_goal, plan_base_path
 
         hmg = cfg.method == "hmg"
         N = env.num_envs
@@ -357,6 +403,7 @@ class Generator:
         env_ids = np.arange(N)
         skills = []
         skill_end = {}
+        last_frame = {}  # eef -> the frame of its last skill (what it may still hold)
         for layer_skills in self.layers:
             eefs = [s["eef"] for s in layer_skills]
             start, end = S.layer_span([s["name"] for s in layer_skills], pick)  # per env, in its demo
@@ -381,6 +428,7 @@ class Generator:
                 upper = carry[rows, torch.clamp(carry_len - 1, max=k)]
                 rec.step(upper, hands, hold)
                 self._apply(upper, hands, hold)
+            carried = self._hold(last_frame, hands)
             posture = np.tile(env.robot.stand_qpos(), (N, 1))
             posture[:, self.upper_qadr] = upper.cpu().numpy()
             # 2. locomotion to the moved base pose.
@@ -390,10 +438,12 @@ class Generator:
             bg = transform_poses(s_f, s0_f, base0)
             goal = torch.stack([bg[:, 0], bg[:, 1], yaw_of(bg[:, 3:]), f32(b0[:, 3])], 1)
             with clock("planning"):
-                world = self._world()
+                world = self._world(carried)
                 start_pose = self._base_pose().cpu().numpy()
                 if hmg:
-                    path = plan_base_path(start_pose, goal.cpu().numpy(), world,
+                    # A rotated object can carry the source's stand pose into the table's edge: step back.
+                    goal_np, _, _ = clear_base_goal(goal.cpu().numpy(), world, collision=self.col, posture=posture)
+                    path = plan_base_path(start_pose, goal_np, world,
                                           BasePlanCfg(num_samples=cfg.base_samples, seed=int(rng.integers(1 << 30))),
                                           collision=self.col, posture=posture)
                     fail(~torch.as_tensor(path.success), "base_plan_failed")
@@ -473,6 +523,7 @@ class Generator:
                 self._apply(noisy, hands, cmd)
             skills += [{**s, "start": seg0} for s in layer_skills]
             skill_end.update({s["name"]: seg0 + L for s in layer_skills})
+            last_frame.update(frame_of)
             fail(self._unstable(), "physics_unstable")
         for _ in range(int(cfg.settle_s * CONTROL_HZ)):
             rec.step(upper, hands, hold)

@@ -34,7 +34,7 @@ from hmg_warp._arrays import as_warp_2d
 from hmg_warp.kernels import planning as _k
 
 __all__ = ["PlanCfg", "PlanResult", "BasePlanCfg", "BasePathResult", "FollowerCfg", "BasePathFollower",
-           "plan_joint_motion", "plan_base_path", "REASONS"]
+           "plan_joint_motion", "plan_base_path", "clear_base_goal", "REASONS"]
 
 REASONS = ("solved", "start in collision", "goal in collision", "no collision-free path found")
 _BIG = 1.0e9
@@ -376,6 +376,44 @@ def _time_scaling(a, g, coeffs, cfg: PlanCfg):
     st = np.where(t < ta, s_acc, np.where(t <= T - ta, s_cruise, s_dec))
     st = np.where(t >= T, 1.0, np.clip(st, 0.0, 1.0))
     return st.astype(np.float32), ticks.astype(np.int32), duration
+
+
+def clear_base_goal(base_goal, world, *, collision, posture, env=None, margin_m: float = BasePlanCfg.margin_m,
+                    max_back_m: float = 0.25, step_m: float = 0.025):
+    """Move base goals (B, 4) [x, y, yaw, z] whose whole-body spheres in ``posture`` touch the
+    world (closer than ``margin_m``) back along their heading, by the least multiple of
+    ``step_m`` up to ``max_back_m`` that clears it: a stand pose carried over from the source
+    demo by a rotated object can end inside the table's edge, and a step back keeps the object
+    within reach. Returns (goals (B, 4), back_m (B,), ok (B,)); rows that clear at no offset stay
+    as they are; ``ok`` is False where none clears."""
+    robot, d = collision.robot, collision.device
+    g = np.asarray(base_goal, np.float64).reshape(-1, 4)
+    B = g.shape[0]
+    post = np.broadcast_to(np.asarray(posture, np.float32), (B, robot.model.nq))
+    env_np = _env(env, B, collision)
+    back = np.arange(int(round(max_back_m / step_m)) + 1) * step_m  # (K,)
+    K = len(back)
+    cand = np.repeat(g[:, None], K, 1)
+    cand[..., 0] -= back[None] * np.cos(g[:, 2:3])
+    cand[..., 1] -= back[None] * np.sin(g[:, 2:3])
+    cand = cand.reshape(B * K, 4).astype(np.float32)
+    m = robot.model
+    legged = robot.embodiment == "legged"
+    adr = np.zeros(4, np.int32) if legged else np.array(
+        [m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
+    cw = wp.array(cand, dtype=float, device=d)
+    q = wp.zeros((B * K, m.nq), dtype=float, device=d)
+    p = wp.zeros((B * K, 4), dtype=float, device=d)
+    wp.launch(_k.base_paths, dim=(B * K, 1, 1), device=d,
+              inputs=[cw, cw, wp.zeros((B * K, 1, BasePlanCfg.num_modes, 3), dtype=float, device=d),
+                      wp.array(np.ascontiguousarray(np.repeat(post, K, 0)), dtype=float, device=d), int(legged),
+                      wp.array(adr, dtype=int, device=d), wp.ones((B * K, 1), dtype=float, device=d)],
+              outputs=[q, p])
+    clear = (_endpoint_clearance(collision, q, world, np.repeat(env_np, K), self_collision=False)
+             >= margin_m).reshape(B, K)
+    ok = clear.any(1)
+    k = np.where(ok, np.argmax(clear, 1), 0)
+    return cand.reshape(B, K, 4)[np.arange(B), k].astype(np.float64), back[k], ok
 
 
 def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None, *, collision, posture,

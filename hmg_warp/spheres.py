@@ -244,46 +244,64 @@ class RobotSpheres:
         return np.nonzero(self.body == b)[0]
 
 
+def _geom_mesh(m, g: int, primitives: bool = True):
+    """Geom ``g`` as a trimesh in its body's frame (meshes always; boxes, spheres, capsules and
+    cylinders when ``primitives``); None for other types."""
+    import mujoco
+
+    t, size = int(m.geom_type[g]), m.geom_size[g]
+    if t == mujoco.mjtGeom.mjGEOM_MESH:
+        mid = m.geom_dataid[g]
+        va, vn = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+        fa, fn = m.mesh_faceadr[mid], m.mesh_facenum[mid]
+        mesh = trimesh.Trimesh(m.mesh_vert[va:va + vn].copy(), m.mesh_face[fa:fa + fn].copy(), process=False)
+    elif primitives and t == mujoco.mjtGeom.mjGEOM_BOX:
+        mesh = trimesh.creation.box(2.0 * size)
+    elif primitives and t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        mesh = trimesh.creation.icosphere(2, size[0])
+    elif primitives and t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        mesh = trimesh.creation.capsule(2.0 * size[1], size[0])
+    elif primitives and t == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        mesh = trimesh.creation.cylinder(size[0], 2.0 * size[1])
+    else:
+        return None
+    T = np.eye(4)
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, m.geom_quat[g])
+    T[:3, :3] = R.reshape(3, 3)
+    T[:3, 3] = m.geom_pos[g]
+    return mesh.apply_transform(T)
+
+
 def link_meshes(robot, include_legs: bool | None = None) -> dict[int, trimesh.Trimesh]:
     """Each body's geometry in its own frame: visual meshes plus the hand primitives.
 
     mjlab's collision capsules (geom group 3) approximate the meshes and are skipped. Legs of
     the floating embodiment (welded, non-colliding: the paper's "G1 w/o legs") are left out.
     """
-    import mujoco
-
     m = robot.model if hasattr(robot, "model") else robot
     if include_legs is None:
         include_legs = getattr(robot, "embodiment", "legged") == "legged"
     parts: dict[int, list[trimesh.Trimesh]] = {}
     for g in range(m.ngeom):
         b = int(m.geom_bodyid[g])
-        if b == 0:
+        if b == 0 or (not include_legs and m.body(b).name.startswith(_LEG_PREFIXES)):
             continue
-        if not include_legs and m.body(b).name.startswith(_LEG_PREFIXES):
-            continue
-        t = int(m.geom_type[g])
-        if t == mujoco.mjtGeom.mjGEOM_MESH:
-            mid = m.geom_dataid[g]
-            va, vn = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
-            fa, fn = m.mesh_faceadr[mid], m.mesh_facenum[mid]
-            mesh = trimesh.Trimesh(m.mesh_vert[va:va + vn].copy(), m.mesh_face[fa:fa + fn].copy(), process=False)
-        elif m.geom_group[g] != 3 and t == mujoco.mjtGeom.mjGEOM_BOX:
-            mesh = trimesh.creation.box(2.0 * m.geom_size[g])
-        elif m.geom_group[g] != 3 and t == mujoco.mjtGeom.mjGEOM_SPHERE:
-            mesh = trimesh.creation.icosphere(2, m.geom_size[g][0])
-        elif m.geom_group[g] != 3 and t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-            mesh = trimesh.creation.capsule(2.0 * m.geom_size[g][1], m.geom_size[g][0])
-        else:
-            continue
-        T = np.eye(4)
-        R = np.zeros(9)
-        mujoco.mju_quat2Mat(R, m.geom_quat[g])
-        T[:3, :3] = R.reshape(3, 3)
-        T[:3, 3] = m.geom_pos[g]
-        mesh.apply_transform(T)
-        parts.setdefault(b, []).append(mesh)
+        mesh = _geom_mesh(m, g, primitives=m.geom_group[g] != 3)
+        if mesh is not None:
+            parts.setdefault(b, []).append(mesh)
     return {b: trimesh.util.concatenate(ms) for b, ms in sorted(parts.items())}
+
+
+def body_collision_mesh(m, body: int) -> trimesh.Trimesh:
+    """The colliding geoms (contype or conaffinity set) of ``body`` as one mesh in its frame:
+    what a held prop occupies (its look-only meshes left out)."""
+    parts = [_geom_mesh(m, g) for g in range(m.ngeom)
+             if m.geom_bodyid[g] == body and (m.geom_contype[g] or m.geom_conaffinity[g])]
+    parts = [p for p in parts if p is not None]
+    if not parts:
+        raise ValueError(f"body {m.body(body).name!r}: no colliding geom to fit spheres to")
+    return trimesh.util.concatenate(parts)
 
 
 def _allocate(budget: int, weights: np.ndarray, floor: int) -> np.ndarray:

@@ -96,6 +96,33 @@ def test_generate_drill_lift_grasps_and_lifts(tmp_path):
     assert replay(demo)
 
 
+def test_a_held_drill_rides_on_the_hand_and_leaves_the_world():
+    """drill_pnp's place layer: the right hand's last skill grasped the drill; where that hand
+    is closed (env 0) the drill's spheres ride on the hand and the drill leaves that env's world,
+    where it is open (env 1) nothing changes. Checked with the collision query: in env 0 the
+    held spheres overlap the drill's own boxes and clear the world without it."""
+    from hmg_warp.generate import Generator
+
+    g = Generator(GenerateCfg(task="drill_pnp", num_envs=2, device="cpu", progress=False))
+    env = g.env
+    g._reset(np.random.default_rng(0))
+    hand = torch.as_tensor(env.sim.d.site_xpos.numpy()[:, env.robot.site_id("right_hand")])
+    a = env._free_adr("drill")
+    env.qpos[:, a:a + 3] = hand + torch.tensor([0.0, 0.0, -0.11])  # the handle in the palm
+    env.sim.kinematics()
+    q = env.qpos[:, : env.robot.nq].numpy()
+    rows = np.arange(2, dtype=np.int32)
+    before = g.col.query(q, g._world(), row_env=rows).min_world
+    carried = g._hold({"right_hand": "drill", "left_hand": "table2"}, torch.tensor([[0.02, 0.0], [0.02, 0.045]]))
+    assert list(carried) == ["drill"] and carried["drill"].tolist() == [True, False]
+    held = g.col.query(q, g._world(), row_env=rows).min_world
+    free = g.col.query(q, g._world(carried), row_env=rows).min_world
+    assert held[0] < -0.01 and held[1] == pytest.approx(before[1], abs=1e-6)
+    assert free[0] > held[0] + 0.01
+    g._hold({}, torch.zeros(2, 2))  # nothing carried: the spheres come off again
+    np.testing.assert_allclose(g.col.query(q, g._world(), row_env=rows).min_world, before, atol=1e-6)
+
+
 def test_dexmimicgen_plus_baseline_runs(tmp_path):
     rep = generate(GenerateCfg(task="push_button", num_envs=2, num_demos=2, max_attempts=2, device="cpu",
                                out=str(tmp_path / "b"), method="dexmimicgen_plus", progress=False))["push_button"]

@@ -5,8 +5,8 @@ import pytest
 
 from conftest import CPU
 from hmg_warp.collision import SphereCollision, World
-from hmg_warp.planning import (BasePathFollower, BasePlanCfg, FollowerCfg, PlanCfg, plan_base_path,
-                               plan_joint_motion)
+from hmg_warp.planning import (BasePathFollower, BasePlanCfg, FollowerCfg, PlanCfg, clear_base_goal,
+                               plan_base_path, plan_joint_motion)
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +102,27 @@ def test_base_goal_inside_a_closed_box_fails(g1_floating, col):
                          BasePlanCfg(num_samples=4, refine_rounds=0), collision=col,
                          posture=g1_floating.stand_qpos())
     assert res.reason[0] == 2
+
+
+def test_clear_base_goal_steps_back_the_least_that_clears(g1_floating, col):
+    """Row 0 faces a table whose edge its goal overlaps (heading 0.5 rad), row 1 is clear, row 2
+    is inside a box deeper than the search: each against the clearance of every backed-off pose
+    (configurations built independently of the kernel)."""
+    world = _boxes([[1.0, 0.0, 0.35], [6.0, 0.0, 0.5]], [[0.3, 0.5, 0.35], [1.0, 1.0, 0.5]])
+    goal = np.array([[0.6, 0.0, 0.5, 0.76], [-1.0, 0.0, 0.0, 0.76], [6.0, 0.0, 0.0, 0.76]])
+    post = g1_floating.stand_qpos()
+    g, back, ok = clear_base_goal(goal, world, collision=col, posture=post, max_back_m=0.3, step_m=0.05)
+    assert ok.tolist() == [True, True, False]
+    steps = np.arange(7) * 0.05
+    for b in range(2):
+        poses = np.repeat(goal[b:b + 1], 7, 0)
+        poses[:, 0] -= steps * np.cos(goal[b, 2])
+        poses[:, 1] -= steps * np.sin(goal[b, 2])
+        d = col.query(_base_configs(g1_floating, poses).astype(np.float32), world).min_world
+        k = int(np.argmax(d >= BasePlanCfg.margin_m))
+        assert back[b] == pytest.approx(steps[k]) and d[k] >= BasePlanCfg.margin_m
+        np.testing.assert_allclose(g[b], poses[k], atol=1e-5)
+    assert back[0] > 0 and back[1] == 0.0
 
 
 def _arm_problem(robot, col):

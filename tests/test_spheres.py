@@ -127,3 +127,27 @@ def test_object_spheres_from_usd(tmp_path):
     assert np.array_equal(again.centers, a.centers) and len(list((tmp_path / "c").glob("*.npz"))) == n
     with pytest.raises(ValueError, match="prim_path: no prim"):
         object_spheres(path, 8, prim_path="/World/Nope", device=CPU, cache_dir=tmp_path / "c")
+
+
+def test_body_collision_mesh_is_the_colliding_geoms_in_the_body_frame():
+    """A box offset along x and a cylinder turned onto y; a look-only box (contype and
+    conaffinity 0) is left out. Bounds and volume against the primitives'."""
+    import mujoco
+
+    from hmg_warp.spheres import body_collision_mesh
+
+    spec = mujoco.MjSpec()
+    b = spec.worldbody.add_body(name="prop", pos=[1.0, 2.0, 3.0])
+    b.add_freejoint()
+    b.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.1, 0.2], pos=[0.3, 0.0, 0.0])
+    b.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.04, 0.15, 0], quat=[0.7071068, 0.7071068, 0, 0])
+    b.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[1.0, 1.0, 1.0], contype=0, conaffinity=0)
+    empty = spec.worldbody.add_body(name="look", pos=[0, 0, 1])
+    empty.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.1, 0, 0], contype=0, conaffinity=0)
+    m = spec.compile()
+    mesh = body_collision_mesh(m, m.body("prop").id)
+    np.testing.assert_allclose(mesh.bounds, [[-0.04, -0.15, -0.2], [0.35, 0.15, 0.2]], atol=1e-6)
+    cyl = np.pi * 0.04**2 * 0.3
+    assert mesh.volume == pytest.approx(0.1 * 0.2 * 0.4 + cyl, rel=0.02)  # the polygonal cylinder is a bit smaller
+    with pytest.raises(ValueError, match="'look': no colliding geom"):
+        body_collision_mesh(m, m.body("look").id)
