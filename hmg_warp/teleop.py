@@ -257,7 +257,7 @@ def _to_world(base, local):
     return np.array([base[0] + c * local[0] - s * local[1], base[1] + s * local[0] + c * local[1], local[2]])
 
 
-def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, side: float = 0.18):
+def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, side: float = 0.18, via=()):
     """Raise the open right hand above table height (so the arm never sweeps under the table
     edge), walk up to the drill, bring the hand in level with the heading from 12 cm behind the
     handle, close on its middle. Returns (grip point, last aim, hand quaternion, segment start)."""
@@ -275,7 +275,9 @@ def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, si
     # generator's planners start clear)
     _reach(rec, ik, "right_hand", _to_world(base, (0.3, -0.3, 0.9)), 1.0, quat=yaw_quat(base[2]),
            rot_weight=1.0, corrections=1)
-    _walk_to(rec, np.r_[(handle - stand_back * fwd + side * left)[:2], heading])
+    for wp_xy_yaw in via:  # detour waypoints (x, y, yaw)
+        _walk_to(rec, np.asarray(wp_xy_yaw, np.float64), max_s=15.0)
+    _walk_to(rec, np.r_[(handle - stand_back * fwd + side * left)[:2], heading], max_s=15.0)
     t0 = rec.t
     quat = yaw_quat(heading)
     aim = _reach(rec, ik, "right_hand", handle - 0.12 * fwd, 1.5, quat=quat, rot_weight=1.0)
@@ -354,10 +356,35 @@ def script_drill_pnp(rec: Recorder) -> Demo:
                     precedence=[("grasp", "place")])
 
 
+def script_drill_lift_obstacle(rec: Recorder) -> Demo:
+    """drill_lift behind a shelf: raise the open hand, walk past the shelf's right end (the
+    raised right arm on the far side of it), then on to the drill as in drill_lift."""
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+    from hmg_warp.props import DIMS
+
+    env = rec.env
+    heading = env.layout["table"][0][3]
+    ob = env.layout["obstacle"][0]
+    c, s = np.cos(ob[3]), np.sin(ob[3])
+    half = DIMS["obstacle_shelf"]["width"] / 2 + 0.5  # the shelf's half width and the robot's reach
+    depth = DIMS["obstacle_shelf"]["depth"] / 2 + 0.45
+    right = np.array([s, -c])  # the shelf's -y side, in the world
+    fwd = np.array([c, s])
+    via = [np.r_[ob[:2] + half * right - depth * fwd, ob[3]], np.r_[ob[:2] + half * right + depth * fwd, ob[3]]]
+    ik = WholeBodyIK(env.robot, IKCfg(), device="cpu")
+    handle, aim, quat, t0 = _grasp_drill(rec, ik, heading, via=via)
+    up = np.array([0.0, 0.0, 0.22])
+    _reach(rec, ik, "right_hand", handle + up, 1.5, quat=quat, rot_weight=1.0, aim=aim + up, corrections=3)
+    for _ in range(int(1.0 * CONTROL_HZ)):
+        rec.step()
+    return rec.demo([{"name": "grasp", "eef": "right_hand", "frame": "drill", "start": t0, "end": rec.t}])
+
+
 SCRIPTS = {("push_button", "floating"): script_push_button,
            ("push_shelf_forward", "floating"): script_push_shelf_forward,
            ("drill_lift", "floating"): script_drill_lift,
-           ("drill_pnp", "floating"): script_drill_pnp}
+           ("drill_pnp", "floating"): script_drill_pnp,
+           ("drill_lift_obstacle", "floating"): script_drill_lift_obstacle}
 
 
 def record(task: str, embodiment: str = "floating", seed: int = 0) -> Demo:
