@@ -326,6 +326,7 @@ class Generator:
         for side in ("left", "right"):
             self.col.detach(side, np.arange(N))
         closed = (hands < 0.01).cpu().numpy()
+        mat = lambda q: Rotation.from_quat(np.asarray(q, np.float64)[:, [1, 2, 3, 0]]).as_matrix()  # noqa: E731
         carried = {}
         for eef, prop in last_frame.items():
             side = eef.split("_")[0]
@@ -337,10 +338,9 @@ class Generator:
                 self._prop_spheres[prop] = object_spheres(mesh, 16, device=self.wdev)
             sph = self._prop_spheres[prop]
             hb = self.col.hand_body[side]
-            xq = lambda q: Rotation.from_quat(np.asarray(q, np.float64)[:, [1, 2, 3, 0]]).as_matrix()  # noqa: E731
-            R_h = xq(self.env.sim.d.xquat.numpy()[envs, hb])
+            R_h = mat(self.env.sim.d.xquat.numpy()[envs, hb])
             p_h = self.env.sim.d.xpos.numpy()[envs, hb].astype(np.float64)
-            R_o = xq(self.env.object_quat(prop)[envs].cpu().numpy())
+            R_o = mat(self.env.object_quat(prop)[envs].cpu().numpy())
             p_o = self.env.object_pos(prop)[envs].cpu().numpy().astype(np.float64)
             T = np.tile(np.eye(4), (len(envs), 1, 1))
             T[:, :3, :3] = np.einsum("eji,ejk->eik", R_h, R_o)

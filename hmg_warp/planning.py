@@ -378,6 +378,15 @@ def _time_scaling(a, g, coeffs, cfg: PlanCfg):
     return st.astype(np.float32), ticks.astype(np.int32), duration
 
 
+def _base_adr(robot) -> np.ndarray:
+    """The base kernel's qpos addresses (x, y, z, yaw): the floating G1's slide/hinge joints;
+    unused on the legged G1 (its free joint)."""
+    if robot.embodiment == "legged":
+        return np.zeros(4, np.int32)
+    m = robot.model
+    return np.array([m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
+
+
 def clear_base_goal(base_goal, world, *, collision, posture, env=None, margin_m: float = BasePlanCfg.margin_m,
                     max_back_m: float = 0.25, step_m: float = 0.025):
     """Move base goals (B, 4) [x, y, yaw, z] whose whole-body spheres in ``posture`` touch the
@@ -399,8 +408,7 @@ def clear_base_goal(base_goal, world, *, collision, posture, env=None, margin_m:
     cand = cand.reshape(B * K, 4).astype(np.float32)
     m = robot.model
     legged = robot.embodiment == "legged"
-    adr = np.zeros(4, np.int32) if legged else np.array(
-        [m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
+    adr = _base_adr(robot)
     cw = wp.array(cand, dtype=float, device=d)
     q = wp.zeros((B * K, m.nq), dtype=float, device=d)
     p = wp.zeros((B * K, 4), dtype=float, device=d)
@@ -442,8 +450,7 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     env_np = _env(env, B, collision)
     legged = robot.embodiment == "legged"
     m = robot.model
-    adr = np.zeros(4, np.int32) if legged else np.array(
-        [m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
+    adr = _base_adr(robot)
     # Unwrap the goal heading so the straight line turns the short way.
     s_np, g_np = st.numpy().astype(np.float64), gl.numpy().astype(np.float64)
     g_np[:, 2] = s_np[:, 2] + np.arctan2(np.sin(g_np[:, 2] - s_np[:, 2]), np.cos(g_np[:, 2] - s_np[:, 2]))

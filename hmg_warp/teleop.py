@@ -318,8 +318,7 @@ def script_drill_pnp(rec: Recorder) -> Demo:
     c1, s1 = np.cos(t1[3]), np.sin(t1[3])
     rel = handle[:2] - t1[:2]
     local = np.array([c1 * rel[0] + s1 * rel[1], -s1 * rel[0] + c1 * rel[1]])
-    c2, s2 = np.cos(t2[3]), np.sin(t2[3])
-    place = np.r_[t2[:2] + np.array([c2 * local[0] - s2 * local[1], s2 * local[0] + c2 * local[1]]), handle[2]]
+    place = _to_world(t2[[0, 1, 3]], np.r_[local, handle[2]])  # layout rows are (x, y, z, yaw)
     base = rec.base_pose()
     _walk_to(rec, np.r_[base[:2] + (place[:2] - handle[:2]), base[2] + (t2[3] - t1[3])])
     t1_place = rec.t
