@@ -49,7 +49,7 @@ import warp as wp
 import hmg_warp.tasks as tasks
 from hmg_warp.demos import Demo, DemoFormatError, load, resolve, shipped
 from hmg_warp.locomotion import has_fallen
-from hmg_warp.poses import mats_to_quat, transform_poses, yaw_of
+from hmg_warp.poses import compose_poses, invert_poses, mats_to_quat, transform_poses, yaw_of
 from hmg_warp.robot import STAND_HEIGHT_M
 from hmg_warp.sim import SimCfg
 
@@ -82,6 +82,12 @@ class GenerateCfg:
     shard: str | None = None  # "I/N": run batches I, I+N, ... (merge shards with python -m hmg_warp.datasets merge)
     progress: bool = True
     base_samples: int = 64
+    # Base paths are checked every base_step_m or closer along the batch's longest straight move
+    # (BasePlanCfg.max_step_m); a detour twice as long is then checked every 3 cm, the collision
+    # resolution. drill_lift_obstacle (a 2 m move around a shelf, 48 waypoints), CPU, 2 envs:
+    # 0/2 with one substep or base_step_m = 0.03 (its 3 cm clear detours failed the chord bound
+    # between checked points), 1/2 with 0.015.
+    base_step_m: float = 0.015
     arm_samples: int = 64
     ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
     settle_s: float = 0.5
@@ -108,6 +114,8 @@ class GenerateCfg:
         for name in ("num_envs", "num_demos", "base_samples", "arm_samples", "ik_candidates", "num_gpus"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
+        if not self.base_step_m > 0:
+            raise ValueError(f"--base-step-m {self.base_step_m}: must be > 0 (metres between checked base poses)")
         if self.max_attempts is not None and self.max_attempts < 1:
             raise ValueError(f"--max-attempts {self.max_attempts}: must be >= 1")
         if self.shard is not None:
@@ -351,6 +359,22 @@ class Generator:
             carried[prop] = mask
         return carried
 
+    def _regrasp(self, targets, eef, prop, held, pick, start):
+        """Hand targets (N, L, 7) that carry the held ``prop`` where the source carried its own:
+        each is right-multiplied by G_src inv(G_now), with G the prop's pose in the hand frame
+        (the source's at the skill's start, this env's now), so the prop's path follows the
+        source's however this env's grasp sits (a generated drill grasp pitches up to 20 degrees
+        unlike the source's, and was put down tilted). Rows not in ``held`` (N,) bool keep theirs."""
+        S, dev = self.sources, self.dev
+        f32 = lambda a: torch.as_tensor(a, dtype=torch.float32, device=dev)  # noqa: E731
+        side = 0 if eef.startswith("left") else 1
+        h_now = self.obs.eef()[:, side]
+        o_now = torch.cat([self.env.object_pos(prop), self.env.object_quat(prop)], 1)
+        g_now = compose_poses(invert_poses(h_now), o_now)
+        g_src = compose_poses(invert_poses(f32(S.eef[eef][pick, start])), f32(S.objects[prop][pick, start]))
+        delta = compose_poses(g_src, invert_poses(g_now))
+        return torch.where(held.to(dev)[:, None, None], compose_poses(targets, delta), targets)
+
     def _base_pose(self) -> torch.Tensor:
         return self.obs.base_pose()
 
@@ -444,7 +468,8 @@ class Generator:
                     # A rotated object can carry the source's stand pose into the table's edge: step back.
                     goal_np, _, _ = clear_base_goal(goal.cpu().numpy(), world, collision=self.col, posture=posture)
                     path = plan_base_path(start_pose, goal_np, world,
-                                          BasePlanCfg(num_samples=cfg.base_samples, seed=int(rng.integers(1 << 30))),
+                                          BasePlanCfg(num_samples=cfg.base_samples, seed=int(rng.integers(1 << 30)),
+                                                      max_step_m=cfg.base_step_m),
                                           collision=self.col, posture=posture)
                     fail(~torch.as_tensor(path.success), "base_plan_failed")
                     path = path.waypoints
@@ -470,6 +495,12 @@ class Generator:
             # 3. arm motion to the first targets.
             targets_all = {e: transform_poses(now[frame_of[e]], then[frame_of[e]],
                                               f32(S.segment(S.eef[e], pick, start, end, Lmax))) for e in eefs}
+            if hmg:
+                for e in eefs:
+                    held = carried.get(last_frame.get(e))
+                    if held is not None and last_frame[e] != frame_of[e]:
+                        targets_all[e] = self._regrasp(targets_all[e], e, last_frame[e], torch.as_tensor(held),
+                                                       pick, start)
             q_cmd = env.qpos[:, : env.robot.nq].clone()
             q_cmd[:, self.upper_qadr_t] = upper
             q_np = q_cmd.cpu().numpy()

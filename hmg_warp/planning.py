@@ -86,6 +86,10 @@ class BasePlanCfg:
     num_samples: int = 256
     num_waypoints: int = 48
     substeps: int = 1  # checked points per waypoint interval
+    # If set, more substeps where needed: the batch's longest straight-line move (xy plus the
+    # turn at the robot's reach) checked every max_step_m or closer. A long detour checked too
+    # coarsely fails segment certification (chord / 2 of extra clearance) though it is clear.
+    max_step_m: float | None = None
     num_modes: int = 4
     noise_m: float = 1.0  # lateral spread of the first round (x and y modes)
     noise_yaw_rad: float = 0.5
@@ -103,7 +107,9 @@ class BasePlanCfg:
 
 @dataclass
 class BasePathResult:
-    """waypoints (B, T, 4) [x, y, yaw, z] of the chosen path; success, min_distance, cost, reason."""
+    """waypoints (B, T, 4) [x, y, yaw, z] of the chosen path, T = (num_waypoints - 1) * substeps + 1
+    (the checked points; rows planned with fewer repeat their last); success, min_distance, cost,
+    reason."""
 
     waypoints: np.ndarray
     success: np.ndarray
@@ -457,6 +463,13 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     gl = wp.array(g_np.astype(np.float32), dtype=float, device=d)
     post_w = wp.array(np.ascontiguousarray(post), dtype=float, device=d)
     adr_w = wp.array(adr, dtype=int, device=d)
+    reach = _levers(collision, None)
+    if cfg.max_step_m is not None:
+        if not cfg.max_step_m > 0:
+            raise ValueError(f"max_step_m={cfg.max_step_m}: must be > 0 (or None for fixed substeps)")
+        move = (np.linalg.norm(g_np[:, :2] - s_np[:, :2], axis=1) + reach * np.abs(g_np[:, 2] - s_np[:, 2])).max()
+        need = int(np.ceil(move / ((cfg.num_waypoints - 1) * cfg.max_step_m)))
+        cfg = replace(cfg, substeps=max(cfg.substeps, need))
 
     smp = _Sampler(collision, B, 3, cfg, world, env_np)
     qrows = wp.zeros((smp.rows, m.nq), dtype=float, device=d)
@@ -479,11 +492,10 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     start_clear, goal_clear = endpoint(0.0), endpoint(1.0)
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
-    reach = _levers(collision, None)
     mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),
                                     np.array([1.0, 1.0, reach]), False)
     reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
-    T = cfg.num_waypoints
+    T = smp.T  # every checked point: the follower walks the path that was certified
     best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)
     q1 = wp.zeros((B * T, m.nq), dtype=float, device=d)
     p1 = wp.zeros((B * T, 4), dtype=float, device=d)

@@ -1,6 +1,7 @@
 """Batched pose helpers (quaternions wxyz, MuJoCo's order): torch on any device, numpy on the host.
 
-torch: quat_mul, quat_conj, quat_rotate, quat_rotate_inv, yaw_of, transform_poses.
+torch: quat_mul, quat_conj, quat_rotate, quat_rotate_inv, yaw_of, transform_poses, compose_poses,
+invert_poses.
 numpy: yaw_quat (heading-only quaternions); both: mats_to_quat (rotation matrices, vectorised).
 """
 
@@ -9,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["quat_mul", "quat_conj", "quat_rotate", "quat_rotate_inv", "yaw_of", "transform_poses", "yaw_quat",
-           "mats_to_quat"]
+__all__ = ["quat_mul", "quat_conj", "quat_rotate", "quat_rotate_inv", "yaw_of", "transform_poses", "compose_poses",
+           "invert_poses", "yaw_quat", "mats_to_quat"]
 
 
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -53,6 +54,19 @@ def transform_poses(s: torch.Tensor, s0: torch.Tensor, a: torch.Tensor) -> torch
     q = quat_mul(relT, a[..., 3:].reshape(-1, 4)).view(n, T, 4)
     out = torch.cat([p, q], -1)
     return out[:, 0] if squeeze else out
+
+
+def compose_poses(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a b for poses [pos, quat] (N, 7) each, or a (N, T, 7) with b (N, 7) applied at every T."""
+    if a.dim() == 3:
+        n, T = a.shape[:2]
+        return compose_poses(a.reshape(n * T, 7), b[:, None].expand(n, T, 7).reshape(n * T, 7)).view(n, T, 7)
+    return torch.cat([a[:, :3] + quat_rotate(a[:, 3:], b[:, :3]), quat_mul(a[:, 3:], b[:, 3:])], 1)
+
+
+def invert_poses(a: torch.Tensor) -> torch.Tensor:
+    """inv(a) for poses [pos, quat] (N, 7)."""
+    return torch.cat([-quat_rotate_inv(a[:, 3:], a[:, :3]), quat_conj(a[:, 3:])], 1)
 
 
 def yaw_quat(yaw: np.ndarray) -> np.ndarray:

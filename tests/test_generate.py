@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hmg_warp.generate import GenerateCfg, generate
-from hmg_warp.poses import mats_to_quat, transform_poses
+from hmg_warp.poses import compose_poses, invert_poses, mats_to_quat, transform_poses
 
 
 def _pose_mat(p):
@@ -29,6 +29,21 @@ def test_transform_poses_matches_matrices():
     for i in range(5):
         T = _pose_mat(s[i]) @ np.linalg.inv(_pose_mat(s0[i])) @ _pose_mat(a[i])
         np.testing.assert_allclose(_pose_mat(out[i]), T, atol=1e-9)
+
+
+def test_compose_and_invert_poses_match_matrices():
+    rng = np.random.default_rng(2)
+    a, b = (np.c_[rng.normal(size=(5, 3)), rng.normal(size=(5, 4))] for _ in range(2))
+    for x in (a, b):
+        x[:, 3:] /= np.linalg.norm(x[:, 3:], axis=1, keepdims=True)
+    at, bt = (torch.as_tensor(x, dtype=torch.float64) for x in (a, b))
+    ab, inv = compose_poses(at, bt).numpy(), invert_poses(at).numpy()
+    seq = compose_poses(at[:, None].expand(5, 3, 7), bt).numpy()  # (N, T, 7) with one b per row
+    for i in range(5):
+        np.testing.assert_allclose(_pose_mat(ab[i]), _pose_mat(a[i]) @ _pose_mat(b[i]), atol=1e-9)
+        np.testing.assert_allclose(_pose_mat(inv[i]), np.linalg.inv(_pose_mat(a[i])), atol=1e-9)
+        for t in range(3):
+            np.testing.assert_allclose(seq[i, t], ab[i], atol=1e-12)
 
 
 def test_mats_to_quat_matches_mujoco():
@@ -123,6 +138,41 @@ def test_a_held_drill_rides_on_the_hand_and_leaves_the_world():
     np.testing.assert_allclose(g.col.query(q, g._world(), row_env=rows).min_world, before, atol=1e-6)
 
 
+def test_a_held_drill_goes_where_the_source_put_its_own():
+    """drill_pnp's place targets where the hand holds the drill 20 degrees off the source's
+    grasp (env 0): the drill pose they imply (target x this env's grasp) is the source drill's
+    path; where the hand is open (env 1) the targets are the source hand path, unchanged."""
+    from scipy.spatial.transform import Rotation
+
+    from hmg_warp.generate import Generator
+
+    g = Generator(GenerateCfg(task="drill_pnp", num_envs=2, device="cpu", progress=False))
+    env, S = g.env, g.sources
+    g._reset(np.random.default_rng(0))
+    hand = torch.as_tensor(env.sim.d.site_xpos.numpy()[:, env.robot.site_id("right_hand")])
+    a = env._free_adr("drill")
+    env.qpos[:, a:a + 3] = hand + torch.tensor([0.0, 0.0, -0.11])
+    tilt = Rotation.from_euler("y", 20, degrees=True).as_quat()[[3, 0, 1, 2]]
+    env.qpos[:, a + 3:a + 7] = torch.as_tensor(tilt, dtype=env.qpos.dtype)
+    env.sim.kinematics()
+    pick = np.zeros(2, np.int64)
+    start, end = S.layer_span(["place"], pick)
+    src = torch.as_tensor(S.segment(S.eef["right_hand"], pick, start, end, int((end - start).max())),
+                          dtype=torch.float32)
+    out = g._regrasp(src, "right_hand", "drill", torch.tensor([True, False]), pick, start)
+    h_now = g.obs.eef()[:, 1]
+    g_now = compose_poses(invert_poses(h_now), torch.cat([env.object_pos("drill"), env.object_quat("drill")], 1))
+    f32 = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
+    g_src = compose_poses(invert_poses(f32(S.eef["right_hand"][pick, start])), f32(S.objects["drill"][pick, start]))
+    implied, wanted = compose_poses(out, g_now), compose_poses(src, g_src)  # (2, L, 7): drill poses
+    implied, wanted = implied.numpy(), wanted.numpy()
+    np.testing.assert_allclose(implied[0, :, :3], wanted[0, :, :3], atol=1e-4)
+    np.testing.assert_allclose(np.abs((implied[0, :, 3:] * wanted[0, :, 3:]).sum(-1)), 1.0, atol=1e-5)
+    np.testing.assert_allclose(implied[0, 0], S.objects["drill"][0, start[0]], atol=1e-4)
+    assert torch.equal(out[1], src[1])
+    assert (out[0, :, :3] - src[0, :, :3]).norm(dim=-1).max() > 0.01  # the tilt moved the hand
+
+
 def test_dexmimicgen_plus_baseline_runs(tmp_path):
     rep = generate(GenerateCfg(task="push_button", num_envs=2, num_demos=2, max_attempts=2, device="cpu",
                                out=str(tmp_path / "b"), method="dexmimicgen_plus", progress=False))["push_button"]
@@ -141,6 +191,7 @@ def test_legged_runs_use_the_floating_source_demo():
 @pytest.mark.parametrize("args, match", [
     (["--task", "juggle"], "unknown"),
     (["--num-envs", "0"], "--num-envs 0"),
+    (["--base-step-m", "0"], "--base-step-m 0"),
     (["--embodiment", "legged", "--leg-policy", "/no/policy.pt"], "--leg-policy"),
     (["--task", "box_lift"], "no shipped floating source demo"),
 ])

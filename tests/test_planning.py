@@ -104,6 +104,32 @@ def test_base_goal_inside_a_closed_box_fails(g1_floating, col):
     assert res.reason[0] == 2
 
 
+def test_max_step_m_certifies_a_long_walk_along_a_wall(g1_floating, col):
+    """A 4 m straight walk 5 cm from a wall, 8 waypoints: checked every 57 cm, the chord bound
+    between checked points cannot certify it (reason 3); with max_step_m = 2 cm the planner
+    checks every 2 cm (29 substeps), certifies it, and returns every checked point."""
+    post = g1_floating.stand_qpos()
+
+    def wall_at(y):
+        return _boxes([[2.0, y, 0.5]], [[3.0, 0.05, 0.5]])
+
+    start = np.array([[0.0, 0.0, 0.0, 0.76], [0.0, 0.0, 0.0, 0.76]])
+    goal = np.array([[4.0, 0.0, 0.0, 0.76], [0.1, 0.0, 0.0, 0.76]])
+    extent = 1.0 - 0.05 - col.query(_base_configs(g1_floating, start[:1]).astype(np.float32), wall_at(1.0)).min_world[0]
+    wall = wall_at(extent + 0.05 + 0.05)  # 5 cm clear all along
+    line = BasePlanCfg(num_samples=1, num_waypoints=8, refine_rounds=0)
+    coarse = plan_base_path(start, goal, wall, line, collision=col, posture=post)
+    assert coarse.reason.tolist() == [3, 0] and coarse.waypoints.shape == (2, 8, 4)
+    assert coarse.min_distance[0] == pytest.approx(0.05, abs=0.01)
+    fine = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=1, num_waypoints=8, refine_rounds=0,
+                                                         max_step_m=0.02), collision=col, posture=post)
+    assert fine.success.all() and fine.waypoints.shape == (2, 7 * 29 + 1, 4)
+    np.testing.assert_allclose(fine.waypoints[0, :, 0], np.linspace(0.0, 4.0, 7 * 29 + 1), atol=1e-4)
+    assert _dense_base_clearance(col, g1_floating, fine.waypoints[0], wall) > 0.03
+    with pytest.raises(ValueError, match="max_step_m"):
+        plan_base_path(start, goal, wall, BasePlanCfg(max_step_m=0.0), collision=col, posture=post)
+
+
 def test_clear_base_goal_steps_back_the_least_that_clears(g1_floating, col):
     """Row 0 faces a table whose edge its goal overlaps (heading 0.5 rad), row 1 is clear, row 2
     is inside a box deeper than the search: each against the clearance of every backed-off pose
