@@ -88,6 +88,11 @@ class GenerateCfg:
     # 0/2 with one substep or base_step_m = 0.03 (its 3 cm clear detours failed the chord bound
     # between checked points), 1/2 with 0.015.
     base_step_m: float = 0.015
+    # Envs that base_samples left without a base path sample again with this many (0 = off), so
+    # only the hard ones pay. drill_lift_obstacle, CPU, 2 envs, one batch: base_plan_failed 1/2
+    # with 64 samples, 0/2 with 256 from the start, 1/2 with 64 and this retry (sampling luck:
+    # two envs are a sign, not a rate).
+    base_retry_samples: int = 256
     arm_samples: int = 64
     ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
     settle_s: float = 0.5
@@ -114,6 +119,8 @@ class GenerateCfg:
         for name in ("num_envs", "num_demos", "base_samples", "arm_samples", "ik_candidates", "num_gpus"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
+        if self.base_retry_samples < 0:
+            raise ValueError(f"--base-retry-samples {self.base_retry_samples}: must be >= 0 (0 = no retry)")
         if not self.base_step_m > 0:
             raise ValueError(f"--base-step-m {self.base_step_m}: must be > 0 (metres between checked base poses)")
         if self.max_attempts is not None and self.max_attempts < 1:
@@ -469,7 +476,8 @@ class Generator:
                     goal_np, _, _ = clear_base_goal(goal.cpu().numpy(), world, collision=self.col, posture=posture)
                     path = plan_base_path(start_pose, goal_np, world,
                                           BasePlanCfg(num_samples=cfg.base_samples, seed=int(rng.integers(1 << 30)),
-                                                      max_step_m=cfg.base_step_m),
+                                                      max_step_m=cfg.base_step_m,
+                                                      retry_samples=cfg.base_retry_samples),
                                           collision=self.col, posture=posture)
                     fail(~torch.as_tensor(path.success), "base_plan_failed")
                     path = path.waypoints

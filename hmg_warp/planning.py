@@ -90,6 +90,9 @@ class BasePlanCfg:
     # turn at the robot's reach) checked every max_step_m or closer. A long detour checked too
     # coarsely fails segment certification (chord / 2 of extra clearance) though it is clear.
     max_step_m: float | None = None
+    # With straight_first: rows that num_samples left without a path are sampled once more with
+    # this many (more than num_samples; 0 = off), so only the hard rows pay for them.
+    retry_samples: int = 0
     num_modes: int = 4
     noise_m: float = 1.0  # lateral spread of the first round (x and y modes)
     noise_yaw_rad: float = 0.5
@@ -243,7 +246,8 @@ def _endpoint_clearance(collision, q, world, env, self_collision=None) -> np.nda
 
 def _straight_first(plan, cfg, env, B, collision):
     """``plan(cfg, rows, env)`` on the straight line (one candidate, one round) for all B
-    problems, then with ``cfg`` (K samples) on the rows whose straight line collides (reason 3);
+    problems, then with ``cfg`` (K samples) on the rows whose straight line collides (reason 3),
+    then (base planning's ``retry_samples``) with more samples on those still without a path;
     their results are written back into the first result. Arrays with a time axis of another
     length (the arm trajectory) are padded with their last row."""
     env_np = _env(env, B, collision)
@@ -251,7 +255,16 @@ def _straight_first(plan, cfg, env, B, collision):
     redo = np.nonzero(first.reason == 3)[0]
     if redo.size == 0 or cfg.num_samples <= 1 and cfg.refine_rounds == 0:
         return first
-    rest = plan(replace(cfg, straight_first=False), redo, env_np[redo])
+    _merge(first, plan(replace(cfg, straight_first=False), redo, env_np[redo]), redo)
+    retry = getattr(cfg, "retry_samples", 0)
+    again = redo[first.reason[redo] == 3]
+    if retry > cfg.num_samples and again.size:
+        _merge(first, plan(replace(cfg, num_samples=retry, straight_first=False), again, env_np[again]), again)
+    return first
+
+
+def _merge(first, rest, redo):
+    """Write result ``rest`` into rows ``redo`` of ``first``, in place."""
     for f in fields(first):
         a, b = getattr(first, f.name), getattr(rest, f.name)
         if a.ndim >= 2 and a.shape[1] != b.shape[1]:
@@ -261,7 +274,6 @@ def _straight_first(plan, cfg, env, B, collision):
         a = a.copy()
         a[redo] = b
         setattr(first, f.name, a)
-    return first
 
 
 def _env(env, B, collision):

@@ -104,6 +104,23 @@ def test_base_goal_inside_a_closed_box_fails(g1_floating, col):
     assert res.reason[0] == 2
 
 
+def test_retry_samples_replan_only_the_rows_left_without_a_path(g1_floating, col):
+    """Row 0 is clear (the straight line), rows 1-2 are blocked by a wall: 2 samples find no way
+    round it; retry_samples = 64 samples those two rows again and goes round, row 0 unchanged."""
+    wall = _boxes([[1.0, 0.0, 0.5]], [[0.1, 0.6, 0.5]])
+    start = np.array([[0.0, 2.0, 0.0, 0.76], [0.0, 0.0, 0.0, 0.76], [0.0, 0.1, 0.0, 0.76]])
+    goal = start + [2.0, 0.0, 0.0, 0.0]
+    post = g1_floating.stand_qpos()
+    few = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=2, refine_rounds=0), collision=col, posture=post)
+    assert few.reason.tolist() == [0, 3, 3]
+    res = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=2, refine_rounds=0, retry_samples=64),
+                         collision=col, posture=post)
+    assert res.success.all()
+    np.testing.assert_allclose(res.waypoints[0], few.waypoints[0], atol=1e-6)
+    for b in (1, 2):
+        assert _dense_base_clearance(col, g1_floating, res.waypoints[b], wall) > 0.0
+
+
 def test_max_step_m_certifies_a_long_walk_along_a_wall(g1_floating, col):
     """A 4 m straight walk 5 cm from a wall, 8 waypoints: checked every 57 cm, the chord bound
     between checked points cannot certify it (reason 3); with max_step_m = 2 cm the planner
