@@ -246,8 +246,7 @@ def _endpoint_clearance(collision, q, world, env, self_collision=None) -> np.nda
 
 def _straight_first(plan, cfg, env, B, collision):
     """``plan(cfg, rows, env)`` on the straight line (one candidate, one round) for all B
-    problems, then with ``cfg`` (K samples) on the rows whose straight line collides (reason 3),
-    then (base planning's ``retry_samples``) with more samples on those still without a path;
+    problems, then with ``cfg`` (K samples) on the rows whose straight line collides (reason 3);
     their results are written back into the first result. Arrays with a time axis of another
     length (the arm trajectory) are padded with their last row."""
     env_np = _env(env, B, collision)
@@ -256,10 +255,6 @@ def _straight_first(plan, cfg, env, B, collision):
     if redo.size == 0 or cfg.num_samples <= 1 and cfg.refine_rounds == 0:
         return first
     _merge(first, plan(replace(cfg, straight_first=False), redo, env_np[redo]), redo)
-    retry = getattr(cfg, "retry_samples", 0)
-    again = redo[first.reason[redo] == 3]
-    if retry > cfg.num_samples and again.size:
-        _merge(first, plan(replace(cfg, num_samples=retry, straight_first=False), again, env_np[again]), again)
     return first
 
 
@@ -462,9 +457,15 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
         raise ValueError(f"posture: expected ({B}, {robot.model.nq}) or ({robot.model.nq},), got {post.shape}")
     if cfg.straight_first:
         st_np, gl_np = st.numpy(), gl.numpy()
-        return _straight_first(lambda c, i, e: plan_base_path(st_np[i], gl_np[i], world, c, collision=collision,
-                                                              posture=post[i], env=e),
-                               cfg, env, B, collision)
+        plan = lambda c, i, e: plan_base_path(st_np[i], gl_np[i], world, c, collision=collision,  # noqa: E731
+                                              posture=post[i], env=e)
+        res = _straight_first(plan, cfg, env, B, collision)
+        again = np.nonzero(res.reason == 3)[0]  # sampled, still without a path
+        if cfg.retry_samples > cfg.num_samples and again.size:
+            env_np = _env(env, B, collision)
+            _merge(res, plan(replace(cfg, num_samples=cfg.retry_samples, straight_first=False), again,
+                             env_np[again]), again)
+        return res
     env_np = _env(env, B, collision)
     legged = robot.embodiment == "legged"
     m = robot.model
