@@ -22,9 +22,13 @@ __all__ = ["PROPS", "DIMS", "author", "author_all", "usd_dir", "prop_path"]
 DIMS = {
     "table": {"top": (1.0, 0.7, 0.04), "height": 0.72, "leg": 0.04},
     "box": {"size": (0.24, 0.34, 0.22), "mass": 1.0},
+    # A tall box for box_lift_floor: the floating G1 crouched to 0.45 m reaches down to ~0.3 m
+    # (arms + waist), so a box on the floor is gripped near the top of its sides.
+    "crate": {"size": (0.26, 0.34, 0.40), "mass": 1.5},
     "drill": {"body_r": 0.028, "body_len": 0.20, "handle": (0.04, 0.035, 0.12), "battery": (0.075, 0.06, 0.05),
               "mass": 1.0},
-    "shelf": {"width": 0.8, "depth": 0.4, "height": 1.2, "boards": (0.02, 0.45, 0.9), "board_t": 0.03},
+    # The middle board just below table height: a box carried off a table goes in without a crouch.
+    "shelf": {"width": 0.8, "depth": 0.4, "height": 1.2, "boards": (0.02, 0.6, 1.05), "board_t": 0.03},
     "obstacle_shelf": {"width": 1.0, "depth": 0.3, "height": 1.4, "boards": (0.02, 0.5, 1.0), "board_t": 0.03},
     "cart": {"base": (0.5, 0.6, 0.03), "base_z": 0.12, "top_z": 0.9, "post": 0.025, "caster_r": 0.05,
              "mass": 8.0, "caster_friction": 0.02},
@@ -250,7 +254,7 @@ def _holder(w: _Writer, d):
     w.box("WallRight", (0, -(gy / 2 + t / 2), z), (gx, t, h), (0.25, 0.25, 0.3))
 
 
-_AUTHORS = {"table": (_table, False), "box": (_box, True), "drill": (_drill, True), "shelf": (_shelf, False),
+_AUTHORS = {"table": (_table, False), "box": (_box, True), "crate": (_box, True), "drill": (_drill, True), "shelf": (_shelf, False),
             "obstacle_shelf": (_shelf, False), "cart": (_cart, True), "button_panel": (_button_panel, False),
             "holder": (_holder, False)}
 

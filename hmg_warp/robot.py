@@ -126,6 +126,10 @@ STAND_POSE: dict[str, float] = {
 
 # Hands: fingers slide along the wrist-yaw link's y axis; q = 0 closed, q = FINGER_OPEN_M open.
 FINGER_OPEN_M = 0.045
+# Palm block half sizes (x along the fingers, y across them): wider than the wrist capsule
+# (radius 35 mm), so that a hand pressed flat against a box side touches it with the palm
+# (friction, condim 4), never with the frictionless wrist.
+PALM_HALF_M = (0.03, 0.04, 0.03)
 FINGER_KP = 2000.0  # N/m
 FINGER_FORCE_N = 60.0
 FINGER_ARMATURE_KG = 0.2  # reflected mass of the lead-screw drive; keeps kp stable at 5 ms
@@ -256,7 +260,7 @@ def _add_hand(spec: mujoco.MjSpec, side: str):
                                                    and g.meshname == f"{side}_rubber_hand"):
             spec.delete(g)
     palm = link.add_geom(name=f"{side}_palm_collision", type=mujoco.mjtGeom.mjGEOM_BOX,
-                         pos=[0.095, 0.0, 0.0], size=[0.03, 0.022, 0.03], rgba=[0.2, 0.2, 0.2, 1])
+                         pos=[0.095, 0.0, 0.0], size=list(PALM_HALF_M), rgba=[0.2, 0.2, 0.2, 1])
     palm.mass = 0.15
     palm.condim = 4
     palm.friction = [1.0, 0.02, 0.001]

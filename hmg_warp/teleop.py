@@ -9,9 +9,8 @@ records joint state, end-effector and object poses and the actions; the skill se
 comes from the script's phases. :func:`replay` runs recorded actions open-loop from the
 recorded initial state and returns the task's success (the check every shipped demo passes).
 
-Scripts exist for the floating embodiment of ``push_button``, ``push_shelf_forward`` and
-``drill_lift``; the other tasks and the legged embodiment (through the leg policy) are still to
-come.
+Scripts exist for the floating embodiment of every task but ``pick_drill_from_holder`` (see
+:data:`SCRIPTS`); the legged embodiment (through the leg policy) is still to come.
 """
 
 from __future__ import annotations
@@ -25,8 +24,8 @@ import warp as wp
 
 import hmg_warp.tasks as tasks
 from hmg_warp.demos import Demo, save
-from hmg_warp.poses import mats_to_quat, quat_mul, quat_rotate, yaw_quat
-from hmg_warp.robot import FINGER_OPEN_M, STAND_HEIGHT_M
+from hmg_warp.poses import mats_to_quat, quat_conj, quat_mul, quat_rotate, yaw_quat
+from hmg_warp.robot import FINGER_OPEN_M, PALM_HALF_M, STAND_HEIGHT_M
 from hmg_warp.sim import SimCfg
 
 __all__ = ["Recorder", "replay", "record", "SCRIPTS"]
@@ -140,12 +139,13 @@ def replay(demo: Demo, seed: int = 0) -> bool:
 
 
 # -- scripts --------------------------------------------------------------------------------------
-def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0):
-    """Base command from a straight-line path and the follower until the goal pose is reached."""
+def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0, height: float = STAND_HEIGHT_M):
+    """Base command from a straight-line path and the follower until the goal pose is reached
+    (the pelvis at ``height``)."""
     from hmg_warp.planning import BasePathFollower, FollowerCfg
 
     start = rec.base_pose()
-    goal = np.r_[goal_xy_yaw, STAND_HEIGHT_M]
+    goal = np.r_[goal_xy_yaw, height]
     goal[2] = start[2] + np.arctan2(np.sin(goal[2] - start[2]), np.cos(goal[2] - start[2]))
     path = np.linspace(start, goal, 40)[None].astype(np.float32)
     f = BasePathFollower(path, FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03), device="cpu")
@@ -155,39 +155,69 @@ def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0):
             break
         rec.step(command=cmd[0])
     for _ in range(int(0.5 * CONTROL_HZ)):  # settle
-        rec.step(command=np.array([0, 0, 0, STAND_HEIGHT_M]))
+        rec.step(command=np.array([0, 0, 0, height]))
 
 
-def _reach(rec: Recorder, ik, site: str, target_pos, seconds: float, corrections: int = 6, along=None,
-           aim=None, quat=None, rot_weight: float = 0.0):
-    """Move ``site`` to ``target_pos`` (position only): the IK solution's joint targets,
-    interpolated over ``seconds``, then a few corrections of the commanded hand target by the
-    remaining error (as an operator closes the loop by eye: the arms' PD joints sag under
-    gravity). ``along``: a unit direction in which the error is not corrected (pushing into a
-    contact); ``aim``: the first commanded target (default: the target). Returns the last aim."""
-    target_pos = np.asarray(target_pos, np.float64)
-    aim = target_pos.copy() if aim is None else np.asarray(aim, np.float64)
-    sol = None
+def _site_quat(rec: Recorder, site: str) -> np.ndarray:
+    return mats_to_quat(rec.env.sim.d.site_xmat.numpy()[0][rec.env.robot.site_id(site)][None])[0].astype(np.float64)
+
+
+def _reach_all(rec: Recorder, ik, targets: dict, seconds: float, corrections: int = 6, along=None, aims=None,
+               quats=None, rot_weight: float = 0.0, fix_rot: bool = False, hold: float = 0.5):
+    """Move every site of ``targets`` ({site: position}) there at once: the IK solution's joint
+    targets, interpolated over ``seconds``, then up to ``corrections`` corrections of the
+    commanded hand targets by the remaining error (as an operator closes the loop by eye: the
+    arms' PD joints sag under gravity and give under contact). ``quats`` ({site: wxyz}, default
+    identity) are the hand orientations, weighted by ``rot_weight`` in the IK; with ``fix_rot``
+    the commanded orientation is corrected too, until every hand is within 1.5 degrees.
+    ``along`` ({site: unit vector}): a direction in which the error is not corrected (pushing
+    into a contact); ``aims`` ({site: position}, {site: wxyz}): the first commanded targets
+    (default: the targets). Returns the last commanded (positions, orientations)."""
+    sites = list(targets)
+    goal_q = {k: np.asarray(quats[k] if quats and quats.get(k) is not None else (1.0, 0.0, 0.0, 0.0), np.float64)
+              for k in sites}
+    pos = {k: np.asarray(targets[k], np.float64) for k in sites}
+    aim_p = {k: (pos[k] if aims is None else np.asarray(aims[0][k], np.float64)).copy() for k in sites}
+    aim_q = {k: (goal_q[k] if aims is None or aims[1] is None else np.asarray(aims[1][k], np.float64)).copy()
+             for k in sites}
     for k in range(corrections + 1):
         q = rec.qpos()[None, : rec.env.robot.nq].astype(np.float64)
         q[0, rec.upper_qadr] = rec.upper  # solve from the commanded posture
-        pose = np.r_[aim, quat if quat is not None else (1.0, 0.0, 0.0, 0.0)][None]
-        sol = ik.solve(q, {site: {"pose": pose, "rot_weight": rot_weight}}, free=("arms", "waist"))
+        sol = ik.solve(q, {s: {"pose": np.r_[aim_p[s], aim_q[s]][None], "rot_weight": rot_weight} for s in sites},
+                       free=("arms", "waist"))
         goal = sol.q[0, rec.upper_qadr]
         start = rec.upper.copy()
         n = max(1, int((seconds if k == 0 else 0.5) * CONTROL_HZ))
         for i in range(1, n + 1):
             a = 0.5 - 0.5 * np.cos(np.pi * i / n)
             rec.step(upper=start + a * (goal - start))
-        for _ in range(int(0.5 * CONTROL_HZ)):  # let the arm settle before judging the error
+        for _ in range(int(hold * CONTROL_HZ)):  # let the arms settle before judging the error
             rec.step()
-        err = target_pos - rec.site_pos(site)
-        if along is not None:
-            err = err - np.dot(err, along) * along
-        if np.linalg.norm(err) < 0.005:
+        err, fix = {}, {}
+        for s in sites:
+            err[s] = pos[s] - rec.site_pos(s)
+            if along is not None and s in along:
+                err[s] = err[s] - np.dot(err[s], along[s]) * along[s]
+            fix[s] = quat_mul(torch.as_tensor(goal_q[s]), quat_conj(torch.as_tensor(_site_quat(rec, s))))
+        rot_ok = (not fix_rot) or all(2.0 * np.arccos(min(1.0, abs(float(f[0])))) < np.radians(1.5)
+                                      for f in fix.values())
+        if rot_ok and all(np.linalg.norm(e) < 0.005 for e in err.values()):
             break
-        aim = aim + err
-    return aim
+        for s in sites:
+            aim_p[s] = aim_p[s] + err[s]
+            if fix_rot:
+                aim_q[s] = quat_mul(fix[s], torch.as_tensor(aim_q[s])).numpy()
+                aim_q[s] /= np.linalg.norm(aim_q[s])
+    return aim_p, aim_q
+
+
+def _reach(rec: Recorder, ik, site: str, target_pos, seconds: float, corrections: int = 6, along=None,
+           aim=None, quat=None, rot_weight: float = 0.0):
+    """:func:`_reach_all` for one hand, position corrected only. Returns the last aim."""
+    aims = None if aim is None else ({site: aim}, None)
+    p, _ = _reach_all(rec, ik, {site: target_pos}, seconds, corrections, None if along is None else {site: along},
+                      aims, {site: quat}, rot_weight)
+    return p[site]
 
 
 def script_push_button(rec: Recorder) -> Demo:
@@ -379,11 +409,187 @@ def script_drill_lift_obstacle(rec: Recorder) -> Demo:
     return rec.demo([{"name": "grasp", "eef": "right_hand", "frame": "drill", "start": t0, "end": rec.t}])
 
 
+_PALM_M = PALM_HALF_M[1]  # site to palm face (the hand's half width there)
+_SQUEEZE_M = 0.05  # how far inside the box faces the palms are commanded (the squeeze force)
+
+
+def _box_sides(rec: Recorder):
+    """The box's size, centre, heading and unit axes (forward, left) now."""
+    from hmg_warp.props import DIMS
+
+    size = DIMS[rec.env.placements["box"].prop]["size"]
+    box = rec.env.object_pos("box")[0].numpy().astype(np.float64)
+    yaw = _yaw_of(rec.env.object_quat("box")[0].numpy())
+    c, s = np.cos(yaw), np.sin(yaw)
+    return size, box + np.array([0.0, 0.0, size[2] / 2]), yaw, np.array([c, s, 0.0]), np.array([-s, c, 0.0])
+
+
+def _yaw_of(q) -> float:
+    from hmg_warp.poses import yaw_of
+
+    return float(yaw_of(torch.as_tensor(q, dtype=torch.float64)[None])[0])
+
+
+def _grasp_box(rec: Recorder, ik, height: float = STAND_HEIGHT_M, stand_back: float = 0.32, pitch: float = 0.0,
+               grip_below_top: float | None = None):
+    """Both hands closed, raised to table height and wide; walk up to the box (``stand_back`` behind its
+    centre, facing its heading); lower the pelvis to ``height``; bring the palms flat against
+    its side faces from 5 cm outside, the hands pitched ``pitch`` down (fingers forward and down,
+    the palms still parallel to the sides), the palm centres over the box's centre of mass (so
+    the squeeze does not pivot it) at mid height or ``grip_below_top`` below its top; squeeze
+    3 cm in, the operator correcting the hands' orientation as they give. Returns (site
+    targets, last commands, hand orientations, segment start)."""
+    base = rec.base_pose()
+    rec.hands = np.zeros(2)  # closed: the palms press, the fingers stay inside their width
+    level = {"left_hand": yaw_quat(base[2]), "right_hand": yaw_quat(base[2])}
+    # (at table height, wide of the box and behind its near face, so the robot walks up clear)
+    _reach_all(rec, ik, {"left_hand": _to_world(base, (0.12, 0.33, 0.9)),
+                         "right_hand": _to_world(base, (0.12, -0.33, 0.9))}, 1.0, 1, quats=level, rot_weight=1.0)
+    size, mid, yaw, fwd, left = _box_sides(rec)
+    _walk_to(rec, np.r_[(mid - stand_back * fwd)[:2], yaw], max_s=15.0)
+    if height != STAND_HEIGHT_M:
+        _change_height(rec, height)
+    t0 = rec.t
+    size, mid, yaw, fwd, left = _box_sides(rec)
+    q = quat_mul(torch.as_tensor(yaw_quat(yaw)),
+                 torch.tensor([np.cos(pitch / 2), 0.0, np.sin(pitch / 2), 0.0], dtype=torch.float64)).numpy()
+    quats = {"left_hand": q, "right_hand": q}
+    x_hand = np.cos(pitch) * fwd - np.array([0.0, 0.0, np.sin(pitch)])
+    grip = mid if grip_below_top is None else mid + np.array([0.0, 0.0, size[2] / 2 - grip_below_top])
+    side = {"left_hand": left, "right_hand": -left}
+    # The site is at the fingers, 6 cm ahead of the palm's centre along the hand.
+    face = {k: grip + 0.06 * x_hand + (size[1] / 2 + _PALM_M) * side[k] for k in side}
+    gap = 0.05
+    aim_p, aim_q = _reach_all(rec, ik, {k: face[k] + gap * side[k] for k in side}, 1.5, quats=quats, rot_weight=1.0,
+                              fix_rot=True)
+    aims = ({k: aim_p[k] - (gap + _SQUEEZE_M) * side[k] for k in side}, aim_q)
+    aims = _reach_all(rec, ik, face, 1.0, 2, along={k: left for k in side}, aims=aims, quats=quats, rot_weight=1.0,
+                      fix_rot=True)
+    return face, aims, quats, t0
+
+
+def _move_box(rec: Recorder, ik, face, aims, quats, delta, seconds: float, corrections: int = 1):
+    """Carry the squeezed box by ``delta`` (world) with both hands; returns (targets, commands)."""
+    face = {k: face[k] + delta for k in face}
+    aims = ({k: aims[0][k] + delta for k in face}, aims[1])
+    return face, _reach_all(rec, ik, face, seconds, corrections, aims=aims, quats=quats, rot_weight=1.0, fix_rot=True)
+
+
+def _walk_carrying(rec: Recorder, goal_xy_yaw, face, aims, quats, max_s: float = 12.0):
+    """:func:`_walk_to` with the box held: the hand targets (world) ride along with the base.
+    Returns the moved (targets, commands, orientations)."""
+    b0 = rec.base_pose()
+    _walk_to(rec, goal_xy_yaw, max_s, height=float(rec.command[3]))
+    b1 = rec.base_pose()
+    dyaw = b1[2] - b0[2]
+    c, s = np.cos(dyaw), np.sin(dyaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    dq = torch.as_tensor(yaw_quat(dyaw))
+    move = lambda p: rot @ (p - np.r_[b0[:2], 0.0]) + np.r_[b1[:2], 0.0]  # noqa: E731
+    turn = lambda q: quat_mul(dq, torch.as_tensor(q)).numpy()  # noqa: E731
+    return ({k: move(v) for k, v in face.items()}, ({k: move(v) for k, v in aims[0].items()},
+            {k: turn(v) for k, v in aims[1].items()}), {k: turn(v) for k, v in quats.items()})
+
+
+def _change_height(rec: Recorder, height: float, face=None, aims=None):
+    """Command the pelvis to ``height`` and wait until it is there; hand targets (world), if
+    given, ride along. Returns them moved."""
+    z0 = rec.base_pose()[3]
+    for _ in range(int((0.5 + abs(height - z0) / 0.5) * CONTROL_HZ)):
+        rec.step(command=np.array([0.0, 0.0, 0.0, height]))
+    if face is None:
+        return None, None
+    dz = np.array([0.0, 0.0, rec.base_pose()[3] - z0])
+    return {k: v + dz for k, v in face.items()}, ({k: v + dz for k, v in aims[0].items()}, aims[1])
+
+
+def _box_lift(rec: Recorder, up: float, **grasp) -> Demo:
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+
+    ik = WholeBodyIK(rec.env.robot, IKCfg(), device="cpu")
+    face, aims, quats, t0 = _grasp_box(rec, ik, **grasp)
+    z0 = rec.base_pose()[3]
+    face, aims = _change_height(rec, STAND_HEIGHT_M, face, aims)  # stand up with it (crouched grasps)
+    up = up - (rec.base_pose()[3] - z0)
+    face, aims = _move_box(rec, ik, face, aims, quats, np.array([0.0, 0.0, up]), 1.5)  # the rest with the arms
+    for _ in range(int(1.0 * CONTROL_HZ)):
+        rec.step()
+    return rec.demo([{"name": "grasp_left", "eef": "left_hand", "frame": "box", "start": t0, "end": rec.t},
+                     {"name": "grasp_right", "eef": "right_hand", "frame": "box", "start": t0, "end": rec.t}],
+                    concurrency=[("grasp_left", "grasp_right")])
+
+
+def script_box_lift(rec: Recorder) -> Demo:
+    """Walk to the table, squeeze the box between both palms, lift it 22 cm."""
+    return _box_lift(rec, 0.22)
+
+
+def script_box_lift_floor(rec: Recorder) -> Demo:
+    """Walk to the (tall) box on the floor, crouch to 0.45 m, squeeze the top of its sides
+    between both palms, the hands pitched down, stand up with it and lift it 45 cm off the
+    floor."""
+    return _box_lift(rec, 0.45, height=0.45, stand_back=0.28, pitch=0.8, grip_below_top=0.06)
+
+
+def script_box_table_to_shelf(rec: Recorder) -> Demo:
+    """Squeeze the box on the table between both palms (above its centre, so it hangs), lift it
+    10 cm, step back clear of the table, walk sideways to 0.45 m short of the shelf, facing it;
+    lower the box into the opening above the middle board, walk in until it is over the board's
+    centre, set it down 1 cm above the board, open the hands 6 cm and step back out."""
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+    from hmg_warp.props import DIMS
+
+    env = rec.env
+    ik = WholeBodyIK(env.robot, IKCfg(), device="cpu")
+    face, aims, quats, t0 = _grasp_box(rec, ik, stand_back=0.42, grip_below_top=0.05)
+    size, _, _, fwd, _ = _box_sides(rec)
+    face, aims = _move_box(rec, ik, face, aims, quats, np.array([0.0, 0.0, 0.10]), 1.0)
+    pick_end = rec.t
+    base = rec.base_pose()
+    face, aims, quats = _walk_carrying(rec, np.r_[base[:2] - 0.6 * fwd[:2], base[2]], face, aims, quats)
+    # The base goal: facing the shelf, the box's centre over the shelf's centre (the box keeps
+    # its place ahead of the base).
+    sh = env.layout["shelf"][0]
+    base, box = rec.base_pose(), _box_sides(rec)[1]
+    c, s_ = np.cos(base[2]), np.sin(base[2])
+    rel = box[:2] - base[:2]
+    ahead = np.array([c * rel[0] + s_ * rel[1], -s_ * rel[0] + c * rel[1]])  # in the base frame
+    c, s_ = np.cos(sh[3]), np.sin(sh[3])
+    sfwd = np.array([c, s_])
+    goal = np.r_[sh[:2] - np.array([c * ahead[0] - s_ * ahead[1], s_ * ahead[0] + c * ahead[1]]), sh[3]]
+    face, aims, quats = _walk_carrying(rec, np.r_[goal[:2] - 0.45 * sfwd, sh[3]], face, aims, quats, max_s=15.0)
+    t_place = rec.t
+    d = DIMS["shelf"]
+    board = d["boards"][1] + d["board_t"]
+    lower = lambda above: np.array([0.0, 0.0, board + above + size[2] / 2 - _box_sides(rec)[1][2]])  # noqa: E731
+    face, aims = _move_box(rec, ik, face, aims, quats, lower(0.07), 1.0)  # below the top board
+    face, aims, quats = _walk_carrying(rec, goal, face, aims, quats)
+    face, aims = _move_box(rec, ik, face, aims, quats, lower(0.01), 1.0)
+    left = _box_sides(rec)[4]
+    side = {"left_hand": left, "right_hand": -left}
+    _reach_all(rec, ik, {k: face[k] + 0.06 * side[k] for k in face}, 0.8, 0,
+               aims=({k: aims[0][k] + (_SQUEEZE_M + 0.06) * side[k] for k in face}, aims[1]), quats=quats,
+               rot_weight=1.0)
+    base = rec.base_pose()
+    _walk_to(rec, np.r_[base[:2] - 0.4 * sfwd, base[2]])
+    for _ in range(int(1.0 * CONTROL_HZ)):
+        rec.step()
+    return rec.demo([{"name": "pick_left", "eef": "left_hand", "frame": "box", "start": t0, "end": pick_end},
+                     {"name": "pick_right", "eef": "right_hand", "frame": "box", "start": t0, "end": pick_end},
+                     {"name": "place_left", "eef": "left_hand", "frame": "shelf", "start": t_place, "end": rec.t},
+                     {"name": "place_right", "eef": "right_hand", "frame": "shelf", "start": t_place, "end": rec.t}],
+                    precedence=[(a, b) for a in ("pick_left", "pick_right") for b in ("place_left", "place_right")],
+                    concurrency=[("pick_left", "pick_right"), ("place_left", "place_right")])
+
+
 SCRIPTS = {("push_button", "floating"): script_push_button,
            ("push_shelf_forward", "floating"): script_push_shelf_forward,
            ("drill_lift", "floating"): script_drill_lift,
            ("drill_pnp", "floating"): script_drill_pnp,
-           ("drill_lift_obstacle", "floating"): script_drill_lift_obstacle}
+           ("drill_lift_obstacle", "floating"): script_drill_lift_obstacle,
+           ("box_lift", "floating"): script_box_lift,
+           ("box_lift_floor", "floating"): script_box_lift_floor,
+           ("box_table_to_shelf", "floating"): script_box_table_to_shelf}
 
 
 def record(task: str, embodiment: str = "floating", seed: int = 0) -> Demo:

@@ -193,7 +193,7 @@ def test_legged_runs_use_the_floating_source_demo():
     (["--num-envs", "0"], "--num-envs 0"),
     (["--base-step-m", "0"], "--base-step-m 0"),
     (["--embodiment", "legged", "--leg-policy", "/no/policy.pt"], "--leg-policy"),
-    (["--task", "box_lift"], "no shipped floating source demo"),
+    (["--task", "pick_drill_from_holder"], "no shipped floating source demo"),
 ])
 def test_cli_bad_input_exits_nonzero(args, match, capsys):
     from hmg_warp.generate import main
