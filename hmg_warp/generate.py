@@ -23,9 +23,11 @@ Per batch of environments (all in lockstep, each with its own freshly sampled la
 
 ``--method dexmimicgen_plus`` is the paper's baseline: IK without collisions with the torso and
 arms free, a straight line to the base goal, linear joint interpolation to the IK solution, no
-planning. a_t[e] are the source's achieved hand poses; joint targets go through the
-gravity-compensating :class:`~hmg_warp.control.UpperBodyController`, and the tracker adds a small
-integral correction on the measured hand position error. This version drives the floating
+planning. a_t[e] are the source's commanded hand poses (the forward kinematics of its upper-body
+joint targets, MimicGen's actions: a squeezing palm was commanded inside the box); joint targets
+go through the gravity-compensating :class:`~hmg_warp.control.UpperBodyController`, and the
+tracker adds a small integral correction on the error from the source's achieved hand path
+(except along a push the source made into a contact). This version drives the floating
 embodiment (the legged one needs the trained leg policy of issue 3). Nothing loops over
 environments in Python; every episode is recorded on the device and copied to the host once,
 when its batch ends.
@@ -205,9 +207,32 @@ class _Sources:
         self.hands = stack(lambda d: d.hands)
         self.base_command = stack(lambda d: d.base_command)
         self.eef = {e: stack(lambda d, e=e: d.eef[e]) for e in first.eef}
+        self.joint_pos = stack(lambda d: d.joint_pos)
         self.objects = {f: stack(lambda d, f=f: d.objects[f]) for f in first.objects}
         self.span = {s["name"]: np.array([[int(x["start"]), int(x["end"])] for _, d in demos
                                           for x in d.skills if x["name"] == s["name"]]) for s in first.skills}
+
+    def commanded_eef(self, robot, upper_qadr: np.ndarray, device) -> dict[str, np.ndarray]:
+        """The hand poses the source commanded (the operator's targets, MimicGen's actions) per
+        frame: the achieved pose moved by the difference between the forward kinematics of the
+        commanded and of the measured upper-body joints (both at the same stand, so the base
+        cancels). They differ from the achieved ones where the PD arms sag, and where a hand
+        pushes into a contact: a squeezing palm was commanded 5 cm inside the box."""
+        from hmg_warp.kinematics import fk_sites
+
+        D, T = self.upper_body.shape[:2]
+        q = np.tile(robot.stand_qpos(), (2, D * T, 1))
+        q[0][:, upper_qadr] = self.joint_pos.reshape(D * T, -1)
+        q[1][:, upper_qadr] = self.upper_body.reshape(D * T, -1)
+        pos, quat = fk_sites(robot, q.reshape(2 * D * T, -1), device=device)
+        f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+        out = {}
+        for e in self.eef:
+            sid = robot.site_id(e)
+            fk = f32(np.concatenate([pos[:, sid], quat[:, sid]], 1)).reshape(2, D * T, 7)
+            rel = compose_poses(invert_poses(fk[0]), fk[1])  # commanded in the measured hand's frame
+            out[e] = compose_poses(f32(self.eef[e]).reshape(D * T, 7), rel).reshape(D, T, 7).numpy()
+        return out
 
     def layer_span(self, names: list[str], pick: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per env: the (start, end) frames of the layer of skills ``names`` in its demo."""
@@ -289,11 +314,15 @@ class Generator:
         self.ik = WholeBodyIK(r, IKCfg(), device=self.wdev, collision=self.col)
         self.sphere_bodies = [r.model.body(int(b)).name for b in np.unique(self.col.sphere_body_np)]
         self.upper_qadr, self.upper_qadr_t = self.obs.upper_qadr, self.obs.upper_qadr_t
+        self.eef_cmd = self.sources.commanded_eef(r, self.upper_qadr, self.wdev)
         self.layers = self._layers()
         m = env.mjm
         self.movable = {p.name for p in env.task.placements if m.body_jntnum[m.body(p.name).id] > 0}
         self._prop_spheres: dict = {}
         self.track_groups = cfg.track_groups or tuple(env.task.params.get("track_groups", ("arms",)))
+        # How much the tracking IK weighs the hand's orientation (1 rad^2 against 1 m^2): the box
+        # squeezes hold the palms flat on its sides, as the operator did.
+        self.track_rot_weight = float(env.task.params.get("track_rot_weight", self.ik.cfg.rot_weight))
 
     # -- source demo ------------------------------------------------------------------------
     def _layers(self):
@@ -501,14 +530,20 @@ class Generator:
                 rec.step(upper, hands, hold)
                 self._apply(upper, hands, hold)
             # 3. arm motion to the first targets.
-            targets_all = {e: transform_poses(now[frame_of[e]], then[frame_of[e]],
-                                              f32(S.segment(S.eef[e], pick, start, end, Lmax))) for e in eefs}
+            # The source's commanded hand poses (what IK turns into joint targets) and achieved ones
+            # (what the hands are to reach), both moved with the skill's object.
+            def moved(paths, e):
+                return transform_poses(now[frame_of[e]], then[frame_of[e]], f32(S.segment(paths[e], pick, start, end,
+                                                                                           Lmax)))
+            targets_all = {e: moved(self.eef_cmd, e) for e in eefs}
+            achieved = {e: moved(S.eef, e) for e in eefs}
             if hmg:
                 for e in eefs:
                     held = carried.get(last_frame.get(e))
                     if held is not None and last_frame[e] != frame_of[e]:
-                        targets_all[e] = self._regrasp(targets_all[e], e, last_frame[e], torch.as_tensor(held),
-                                                       pick, start)
+                        held = torch.as_tensor(held)
+                        targets_all[e] = self._regrasp(targets_all[e], e, last_frame[e], held, pick, start)
+                        achieved[e] = self._regrasp(achieved[e], e, last_frame[e], held, pick, start)
             q_cmd = env.qpos[:, : env.robot.nq].clone()
             q_cmd[:, self.upper_qadr_t] = upper
             q_np = q_cmd.cpu().numpy()
@@ -543,14 +578,23 @@ class Generator:
             site_xpos = wp.to_torch(env.sim.d.site_xpos)
             seg0 = rec.T
             for t in range(Lmax):
-                # Track the achieved source hand path; an integral term on the position error
-                # makes up for the PD arms' sag (what the operator did by eye).
+                # Track the source's commanded hand path; an integral term on the error from its
+                # achieved path makes up for what differs here (a heavier sag, a grasp that sits
+                # otherwise), as the operator did by eye.
+                # Where the source pushed into a contact (its command 2 cm or more from where the
+                # hand got: a squeeze, a press), the error along the push is the contact's doing
+                # and is left alone, as the operator left it.
                 tg = {}
                 for e in eefs:
                     want = targets_all[e][:, t]
-                    err = want[:, :3] - site_xpos[:, sites[e]]
+                    err = achieved[e][:, t, :3] - site_xpos[:, sites[e]]
+                    push = want[:, :3] - achieved[e][:, t, :3]
+                    n = push.norm(dim=1, keepdim=True)
+                    u = torch.where(n >= 0.02, push / n.clamp(min=1e-9), torch.zeros_like(push))
+                    err = err - (err * u).sum(1, keepdim=True) * u
                     corr[e] = (corr[e] + cfg.correction_gain * err).clamp(-cfg.correction_max_m, cfg.correction_max_m)
-                    tg[e] = torch.cat([want[:, :3] + corr[e], want[:, 3:]], 1).contiguous()
+                    tg[e] = {"pose": torch.cat([want[:, :3] + corr[e], want[:, 3:]], 1).contiguous(),
+                             "rot_weight": self.track_rot_weight}
                 with clock("ik"):
                     q_track, _, _ = self.ik.track(q_track.contiguous(), tg, free=free)
                 upper = q_track[:, self.upper_qadr_t]

@@ -430,7 +430,7 @@ def _yaw_of(q) -> float:
     return float(yaw_of(torch.as_tensor(q, dtype=torch.float64)[None])[0])
 
 
-def _grasp_box(rec: Recorder, ik, height: float = STAND_HEIGHT_M, stand_back: float = 0.32, pitch: float = 0.0,
+def _grasp_box(rec: Recorder, ik, height: float = STAND_HEIGHT_M, stand_back: float = 0.35, pitch: float = 0.0,
                grip_below_top: float | None = None):
     """Both hands closed, raised to table height and wide; walk up to the box (``stand_back`` behind its
     centre, facing its heading); lower the pelvis to ``height``; bring the palms flat against

@@ -119,11 +119,12 @@ def _box_in_shelf(env):
 
 _LIFT = 0.15  # target lift above the support [m]
 _LEAN = {"track_groups": ("arms", "waist")}  # the generator's skill IK may lean (as the teleoperator's does)
+_SQUEEZE = {**_LEAN, "track_rot_weight": 1.0}  # ... and holds the palms flat on the box's sides
 TASKS: dict[str, TaskDef] = {t.name: t for t in (
     TaskDef("box_lift_floor",
             (Placement("box", "crate", (1.5, 0.0, 0.0), (0.2, 0.2, 0.3)),),
             (Skill("grasp_left", "left_hand", "box"), Skill("grasp_right", "right_hand", "box")),
-            concurrency=(("grasp_left", "grasp_right"),), success=_lifted("box", 0.35), params=_LEAN),
+            concurrency=(("grasp_left", "grasp_right"),), success=_lifted("box", 0.35), params=_SQUEEZE),
     TaskDef("push_button",
             (Placement("button_panel", "button_panel", (2.0, 0.0, 0.0), (0.2, 0.3, 0.3)),),
             (Skill("press", "right_hand", "button_panel"),), success=_button_pressed),
@@ -131,7 +132,7 @@ TASKS: dict[str, TaskDef] = {t.name: t for t in (
             (Placement("table", "table", (1.8, 0.0, 0.0), (0.2, 0.2, 0.2)),
              Placement("box", "box", (-0.25, 0.0, 0.0), (0.05, 0.1, 0.3), on="table")),
             (Skill("grasp_left", "left_hand", "box"), Skill("grasp_right", "right_hand", "box")),
-            concurrency=(("grasp_left", "grasp_right"),), success=_lifted("box", _LIFT), params=_LEAN),
+            concurrency=(("grasp_left", "grasp_right"),), success=_lifted("box", _LIFT), params=_SQUEEZE),
     TaskDef("push_shelf_forward",
             (Placement("cart", "cart", (1.2, 0.0, 0.0), (0.1, 0.2, 0.2)),),
             (Skill("push_left", "left_hand", "cart"), Skill("push_right", "right_hand", "cart")),
@@ -156,7 +157,7 @@ TASKS: dict[str, TaskDef] = {t.name: t for t in (
             precedence=(("pick_left", "place_left"), ("pick_left", "place_right"),
                         ("pick_right", "place_left"), ("pick_right", "place_right")),
             concurrency=(("pick_left", "pick_right"), ("place_left", "place_right")), success=_box_in_shelf,
-            params=_LEAN),
+            params=_SQUEEZE),
     TaskDef("pick_drill_from_holder",
             (Placement("table", "table", (1.8, 0.0, 0.0), (0.2, 0.2, 0.2)),
              Placement("holder", "holder", (-0.32, 0.0, 0.0), (0.05, 0.15, 0.3), on="table"),

@@ -173,6 +173,49 @@ def test_a_held_drill_goes_where_the_source_put_its_own():
     assert (out[0, :, :3] - src[0, :, :3]).norm(dim=-1).max() > 0.01  # the tilt moved the hand
 
 
+def test_commanded_hand_poses_are_the_fk_of_the_commanded_joints():
+    """The source's commanded hand poses (from its upper-body joint targets) against plain
+    MuJoCo FK of those targets at the recorded base; during box_lift's squeeze they sit inside
+    the box's side faces, where the achieved palms could not go."""
+    from hmg_warp.demos import load
+    from hmg_warp.generate import _Sources
+    from hmg_warp.observe import StateReader
+    from hmg_warp.poses import quat_rotate_inv
+    from hmg_warp.robot import G1
+    import hmg_warp.tasks as tasks
+
+    d = load("demos/box_lift_floating.hdf5")[0]
+    robot = G1("floating")
+    env = tasks.make("box_lift", 1, "cpu", "floating", robot=robot)
+    qadr = StateReader(env).upper_qadr
+    cmd = _Sources([("box_lift", d)]).commanded_eef(robot, qadr, "cpu")
+    m = robot.model
+    data = mujoco.MjData(m)
+    frames = np.linspace(0, d.num_samples - 1, 12).astype(int)
+    errs = []
+    for t in frames:
+        q = robot.stand_qpos().copy()
+        q[qadr] = d.upper_body[t]
+        for name, v in zip(("base_x", "base_y", "base_yaw", "base_z"), d.base_pose[t]):
+            q[m.joint(name).qposadr[0]] = v
+        data.qpos[:] = q
+        mujoco.mj_kinematics(m, data)
+        for e in ("left_hand", "right_hand"):
+            want = np.r_[data.site(e).xpos, mats_to_quat(data.site(e).xmat.reshape(1, 9))[0]]
+            got = cmd[e][0, t]
+            errs.append((np.linalg.norm(got[:3] - want[:3]), 1 - abs(float(np.dot(got[3:], want[3:])))))
+    # (the recorded hand poses lag the recorded joints and base by one 5 ms physics step, in
+    # which the walking base moves 2 mm: MuJoCo's positions come from the step's start)
+    pos_err, rot_err = np.max(errs, 0)
+    assert pos_err < 3e-3 and rot_err < 1e-5
+    sk = d.skills[0]
+    t = (sk["start"] + sk["end"]) // 2  # mid squeeze
+    box = torch.as_tensor(d.objects["box"][t:t + 1], dtype=torch.float32)
+    local = lambda p: quat_rotate_inv(box[:, 3:], torch.as_tensor(p[None, :3], dtype=torch.float32) - box[:, :3])[0]  # noqa: E731
+    for e in ("left_hand", "right_hand"):
+        assert abs(float(local(cmd[e][0, t])[1])) < abs(float(local(d.eef[e][t])[1])) - 0.03
+
+
 def test_dexmimicgen_plus_baseline_runs(tmp_path):
     rep = generate(GenerateCfg(task="push_button", num_envs=2, num_demos=2, max_attempts=2, device="cpu",
                                out=str(tmp_path / "b"), method="dexmimicgen_plus", progress=False))["push_button"]
