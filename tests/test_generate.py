@@ -111,6 +111,22 @@ def test_generate_drill_lift_grasps_and_lifts(tmp_path):
     assert replay(demo)
 
 
+def test_generate_box_lift_squeezes_and_lifts(tmp_path):
+    """box_lift (the issue's floating-base run, 4 envs): both palms squeeze the box where the
+    source commanded them (inside its faces) and lift it; the written episode replays to
+    success."""
+    from hmg_warp.demos import load
+    from hmg_warp.teleop import replay
+
+    out = tmp_path / "box"
+    rep = generate(GenerateCfg(task="box_lift", num_envs=4, num_demos=1, max_attempts=4, device="cpu",
+                               out=str(out), format="hdf5", progress=False))["box_lift"]
+    assert rep["written"] == 1, rep
+    demo = load(out / "demos.hdf5")[0]
+    assert demo.objects["box"][-1, 2] - demo.objects["box"][0, 2] > 0.15
+    assert replay(demo)
+
+
 def test_a_held_drill_rides_on_the_hand_and_leaves_the_world():
     """drill_pnp's place layer: the right hand's last skill grasped the drill; where that hand
     is closed (env 0) the drill's spheres ride on the hand and the drill leaves that env's world,
