@@ -95,35 +95,22 @@ def test_generate_push_button_on_cpu(tmp_path):
     assert np.abs(env0 - env1).max() > 1e-4
 
 
-def test_generate_drill_lift_grasps_and_lifts(tmp_path):
+@pytest.mark.parametrize("task, obj, envs", [("drill_lift", "drill", 2), ("box_lift", "box", 4)])
+def test_generate_grasps_and_lifts(task, obj, envs, tmp_path):
     """drill_lift from its source demo (raise the open hand, walk, grasp the handle, lift): the
     generator takes the source's walking posture before it walks, plans around the table from
-    there, leans with the waist to reach, and the written episode replays to a lift."""
+    there, leans with the waist to reach. box_lift (the issue's floating-base run, 4 envs): both
+    palms squeeze the box where the source commanded them (inside its faces) and lift it. The
+    written episode replays to a lift."""
     from hmg_warp.demos import load
     from hmg_warp.teleop import replay
 
-    out = tmp_path / "drill"
-    rep = generate(GenerateCfg(task="drill_lift", num_envs=2, num_demos=1, max_attempts=2, device="cpu",
-                               out=str(out), format="hdf5", progress=False))["drill_lift"]
+    out = tmp_path / task
+    rep = generate(GenerateCfg(task=task, num_envs=envs, num_demos=1, max_attempts=envs, device="cpu",
+                               out=str(out), format="hdf5", progress=False))[task]
     assert rep["written"] == 1, rep
     demo = load(out / "demos.hdf5")[0]
-    assert demo.objects["drill"][-1, 2] - demo.objects["drill"][0, 2] > 0.15
-    assert replay(demo)
-
-
-def test_generate_box_lift_squeezes_and_lifts(tmp_path):
-    """box_lift (the issue's floating-base run, 4 envs): both palms squeeze the box where the
-    source commanded them (inside its faces) and lift it; the written episode replays to
-    success."""
-    from hmg_warp.demos import load
-    from hmg_warp.teleop import replay
-
-    out = tmp_path / "box"
-    rep = generate(GenerateCfg(task="box_lift", num_envs=4, num_demos=1, max_attempts=4, device="cpu",
-                               out=str(out), format="hdf5", progress=False))["box_lift"]
-    assert rep["written"] == 1, rep
-    demo = load(out / "demos.hdf5")[0]
-    assert demo.objects["box"][-1, 2] - demo.objects["box"][0, 2] > 0.15
+    assert demo.objects[obj][-1, 2] - demo.objects[obj][0, 2] > 0.15
     assert replay(demo)
 
 
