@@ -34,7 +34,7 @@ DIMS = {
              "mass": 8.0, "caster_friction": 0.02},
     "button_panel": {"panel": (0.05, 0.4, 0.5), "panel_z": 1.0, "post": 0.06, "button_r": 0.03,
                      "button_len": 0.03, "travel": 0.02, "spring_n_m": 300.0, "button_mass": 0.05},
-    "holder": {"base": (0.18, 0.14, 0.03), "wall_h": 0.09, "wall_t": 0.02, "gap": (0.082, 0.066)},
+    "holder": {"base": (0.18, 0.14, 0.03), "wall_h": 0.07, "wall_t": 0.02, "gap": (0.092, 0.08)},
 }
 PROPS = tuple(DIMS)
 

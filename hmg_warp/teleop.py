@@ -9,8 +9,8 @@ records joint state, end-effector and object poses and the actions; the skill se
 comes from the script's phases. :func:`replay` runs recorded actions open-loop from the
 recorded initial state and returns the task's success (the check every shipped demo passes).
 
-Scripts exist for the floating embodiment of every task but ``pick_drill_from_holder`` (see
-:data:`SCRIPTS`); the legged embodiment (through the leg policy) is still to come.
+Scripts exist for the floating embodiment of every task (see :data:`SCRIPTS`); the legged
+embodiment (through the leg policy) is still to come.
 """
 
 from __future__ import annotations
@@ -385,6 +385,24 @@ def script_drill_pnp(rec: Recorder) -> Demo:
                     precedence=[("grasp", "place")])
 
 
+def script_pick_drill_from_holder(rec: Recorder) -> Demo:
+    """Grasp the drill standing in its holder as in drill_lift, draw it straight up out of the
+    walls (slowly, so it does not catch on them), then lift it clear."""
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+    from hmg_warp.props import DIMS
+
+    heading = rec.env.layout["table"][0][3]
+    ik = WholeBodyIK(rec.env.robot, IKCfg(), device="cpu")
+    handle, aim, quat, t0 = _grasp_drill(rec, ik, heading)
+    out = np.array([0.0, 0.0, DIMS["holder"]["wall_h"] + 0.03])
+    aim = _reach(rec, ik, "right_hand", handle + out, 1.5, quat=quat, rot_weight=1.0, aim=aim + out, corrections=3)
+    up = np.array([0.0, 0.0, 0.2])
+    _reach(rec, ik, "right_hand", handle + out + up, 1.2, quat=quat, rot_weight=1.0, aim=aim + up, corrections=2)
+    for _ in range(int(1.0 * CONTROL_HZ)):
+        rec.step()
+    return rec.demo([{"name": "grasp", "eef": "right_hand", "frame": "drill", "start": t0, "end": rec.t}])
+
+
 def script_drill_lift_obstacle(rec: Recorder) -> Demo:
     """drill_lift behind a shelf: raise the open hand, walk past the shelf's right end (the
     raised right arm on the far side of it), then on to the drill as in drill_lift."""
@@ -587,6 +605,7 @@ SCRIPTS = {("push_button", "floating"): script_push_button,
            ("drill_lift", "floating"): script_drill_lift,
            ("drill_pnp", "floating"): script_drill_pnp,
            ("drill_lift_obstacle", "floating"): script_drill_lift_obstacle,
+           ("pick_drill_from_holder", "floating"): script_pick_drill_from_holder,
            ("box_lift", "floating"): script_box_lift,
            ("box_lift_floor", "floating"): script_box_lift_floor,
            ("box_table_to_shelf", "floating"): script_box_table_to_shelf}

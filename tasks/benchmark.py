@@ -160,7 +160,7 @@ TASKS: dict[str, TaskDef] = {t.name: t for t in (
             params=_SQUEEZE),
     TaskDef("pick_drill_from_holder",
             (Placement("table", "table", (1.8, 0.0, 0.0), (0.2, 0.2, 0.2)),
-             Placement("holder", "holder", (-0.32, 0.0, 0.0), (0.05, 0.15, 0.3), on="table"),
+             Placement("holder", "holder", (-0.32, 0.0, math.pi / 2), (0.05, 0.15, 0.3), on="table"),
              Placement("drill", "drill", (0.0, 0.0, 0.0), on="holder")),
             (Skill("grasp", "right_hand", "drill"),),
             success=_lifted("drill", DIMS["holder"]["wall_h"] + _LIFT), params=_LEAN),

@@ -239,7 +239,6 @@ def test_legged_runs_use_the_floating_source_demo():
     (["--num-envs", "0"], "--num-envs 0"),
     (["--base-step-m", "0"], "--base-step-m 0"),
     (["--embodiment", "legged", "--leg-policy", "/no/policy.pt"], "--leg-policy"),
-    (["--task", "pick_drill_from_holder"], "no shipped floating source demo"),
 ])
 def test_cli_bad_input_exits_nonzero(args, match, capsys):
     from hmg_warp.generate import main
@@ -248,6 +247,18 @@ def test_cli_bad_input_exits_nonzero(args, match, capsys):
         main(args + ["--device", "cpu"])
     assert e.value.code == 2
     assert match in capsys.readouterr().err
+
+
+def test_cli_task_without_a_source_demo_names_the_fix(monkeypatch, capsys):
+    import hmg_warp.generate as gen
+
+    ship = {k: v for k, v in gen.shipped().items() if k != "drill_lift_floating"}
+    monkeypatch.setattr(gen, "shipped", lambda: ship)  # every task has a shipped demo now
+    with pytest.raises(SystemExit) as e:
+        gen.main(["--task", "drill_lift", "--device", "cpu"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "no shipped floating source demo" in err and "--demo FILE" in err
 
 
 def test_cli_unwritable_out_and_corrupt_demo(tmp_path, capsys):
