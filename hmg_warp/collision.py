@@ -199,6 +199,7 @@ class SphereCollision:
             excl[k, :S0] = np.isin(spheres.body, list(chain))
         self.slot_side = wp.array(slot_side, dtype=int, device=d)
         self.side_exclude = wp.array(excl, dtype=int, device=d)
+        self.both_hands = wp.zeros((E, 2), dtype=int, device=d)
         self.held_active = False  # held_self_collision runs only while something is held
 
         mask = np.zeros((m.nbody, m.nv), dtype=np.int32)
@@ -222,9 +223,11 @@ class SphereCollision:
         return int(m.site_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{side}_hand")])
 
     def _hand_chain(self, hand: int) -> set:
-        """The hand body, its parent (wrist) and its descendants (fingers)."""
+        """The hand body, the two wrist links above it (up to the forearm, which a box squeezed
+        between the palms lies against) and its descendants (fingers)."""
         m = self.model
-        chain = {hand, int(m.body_parentid[hand])}
+        wrist = int(m.body_parentid[hand])
+        chain = {hand, wrist, int(m.body_parentid[wrist])}
         for b in range(m.nbody):
             x = b
             while x > 0:
@@ -286,7 +289,8 @@ class SphereCollision:
                       outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
-                          inputs=[self.slot_side, self.side_exclude, self.num_robot, eta, g, buf.centers,
+                          inputs=[self.slot_side, self.side_exclude, self.both_hands, self.num_robot, eta, g,
+                                  buf.centers,
                                   self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
@@ -402,12 +406,14 @@ class SphereCollision:
             wp.copy(self.radii, self._radii_saved)
             self._radii_saved = None
 
-    def attach(self, side: str, envs, centers_obj, radii_obj, T_hand_obj):
+    def attach(self, side: str, envs, centers_obj, radii_obj, T_hand_obj, both_hands: bool = False):
         """Attach a held object's spheres to a hand in ``envs``.
 
         centers_obj (N, 3) / radii_obj (N,): the object's sphere model in its own frame (fit once,
         cached: :func:`hmg_warp.spheres.fit_cached`); T_hand_obj (len(envs), 4, 4) or (4, 4): the
-        object's pose in the hand body frame at grasp time.
+        object's pose in the hand body frame at grasp time. ``both_hands``: the object is carried
+        in both hands (a box squeezed between the palms); attach it to one of them, and the other
+        hand's chain does not collide with it either.
         """
         if side not in self.held_range:
             raise ValueError(f"side={side!r}: expected 'left' or 'right'")
@@ -427,6 +433,9 @@ class SphereCollision:
         radii[envs, lo:lo + len(c)] = r
         self.sphere_local.assign(local)
         self.radii.assign(radii)
+        both = self.both_hands.numpy()
+        both[envs, 0 if side == "left" else 1] = int(both_hands)
+        self.both_hands.assign(both)
         self.held_active = True  # a captured graph of launch() must be recaptured now
         if self._radii_saved is not None:  # keep a restore point consistent with the new object
             saved = self._radii_saved.numpy()
@@ -439,6 +448,9 @@ class SphereCollision:
         radii = self.radii.numpy()
         radii[envs, lo:hi] = 0.0
         self.radii.assign(radii)
+        both = self.both_hands.numpy()
+        both[envs, 0 if side == "left" else 1] = 0
+        self.both_hands.assign(both)
         self.held_active = bool((radii[:, self.num_robot:] > 0).any())
 
 

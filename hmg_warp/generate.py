@@ -98,7 +98,13 @@ class GenerateCfg:
     arm_samples: int = 64
     ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
     settle_s: float = 0.5
-    correction_gain: float = 0.05  # per control step, on the hand position error
+    # Integral correction of the tracked hand targets towards the source's achieved path, per
+    # control step (0 = off, the default). With the IK's base where the robot is now, it only
+    # hurts: CPU, 2 envs, batches rng 0 and 1, gain 0 vs 0.05: drill_lift 4/4 vs 2/4, box_lift
+    # 3/4 vs 2/4, box_lift_floor 3/4 vs 0/4 (it winds up while the pelvis rises and shakes the
+    # box loose), push_button, drill_pnp, pick_drill_from_holder 4/4 both, push_shelf_forward 2/4
+    # both, drill_lift_obstacle 3/4 both.
+    correction_gain: float = 0.0
     # Joint groups the IK moves for a skill. Default: the task's ("arms"; "arms", "waist" for the
     # drill grasps, which lean to reach: drill_lift on the CPU, 2 envs, gave 0/2 with the arms
     # alone and 2/2 with the waist; the waist holds the whole torso and saturates its motors when
@@ -361,7 +367,9 @@ class Generator:
     def _hold(self, last_frame: dict, hands: torch.Tensor) -> dict:
         """The props the robot carries into a layer: hand ``e`` holds the movable prop its last
         skill acted on while it stays closed (opening < 1 cm). Their sphere models ride on the
-        hand (collision ``attach``) for this layer's plans; returns {prop: (N,) bool}."""
+        hand (collision ``attach``) for this layer's plans; a prop that both hands hold (a box
+        squeezed between the palms) rides on the left and collides with neither. Returns
+        {prop: (N,) bool}."""
         from scipy.spatial.transform import Rotation
 
         from hmg_warp.spheres import body_collision_mesh, object_spheres
@@ -372,9 +380,10 @@ class Generator:
         closed = (hands < 0.01).cpu().numpy()
         mat = lambda q: Rotation.from_quat(np.asarray(q, np.float64)[:, [1, 2, 3, 0]]).as_matrix()  # noqa: E731
         carried = {}
+        both = closed.all(1) & (last_frame.get("left_hand") == last_frame.get("right_hand"))
         for eef, prop in last_frame.items():
             side = eef.split("_")[0]
-            envs = np.flatnonzero(closed[:, 0 if side == "left" else 1])
+            envs = np.flatnonzero(closed[:, 0 if side == "left" else 1] & ~(both & (side == "right")))
             if prop not in self.movable or side not in ("left", "right") or len(envs) == 0:
                 continue
             if prop not in self._prop_spheres:
@@ -389,7 +398,10 @@ class Generator:
             T = np.tile(np.eye(4), (len(envs), 1, 1))
             T[:, :3, :3] = np.einsum("eji,ejk->eik", R_h, R_o)
             T[:, :3, 3] = np.einsum("eji,ej->ei", R_h, p_o - p_h)
-            self.col.attach(side, envs, sph.centers, sph.radii, T)
+            for two in (False, True):
+                sel = both[envs] == two
+                if sel.any():
+                    self.col.attach(side, envs[sel], sph.centers, sph.radii, T[sel], both_hands=two)
             mask = carried.get(prop, np.zeros(N, bool))
             mask[envs] = True
             carried[prop] = mask
@@ -497,6 +509,10 @@ class Generator:
             base0 = f32(np.stack([b0[:, 0], b0[:, 1], zero, np.cos(b0[:, 2] / 2), zero, zero, np.sin(b0[:, 2] / 2)], 1))
             bg = transform_poses(s_f, s0_f, base0)
             goal = torch.stack([bg[:, 0], bg[:, 1], yaw_of(bg[:, 3:]), f32(b0[:, 3])], 1)
+            # Standing still, the pelvis stays at the height the operator commanded when the skill
+            # began (box_lift_floor crouches to 0.45 m before it grasps), not the standing height.
+            zeros3 = torch.zeros(N, 3, device=dev)
+            hold = torch.cat([zeros3, f32(S.base_command[pick, start, 3:4])], 1)
             with clock("planning"):
                 world = self._world(carried)
                 start_pose = self._base_pose().cpu().numpy()
@@ -566,6 +582,7 @@ class Generator:
             seg_hands = f32(S.segment(S.hands, pick, start, end, Lmax))
             seg_cmd = f32(S.segment(S.base_command, pick, start, end, Lmax))
             active = torch.arange(Lmax, device=dev)[None] < f32(L)[:, None]  # (N, Lmax): inside its segment
+            seg_hold = torch.cat([zeros3, seg_cmd[rows, torch.as_tensor(L - 1, device=dev), 3:4]], 1)
             for k in range(int(np.max(lengths))):
                 upper = traj[rows, torch.clamp(lengths_t - 1, max=k)]
                 rec.step(upper, hands, hold)
@@ -577,6 +594,7 @@ class Generator:
             sites = {e: env.robot.site_id(e) for e in eefs}
             site_xpos = wp.to_torch(env.sim.d.site_xpos)
             seg0 = rec.T
+            self.ik.reset_tracking()
             for t in range(Lmax):
                 # Track the source's commanded hand path; an integral term on the error from its
                 # achieved path makes up for what differs here (a heavier sag, a grasp that sits
@@ -595,15 +613,20 @@ class Generator:
                     corr[e] = (corr[e] + cfg.correction_gain * err).clamp(-cfg.correction_max_m, cfg.correction_max_m)
                     tg[e] = {"pose": torch.cat([want[:, :3] + corr[e], want[:, 3:]], 1).contiguous(),
                              "rot_weight": self.track_rot_weight}
+                # The IK's base (and legs) are where they are now: the pelvis may rise or walk inside
+                # a skill (box_lift_floor stands up with the box); its own joints warm-start.
+                q_in = env.qpos[:, : env.robot.nq].clone()
+                q_in[:, self.upper_qadr_t] = q_track[:, self.upper_qadr_t]
                 with clock("ik"):
-                    q_track, _, _ = self.ik.track(q_track.contiguous(), tg, free=free)
+                    q_track, _, _ = self.ik.track(q_in, tg, free=free)
                 upper = q_track[:, self.upper_qadr_t]
                 hands = seg_hands[:, t]
-                cmd = torch.where(active[:, t, None], seg_cmd[:, t], hold)  # stand once its segment ended
+                cmd = torch.where(active[:, t, None], seg_cmd[:, t], seg_hold)  # stand once its segment ended
                 noisy = (upper + cfg.motion_noise * torch.randn(upper.shape, generator=noise_gen, device=dev)
                          if cfg.motion_noise else upper)
                 rec.step(upper, hands, cmd)
                 self._apply(noisy, hands, cmd)
+            hold = seg_hold
             skills += [{**s, "start": seg0} for s in layer_skills]
             skill_end.update({s["name"]: seg0 + L for s in layer_skills})
             last_frame.update(frame_of)

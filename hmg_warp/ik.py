@@ -369,11 +369,17 @@ class WholeBodyIK:
         with col.shrink_in_collision(q_env, world, touch_bodies):
             return self._solve(q0, targets, free, world, env_np, num_seeds)
 
+    def reset_tracking(self):
+        """Forget the damping that :meth:`track` carries from call to call (a new skill)."""
+        for ws in self.__dict__.get("_workspaces", {}).values():
+            ws.pop("track_lam", None)
+
     def track(self, q, targets: dict, iterations: int = 3, free=("arms", "waist")):
         """The per-step skill-adaptation fast path: from the previous solution ``q`` (B, nq),
         ``iterations`` LM steps on torso and arms towards ``targets`` for every env at once (one
-        seed, no stages, no host sync until the result). Returns (q (B, nq), pos_err, rot_err)
-        in the input's array kind."""
+        seed, no stages, no host sync until the result). Each row's LM damping carries over to
+        the next call of the same shape (:meth:`reset_tracking` starts afresh). Returns (q (B,
+        nq), pos_err, rot_err) in the input's array kind."""
         inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
         B = inc.array.shape[0]
         specs = self._target_specs(targets)
@@ -404,9 +410,17 @@ class WholeBodyIK:
                           free_w, 1, 0, float(self.cfg.lambda0), inc.array, st["row_problem"], st["active"],
                           ws["loco_seed"], 0],
                   outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
+        # Each row's damping carries over from its previous call: a few iterations from a fresh
+        # lambda0 can reject every trial step of a strongly nonlinear target (both palms turned
+        # and moved at once), and the next call would repeat them exactly and never move.
+        lam = ws.get("track_lam")
+        if lam is None:
+            lam = ws["track_lam"] = wp.clone(st["lam"])
+        wp.copy(st["lam"], lam)
         for _ in range(int(iterations)):
             self._evaluate(st, st["x"], inc.array, loco, target_site, tp, tq, wpw, wrw)
             self._step(st, free_w)
+        wp.copy(lam, st["lam"])
         self._evaluate(st, st["best_x"], inc.array, loco, target_site, tp, tq, wpw, wrw)
         # Copies: the buffers are reused by the next call (which may get this result as its q).
         return inc.out(wp.clone(st["qpos"])), inc.out(wp.clone(st["perr"])), inc.out(wp.clone(st["rerr"]))

@@ -123,6 +123,7 @@ def held_self_collision(
     # Model:
     slot_side: wp.array(dtype=int),  # (S,) 0 left slot, 1 right slot, -1 robot sphere
     side_exclude: wp.array2d(dtype=int),  # (2, S): 1 where a robot sphere is on that hand's chain
+    both_hands: wp.array2d(dtype=int),  # (E, 2): 1 where that hand's object is held in both hands
     num_robot: int,
     eta: float,
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
@@ -135,7 +136,8 @@ def held_self_collision(
     cost_out: wp.array(dtype=float),
     grad_c_out: wp.array2d(dtype=wp.vec3),
 ):
-    """Held-object sphere (a slot) against the robot's spheres off the holding hand."""
+    """Held-object sphere (a slot) against the robot's spheres off the holding hand (off both
+    hands for an object carried in both)."""
     b, k = wp.tid()
     i = num_robot + k
     e = row_env[b]
@@ -147,9 +149,10 @@ def held_self_collision(
     dmin = float(1.0e9)
     cost = float(0.0)
     gi = wp.vec3(0.0)
+    both = both_hands[e, side]
     for j in range(num_robot):
         rj = radii[e, j]
-        if side_exclude[side, j] == 0 and rj > 0.0:
+        if side_exclude[side, j] == 0 and (both == 0 or side_exclude[1 - side, j] == 0) and rj > 0.0:
             v = ci - centers[b, j]
             dist = wp.length(v)
             d = dist - ri - rj

@@ -237,6 +237,12 @@ def test_held_object_spheres_move_with_the_hand(g1_floating, g1f_spheres):
     col.attach("right", [1], np.zeros((1, 3)), np.array([0.03]), T_left)
     hit = col.query(np.stack([stand, stand]), row_env=[0, 1]).min_self
     assert hit[1] < 0 < free[1]
+    # ... unless the object is carried in both hands: then the left hand holds it too.
+    col.attach("right", [1], np.zeros((1, 3)), np.array([0.03]), T_left, both_hands=True)
+    both = col.query(np.stack([stand, stand]), row_env=[0, 1]).min_self
+    assert both[1] == pytest.approx(free[1], abs=1e-6)
+    col.attach("right", [1], np.zeros((1, 3)), np.array([0.03]), T_left)  # one hand again: it hits
+    assert col.query(np.stack([stand, stand]), row_env=[0, 1]).min_self[1] < 0
     col.detach("right", [0, 1])
     assert col.query(stand[None], box).min_world[0] > 0 and not col.held_active
 

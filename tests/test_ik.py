@@ -208,7 +208,9 @@ def test_tracking_reuses_buffers_without_aliasing_results(g1_floating, ik_floati
     fb, _, _ = fresh.track(fa.clone(), t0)
     torch.testing.assert_close(a, fa, atol=1e-6, rtol=0)
     torch.testing.assert_close(b, fb, atol=1e-6, rtol=0)
-    # Torch targets (the generator's, on its device) take the device path: the same result.
+    # Torch targets (the generator's, on its device) take the device path: the same result
+    # (from a fresh damping: the solver carries it from call to call).
+    ik_floating.reset_tracking()
     c, _, _ = ik_floating.track(q, {k: torch.as_tensor(v, dtype=torch.float32) for k, v in t1.items()})
     torch.testing.assert_close(c, a_copy, atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="right_hand.*shape"):
