@@ -77,7 +77,10 @@ class GenerateCfg:
     embodiment: Literal["floating", "legged"] = "floating"  # legged: the legs walk by the RL leg policy
     leg_policy: str | None = None  # legged: an exported leg policy (default: the shipped one)
     method: Literal["hmg", "dexmimicgen_plus"] = "hmg"
-    motion_noise: float = 0.01  # rad, sigma of the noise on executed upper-body targets (stored noise-free); 0 = off
+    # rad, sigma of the noise on executed upper-body targets (stored noise-free); 0 = off. Default:
+    # the task's, 0.01 (0.005 on box_lift_floor: at 0.01 the jitter shook the 1.5 kg crate down
+    # the palms' grip below the target height, CPU 2 envs x 2 batches: 1/4, 0.005: 4/4, 0: 4/4).
+    motion_noise: float | None = None
     init_noise: bool = True  # sample the robot's start pose around the nominal one (off: the nominal pose)
     max_attempts: int | None = None  # stop after this many attempts (default: 20 x num-demos, at least one batch)
     resume: bool = False  # continue the dataset in --out up to --num-demos
@@ -141,7 +144,7 @@ class GenerateCfg:
             raise ValueError(f"--num-shards {self.num_shards}: must be >= 1")
         if self.ray_retries < 0:
             raise ValueError(f"--ray-retries {self.ray_retries}: must be >= 0")
-        if self.motion_noise < 0:
+        if self.motion_noise is not None and self.motion_noise < 0:
             raise ValueError(f"--motion-noise {self.motion_noise}: must be >= 0 (0 turns it off)")
         if self.leg_policy is not None and not pathlib.Path(self.leg_policy).is_file():
             raise ValueError(f"--leg-policy {self.leg_policy}: no such file; pass an exported policy.pt "
@@ -329,6 +332,8 @@ class Generator:
         # How much the tracking IK weighs the hand's orientation (1 rad^2 against 1 m^2): the box
         # squeezes hold the palms flat on its sides, as the operator did.
         self.track_rot_weight = float(env.task.params.get("track_rot_weight", self.ik.cfg.rot_weight))
+        self.motion_noise = float(cfg.motion_noise if cfg.motion_noise is not None
+                                  else env.task.params.get("motion_noise", 0.01))
 
     # -- source demo ------------------------------------------------------------------------
     def _layers(self):
@@ -622,8 +627,8 @@ class Generator:
                 upper = q_track[:, self.upper_qadr_t]
                 hands = seg_hands[:, t]
                 cmd = torch.where(active[:, t, None], seg_cmd[:, t], seg_hold)  # stand once its segment ended
-                noisy = (upper + cfg.motion_noise * torch.randn(upper.shape, generator=noise_gen, device=dev)
-                         if cfg.motion_noise else upper)
+                noisy = (upper + self.motion_noise * torch.randn(upper.shape, generator=noise_gen, device=dev)
+                         if self.motion_noise else upper)
                 rec.step(upper, hands, cmd)
                 self._apply(noisy, hands, cmd)
             hold = seg_hold

@@ -124,7 +124,8 @@ TASKS: dict[str, TaskDef] = {t.name: t for t in (
     TaskDef("box_lift_floor",
             (Placement("box", "crate", (1.5, 0.0, 0.0), (0.2, 0.2, 0.3)),),
             (Skill("grasp_left", "left_hand", "box"), Skill("grasp_right", "right_hand", "box")),
-            concurrency=(("grasp_left", "grasp_right"),), success=_lifted("box", 0.35), params=_SQUEEZE),
+            concurrency=(("grasp_left", "grasp_right"),), success=_lifted("box", 0.35),
+            params={**_SQUEEZE, "motion_noise": 0.005}),  # (the crate slips in the palms under more jitter)
     TaskDef("push_button",
             (Placement("button_panel", "button_panel", (2.0, 0.0, 0.0), (0.2, 0.3, 0.3)),),
             (Skill("press", "right_hand", "button_panel"),), success=_button_pressed),

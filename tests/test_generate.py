@@ -95,13 +95,15 @@ def test_generate_push_button_on_cpu(tmp_path):
     assert np.abs(env0 - env1).max() > 1e-4
 
 
-@pytest.mark.parametrize("task, obj, envs", [("drill_lift", "drill", 2), ("box_lift", "box", 4)])
+@pytest.mark.parametrize("task, obj, envs", [("drill_lift", "drill", 2), ("box_lift", "box", 4),
+                                             ("box_lift_floor", "box", 2)])
 def test_generate_grasps_and_lifts(task, obj, envs, tmp_path):
     """drill_lift from its source demo (raise the open hand, walk, grasp the handle, lift): the
     generator takes the source's walking posture before it walks, plans around the table from
     there, leans with the waist to reach. box_lift (the issue's floating-base run, 4 envs): both
-    palms squeeze the box where the source commanded them (inside its faces) and lift it. The
-    written episode replays to a lift."""
+    palms squeeze the box where the source commanded them (inside its faces) and lift it.
+    box_lift_floor: crouched, the robot squeezes the crate and stands up with it (the IK
+    tracks from where the rising pelvis is). The written episode replays to a lift."""
     from hmg_warp.demos import load
     from hmg_warp.teleop import replay
 
@@ -111,6 +113,22 @@ def test_generate_grasps_and_lifts(task, obj, envs, tmp_path):
     assert rep["written"] == 1, rep
     demo = load(out / "demos.hdf5")[0]
     assert demo.objects[obj][-1, 2] - demo.objects[obj][0, 2] > 0.15
+    assert replay(demo)
+
+
+def test_generate_carries_a_box_in_both_hands_to_the_shelf(tmp_path):
+    """box_table_to_shelf: two layers (both picks, then both places); the box squeezed between
+    the palms rides on one hand for the place layer's plans and collides with neither, the hands
+    release it on the board. The written episode replays to the box in the shelf."""
+    from hmg_warp.demos import load
+    from hmg_warp.teleop import replay
+
+    out = tmp_path / "shelf"
+    rep = generate(GenerateCfg(task="box_table_to_shelf", num_envs=2, num_demos=1, max_attempts=2, device="cpu",
+                               out=str(out), format="hdf5", progress=False))["box_table_to_shelf"]
+    assert rep["written"] == 1, rep
+    demo = load(out / "demos.hdf5")[0]
+    assert [s["name"] for s in demo.skills][:2] == ["pick_left", "pick_right"]
     assert replay(demo)
 
 
