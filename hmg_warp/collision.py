@@ -406,14 +406,14 @@ class SphereCollision:
             wp.copy(self.radii, self._radii_saved)
             self._radii_saved = None
 
-    def attach(self, side: str, envs, centers_obj, radii_obj, T_hand_obj, both_hands: bool = False):
+    def attach(self, side: str, envs, centers_obj, radii_obj, T_hand_obj, both_hands=False):
         """Attach a held object's spheres to a hand in ``envs``.
 
         centers_obj (N, 3) / radii_obj (N,): the object's sphere model in its own frame (fit once,
         cached: :func:`hmg_warp.spheres.fit_cached`); T_hand_obj (len(envs), 4, 4) or (4, 4): the
-        object's pose in the hand body frame at grasp time. ``both_hands``: the object is carried
-        in both hands (a box squeezed between the palms); attach it to one of them, and the other
-        hand's chain does not collide with it either.
+        object's pose in the hand body frame at grasp time. ``both_hands`` (bool, or one per env of
+        ``envs``): the object is carried in both hands (a box squeezed between the palms); attach
+        it to one of them, and the other hand's chain does not collide with it either.
         """
         if side not in self.held_range:
             raise ValueError(f"side={side!r}: expected 'left' or 'right'")
@@ -434,7 +434,7 @@ class SphereCollision:
         self.sphere_local.assign(local)
         self.radii.assign(radii)
         both = self.both_hands.numpy()
-        both[envs, 0 if side == "left" else 1] = int(both_hands)
+        both[envs, 0 if side == "left" else 1] = np.broadcast_to(np.asarray(both_hands, np.int32), len(envs))
         self.both_hands.assign(both)
         self.held_active = True  # a captured graph of launch() must be recaptured now
         if self._radii_saved is not None:  # keep a restore point consistent with the new object

@@ -25,9 +25,8 @@ Per batch of environments (all in lockstep, each with its own freshly sampled la
 arms free, a straight line to the base goal, linear joint interpolation to the IK solution, no
 planning. a_t[e] are the source's commanded hand poses (the forward kinematics of its upper-body
 joint targets, MimicGen's actions: a squeezing palm was commanded inside the box); joint targets
-go through the gravity-compensating :class:`~hmg_warp.control.UpperBodyController`, and the
-tracker adds a small integral correction on the error from the source's achieved hand path
-(except along a push the source made into a contact). This version drives the floating
+go through the gravity-compensating :class:`~hmg_warp.control.UpperBodyController`. This
+version drives the floating
 embodiment (the legged one needs the trained leg policy of issue 3). Nothing loops over
 environments in Python; every episode is recorded on the device and copied to the host once,
 when its batch ends.
@@ -101,19 +100,11 @@ class GenerateCfg:
     arm_samples: int = 64
     ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
     settle_s: float = 0.5
-    # Integral correction of the tracked hand targets towards the source's achieved path, per
-    # control step (0 = off, the default). With the IK's base where the robot is now, it only
-    # hurts: CPU, 2 envs, batches rng 0 and 1, gain 0 vs 0.05: drill_lift 4/4 vs 2/4, box_lift
-    # 3/4 vs 2/4, box_lift_floor 3/4 vs 0/4 (it winds up while the pelvis rises and shakes the
-    # box loose), push_button, drill_pnp, pick_drill_from_holder 4/4 both, push_shelf_forward 2/4
-    # both, drill_lift_obstacle 3/4 both.
-    correction_gain: float = 0.0
     # Joint groups the IK moves for a skill. Default: the task's ("arms"; "arms", "waist" for the
     # drill grasps, which lean to reach: drill_lift on the CPU, 2 envs, gave 0/2 with the arms
     # alone and 2/2 with the waist; the waist holds the whole torso and saturates its motors when
     # it leans without need, so it is not on everywhere).
     track_groups: tuple[str, ...] | None = None
-    correction_max_m: float = 0.08
     max_walk_s: float = 15.0
     # Ray (hmg_warp.distributed): shards over a cluster's GPUs, merged into --out at the end.
     ray: bool = False  # run --num-shards shards as Ray tasks (pip install hmg_warp[ray])
@@ -403,10 +394,7 @@ class Generator:
             T = np.tile(np.eye(4), (len(envs), 1, 1))
             T[:, :3, :3] = np.einsum("eji,ejk->eik", R_h, R_o)
             T[:, :3, 3] = np.einsum("eji,ej->ei", R_h, p_o - p_h)
-            for two in (False, True):
-                sel = both[envs] == two
-                if sel.any():
-                    self.col.attach(side, envs[sel], sph.centers, sph.radii, T[sel], both_hands=two)
+            self.col.attach(side, envs, sph.centers, sph.radii, T, both_hands=both[envs])
             mask = carried.get(prop, np.zeros(N, bool))
             mask[envs] = True
             carried[prop] = mask
@@ -551,20 +539,16 @@ class Generator:
                 rec.step(upper, hands, hold)
                 self._apply(upper, hands, hold)
             # 3. arm motion to the first targets.
-            # The source's commanded hand poses (what IK turns into joint targets) and achieved ones
-            # (what the hands are to reach), both moved with the skill's object.
-            def moved(paths, e):
-                return transform_poses(now[frame_of[e]], then[frame_of[e]], f32(S.segment(paths[e], pick, start, end,
-                                                                                           Lmax)))
-            targets_all = {e: moved(self.eef_cmd, e) for e in eefs}
-            achieved = {e: moved(S.eef, e) for e in eefs}
+            # The source's commanded hand poses (what IK turns into joint targets), moved with the
+            # skill's object.
+            targets_all = {e: transform_poses(now[frame_of[e]], then[frame_of[e]],
+                                              f32(S.segment(self.eef_cmd[e], pick, start, end, Lmax))) for e in eefs}
             if hmg:
                 for e in eefs:
                     held = carried.get(last_frame.get(e))
                     if held is not None and last_frame[e] != frame_of[e]:
-                        held = torch.as_tensor(held)
-                        targets_all[e] = self._regrasp(targets_all[e], e, last_frame[e], held, pick, start)
-                        achieved[e] = self._regrasp(achieved[e], e, last_frame[e], held, pick, start)
+                        targets_all[e] = self._regrasp(targets_all[e], e, last_frame[e], torch.as_tensor(held),
+                                                       pick, start)
             q_cmd = env.qpos[:, : env.robot.nq].clone()
             q_cmd[:, self.upper_qadr_t] = upper
             q_np = q_cmd.cpu().numpy()
@@ -595,29 +579,16 @@ class Generator:
             # 4. skill adaptation, step by step.
             q_track = q_cmd.clone()
             q_track[:, self.upper_qadr_t] = upper
-            corr = {e: torch.zeros(N, 3, device=dev) for e in eefs}
-            sites = {e: env.robot.site_id(e) for e in eefs}
-            site_xpos = wp.to_torch(env.sim.d.site_xpos)
             seg0 = rec.T
             self.ik.reset_tracking()
             for t in range(Lmax):
-                # Track the source's commanded hand path; an integral term on the error from its
-                # achieved path makes up for what differs here (a heavier sag, a grasp that sits
-                # otherwise), as the operator did by eye.
-                # Where the source pushed into a contact (its command 2 cm or more from where the
-                # hand got: a squeeze, a press), the error along the push is the contact's doing
-                # and is left alone, as the operator left it.
-                tg = {}
-                for e in eefs:
-                    want = targets_all[e][:, t]
-                    err = achieved[e][:, t, :3] - site_xpos[:, sites[e]]
-                    push = want[:, :3] - achieved[e][:, t, :3]
-                    n = push.norm(dim=1, keepdim=True)
-                    u = torch.where(n >= 0.02, push / n.clamp(min=1e-9), torch.zeros_like(push))
-                    err = err - (err * u).sum(1, keepdim=True) * u
-                    corr[e] = (corr[e] + cfg.correction_gain * err).clamp(-cfg.correction_max_m, cfg.correction_max_m)
-                    tg[e] = {"pose": torch.cat([want[:, :3] + corr[e], want[:, 3:]], 1).contiguous(),
-                             "rot_weight": self.track_rot_weight}
+                # Track the source's commanded hand path, open loop as MimicGen replays its actions.
+                # (An integral correction towards its achieved path, tried until 6abce7b, only
+                # hurt once the IK tracked from the measured base: CPU, 2 envs, batches rng 0 and 1,
+                # gain 0 vs 0.05: drill_lift 4/4 vs 2/4, box_lift 3/4 vs 2/4, box_lift_floor 3/4
+                # vs 0/4, the other tasks equal.)
+                tg = {e: {"pose": targets_all[e][:, t].contiguous(), "rot_weight": self.track_rot_weight}
+                      for e in eefs}
                 # The IK's base (and legs) are where they are now: the pelvis may rise or walk inside
                 # a skill (box_lift_floor stands up with the box); its own joints warm-start.
                 q_in = env.qpos[:, : env.robot.nq].clone()
