@@ -27,8 +27,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--num-envs", type=int, default=4096)
     ap.add_argument("--num-demos", type=int, default=4096)
+    ap.add_argument("--episodes-per-env", type=int, default=GenerateCfg.episodes_per_env,
+                    help="episodes each env runs per batch (1: every env waits for the batch's slowest)")
     ap.add_argument("--max-attempts", type=int, default=None,
-                    help="per run; default 2 batches or 2 x --num-demos, whichever is more (a baseline at 0%% stops)")
+                    help="per run; default one batch or 2 x --num-demos, whichever is more (a baseline at 0%% stops)")
     ap.add_argument("--tasks", nargs="*", default=None)
     ap.add_argument("--methods", nargs="*", default=["hmg", "dexmimicgen_plus"])
     ap.add_argument("--device", default=None)
@@ -37,7 +39,7 @@ def main():
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     if a.max_attempts is None:
-        a.max_attempts = max(2 * a.num_envs, 2 * a.num_demos)
+        a.max_attempts = max(a.episodes_per_env * a.num_envs, 2 * a.num_demos)
     have = [t for t in tasks.names() if f"{t}_floating" in shipped()]
     todo = a.tasks or have
     work = pathlib.Path(a.work)
@@ -49,10 +51,12 @@ def main():
             if a.warmup:
                 t0 = time.time()
                 generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=1, max_attempts=a.num_envs,
-                                     device=a.device, method=m, out=str(work / f"warm_{t}_{m}"), progress=False))
+                                     episodes_per_env=1, device=a.device, method=m, out=str(work / f"warm_{t}_{m}"),
+                                     progress=False))
                 res.setdefault("warmup_s", {})[f"{t}/{m}"] = time.time() - t0
             rep = generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=a.num_demos,
-                                       max_attempts=a.max_attempts, device=a.device, method=m,
+                                       episodes_per_env=a.episodes_per_env, max_attempts=a.max_attempts,
+                                       device=a.device, method=m,
                                        out=str(work / f"{t}_{m}"), progress=False))[t]
             res["runs"][f"{t}/{m}"] = rep
             print(f"{t:20s} {m:18s} DGSR {100 * rep['dgsr']:5.1f}% ({rep['successes']}/{rep['attempts']}) "

@@ -44,12 +44,18 @@ class FloatingBaseController:
         self.target = wp.zeros((sim.nworld, 4), dtype=float, device=dev)
         sim.add_pre_step(self._launch)
 
-    def reset_from_state(self):
-        """Targets := the current base pose, command := hold still at the current height."""
-        q = self.sim.qpos.numpy()[:, self._qadr]  # x, y, z, yaw
-        self.target.assign(q.astype(np.float32))
+    def reset_from_state(self, rows=None):
+        """Targets := the current base pose, command := hold still at the current height (of
+        the worlds ``rows``, default all)."""
+        q = self.sim.qpos.numpy()[:, self._qadr].astype(np.float32)  # x, y, z, yaw
         cmd = np.zeros((self.sim.nworld, 4), dtype=np.float32)
         cmd[:, 3] = q[:, 2]
+        if rows is not None:
+            keep = np.ones(self.sim.nworld, bool)
+            keep[np.asarray(rows, np.int64)] = False
+            q[keep] = self.target.numpy()[keep]
+            cmd[keep] = self.command.numpy()[keep]
+        self.target.assign(q)
         self.command.assign(cmd)
 
     def set_command(self, cmd):

@@ -410,11 +410,12 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
             n = len(t["episode_index"])
             batch = t.get("hmg/batch", [0] * n)
             env = t.get("hmg/env", t["episode_index"])
+            episode = t.get("hmg/episode", env)  # its index in the batch (datasets before it: the env's)
             source = t.get("hmg/source", [0] * n)
             for i in range(n):
-                records.append((int(batch[i]), int(env[i]), si, int(t["data/chunk_index"][i]),
+                records.append((int(batch[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
                                 int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
-                                int(t["dataset_to_index"][i]), int(source[i])))
+                                int(t["dataset_to_index"][i]), int(source[i]), int(env[i])))
     records.sort()
     if num_episodes is not None:
         records = records[:num_episodes]
@@ -435,14 +436,14 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
             cache[key] = (d, int(d["index"][0]) if len(d["index"]) else 0)
         return cache[key]
 
-    keys = ("hmg/batch", "hmg/env", "hmg/source")
+    keys = ("hmg/batch", "hmg/episode", "hmg/source", "hmg/env")
     group, meta = [], {k: [] for k in keys}
-    for (batch, env, si, chunk, file, lo, hi, source) in records:
+    for (batch, episode, si, chunk, file, lo, hi, source, env) in records:
         d, first = rows(si, chunk, file)
         sl = slice(lo - first, hi - first)
         group.append({k: d[k][sl] for k in ("observation.state", "observation.environment_state", "action",
                                              "timestamp")})
-        for k, v in zip(keys, (batch, env, source)):
+        for k, v in zip(keys, (batch, episode, source, env)):
             meta[k].append(v)
         if len(group) == 256:
             w.write_columns(group, meta)

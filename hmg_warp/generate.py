@@ -2,7 +2,10 @@
 
     python -m hmg_warp.generate --task push_button --num-envs 4096 --num-demos 1000 --out data/push_button
 
-Per batch of environments (all in lockstep, each with its own freshly sampled layout):
+Per batch of environments, each with its own freshly sampled layout and each in its own phase
+of the steps below (:class:`_Episodes`: the envs that enter a phase at a control step share one
+batched planner or IK call; an env whose plan fails stops, and every env that finishes starts the
+batch's next episode on a fresh layout while the others go on):
 
 1. the source demo's skills are scheduled into layers (:func:`hmg_warp.skills.skill_layers`:
    concurrency merged, precedence as a DAG); per layer, with e each active end-effector and
@@ -68,6 +71,10 @@ class GenerateCfg:
     task: str = "push_button"  # a task of hmg_warp.tasks.names(), or "all"
     demo: str | None = None  # source demo file or shipped name (default: the shipped one of task + embodiment)
     num_envs: int = 8
+    # Episodes each env runs per batch, one after another: an env whose episode ends (a success,
+    # or its first failed plan or check) resets to a fresh layout and starts the next while the
+    # others go on, so a batch waits for its slowest episode once, not once per round.
+    episodes_per_env: int = 2
     num_demos: int = 8  # successful demos to write per task
     out: str = "data/generated"  # output folder (one sub-folder per task with --task all)
     format: Literal["lerobot", "hdf5"] = "lerobot"
@@ -81,7 +88,8 @@ class GenerateCfg:
     # the palms' grip below the target height, CPU 2 envs x 2 batches: 1/4, 0.005: 4/4, 0: 4/4).
     motion_noise: float | None = None
     init_noise: bool = True  # sample the robot's start pose around the nominal one (off: the nominal pose)
-    max_attempts: int | None = None  # stop after this many attempts (default: 20 x num-demos, at least one batch)
+    max_attempts: int | None = None  # stop after this many attempts (default: 20 x num-demos, at least one batch;
+    # a batch is num-envs x episodes-per-env attempts)
     resume: bool = False  # continue the dataset in --out up to --num-demos
     shard: str | None = None  # "I/N": run batches I, I+N, ... (merge shards with python -m hmg_warp.datasets merge)
     progress: bool = True
@@ -118,7 +126,8 @@ class GenerateCfg:
         known = tasks.names()
         if self.task != "all" and self.task not in known:
             raise ValueError(f"--task {self.task!r}: unknown; tasks are {known} or 'all'")
-        for name in ("num_envs", "num_demos", "base_samples", "arm_samples", "ik_candidates", "num_gpus"):
+        for name in ("num_envs", "episodes_per_env", "num_demos", "base_samples", "arm_samples", "ik_candidates",
+                     "num_gpus"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be >= 1")
         if self.base_retry_samples < 0:
@@ -248,16 +257,40 @@ class _Sources:
 
 @dataclass
 class Batch:
-    """One finished batch: per env success and failure reason (0 = success, else 1 + index in
-    FAILURES), and every recorded stream as (N, T, ...) tensors on the generator's device."""
+    """One finished batch of E episodes (``episodes_per_env`` on each of the N envs, one after
+    another): per episode its success and failure reason (0 = success, else 1 + index in
+    FAILURES), the env that ran it and its frames there (``start``, ``length``), its initial
+    state and skill steps; ``data`` holds every recorded stream of every env as (N, T, ...)
+    tensors on the generator's device (:meth:`episodes` cuts them into episodes)."""
 
-    success: torch.Tensor
-    reason: torch.Tensor
-    data: dict[str, torch.Tensor]
-    skills: list[dict]  # the layers' skills with their start step (the same for every env)
-    skill_end: dict[str, np.ndarray] = field(default_factory=dict)  # per skill, each env's end step
-    source: np.ndarray | None = None  # per env, the index of its source demo
+    success: torch.Tensor  # (E,)
+    reason: torch.Tensor  # (E,)
+    data: dict[str, torch.Tensor]  # per env (N, T, ...)
+    skills: list[dict]  # the layers' skills, as in the source demo
+    env: np.ndarray  # (E,) the env each episode ran on
+    start: np.ndarray  # (E,) its first frame in data
+    length: np.ndarray  # (E,) its frames
+    init: dict[str, torch.Tensor] = field(default_factory=dict)  # init_qpos (E, nq), mocap poses
+    skill_start: dict[str, np.ndarray] = field(default_factory=dict)  # per skill (E,), from the episode's start
+    skill_end: dict[str, np.ndarray] = field(default_factory=dict)
+    source: np.ndarray | None = None  # (E,) the index of its source demo
     timing: dict[str, float] = field(default_factory=dict)
+
+    def episodes(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The episodes ``rows`` as (n, T, ...) streams (T their longest; a shorter one holds
+        its last frame), their ``episode_length`` (n,) and initial state, on the device."""
+        rows = torch.as_tensor(rows, dtype=torch.long).flatten()
+        first = next(iter(self.data.values()))
+        dev = first.device
+        length = torch.as_tensor(self.length, device=dev)[rows.to(dev)]
+        T = int(length.max()) if len(rows) else 0
+        env = torch.as_tensor(self.env, device=dev)[rows.to(dev)]
+        t = torch.as_tensor(self.start, device=dev)[rows.to(dev)][:, None] + torch.minimum(
+            torch.arange(T, device=dev)[None], (length - 1).clamp(min=0)[:, None])
+        out = {k: v[env[:, None], t] for k, v in self.data.items()}
+        out.update({k: v[rows.to(v.device)] for k, v in self.init.items()})
+        out["episode_length"] = length
+        return out
 
 
 class _Clock:
@@ -360,28 +393,32 @@ class Generator:
             half[np.ix_(envs, cols)] = 0.0
         return World.make(N, boxes=(gx, quat.reshape(N, len(geoms), 4), half), device=self.wdev)
 
-    def _hold(self, last_frame: dict, hands: torch.Tensor) -> dict:
-        """The props the robot carries into a layer: hand ``e`` holds the movable prop its last
-        skill acted on while it stays closed (opening < 1 cm). Their sphere models ride on the
-        hand (collision ``attach``) for this layer's plans; a prop that both hands hold (a box
-        squeezed between the palms) rides on the left and collides with neither. Returns
-        {prop: (N,) bool}."""
+    def _hold(self, rows: np.ndarray, last_frame: dict, hands: torch.Tensor, carried: dict):
+        """The props the envs ``rows`` carry into a layer: hand ``e`` holds the movable prop its
+        last skill acted on while it stays closed (opening < 1 cm; ``hands`` (len(rows), 2)).
+        Their sphere models ride on the hand (collision ``attach``) for this layer's plans; a prop
+        that both hands hold (a box squeezed between the palms) rides on the left and collides
+        with neither. Updates ``carried`` {prop: (N,) bool} in ``rows``."""
         from scipy.spatial.transform import Rotation
 
         from hmg_warp.spheres import body_collision_mesh, object_spheres
 
         N = self.env.num_envs
         for side in ("left", "right"):
-            self.col.detach(side, np.arange(N))
+            self.col.detach(side, rows)
+        for mask in carried.values():
+            mask[rows] = False
         closed = (hands < 0.01).cpu().numpy()
         mat = lambda q: Rotation.from_quat(np.asarray(q, np.float64)[:, [1, 2, 3, 0]]).as_matrix()  # noqa: E731
-        carried = {}
         both = closed.all(1) & (last_frame.get("left_hand") == last_frame.get("right_hand"))
         for eef, prop in last_frame.items():
             side = eef.split("_")[0]
-            envs = np.flatnonzero(closed[:, 0 if side == "left" else 1] & ~(both & (side == "right")))
-            if prop not in self.movable or side not in ("left", "right") or len(envs) == 0:
+            if prop not in self.movable or side not in ("left", "right"):
                 continue
+            sel = np.flatnonzero(closed[:, 0 if side == "left" else 1] & ~(both & (side == "right")))
+            if len(sel) == 0:
+                continue
+            envs = rows[sel]
             if prop not in self._prop_spheres:
                 mesh = body_collision_mesh(self.env.mjm, self.env.mjm.body(prop).id)
                 self._prop_spheres[prop] = object_spheres(mesh, 16, device=self.wdev)
@@ -394,23 +431,22 @@ class Generator:
             T = np.tile(np.eye(4), (len(envs), 1, 1))
             T[:, :3, :3] = np.einsum("eji,ejk->eik", R_h, R_o)
             T[:, :3, 3] = np.einsum("eji,ej->ei", R_h, p_o - p_h)
-            self.col.attach(side, envs, sph.centers, sph.radii, T, both_hands=both[envs])
-            mask = carried.get(prop, np.zeros(N, bool))
-            mask[envs] = True
-            carried[prop] = mask
-        return carried
+            self.col.attach(side, envs, sph.centers, sph.radii, T, both_hands=both[sel])
+            carried.setdefault(prop, np.zeros(N, bool))[envs] = True
 
-    def _regrasp(self, targets, eef, prop, held, pick, start):
-        """Hand targets (N, L, 7) that carry the held ``prop`` where the source carried its own:
-        each is right-multiplied by G_src inv(G_now), with G the prop's pose in the hand frame
-        (the source's at the skill's start, this env's now), so the prop's path follows the
-        source's however this env's grasp sits (a generated drill grasp pitches up to 20 degrees
-        unlike the source's, and was put down tilted). Rows not in ``held`` (N,) bool keep theirs."""
+    def _regrasp(self, targets, rows, eef, prop, held, pick, start):
+        """Hand targets (n, L, 7) of the envs ``rows`` that carry the held ``prop`` where the
+        source carried its own: each is right-multiplied by G_src inv(G_now), with G the prop's
+        pose in the hand frame (the source's at the skill's start, this env's now), so the prop's
+        path follows the source's however this env's grasp sits (a generated drill grasp pitches
+        up to 20 degrees unlike the source's, and was put down tilted). Rows not in ``held`` (n,)
+        bool keep theirs; ``pick``, ``start`` (n,) the rows' demos and skill starts."""
         S, dev = self.sources, self.dev
         f32 = lambda a: torch.as_tensor(a, dtype=torch.float32, device=dev)  # noqa: E731
         side = 0 if eef.startswith("left") else 1
-        h_now = self.obs.eef()[:, side]
-        o_now = torch.cat([self.env.object_pos(prop), self.env.object_quat(prop)], 1)
+        r = torch.as_tensor(rows, device=dev)
+        h_now = self.obs.eef()[r, side]
+        o_now = torch.cat([self.env.object_pos(prop)[r], self.env.object_quat(prop)[r]], 1)
         g_now = compose_poses(invert_poses(h_now), o_now)
         g_src = compose_poses(invert_poses(f32(S.eef[eef][pick, start])), f32(S.objects[prop][pick, start]))
         delta = compose_poses(g_src, invert_poses(g_now))
@@ -431,199 +467,31 @@ class Generator:
         q, v = self.env.qpos, self.env.qvel
         return ~torch.isfinite(q).all(1) | ~torch.isfinite(v).all(1) | (v.abs().max(1).values > 1e3)
 
-    def _reset(self, rng: np.random.Generator):
+    def _reset(self, rng: np.random.Generator, rows: np.ndarray | None = None):
+        """Fresh layouts from ``rng`` for every env, or for the envs ``rows`` only."""
         env = self.env
         env.rng = rng
         layout = env.sample_layout()
         if not self.cfg.init_noise:
             layout["robot"][:, [0, 1, 3]] = 0.0
-        env.reset(layout)
-        self.act.reset()
-        self.fallen.zero_()
+        env.reset(layout, rows)
+        self.act.reset(rows)
+        if rows is None:
+            self.fallen.zero_()
+        else:
+            self.fallen[torch.as_tensor(rows, device=self.dev)] = False
 
     # -- one batch --------------------------------------------------------------------------
     def run_batch(self, rng: np.random.Generator) -> Batch:
-        cfg, env, dev, clock = self.cfg, self.env, self.dev, self.clock
-        from hmg_warp.planning import BasePathFollower, BasePlanCfg, FollowerCfg, clear_base_goal, plan_base_path
+        """One episode per env, each env through its own phases (:class:`_Episodes`)."""
+        return _Episodes(self, rng).run()
 
-        hmg = cfg.method == "hmg"
-        N = env.num_envs
-        clock.t = {}
-        with clock("bookkeeping"):
-            self._reset(rng)
-        reason = torch.zeros(N, dtype=torch.long, device=dev)
-
-        def fail(mask, name):  # the first reason sticks
-            mask = torch.as_tensor(mask, device=dev).bool()
-            reason[(reason == 0) & mask] = _REASON[name]
-
-        rec = _Recorder(self, N)
-        noise_gen = torch.Generator(device=dev).manual_seed(int(rng.integers(1 << 62)))
-        S = self.sources
-        pick = rng.integers(S.num, size=N) if S.num > 1 else np.zeros(N, dtype=np.int64)
-        f32 = lambda a: torch.as_tensor(a, dtype=torch.float32, device=dev)  # noqa: E731
-        upper = env.qpos[:, self.upper_qadr_t].clone()
-        hands = torch.full((N, 2), 0.02, device=dev)
-        hold = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=dev).expand(N, 4)
-        env_ids = np.arange(N)
-        skills = []
-        skill_end = {}
-        last_frame = {}  # eef -> the frame of its last skill (what it may still hold)
-        for layer_skills in self.layers:
-            eefs = [s["eef"] for s in layer_skills]
-            start, end = S.layer_span([s["name"] for s in layer_skills], pick)  # per env, in its demo
-            L = end - start
-            Lmax = int(L.max())
-            env.sim.kinematics()
-            # Each skill's targets move with its own reference object; the base goal with the first's.
-            frames = {s["frame"] for s in layer_skills}
-            now = {f: torch.cat([env.object_pos(f), env.object_quat(f)], 1) for f in frames}
-            then = {f: f32(S.objects[f][pick, start]) for f in frames}
-            frame_of = {s["eef"]: s["frame"] for s in layer_skills}
-            s_f, s0_f = now[layer_skills[0]["frame"]], then[layer_skills[0]["frame"]]
-            # 1. the source's walking posture, taken in place: the operator may have set the arms
-            # before walking (drill_lift raises the open hand above table height so the arm never
-            # sweeps under the table edge); the generated robot does the same, then plans its base
-            # path with that posture.
-            carry, carry_len = _linear_joint_path(upper.cpu().numpy(), S.upper_body[pick, start].astype(np.float64))
-            carry, carry_len = f32(carry), torch.as_tensor(carry_len, device=dev)
-            hands = f32(S.hands[pick, start])
-            rows = torch.arange(N, device=dev)
-            for k in range(int(carry_len.max())):
-                upper = carry[rows, torch.clamp(carry_len - 1, max=k)]
-                rec.step(upper, hands, hold)
-                self._apply(upper, hands, hold)
-            carried = self._hold(last_frame, hands)
-            posture = np.tile(env.robot.stand_qpos(), (N, 1))
-            posture[:, self.upper_qadr] = upper.cpu().numpy()
-            # 2. locomotion to the moved base pose.
-            b0 = S.base_pose[pick, start].astype(np.float64)  # (N, 4) x, y, yaw, z
-            zero = np.zeros(N)
-            base0 = f32(np.stack([b0[:, 0], b0[:, 1], zero, np.cos(b0[:, 2] / 2), zero, zero, np.sin(b0[:, 2] / 2)], 1))
-            bg = transform_poses(s_f, s0_f, base0)
-            goal = torch.stack([bg[:, 0], bg[:, 1], yaw_of(bg[:, 3:]), f32(b0[:, 3])], 1)
-            # Standing still, the pelvis stays at the height the operator commanded when the skill
-            # began (box_lift_floor crouches to 0.45 m before it grasps), not the standing height.
-            zeros3 = torch.zeros(N, 3, device=dev)
-            hold = torch.cat([zeros3, f32(S.base_command[pick, start, 3:4])], 1)
-            with clock("planning"):
-                world = self._world(carried)
-                start_pose = self._base_pose().cpu().numpy()
-                if hmg:
-                    # A rotated object can carry the source's stand pose into the table's edge: step back.
-                    goal_np, _, _ = clear_base_goal(goal.cpu().numpy(), world, collision=self.col, posture=posture)
-                    path = plan_base_path(start_pose, goal_np, world,
-                                          BasePlanCfg(num_samples=cfg.base_samples, seed=int(rng.integers(1 << 30)),
-                                                      max_step_m=cfg.base_step_m,
-                                                      retry_samples=cfg.base_retry_samples),
-                                          collision=self.col, posture=posture)
-                    fail(~torch.as_tensor(path.success), "base_plan_failed")
-                    path = path.waypoints
-                else:
-                    path = _straight_base_path(start_pose, goal.cpu().numpy())
-                # The floating base tracks its command exactly; the legs (the RL policy) to a few cm
-                # and degrees, and the arm IK starts from wherever the base arrived.
-                tol = FollowerCfg() if self.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
-                follower = BasePathFollower(path, tol, device=self.wdev)
-            for _ in range(int(cfg.max_walk_s * CONTROL_HZ)):
-                with clock("planning"):
-                    cmd, done = follower.command(self._base_pose().contiguous())
-                    done = done.bool()
-                if bool(done.all()):
-                    break
-                rec.step(upper, hands, cmd)
-                self._apply(upper, hands, cmd)
-            fail(self.fallen, "fell")
-            fail(~done, "base_not_reached")
-            for _ in range(int(cfg.settle_s * CONTROL_HZ)):
-                rec.step(upper, hands, hold)
-                self._apply(upper, hands, hold)
-            # 3. arm motion to the first targets.
-            # The source's commanded hand poses (what IK turns into joint targets), moved with the
-            # skill's object.
-            targets_all = {e: transform_poses(now[frame_of[e]], then[frame_of[e]],
-                                              f32(S.segment(self.eef_cmd[e], pick, start, end, Lmax))) for e in eefs}
-            if hmg:
-                for e in eefs:
-                    held = carried.get(last_frame.get(e))
-                    if held is not None and last_frame[e] != frame_of[e]:
-                        targets_all[e] = self._regrasp(targets_all[e], e, last_frame[e], torch.as_tensor(held),
-                                                       pick, start)
-            q_cmd = env.qpos[:, : env.robot.nq].clone()
-            q_cmd[:, self.upper_qadr_t] = upper
-            q_np = q_cmd.cpu().numpy()
-            free = self.track_groups if hmg else ("arms", "waist")
-            with clock("ik"):
-                sol = self.ik.solve(q_np, {e: {"pose": targets_all[e][:, 0].cpu().numpy().astype(np.float64),
-                                               "rot_weight": 0.0} for e in eefs},
-                                    free=free, world=world if hmg else None, env=env_ids)
-            with clock("planning"):
-                if hmg:
-                    traj, lengths, ik_ok, plan_ok = self._plan_to_candidates(q_np, sol, targets_all, eefs, world,
-                                                                             env_ids, rng)
-                    fail(~torch.as_tensor(ik_ok), "ik_exhausted")
-                    fail(~torch.as_tensor(plan_ok), "arm_plan_failed")
-                else:
-                    fail(~torch.as_tensor(sol.success), "ik_exhausted")
-                    traj, lengths = _linear_joint_path(q_np[:, self.upper_qadr], sol.q[:, self.upper_qadr])
-            traj = torch.as_tensor(traj, dtype=torch.float32, device=dev)
-            lengths_t = torch.as_tensor(lengths, dtype=torch.long, device=dev).clamp(min=1)
-            seg_hands = f32(S.segment(S.hands, pick, start, end, Lmax))
-            seg_cmd = f32(S.segment(S.base_command, pick, start, end, Lmax))
-            active = torch.arange(Lmax, device=dev)[None] < f32(L)[:, None]  # (N, Lmax): inside its segment
-            seg_hold = torch.cat([zeros3, seg_cmd[rows, torch.as_tensor(L - 1, device=dev), 3:4]], 1)
-            for k in range(int(np.max(lengths))):
-                upper = traj[rows, torch.clamp(lengths_t - 1, max=k)]
-                rec.step(upper, hands, hold)
-                self._apply(upper, hands, hold)
-            # 4. skill adaptation, step by step.
-            q_track = q_cmd.clone()
-            q_track[:, self.upper_qadr_t] = upper
-            seg0 = rec.T
-            self.ik.reset_tracking()
-            for t in range(Lmax):
-                # Track the source's commanded hand path, open loop as MimicGen replays its actions.
-                # (An integral correction towards its achieved path, tried until 6abce7b, only
-                # hurt once the IK tracked from the measured base: CPU, 2 envs, batches rng 0 and 1,
-                # gain 0 vs 0.05: drill_lift 4/4 vs 2/4, box_lift 3/4 vs 2/4, box_lift_floor 3/4
-                # vs 0/4, the other tasks equal.)
-                tg = {e: {"pose": targets_all[e][:, t].contiguous(), "rot_weight": self.track_rot_weight}
-                      for e in eefs}
-                # The IK's base (and legs) are where they are now: the pelvis may rise or walk inside
-                # a skill (box_lift_floor stands up with the box); its own joints warm-start.
-                q_in = env.qpos[:, : env.robot.nq].clone()
-                q_in[:, self.upper_qadr_t] = q_track[:, self.upper_qadr_t]
-                with clock("ik"):
-                    q_track, _, _ = self.ik.track(q_in, tg, free=free)
-                upper = q_track[:, self.upper_qadr_t]
-                hands = seg_hands[:, t]
-                cmd = torch.where(active[:, t, None], seg_cmd[:, t], seg_hold)  # stand once its segment ended
-                noisy = (upper + self.motion_noise * torch.randn(upper.shape, generator=noise_gen, device=dev)
-                         if self.motion_noise else upper)
-                rec.step(upper, hands, cmd)
-                self._apply(noisy, hands, cmd)
-            hold = seg_hold
-            skills += [{**s, "start": seg0} for s in layer_skills]
-            skill_end.update({s["name"]: seg0 + L for s in layer_skills})
-            last_frame.update(frame_of)
-            fail(self._unstable(), "physics_unstable")
-        for _ in range(int(cfg.settle_s * CONTROL_HZ)):
-            rec.step(upper, hands, hold)
-            self._apply(upper, hands, hold)
-        env.sim.kinematics()
-        fail(self._unstable(), "physics_unstable")
-        fail(self.fallen, "fell")
-        fail(~env.success(), "task_failed")
-        with clock("bookkeeping"):
-            data = rec.tensors()
-        return Batch(success=reason == 0, reason=reason, data=data, skills=skills, skill_end=skill_end,
-                     source=pick, timing=dict(clock.t))
-
-    def _plan_to_candidates(self, q_np, sol, targets_all, eefs, world, env_ids, rng):
+    def _plan_to_candidates(self, q_np, sol, targets_all, eefs, world, env_ids, rng, q_env):
         """Algorithm 1's loop over the IK batch Q, all at once: the best ``ik_candidates``
-        solutions of every env (best first) are checked for reaching the targets and planned to
-        in one batched call; each env takes its first feasible one. Returns (traj (N, L, 17),
-        lengths (N,), any candidate reaches (N,), a reaching one was planned (N,))."""
+        solutions of every env ``env_ids`` (n,) from ``q_np`` (n, nq) (best first) are checked
+        for reaching the targets and planned to in one batched call; each env takes its first
+        feasible one. ``q_env`` (num_envs, nq): every env's configuration now. Returns (traj (n,
+        L, 17), lengths (n,), any candidate reaches (n,), a reaching one was planned (n,))."""
         from hmg_warp.kinematics import fk_sites
         from hmg_warp.planning import PlanCfg, plan_joint_motion
 
@@ -642,7 +510,7 @@ class Generator:
         reach[:, 0] |= sol.success  # the solver's own verdict on its best
         # The robot stands where it is: spheres that already touch a prop there (a hand under the
         # table's edge; the model is conservative) shrink until they clear it, for this plan only.
-        with self.col.shrink_in_collision(q_np, world, self.sphere_bodies):
+        with self.col.shrink_in_collision(q_env, world, self.sphere_bodies):
             plan = plan_joint_motion(np.repeat(q_np, K, 0), cand, ("arms", "waist"), world,
                                      PlanCfg(num_samples=cfg.arm_samples, seed=int(rng.integers(1 << 30))),
                                      collision=self.col, env=np.repeat(env_ids, K))
@@ -653,23 +521,434 @@ class Generator:
 
     def demos(self, batch: Batch, rows: torch.Tensor) -> list[Demo]:
         """Host copies of the episodes ``rows`` of ``batch`` (one transfer per stream)."""
-        h = {k: v[rows].double().cpu().numpy() for k, v in batch.data.items()}
-        T = h["joint_pos"].shape[1]
+        h = {k: v.double().cpu().numpy() for k, v in batch.episodes(rows).items()}
         out = []
         for i, r in enumerate(rows.cpu().tolist()):  # host-side packing of finished episodes for the writer
+            T = int(batch.length[r])
+            e = {k: v[i] if k.startswith("init_") else v[i, :T] for k, v in h.items() if k != "episode_length"}
             out.append(Demo(task=self.src.task, embodiment=self.cfg.embodiment, time=np.arange(T) / CONTROL_HZ,
-                            init_qpos=h["init_qpos"][i], joint_pos=h["joint_pos"][i], joint_vel=h["joint_vel"][i],
-                            base_pose=h["base_pose"][i],
-                            eef={"left_hand": h["eef"][i, :, 0], "right_hand": h["eef"][i, :, 1]},
-                            objects={p: h["objects"][i, :, j] for j, p in enumerate(self.props)},
-                            upper_body=h["upper_body"][i], base_command=h["base_command"][i], hands=h["hands"][i],
-                            skills=[{**sk, "end": int(batch.skill_end[sk["name"]][r])} for sk in batch.skills],
+                            init_qpos=e["init_qpos"], joint_pos=e["joint_pos"], joint_vel=e["joint_vel"],
+                            base_pose=e["base_pose"],
+                            eef={"left_hand": e["eef"][:, 0], "right_hand": e["eef"][:, 1]},
+                            objects={p: e["objects"][:, j] for j, p in enumerate(self.props)},
+                            upper_body=e["upper_body"], base_command=e["base_command"], hands=e["hands"],
+                            skills=[{**sk, "start": int(batch.skill_start[sk["name"]][r]),
+                                     "end": int(batch.skill_end[sk["name"]][r])} for sk in batch.skills],
                             precedence=list(self.src.precedence),
                             concurrency=list(self.src.concurrency),
-                            init_mocap_pos=h["init_mocap_pos"][i] if "init_mocap_pos" in h else None,
-                            init_mocap_quat=h["init_mocap_quat"][i] if "init_mocap_quat" in h else None,
+                            init_mocap_pos=e.get("init_mocap_pos"), init_mocap_quat=e.get("init_mocap_quat"),
                             control_hz=CONTROL_HZ))
         return out
+
+
+# An episode's phases (Algorithm 1 per env): each env moves on when its own phase is done.
+_LAYER, _CARRY, _WALK, _SETTLE, _ARM, _TRACK, _FINAL, _DONE = range(8)
+
+
+class _Episodes:
+    """One batch of episodes, each env in its own phase: per layer, take the source's walking
+    posture (CARRY), walk the planned base path (WALK), stand (SETTLE), move the arms to the
+    first IK targets (ARM), track the adapted skill (TRACK); after the last layer stand and check
+    success (FINAL). Every control step the envs whose phase ended move on together: the
+    planners and the IK run once per step over all envs that enter that phase, and the physics
+    steps every env at once, so an env that arrives early starts its grasp while others still
+    walk. An episode ends at its own step (success, or the first failed plan or check); its env
+    is reset to a freshly sampled layout and starts the batch's next episode while the others
+    go on, until the batch's ``num_envs * episodes_per_env`` episodes have run. Everything is
+    drawn from the batch's ``rng`` in step order, so a batch is the same wherever it runs."""
+
+    def __init__(self, gen: Generator, rng: np.random.Generator):
+        from hmg_warp.planning import BasePathFollower, FollowerCfg
+
+        self.g, self.rng = gen, rng
+        cfg, env, dev = gen.cfg, gen.env, gen.dev
+        gen.clock.t = {}
+        with gen.clock("bookkeeping"):
+            gen._reset(rng)
+        N = self.N = env.num_envs
+        S = gen.sources
+        self.hmg = cfg.method == "hmg"
+        self.reason = torch.zeros(N, dtype=torch.long, device=dev)
+        self.rec = _Recorder(gen, N)
+        self.noise_gen = torch.Generator(device=dev).manual_seed(int(rng.integers(1 << 62)))
+        self.pick = rng.integers(S.num, size=N) if S.num > 1 else np.zeros(N, dtype=np.int64)
+        self.upper = env.qpos[:, gen.upper_qadr_t].clone()
+        self.hands = torch.full((N, 2), 0.02, device=dev)
+        self.hold = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=dev).repeat(N, 1)
+        self.phase = torch.full((N,), _LAYER, dtype=torch.long, device=dev)
+        self.layer = torch.zeros(N, dtype=torch.long, device=dev)
+        self.k = torch.zeros(N, dtype=torch.long, device=dev)  # steps taken in the phase
+        self.limit = torch.zeros(N, dtype=torch.long, device=dev)  # the phase's length
+        # Episodes: the first N start on envs 0..N-1; each env that finishes takes the next.
+        E = self.quota = N * cfg.episodes_per_env
+        self.slot_ep = np.arange(N)
+        self.next_ep = N
+        self.ep_env = np.zeros(E, np.int64)
+        self.ep_env[:N] = np.arange(N)
+        self.ep_start = np.zeros(E, np.int64)
+        self.ep_len = np.zeros(E, np.int64)
+        self.ep_reason = np.zeros(E, np.int64)
+        self.ep_source = np.zeros(E, np.int64)
+        self.ep_source[:N] = self.pick
+        init = self.rec.initial()
+        self.ep_init = {k: torch.zeros((E, *v.shape[1:]), dtype=v.dtype, device=v.device) for k, v in init.items()}
+        for k, v in init.items():
+            self.ep_init[k][:N] = v
+        # Per layer: its skills' ends, frames, and what each hand may hold from earlier layers.
+        self.layers = gen.layers
+        self.spans = [S.layer_span([sk["name"] for sk in layer], self.pick) for layer in self.layers]
+        self.eefs = list(dict.fromkeys(sk["eef"] for layer in self.layers for sk in layer))
+        self.in_layer = torch.tensor([[any(sk["eef"] == e for sk in layer) for e in self.eefs]
+                                      for layer in self.layers], dtype=torch.bool, device=dev)
+        self.frame_of = [{sk["eef"]: sk["frame"] for sk in layer} for layer in self.layers]
+        self.last_frame, held = [], {}
+        for fo in self.frame_of:
+            self.last_frame.append(dict(held))
+            held.update(fo)
+        self.Lbuf = max(1, max(int((e - s).max()) for s, e in self.spans))
+        f = torch.zeros
+        self.targets = {e: f(N, self.Lbuf, 7, device=dev) for e in self.eefs}
+        self.seg_hands = f(N, self.Lbuf, 2, device=dev)
+        self.seg_cmd = f(N, self.Lbuf, 4, device=dev)
+        self.seg_hold = f(N, 4, device=dev)
+        self.traj = f(N, 1, len(gen.upper_qadr), device=dev)  # CARRY's or ARM's joint path
+        self.traj_len = torch.ones(N, dtype=torch.long, device=dev)
+        frames = {sk["frame"] for layer in self.layers for sk in layer}
+        self.now = {fr: f(N, 7, device=dev) for fr in frames}  # each skill object's pose at its layer's start
+        self.q_track = f(N, env.robot.nq, device=dev)
+        self.carried: dict[str, np.ndarray] = {}
+        self.skill_start = {sk["name"]: np.zeros(N, np.int64) for layer in self.layers for sk in layer}
+        self.skill_end = {n: np.zeros(N, np.int64) for n in self.skill_start}
+        self.ep_skill_start = {n: np.zeros(E, np.int64) for n in self.skill_start}
+        self.ep_skill_end = {n: np.zeros(E, np.int64) for n in self.skill_start}
+        # The floating base tracks its command exactly; the legs (the RL policy) to a few cm and
+        # degrees, and the arm IK starts from wherever the base arrived.
+        tol = FollowerCfg() if gen.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
+        self.follower = BasePathFollower(np.zeros((N, 2, 4), np.float32), tol, device=gen.wdev,
+                                         num_waypoints=np.zeros(N, np.int32))
+        self.waiting: list[np.ndarray] = []  # envs whose episode ended this step
+        self.walk_steps = int(cfg.max_walk_s * CONTROL_HZ)
+        self.settle_steps = int(cfg.settle_s * CONTROL_HZ)
+        self.free = gen.track_groups if self.hmg else ("arms", "waist")
+
+    # -- helpers ----------------------------------------------------------------------------
+    def f32(self, a):
+        return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=self.g.dev)
+
+    def t(self, rows: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(rows, dtype=torch.long, device=self.g.dev)
+
+    def fail(self, rows: np.ndarray, bad, name: str) -> np.ndarray:
+        """Rows of ``rows`` where ``bad`` (len(rows),) bool fail with ``name`` (the first reason
+        sticks) and stop; returns the others."""
+        bad = np.asarray(bad, bool)
+        if bad.any():
+            r = self.t(rows[bad])
+            self.reason[r] = torch.where(self.reason[r] == 0, _REASON[name], self.reason[r])
+            self.end(rows[bad])
+        return rows[~bad]
+
+    def end(self, rows: np.ndarray):
+        """The envs ``rows`` finish their episodes (reason 0: a success) and wait for a new one."""
+        ep = self.slot_ep[rows]
+        self.ep_len[ep] = self.rec.T - self.ep_start[ep]
+        self.ep_reason[ep] = self.reason[self.t(rows)].cpu().numpy()
+        for n in self.skill_start:
+            self.ep_skill_start[n][ep] = self.skill_start[n][rows] - self.ep_start[ep]
+            self.ep_skill_end[n][ep] = self.skill_end[n][rows] - self.ep_start[ep]
+        self.enter(rows, _DONE, 0)
+        self.waiting.append(rows)
+
+    def refill(self):
+        """The envs that finished this step start the batch's next episodes (fresh layouts)."""
+        g, S = self.g, self.g.sources
+        rows = np.concatenate(self.waiting)[: self.quota - self.next_ep]
+        self.waiting = []
+        if rows.size == 0:
+            return
+        n = len(rows)
+        with g.clock("bookkeeping"):
+            g._reset(self.rng, rows)
+        ep = np.arange(self.next_ep, self.next_ep + n)
+        self.next_ep += n
+        self.slot_ep[rows] = ep
+        self.ep_env[ep], self.ep_start[ep] = rows, self.rec.T
+        rt = self.t(rows)
+        for k, v in self.rec.initial().items():
+            self.ep_init[k][torch.as_tensor(ep, device=v.device)] = v[rt.to(v.device)]
+        if S.num > 1:
+            self.pick[rows] = self.rng.integers(S.num, size=n)
+            self.spans = [S.layer_span([sk["name"] for sk in layer], self.pick) for layer in self.layers]
+        self.ep_source[ep] = self.pick[rows]
+        self.upper[rt] = g.env.qpos[rt][:, g.upper_qadr_t]
+        self.hands[rt] = 0.02
+        self.hold[rt] = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=g.dev)
+        self.reason[rt] = 0
+        self.layer[rt] = 0
+        for side in ("left", "right"):
+            g.col.detach(side, rows)
+        for mask in self.carried.values():
+            mask[rows] = False
+        for n_ in self.skill_start:
+            self.skill_start[n_][rows] = self.skill_end[n_][rows] = self.rec.T
+        self.enter(rows, _LAYER, 0)
+
+    def enter(self, rows: np.ndarray, phase: int, limit):
+        r = self.t(rows)
+        self.phase[r] = phase
+        self.k[r] = 0
+        self.limit[r] = torch.as_tensor(limit, dtype=torch.long, device=self.g.dev)
+
+    def set_traj(self, rows: np.ndarray, traj, lengths):
+        """Joint paths (n, L, 17) with their lengths (n,) for ``rows`` (the buffer grows, padded
+        with each row's last point)."""
+        traj = self.f32(traj)
+        L = traj.shape[1]
+        if L > self.traj.shape[1]:
+            pad = self.traj[:, -1:].expand(-1, L - self.traj.shape[1], -1)
+            self.traj = torch.cat([self.traj, pad], 1)
+        elif L < self.traj.shape[1]:
+            traj = torch.cat([traj, traj[:, -1:].expand(-1, self.traj.shape[1] - L, -1)], 1)
+        r = self.t(rows)
+        self.traj[r] = traj
+        self.traj_len[r] = torch.as_tensor(lengths, dtype=torch.long, device=self.g.dev).clamp(min=1)
+        return self.traj_len[r]
+
+    def by_layer(self, rows: np.ndarray):
+        lay = self.layer[self.t(rows)].cpu().numpy()
+        for l in np.unique(lay):
+            yield int(l), rows[lay == l]
+
+    def q_now(self, rows=None) -> torch.Tensor:
+        """The configuration each env commands now: measured base and legs, commanded upper body."""
+        g = self.g
+        q = g.env.qpos[:, : g.env.robot.nq].clone()
+        q[:, g.upper_qadr_t] = self.upper
+        return q if rows is None else q[self.t(rows)]
+
+    # -- phase transitions (each over all envs that enter it this step) ---------------------
+    def begin_layer(self, rows):
+        g, S = self.g, self.g.sources
+        g.env.sim.kinematics()
+        for l, r in self.by_layer(rows):
+            if l == len(self.layers):
+                self.enter(r, _FINAL, self.settle_steps)
+                continue
+            rt, pick, start = self.t(r), self.pick[r], self.spans[l][0][r]
+            for fr in set(self.frame_of[l].values()):
+                self.now[fr][rt] = torch.cat([g.env.object_pos(fr)[rt], g.env.object_quat(fr)[rt]], 1)
+            # The source's walking posture, taken in place: the operator may have set the arms
+            # before walking (drill_lift raises the open hand above table height so the arm never
+            # sweeps under the table edge); the generated robot does the same, then plans its
+            # base path with that posture.
+            path, n = _linear_joint_path(self.upper[rt].cpu().numpy(), S.upper_body[pick, start].astype(np.float64))
+            self.hands[rt] = self.f32(S.hands[pick, start])
+            self.enter(r, _CARRY, self.set_traj(r, path, n))
+
+    def plan_base(self, rows):
+        from hmg_warp.planning import BasePlanCfg, clear_base_goal, plan_base_path
+
+        g, S, cfg = self.g, self.g.sources, self.g.cfg
+        for l, r in self.by_layer(rows):
+            rt, pick, start = self.t(r), self.pick[r], self.spans[l][0][r]
+            n = len(r)
+            g._hold(r, self.last_frame[l], self.hands[rt], self.carried)
+            posture = np.tile(g.env.robot.stand_qpos(), (n, 1))
+            posture[:, g.upper_qadr] = self.upper[rt].cpu().numpy()
+            # The source's base pose at the layer's start, moved with the first skill's object.
+            b0 = S.base_pose[pick, start].astype(np.float64)  # (n, 4) x, y, yaw, z
+            zero = np.zeros(n)
+            base0 = self.f32(np.stack([b0[:, 0], b0[:, 1], zero, np.cos(b0[:, 2] / 2), zero, zero,
+                                       np.sin(b0[:, 2] / 2)], 1))
+            fr = self.layers[l][0]["frame"]
+            bg = transform_poses(self.now[fr][rt], self.f32(S.objects[fr][pick, start]), base0)
+            goal = torch.stack([bg[:, 0], bg[:, 1], yaw_of(bg[:, 3:]), self.f32(b0[:, 3])], 1).cpu().numpy()
+            # Standing still, the pelvis stays at the height the operator commanded when the
+            # skill began (box_lift_floor crouches to 0.45 m before it grasps), not the standing one.
+            self.hold[rt] = torch.cat([torch.zeros(n, 3, device=g.dev), self.f32(S.base_command[pick, start, 3:4])], 1)
+            with g.clock("planning"):
+                start_pose = g._base_pose()[rt].cpu().numpy()
+                if self.hmg:
+                    world = g._world(self.carried)
+                    # A rotated object can carry the source's stand pose into the table's edge: step back.
+                    goal, _, _ = clear_base_goal(goal, world, collision=g.col, posture=posture, env=r)
+                    res = plan_base_path(start_pose, goal, world,
+                                         BasePlanCfg(num_samples=cfg.base_samples,
+                                                     seed=int(self.rng.integers(1 << 30)),
+                                                     max_step_m=cfg.base_step_m,
+                                                     retry_samples=cfg.base_retry_samples),
+                                         collision=g.col, posture=posture, env=r)
+                    ok, path = res.success, res.waypoints
+                else:
+                    ok, path = np.ones(n, bool), _straight_base_path(start_pose, goal)
+            self.follower.set_paths(r[ok], path[ok])
+            self.enter(self.fail(r, ~ok, "base_plan_failed"), _WALK, self.walk_steps)
+
+    def plan_arms(self, rows):
+        g, S = self.g, self.g.sources
+        for l, r in self.by_layer(rows):
+            rt, pick = self.t(r), self.pick[r]
+            start, end = self.spans[l][0][r], self.spans[l][1][r]
+            eefs = [sk["eef"] for sk in self.layers[l]]
+            fo = self.frame_of[l]
+            # The source's commanded hand poses (what IK turns into joint targets), moved with the
+            # skill's object.
+            tgt = {e: transform_poses(self.now[fo[e]][rt], self.f32(S.objects[fo[e]][pick, start]),
+                                      self.f32(S.segment(g.eef_cmd[e], pick, start, end, self.Lbuf))) for e in eefs}
+            if self.hmg:
+                for e in eefs:
+                    prop = self.last_frame[l].get(e)
+                    if prop in self.carried and prop != fo[e]:
+                        tgt[e] = g._regrasp(tgt[e], r, e, prop, torch.as_tensor(self.carried[prop][r]), pick, start)
+            q_np = self.q_now(r).cpu().numpy()
+            with g.clock("planning"):
+                world = g._world(self.carried) if self.hmg else None
+            with g.clock("ik"):
+                sol = g.ik.solve(q_np, {e: {"pose": tgt[e][:, 0].cpu().numpy().astype(np.float64), "rot_weight": 0.0}
+                                        for e in eefs}, free=self.free, world=world, env=r)
+            with g.clock("planning"):
+                if self.hmg:
+                    traj, lengths, ik_ok, plan_ok = g._plan_to_candidates(q_np, sol, tgt, eefs, world, r, self.rng,
+                                                                          self.q_now().cpu().numpy())
+                else:
+                    ik_ok = plan_ok = sol.success
+                    traj, lengths = _linear_joint_path(q_np[:, g.upper_qadr], sol.q[:, g.upper_qadr])
+            for e in eefs:
+                self.targets[e][rt] = tgt[e]
+            L = self.spans[l][1][r] - start
+            self.seg_hands[rt] = self.f32(S.segment(S.hands, pick, start, end, self.Lbuf))
+            self.seg_cmd[rt] = cmd = self.f32(S.segment(S.base_command, pick, start, end, self.Lbuf))
+            self.seg_hold[rt] = torch.cat([torch.zeros(len(r), 3, device=g.dev),
+                                           cmd[torch.arange(len(r), device=g.dev), self.t(L - 1), 3:4]], 1)
+            ok = np.asarray(ik_ok, bool) & np.asarray(plan_ok, bool)
+            self.fail(r, ~np.asarray(ik_ok, bool), "ik_exhausted")
+            self.fail(r, np.asarray(ik_ok, bool) & ~np.asarray(plan_ok, bool), "arm_plan_failed")
+            if ok.any():
+                self.enter(r[ok], _ARM, self.set_traj(r[ok], np.asarray(traj)[ok], np.asarray(lengths)[ok]))
+
+    def begin_skill(self, rows):
+        g = self.g
+        rt = self.t(rows)
+        self.q_track[rt] = self.q_now(rows)
+        g.ik.reset_tracking(rt)
+        for l, r in self.by_layer(rows):
+            L = self.spans[l][1][r] - self.spans[l][0][r]
+            for sk in self.layers[l]:
+                self.skill_start[sk["name"]][r] = self.rec.T
+                self.skill_end[sk["name"]][r] = self.rec.T + L
+            self.enter(r, _TRACK, L)
+
+    def end_skill(self, rows):
+        rows = self.fail(rows, self.g._unstable()[self.t(rows)].cpu().numpy(), "physics_unstable")
+        rt = self.t(rows)
+        self.hold[rt] = self.seg_hold[rt]
+        self.layer[rt] += 1
+        self.enter(rows, _LAYER, 0)
+
+    def finish(self, rows):
+        g = self.g
+        g.env.sim.kinematics()
+        rt = self.t(rows)
+        rows = self.fail(rows, g._unstable()[rt].cpu().numpy(), "physics_unstable")
+        rt = self.t(rows)
+        rows = self.fail(rows, g.fallen[rt].cpu().numpy(), "fell")
+        rt = self.t(rows)
+        rows = self.fail(rows, ~g.env.success()[rt].cpu().numpy(), "task_failed")
+        self.end(rows)
+
+    def advance(self):
+        """Move every env whose phase ended on (repeatedly: a phase may end as it begins).
+        Returns the walking envs' base commands."""
+        g = self.g
+        walk_cmd = None
+        for _ in range(32):
+            if self.waiting:
+                self.refill()
+            walking = self.phase == _WALK
+            due = (self.phase == _LAYER) | ((self.k >= self.limit) & (self.phase != _DONE) & ~walking)
+            arrived = torch.zeros_like(walking)
+            if bool(walking.any()):
+                with g.clock("planning"):
+                    cmd, done = self.follower.command(g._base_pose().contiguous())
+                    walk_cmd, arrived = cmd.clone(), walking & done.bool()
+                due |= arrived | (walking & (self.k >= self.limit))
+            rows = torch.nonzero(due).flatten()
+            if rows.numel() == 0 and not self.waiting:
+                return walk_cmd
+            rows_np, ph = rows.cpu().numpy(), self.phase[rows].cpu().numpy()
+            ok = arrived[rows].cpu().numpy()
+            for phase, step in ((_LAYER, self.begin_layer), (_CARRY, self.plan_base), (_SETTLE, self.plan_arms),
+                                (_ARM, self.begin_skill), (_TRACK, self.end_skill), (_FINAL, self.finish)):
+                sel = rows_np[ph == phase]
+                if sel.size:
+                    step(sel)
+            walked = ph == _WALK
+            if walked.any():
+                self.enter(rows_np[walked & ok], _SETTLE, self.settle_steps)
+                self.fail(rows_np[walked & ~ok], np.ones(int((walked & ~ok).sum()), bool), "base_not_reached")
+        raise RuntimeError("generate: an episode's phases did not settle within one step (a zero-length loop)")
+
+    def control(self, walk_cmd):
+        """This step's commands: (recorded upper, executed upper, hands, base command)."""
+        g, dev, N = self.g, self.g.dev, self.N
+        ph, k = self.phase, self.k
+        rows = torch.arange(N, device=dev)
+        on_path = ((ph == _CARRY) | (ph == _ARM))[:, None]
+        idx = torch.minimum(k, self.traj_len - 1).clamp(max=self.traj.shape[1] - 1)
+        upper = torch.where(on_path, self.traj[rows, idx], self.upper)
+        hands, cmd = self.hands, self.hold
+        if walk_cmd is not None:
+            cmd = torch.where((ph == _WALK)[:, None], walk_cmd, cmd)
+        executed = upper
+        tracking = ph == _TRACK
+        if bool(tracking.any()):
+            # Track the source's commanded hand path, open loop as MimicGen replays its actions.
+            # (An integral correction towards its achieved path, tried until 6abce7b, only hurt
+            # once the IK tracked from the measured base: CPU, 2 envs, batches rng 0 and 1, gain 0
+            # vs 0.05: drill_lift 4/4 vs 2/4, box_lift 3/4 vs 2/4, box_lift_floor 3/4 vs 0/4.)
+            t = k.clamp(max=self.Lbuf - 1)
+            lay = self.layer.clamp(max=len(self.layers) - 1)
+            tg = {e: {"pose": self.targets[e][rows, t], "rot_weight": g.track_rot_weight,
+                      "mask": tracking & self.in_layer[lay, j]} for j, e in enumerate(self.eefs)}
+            # The IK's base (and legs) are where they are now: the pelvis may rise or walk inside
+            # a skill (box_lift_floor stands up with the box); its own joints warm-start.
+            q_in = g.env.qpos[:, : g.env.robot.nq].clone()
+            q_in[:, g.upper_qadr_t] = self.q_track[:, g.upper_qadr_t]
+            with g.clock("ik"):
+                q, _, _ = g.ik.track(q_in, tg, free=self.free)
+            self.q_track = torch.where(tracking[:, None], q, self.q_track)
+            tr = tracking[:, None]
+            upper = torch.where(tr, self.q_track[:, g.upper_qadr_t], upper)
+            hands = torch.where(tr, self.seg_hands[rows, t], hands)
+            cmd = torch.where(tr, self.seg_cmd[rows, t], cmd)
+            executed = upper
+            if g.motion_noise:
+                noise = torch.randn(upper.shape, generator=self.noise_gen, device=dev)
+                executed = torch.where(tr, upper + g.motion_noise * noise, upper)
+        return upper, executed, hands, cmd
+
+    def run(self) -> Batch:
+        g = self.g
+        while True:
+            walk_cmd = self.advance()
+            if bool((self.phase == _DONE).all()):
+                break
+            upper, executed, hands, cmd = self.control(walk_cmd)
+            self.upper, self.hands = upper, hands
+            self.rec.step(upper, hands, cmd)
+            g._apply(executed, hands, cmd)
+            self.k += 1
+            if g.act.legged:  # a fallen robot stops where it lies
+                down = torch.nonzero(g.fallen & (self.phase != _DONE)).flatten().cpu().numpy()
+                if down.size:
+                    self.fail(down, np.ones(down.size, bool), "fell")
+        with g.clock("bookkeeping"):
+            data = self.rec.tensors()
+        skills = [dict(sk) for layer in self.layers for sk in layer]
+        reason = torch.as_tensor(self.ep_reason, device=g.dev)
+        return Batch(success=reason == 0, reason=reason, data=data, skills=skills, env=self.ep_env,
+                     start=self.ep_start, length=self.ep_len, init=self.ep_init, skill_start=self.ep_skill_start,
+                     skill_end=self.ep_skill_end, source=self.ep_source, timing=dict(g.clock.t))
 
 
 def _straight_base_path(start: np.ndarray, goal: np.ndarray, n: int = 16) -> np.ndarray:
@@ -694,14 +973,17 @@ class _Recorder:
 
     def __init__(self, gen: Generator, N: int):
         self.g = gen
-        d = gen.env.sim.d
         self.rows: dict[str, list] = {k: [] for k in ("joint_pos", "joint_vel", "base_pose", "eef", "objects",
                                                       "upper_body", "base_command", "hands")}
-        self.init = {"init_qpos": wp.to_torch(d.qpos).clone()}
-        if gen.env.mjm.nmocap:
-            self.init.update(init_mocap_pos=wp.to_torch(d.mocap_pos).clone(),
-                             init_mocap_quat=wp.to_torch(d.mocap_quat).clone())
         self.T = 0
+
+    def initial(self) -> dict[str, torch.Tensor]:
+        """Every env's state now (an episode's start): qpos and mocap poses."""
+        d = self.g.env.sim.d
+        out = {"init_qpos": wp.to_torch(d.qpos).clone()}
+        if self.g.env.mjm.nmocap:
+            out.update(init_mocap_pos=wp.to_torch(d.mocap_pos).clone(), init_mocap_quat=wp.to_torch(d.mocap_quat).clone())
+        return out
 
     def step(self, upper, hands, cmd):
         g, o = self.g, self.g.obs
@@ -718,9 +1000,7 @@ class _Recorder:
             self.T += 1
 
     def tensors(self) -> dict[str, torch.Tensor]:
-        out = {k: torch.stack(v, 1) for k, v in self.rows.items()}
-        out.update(self.init)
-        return out
+        return {k: torch.stack(v, 1) for k, v in self.rows.items()}
 
 
 # -- runs ---------------------------------------------------------------------------------------
@@ -753,7 +1033,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
     failures = {n: int(prev.get("failures", {}).get(n, 0)) for n in FAILURES}
     split = {k: float(v) for k, v in prev.get("time_split_s", {}).items()}
     wall0 = float(prev.get("wall_s", 0.0))
-    max_attempts = cfg.max_attempts or max(20 * cfg.num_demos, cfg.num_envs)
+    max_attempts = cfg.max_attempts or max(20 * cfg.num_demos, cfg.num_envs * cfg.episodes_per_env)
     # Batch g draws everything from default_rng([seed, g]): a resumed run continues with the
     # next batch (the dataset an uninterrupted run writes), and shard I/N runs g = I, I+N, ...
     shard_i, shard_n = _parse_shard(cfg.shard)
@@ -783,7 +1063,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
         g = shard_i + shard_n * next_k
         batch = gen.run_batch(np.random.default_rng([cfg.seed, g]))
         next_k += 1
-        attempts += cfg.num_envs
+        attempts += len(batch.reason)
         counts = torch.bincount(batch.reason, minlength=len(FAILURES) + 1).cpu().numpy()
         successes += int(counts[0])
         for i, n in enumerate(FAILURES):
@@ -792,9 +1072,10 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
         if shard_n == 1:
             rows = rows[: cfg.num_demos - writer.num_episodes]
         tw = time.perf_counter()
-        env_rows = rows.cpu().tolist()
-        writer.write(gen.demos(batch, rows), extra={"hmg/batch": [g] * len(env_rows), "hmg/env": env_rows,
-                                                    "hmg/source": batch.source[env_rows].tolist()})
+        ep_rows = rows.cpu().tolist()
+        writer.write(gen.demos(batch, rows), extra={"hmg/batch": [g] * len(ep_rows), "hmg/episode": ep_rows,
+                                                    "hmg/env": batch.env[ep_rows].tolist(),
+                                                    "hmg/source": batch.source[ep_rows].tolist()})
         batch.timing["writing"] = time.perf_counter() - tw
         for k, v in batch.timing.items():
             split[k] = split.get(k, 0.0) + v
@@ -907,8 +1188,10 @@ def stream(cfg: GenerateCfg, num_batches: int | None = None) -> Iterator[dict[st
         for ep in stream(GenerateCfg(task="push_button", num_envs=4096)):
             loss = bc_loss(ep["observation.state"], ep["action"])   # (n, T, D) each
 
-    Keys: observation.state, observation.environment_state, action (the dataset's features) and
-    every raw stream (joint_pos, eef, objects, upper_body, base_command, hands, ...)."""
+    Keys: observation.state, observation.environment_state, action (the dataset's features),
+    every raw stream (joint_pos, eef, objects, upper_body, base_command, hands, ...) and
+    episode_length (n,): the episodes end at their own step; past it, to the batch's longest,
+    the robot stands still."""
     cfg.validate()
     if cfg.task == "all":
         raise ValueError("--task all: stream one task at a time")
@@ -918,7 +1201,7 @@ def stream(cfg: GenerateCfg, num_batches: int | None = None) -> Iterator[dict[st
     while num_batches is None or b < num_batches:
         batch = gen.run_batch(rng)
         rows = torch.nonzero(batch.success).flatten()
-        d = {k: v[rows] for k, v in batch.data.items()}
+        d = batch.episodes(rows)
         n, T = d["joint_pos"].shape[:2]
         d["observation.state"] = torch.cat([d["joint_pos"], d["joint_vel"], d["base_pose"],
                                             d["eef"].reshape(n, T, -1)], -1)

@@ -369,10 +369,17 @@ class WholeBodyIK:
         with col.shrink_in_collision(q_env, world, touch_bodies):
             return self._solve(q0, targets, free, world, env_np, num_seeds)
 
-    def reset_tracking(self):
-        """Forget the damping that :meth:`track` carries from call to call (a new skill)."""
+    def reset_tracking(self, rows=None):
+        """Forget the damping that :meth:`track` carries from call to call (a new skill): of
+        every row, or of ``rows`` (indices into the batch) only."""
         for ws in self.__dict__.get("_workspaces", {}).values():
-            ws.pop("track_lam", None)
+            if rows is None:
+                ws.pop("track_lam", None)
+            elif "track_lam" in ws:
+                import torch
+
+                lam = wp.to_torch(ws["track_lam"])
+                lam[torch.as_tensor(rows, device=lam.device)] = float(self.cfg.lambda0)
 
     def track(self, q, targets: dict, iterations: int = 3, free=("arms", "waist")):
         """The per-step skill-adaptation fast path: from the previous solution ``q`` (B, nq),

@@ -108,12 +108,17 @@ class HybridActuator:
         self.hand_act_t = _long([r.group_actuator["left_hand"][0], r.group_actuator["right_hand"][0]], env.device)
         self.ctrl = wp.to_torch(env.sim.d.ctrl)
 
-    def reset(self):
-        """After a state reset: hold the base where it is (legged: a fresh policy history)."""
+    def reset(self, rows=None):
+        """After a state reset (of the envs ``rows``, default all): hold the base where it is
+        (legged: a fresh policy history)."""
         if self.legged:
-            self.policy.reset()
+            mask = None
+            if rows is not None:
+                mask = torch.zeros(self.env.num_envs, dtype=torch.bool, device=self.env.device)
+                mask[torch.as_tensor(rows, device=self.env.device)] = True
+            self.policy.reset(mask)
         else:
-            self.base.reset_from_state()
+            self.base.reset_from_state(rows)
 
     def set(self, upper: torch.Tensor, hands: torch.Tensor, cmd: torch.Tensor):
         self.ctrl[:, self.upper_act_t] = self.arms.ctrl(upper.float())

@@ -555,6 +555,32 @@ class BasePathFollower:
         self._cmd = wp.zeros((B, 4), dtype=float, device=self.device)
         self._done = wp.zeros(B, dtype=int, device=self.device)
 
+    def set_paths(self, rows, paths):
+        """New paths (n, W', 4) for the envs ``rows`` (n,), followed from their start; the other
+        envs keep theirs (the path buffer grows to the longest)."""
+        import torch
+
+        rows = np.asarray(rows, np.int64)
+        p = np.asarray(paths, np.float32)
+        if p.ndim != 3 or p.shape[2] != 4 or p.shape[0] != len(rows):
+            raise ValueError(f"paths: expected ({len(rows)}, W, 4) [x, y, yaw, z], got {p.shape}")
+        if len(rows) == 0:
+            return
+        W = self.path.shape[1]
+        if p.shape[1] > W:
+            old = self.path.numpy()
+            grown = np.concatenate([old, np.repeat(old[:, -1:], p.shape[1] - W, 1)], 1)
+            self.path = wp.array(grown, dtype=float, device=self.device)
+            W = p.shape[1]
+        n = p.shape[1]
+        if n < W:
+            p = np.concatenate([p, np.repeat(p[:, -1:], W - n, 1)], 1)
+        dev = wp.device_to_torch(self.device)
+        r = torch.as_tensor(rows, device=dev)
+        wp.to_torch(self.path)[r] = torch.as_tensor(p, device=dev)
+        wp.to_torch(self.n_wp)[r] = n
+        wp.to_torch(self.progress)[r] = 0
+
     def command(self, pose):
         """pose (B, 4) [x, y, yaw, z] measured -> (command (B, 4), done (B,)), the input's kind."""
         inc = as_warp_2d(pose, "pose", 4, device=self.device)

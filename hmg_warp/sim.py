@@ -83,8 +83,9 @@ class Sim:
         self._graph = None
 
     def reset(self, qpos: np.ndarray | None = None, ctrl: np.ndarray | None = None,
-              keyframe: str | None = "stand"):
-        """Reset all worlds: ``qpos``/``ctrl`` (nworld, n) or (n,), else the keyframe's values."""
+              keyframe: str | None = "stand", worlds: np.ndarray | None = None):
+        """Reset all worlds, or those of the index array ``worlds`` (the others keep their state):
+        ``qpos``/``ctrl`` (nworld, n) or (n,), else the keyframe's values."""
         m = self.mjm
         key = m.key(keyframe) if keyframe is not None else None
         q = np.asarray(qpos if qpos is not None else (key.qpos if key is not None else m.qpos0), dtype=np.float32)
@@ -97,11 +98,24 @@ class Sim:
         if u.shape != (self.nworld, m.nu):
             raise ValueError(f"ctrl: expected shape ({self.nworld}, {m.nu}) or ({m.nu},), got {u.shape}")
         with wp.ScopedDevice(self.device):
-            mjw.reset_data(self.m, self.d)
-            self.d.qpos.assign(np.ascontiguousarray(q))
-            self.d.ctrl.assign(np.ascontiguousarray(u))
+            if worlds is None:
+                mjw.reset_data(self.m, self.d)
+                self.d.qpos.assign(np.ascontiguousarray(q))
+                self.d.ctrl.assign(np.ascontiguousarray(u))
+                self.steps_taken = 0
+            else:
+                import torch
+
+                w = np.asarray(worlds, np.int64)
+                mask = np.zeros(self.nworld, bool)
+                mask[w] = True
+                mjw.reset_data(self.m, self.d, reset=wp.array(mask, dtype=bool))
+                for dst, src in ((self.d.qpos, q), (self.d.ctrl, u)):
+                    t = wp.to_torch(dst)
+                    idx = torch.as_tensor(w, device=t.device)
+                    t[idx] = torch.as_tensor(np.ascontiguousarray(src[w]), dtype=t.dtype, device=t.device)
+            # (forward recomputes every world's derived quantities; the others' state is untouched)
             mjw.forward(self.m, self.d)
-        self.steps_taken = 0
 
     def _advance(self):
         for _ in range(self.cfg.substeps):

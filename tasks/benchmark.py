@@ -252,8 +252,9 @@ class TaskEnv:
                 out[p.name] = np.c_[x, y, z, base[:, 3] + local[:, 2]]
         return out
 
-    def reset(self, layout: dict[str, np.ndarray] | None = None):
-        """Put every env in a sampled (or the given) layout, the robot standing still."""
+    def reset(self, layout: dict[str, np.ndarray] | None = None, rows: np.ndarray | None = None):
+        """Put every env in a sampled (or the given) layout, the robot standing still; with
+        ``rows`` (env indices) only those envs, from their rows of the layout (N, 4) arrays."""
         layout = layout or self.sample_layout()
         N, m = self.num_envs, self.mjm
         q = np.tile(self._stand, (N, 1))
@@ -283,10 +284,18 @@ class TaskEnv:
             for i, n in enumerate(("base_x", "base_y", "base_z")):
                 ctrl[:, names.index(f"{n}_pos")] = r[:, i]
             ctrl[:, names.index("base_yaw_pos")] = r[:, 3]
+        if rows is not None:  # the other envs keep their mocap poses
+            rows = np.asarray(rows, np.int64)
+            keep = np.ones(N, bool)
+            keep[rows] = False
+            if m.nmocap:
+                mpos[keep] = self.sim.d.mocap_pos.numpy()[keep]
+                mquat[keep] = self.sim.d.mocap_quat.numpy()[keep]
+            layout = {k: np.where(keep[:, None], self.layout[k], v) for k, v in layout.items()}
         if m.nmocap:
             self.sim.d.mocap_pos.assign(mpos)
             self.sim.d.mocap_quat.assign(mquat)
-        self.sim.reset(qpos=q, ctrl=ctrl, keyframe=None)
+        self.sim.reset(qpos=q, ctrl=ctrl, keyframe=None, worlds=rows)
         if m.nmocap:  # reset_data restores the model's mocap poses; put the layout back
             self.sim.d.mocap_pos.assign(mpos)
             self.sim.d.mocap_quat.assign(mquat)

@@ -14,7 +14,8 @@ import pytest
 from hmg_warp.generate import GenerateCfg, generate
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-KW = dict(task="push_button", num_envs=1, num_demos=4, device="cpu", seed=5, base_samples=32, arm_samples=16,
+KW = dict(task="push_button", num_envs=1, episodes_per_env=1, num_demos=4, device="cpu", seed=5, base_samples=32,
+          arm_samples=16,
           progress=False)
 
 
@@ -62,7 +63,7 @@ def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path):
     import pyarrow.parquet as pq
 
     eps = [pq.read_table(f).to_pydict() for f in sorted((tmp_path / "ray/meta/episodes").rglob("*.parquet"))]
-    keys = [(b, e) for t in eps for b, e in zip(t["hmg/batch"], t["hmg/env"])]
+    keys = [(b, e) for t in eps for b, e in zip(t["hmg/batch"], t["hmg/episode"])]
     assert len(keys) == len(set(keys)) == 4
 
 

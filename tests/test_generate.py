@@ -65,7 +65,7 @@ def test_generate_push_button_on_cpu(tmp_path):
 
     out = tmp_path / "gen"
     cfg = GenerateCfg(task="push_button", num_envs=2, num_demos=1, device="cpu", out=str(out), base_samples=32,
-                      arm_samples=16, seed=1, motion_noise=0.0, format="hdf5", progress=False)
+                      arm_samples=16, seed=1, motion_noise=0.0, format="hdf5", progress=False, episodes_per_env=1)
     rep = generate(cfg)["push_button"]
     assert rep["written"] == 1 and rep["successes"] >= 1 and rep["attempts"] == 2, rep
     assert sum(rep["failures"].values()) == rep["attempts"] - rep["successes"]
@@ -108,7 +108,7 @@ def test_generate_grasps_and_lifts(task, obj, envs, tmp_path):
     from hmg_warp.teleop import replay
 
     out = tmp_path / task
-    rep = generate(GenerateCfg(task=task, num_envs=envs, num_demos=1, max_attempts=envs, device="cpu",
+    rep = generate(GenerateCfg(task=task, num_envs=envs, episodes_per_env=1, num_demos=1, max_attempts=envs, device="cpu",
                                out=str(out), format="hdf5", progress=False))[task]
     assert rep["written"] == 1, rep
     demo = load(out / "demos.hdf5")[0]
@@ -124,7 +124,8 @@ def test_generate_carries_a_box_in_both_hands_to_the_shelf(tmp_path):
     from hmg_warp.teleop import replay
 
     out = tmp_path / "shelf"
-    rep = generate(GenerateCfg(task="box_table_to_shelf", num_envs=2, num_demos=1, max_attempts=2, device="cpu",
+    rep = generate(GenerateCfg(task="box_table_to_shelf", num_envs=2, episodes_per_env=1, num_demos=1, max_attempts=2,
+                               device="cpu",
                                out=str(out), format="hdf5", progress=False))["box_table_to_shelf"]
     assert rep["written"] == 1, rep
     demo = load(out / "demos.hdf5")[0]
@@ -149,13 +150,15 @@ def test_a_held_drill_rides_on_the_hand_and_leaves_the_world():
     q = env.qpos[:, : env.robot.nq].numpy()
     rows = np.arange(2, dtype=np.int32)
     before = g.col.query(q, g._world(), row_env=rows).min_world
-    carried = g._hold({"right_hand": "drill", "left_hand": "table2"}, torch.tensor([[0.02, 0.0], [0.02, 0.045]]))
+    carried = {}
+    g._hold(rows, {"right_hand": "drill", "left_hand": "table2"}, torch.tensor([[0.02, 0.0], [0.02, 0.045]]), carried)
     assert list(carried) == ["drill"] and carried["drill"].tolist() == [True, False]
     held = g.col.query(q, g._world(), row_env=rows).min_world
     free = g.col.query(q, g._world(carried), row_env=rows).min_world
     assert held[0] < -0.01 and held[1] == pytest.approx(before[1], abs=1e-6)
     assert free[0] > held[0] + 0.01
-    g._hold({}, torch.zeros(2, 2))  # nothing carried: the spheres come off again
+    g._hold(rows, {}, torch.zeros(2, 2), carried)  # nothing carried: the spheres come off again
+    assert carried["drill"].tolist() == [False, False]
     np.testing.assert_allclose(g.col.query(q, g._world(), row_env=rows).min_world, before, atol=1e-6)
 
 
@@ -180,7 +183,7 @@ def test_a_held_drill_goes_where_the_source_put_its_own():
     start, end = S.layer_span(["place"], pick)
     src = torch.as_tensor(S.segment(S.eef["right_hand"], pick, start, end, int((end - start).max())),
                           dtype=torch.float32)
-    out = g._regrasp(src, "right_hand", "drill", torch.tensor([True, False]), pick, start)
+    out = g._regrasp(src, np.arange(2), "right_hand", "drill", torch.tensor([True, False]), pick, start)
     h_now = g.obs.eef()[:, 1]
     g_now = compose_poses(invert_poses(h_now), torch.cat([env.object_pos("drill"), env.object_quat("drill")], 1))
     f32 = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
@@ -238,8 +241,9 @@ def test_commanded_hand_poses_are_the_fk_of_the_commanded_joints():
 
 
 def test_dexmimicgen_plus_baseline_runs(tmp_path):
-    rep = generate(GenerateCfg(task="push_button", num_envs=2, num_demos=2, max_attempts=2, device="cpu",
-                               out=str(tmp_path / "b"), method="dexmimicgen_plus", progress=False))["push_button"]
+    rep = generate(GenerateCfg(task="push_button", num_envs=2, episodes_per_env=1, num_demos=2, max_attempts=2,
+                               device="cpu", out=str(tmp_path / "b"), method="dexmimicgen_plus",
+                               progress=False))["push_button"]
     assert rep["attempts"] == 2 and rep["method"] == "dexmimicgen_plus"
     assert rep["failures"]["base_plan_failed"] == 0 and rep["failures"]["arm_plan_failed"] == 0  # it plans nothing
 
@@ -301,7 +305,8 @@ def test_stream_feeds_a_trainer_on_the_device():
 
     from hmg_warp.generate import stream
 
-    ep = next(stream(GenerateCfg(task="push_button", num_envs=2, device="cpu", seed=1, base_samples=32,
+    ep = next(stream(GenerateCfg(task="push_button", num_envs=2, episodes_per_env=1, device="cpu", seed=1,
+                                 base_samples=32,
                                  arm_samples=16, progress=False), num_batches=1))
     n, T = ep["action"].shape[:2]
     assert n >= 1 and ep["action"].shape[2] == 23 and ep["observation.state"].shape == (n, T, 17 * 2 + 4 + 14)
@@ -368,14 +373,15 @@ def test_several_source_demos_drawn_per_episode(tmp_path):
     d = load("demos/push_button_floating.hdf5")[0]
     short = _cut(d, len(d.time) - 60)
     save(tmp_path / "two.hdf5", [d, short])
-    cfg = GenerateCfg(task="push_button", num_envs=4, num_demos=4, max_attempts=4, device="cpu", seed=2,
+    cfg = GenerateCfg(task="push_button", num_envs=4, episodes_per_env=1, num_demos=4, max_attempts=4, device="cpu",
+                      seed=2,
                       base_samples=32, arm_samples=16, progress=False, demo=str(tmp_path / "two.hdf5"),
                       out=str(tmp_path / "out"))
     gen = Generator(cfg)
     batch = gen.run_batch(np.random.default_rng([2, 0]))
     assert set(batch.source.tolist()) == {0, 1}, batch.source
     seg = {s["name"]: s for s in d.skills}["press"]
-    ends = batch.skill_end["press"] - batch.skills[0]["start"]
+    ends = batch.skill_end["press"] - batch.skill_start["press"]
     np.testing.assert_array_equal(ends, np.where(batch.source == 0, seg["end"] - seg["start"],
                                                  seg["end"] - seg["start"] - 60))
     assert int(batch.success.sum()) >= 2, batch.reason
@@ -394,13 +400,49 @@ def test_several_source_demos_drawn_per_episode(tmp_path):
         Generator(GenerateCfg(**{**cfg.__dict__, "demo": f"{tmp_path / 'two.hdf5'},{tmp_path / 'other.hdf5'}"}))
 
 
+def test_envs_that_finish_start_the_next_episode():
+    """episodes_per_env=2: resetting one env leaves the other as it was; each env runs two
+    episodes back to back, the second from a freshly sampled layout, and an episode that began
+    mid-batch replays from its recorded initial state to success."""
+    from hmg_warp.generate import Generator
+    from hmg_warp.teleop import replay
+
+    gen = Generator(GenerateCfg(task="push_button", num_envs=2, episodes_per_env=2, device="cpu", seed=1,
+                                base_samples=32, arm_samples=16, motion_noise=0.0, progress=False))
+    env = gen.env
+    gen._reset(np.random.default_rng(5))
+    q0, mocap0 = env.qpos.clone(), env.sim.d.mocap_pos.numpy().copy()
+    for _ in range(3):
+        gen._apply(env.qpos[:, gen.upper_qadr_t].clone(), torch.full((2, 2), 0.02), torch.zeros(2, 4))
+    q1 = env.qpos.clone()
+    gen._reset(np.random.default_rng(6), np.array([1]))
+    assert torch.equal(env.qpos[0], q1[0])  # env 0 untouched
+    assert not torch.allclose(env.qpos[1], q0[1])  # env 1: a new layout, standing
+    assert env.qvel[1].abs().max() == 0
+    np.testing.assert_array_equal(env.sim.d.mocap_pos.numpy()[0], mocap0[0])
+
+    batch = gen.run_batch(np.random.default_rng([1, 0]))
+    assert len(batch.reason) == 4 and sorted(batch.env.tolist()) == [0, 0, 1, 1]
+    for e in (0, 1):
+        a, b = np.flatnonzero(batch.env == e)
+        assert batch.start[a] == 0 and batch.start[b] == batch.length[a]  # back to back
+        assert (batch.init["init_qpos"][b] - batch.init["init_qpos"][a]).abs().max() > 1e-3
+    assert batch.data["joint_pos"].shape[1] == int((batch.start + batch.length).max())
+    later = torch.nonzero(batch.success & torch.as_tensor(batch.start > 0)).flatten()
+    assert len(later) >= 1, batch.reason
+    for d in gen.demos(batch, later):
+        assert all(0 <= sk["start"] < sk["end"] <= len(d.time) for sk in d.skills)
+        assert replay(d)
+
+
 def test_legged_generator_walks_with_the_leg_policy():
     """--embodiment legged: the shipped leg policy walks the G1 towards its base goal in the
     generator's loop; episodes record all 29 joints; every attempt has one outcome."""
     from hmg_warp.generate import FAILURES, Generator
 
-    gen = Generator(GenerateCfg(task="push_button", embodiment="legged", num_envs=2, device="cpu", seed=0,
-                                base_samples=32, arm_samples=16, progress=False, max_walk_s=4.0, settle_s=0.2))
+    gen = Generator(GenerateCfg(task="push_button", embodiment="legged", num_envs=2, episodes_per_env=1, device="cpu",
+                                seed=0, base_samples=32, arm_samples=16, progress=False, max_walk_s=4.0,
+                                settle_s=0.2))
     batch = gen.run_batch(np.random.default_rng([0, 0]))
     base = batch.data["base_pose"]  # (N, T, 4) x, y, yaw, z
     walk = base[:, : int(4.0 * 50)]

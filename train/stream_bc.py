@@ -40,8 +40,10 @@ def train(episodes, a: Args):
         if n == 0:
             print(f"batch {b}: no successful episode")
             continue
-        x = torch.cat([ep["observation.state"], ep["observation.environment_state"]], -1).flatten(0, 1).float()
-        y = ep["action"].flatten(0, 1).float()
+        # Each episode's own frames (past its end the robot only stands).
+        own = torch.arange(ep["action"].shape[1], device=ep["action"].device)[None] < ep["episode_length"][:, None]
+        x = torch.cat([ep["observation.state"], ep["observation.environment_state"]], -1)[own].float()
+        y = ep["action"][own].float()
         if net is None:
             mu, sd = x.mean(0), x.std(0).clamp(min=1e-3)
             norm = (mu, sd)
