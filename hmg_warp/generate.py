@@ -108,6 +108,9 @@ class GenerateCfg:
     arm_samples: int = 64
     ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
     settle_s: float = 0.5
+    # An env due for a base or arm plan stands up to this long for others to share the planner
+    # call (0: each plans the step it arrives).
+    plan_wait_s: float = 0.2
     # Joint groups the IK moves for a skill. Default: the task's ("arms"; "arms", "waist" for the
     # drill grasps, which lean to reach: drill_lift on the CPU, 2 envs, gave 0/2 with the arms
     # alone and 2/2 with the waist; the waist holds the whole torso and saturates its motors when
@@ -142,6 +145,8 @@ class GenerateCfg:
             raise ValueError("--ray with --shard: the Ray launcher assigns the shards itself; drop --shard")
         if self.num_shards is not None and self.num_shards < 1:
             raise ValueError(f"--num-shards {self.num_shards}: must be >= 1")
+        if self.plan_wait_s < 0:
+            raise ValueError(f"--plan-wait-s {self.plan_wait_s}: must be >= 0 (0 = plan on arrival)")
         if self.ray_retries < 0:
             raise ValueError(f"--ray-retries {self.ray_retries}: must be >= 0")
         if self.motion_noise is not None and self.motion_noise < 0:
@@ -629,6 +634,7 @@ class _Episodes:
         self.waiting: list[np.ndarray] = []  # envs whose episode ended this step
         self.walk_steps = int(cfg.max_walk_s * CONTROL_HZ)
         self.settle_steps = int(cfg.settle_s * CONTROL_HZ)
+        self.plan_wait = int(round(cfg.plan_wait_s * CONTROL_HZ))
         self.free = gen.track_groups if self.hmg else ("arms", "waist")
 
     # -- helpers ----------------------------------------------------------------------------
@@ -872,6 +878,7 @@ class _Episodes:
                     cmd, done = self.follower.command(g._base_pose().contiguous())
                     walk_cmd, arrived = cmd.clone(), walking & done.bool()
                 due |= arrived | (walking & (self.k >= self.limit))
+            due &= ~self.held_for_company(due)
             rows = torch.nonzero(due).flatten()
             if rows.numel() == 0 and not self.waiting:
                 return walk_cmd
@@ -887,6 +894,25 @@ class _Episodes:
                 self.enter(rows_np[walked & ok], _SETTLE, self.settle_steps)
                 self.fail(rows_np[walked & ~ok], np.ones(int((walked & ~ok).sum()), bool), "base_not_reached")
         raise RuntimeError("generate: an episode's phases did not settle within one step (a zero-length loop)")
+
+    def held_for_company(self, due: torch.Tensor) -> torch.Tensor:
+        """The envs due for a base or arm plan that wait (standing, up to ``plan_wait_s``) for
+        others to share the call: one planner call per env that arrives alone would be paid
+        once per control step."""
+        waited = self.k - self.limit
+        live = self.phase != _DONE
+        held = torch.zeros_like(due)
+        phases = (_CARRY, _SETTLE)
+        m = [due & (self.phase == p) for p in phases]
+        stats = torch.stack([torch.stack([x.sum(), torch.where(x, waited, -1).max()]) for x in m]).cpu().numpy()
+        n_live = None
+        for x, (n, w) in zip(m, stats):
+            if n == 0 or w >= self.plan_wait:
+                continue
+            n_live = int(live.sum()) if n_live is None else n_live
+            if n < n_live:  # others may still join
+                held |= x
+        return held
 
     def control(self, walk_cmd):
         """This step's commands: (recorded upper, executed upper, hands, base command)."""

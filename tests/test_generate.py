@@ -259,6 +259,8 @@ def test_legged_runs_use_the_floating_source_demo():
 @pytest.mark.parametrize("args, match", [
     (["--task", "juggle"], "unknown"),
     (["--num-envs", "0"], "--num-envs 0"),
+    (["--episodes-per-env", "0"], "--episodes-per-env 0"),
+    (["--plan-wait-s=-1"], "--plan-wait-s -1"),
     (["--base-step-m", "0"], "--base-step-m 0"),
     (["--embodiment", "legged", "--leg-policy", "/no/policy.pt"], "--leg-policy"),
 ])
@@ -433,6 +435,27 @@ def test_envs_that_finish_start_the_next_episode():
     for d in gen.demos(batch, later):
         assert all(0 <= sk["start"] < sk["end"] <= len(d.time) for sk in d.skills)
         assert replay(d)
+
+
+def test_an_env_due_for_a_plan_waits_for_company():
+    """Envs due for a base or arm plan wait up to plan_wait steps for others to share the
+    call; they go at once when they waited long enough or no other env is left to join."""
+    from types import SimpleNamespace
+
+    from hmg_warp.generate import _CARRY, _DONE, _SETTLE, _TRACK, _Episodes
+
+    def held(phase, k, limit):
+        st = SimpleNamespace(phase=torch.tensor(phase), k=torch.tensor(k), limit=torch.tensor(limit), plan_wait=10)
+        return _Episodes.held_for_company(st, torch.tensor(k) >= torch.tensor(limit)).tolist()
+
+    # env 0 just settled, env 1 still tracks: env 0 waits; after 10 steps it plans alone.
+    assert held([_SETTLE, _TRACK], [50, 3], [50, 100]) == [True, False]
+    assert held([_SETTLE, _TRACK], [60, 13], [50, 100]) == [False, False]
+    # One env due for a base plan, one for an arm plan, a third still tracking: both wait.
+    assert held([_CARRY, _SETTLE, _TRACK], [5, 50, 0], [5, 50, 9]) == [True, True, False]
+    # The only env left, or all live envs due in one phase: no wait.
+    assert held([_SETTLE, _DONE, _DONE], [50, 0, 0], [50, 0, 0]) == [False, False, False]
+    assert held([_SETTLE, _SETTLE, _DONE], [50, 57, 0], [50, 50, 0]) == [False, False, False]
 
 
 def test_legged_generator_walks_with_the_leg_policy():
