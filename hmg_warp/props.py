@@ -30,8 +30,10 @@ DIMS = {
     # The middle board just below table height: a box carried off a table goes in without a crouch.
     "shelf": {"width": 0.8, "depth": 0.4, "height": 1.2, "boards": (0.02, 0.6, 1.05), "board_t": 0.03},
     "obstacle_shelf": {"width": 1.0, "depth": 0.3, "height": 1.4, "boards": (0.02, 0.5, 1.0), "board_t": 0.03},
+    # A push plate stands on the top board's near edge (15 cm tall: fists pushing the 3 cm board
+    # edge alone slipped under it, and the cart turned 0.4-0.9 rad on the other hand).
     "cart": {"base": (0.5, 0.6, 0.03), "base_z": 0.12, "top_z": 0.9, "post": 0.025, "caster_r": 0.05,
-             "mass": 8.0, "caster_friction": 0.02},
+             "mass": 8.0, "caster_friction": 0.02, "plate": (0.02, 0.5, 0.15)},
     "button_panel": {"panel": (0.05, 0.4, 0.5), "panel_z": 1.0, "post": 0.06, "button_r": 0.03,
                      "button_len": 0.03, "travel": 0.02, "spring_n_m": 300.0, "button_mass": 0.05},
     "holder": {"base": (0.18, 0.14, 0.03), "wall_h": 0.07, "wall_t": 0.02, "gap": (0.092, 0.08)},
@@ -210,6 +212,8 @@ def _cart(w: _Writer, d):
         # Casters: low-friction balls (a caster turns and rolls; a sliding ball stands in for it).
         w.sphere(f"Caster{i}", (x, y, r), r, friction=d["caster_friction"])
     w.box("Stem", (0, 0, (zb + r) / 2 + 0.01), (0.04, 0.04, max(zb - r, 0.02)), (0.7, 0.7, 0.7))
+    pt, pw, ph = d["plate"]
+    w.box("PushPlate", (-bx / 2 + pt / 2, 0, zt + bt + ph / 2), (pt, pw, ph), (0.3, 0.45, 0.7))
 
 
 def _button_panel(w: _Writer, d):

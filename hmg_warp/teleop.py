@@ -249,7 +249,7 @@ def script_push_button(rec: Recorder) -> Demo:
 
 
 def script_push_shelf_forward(rec: Recorder) -> Demo:
-    """Walk up to the cart, put both hands on the near edge of its top board, walk it forward
+    """Walk up to the cart, put both fists on the middle of its push plate, walk it forward
     into the target zone (the operator watches the cart and stops in the zone)."""
     from hmg_warp.ik import IKCfg, WholeBodyIK
     from hmg_warp.props import DIMS
@@ -260,13 +260,15 @@ def script_push_shelf_forward(rec: Recorder) -> Demo:
     yaw = cart[3]
     c, s = np.cos(yaw), np.sin(yaw)
     fwd, side = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
-    edge = np.array([cart[0], cart[1], d["top_z"] + d["base"][2] / 2]) - fwd * d["base"][0] / 2
+    edge = np.array([cart[0], cart[1], d["top_z"] + d["base"][2] + d["plate"][2] / 2]) - fwd * d["base"][0] / 2
     _walk_to(rec, np.r_[(edge - 0.42 * fwd)[:2], yaw])
     ik = WholeBodyIK(env.robot, IKCfg(), device="cpu")
     t0 = rec.t
     rec.hands = np.zeros(2)
-    for site, sgn in (("left_hand", 1.0), ("right_hand", -1.0)):
-        _reach(rec, ik, site, edge - 0.08 * fwd + sgn * 0.18 * side + np.array([0, 0, 0.02]), 1.0)
+    # Both fists at once: reaching one after the other, the second solve (waist free) dropped
+    # the first fist 20 cm, below the plate.
+    _reach_all(rec, ik, {site: edge - 0.08 * fwd + sgn * 0.18 * side
+                         for site, sgn in (("left_hand", 1.0), ("right_hand", -1.0))}, 1.0)
     zone = env.target_zone[0].numpy().astype(np.float64)
     for _ in range(int(12 * CONTROL_HZ)):
         p = env.object_pos("cart")[0].numpy()[:2]
