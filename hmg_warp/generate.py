@@ -21,7 +21,7 @@ batch's next episode on a fresh layout while the others go on):
 4. skill adaptation: for every step t of the segment, T_t[e] = s[f] inv(s0[f]) a_t[e] is tracked
    by the IK fast path (torso + arms, warm-started), hands and base commands replayed as
    recorded (optionally with motion noise: a + eps executed, a stored);
-5. the task's success predicate decides; successful episodes are written as they finish
+5. the task's success predicate decides; successful episodes are written when their batch ends
    (:mod:`hmg_warp.datasets`: LeRobot v3 or robomimic HDF5), failed ones are counted by reason.
 
 ``--method dexmimicgen_plus`` is the paper's baseline: IK without collisions with the torso and
