@@ -821,14 +821,15 @@ class _Episodes:
                     traj, lengths = _linear_joint_path(q_np[:, g.upper_qadr], sol.q[:, g.upper_qadr])
             for e in eefs:
                 self.targets[e][rt] = tgt[e]
-            L = self.spans[l][1][r] - start
+            L = end - start
             self.seg_hands[rt] = self.f32(S.segment(S.hands, pick, start, end, self.Lbuf))
             self.seg_cmd[rt] = cmd = self.f32(S.segment(S.base_command, pick, start, end, self.Lbuf))
             self.seg_hold[rt] = torch.cat([torch.zeros(len(r), 3, device=g.dev),
                                            cmd[torch.arange(len(r), device=g.dev), self.t(L - 1), 3:4]], 1)
-            ok = np.asarray(ik_ok, bool) & np.asarray(plan_ok, bool)
-            self.fail(r, ~np.asarray(ik_ok, bool), "ik_exhausted")
-            self.fail(r, np.asarray(ik_ok, bool) & ~np.asarray(plan_ok, bool), "arm_plan_failed")
+            ik_ok, plan_ok = np.asarray(ik_ok, bool), np.asarray(plan_ok, bool)
+            ok = ik_ok & plan_ok
+            self.fail(r, ~ik_ok, "ik_exhausted")
+            self.fail(r, ik_ok & ~plan_ok, "arm_plan_failed")
             if ok.any():
                 self.enter(r[ok], _ARM, self.set_traj(r[ok], np.asarray(traj)[ok], np.asarray(lengths)[ok]))
 
