@@ -147,6 +147,7 @@ class LeRobotWriter:
         _check_writable(self.root)
         self.num_episodes, self.num_frames, self.next_file = 0, 0, 0
         self._last_batch = None
+        self._written: dict[int, set[int]] = {}  # generator batch -> its episodes found on resume
         self.stats = _Stats()
         if info.exists():
             self._reopen(json.loads(info.read_text()))
@@ -168,6 +169,8 @@ class LeRobotWriter:
             self.num_frames += int(sum(t["length"]))
             if t.get("hmg/batch"):
                 self._last_batch = max(self._last_batch or 0, max(int(g) for g in t["hmg/batch"]))
+                for g, e in zip(t["hmg/batch"], t.get("hmg/episode") or t.get("hmg/env") or []):
+                    self._written.setdefault(int(g), set()).add(int(e))
             for k in ("observation.state", "observation.environment_state", "action", "timestamp"):
                 for i in range(len(t["episode_index"])):
                     n = int(t[f"stats/{k}/count"][i][0])
@@ -186,6 +189,10 @@ class LeRobotWriter:
     def last_batch(self) -> int | None:
         """The highest generator batch (``hmg/batch``) among the episodes found on resume."""
         return self._last_batch
+
+    def episodes_of(self, batch: int) -> set[int]:
+        """The episodes (``hmg/episode``) of generator batch ``batch`` found on resume."""
+        return set(self._written.get(batch, ()))
 
     @staticmethod
     def _file_index(f: pathlib.Path) -> int:
@@ -301,6 +308,8 @@ class HDF5Writer:
 
     def __init__(self, root, task: str, embodiment: str, props: list[str], fps: float, resume: bool = False,
                  config: dict | None = None):
+        import h5py
+
         self.root = pathlib.Path(root)
         self.parts = self.root / "hdf5_parts"
         existing = sorted(self.parts.glob("part-*.hdf5")) if self.parts.exists() else []
@@ -312,21 +321,37 @@ class HDF5Writer:
             f.unlink()
         self.num_episodes = sum(len(load(f)) for f in existing)
         self.next_file = 1 + max((int(f.stem.split("-")[1]) for f in existing), default=-1)
-        # part-<n>-b<batch>.hdf5: the highest generator batch of the part, for resume
-        batches = [int(f.stem.split("-b")[1]) for f in existing if "-b" in f.stem]
-        self._last_batch = max(batches) if batches else None
+        # part-<n>-b<batch>.hdf5: the generator batch of the part; its /data attrs "hmg/episode"
+        # (JSON) its episodes, for resume
+        self._written: dict[int, set[int]] = {}
+        for f in existing:
+            if "-b" in f.stem:
+                with h5py.File(f, "r") as h:
+                    eps = json.loads(h["data"].attrs.get("hmg/episode", "[]"))
+                self._written.setdefault(int(f.stem.split("-b")[1]), set()).update(int(e) for e in eps)
+        self._last_batch = max(self._written) if self._written else None
 
     def last_batch(self) -> int | None:
         """The highest generator batch among the parts found on resume."""
         return self._last_batch
 
+    def episodes_of(self, batch: int) -> set[int]:
+        """The episodes (``hmg/episode``) of generator batch ``batch`` found on resume."""
+        return set(self._written.get(batch, ()))
+
     def write(self, demos: list[Demo], extra: dict[str, list] | None = None) -> int:
-        """Append ``demos`` as one part file; of ``extra`` only ``hmg/batch`` is kept (in the name)."""
+        """Append ``demos`` as one part file; of ``extra`` only ``hmg/batch`` (one batch per part)
+        and ``hmg/episode`` are kept (in the name)."""
         if not demos:
             return 0
         self.parts.mkdir(parents=True, exist_ok=True)
-        tag = f"-b{max(extra['hmg/batch'])}" if extra and extra.get("hmg/batch") else ""
-        save(self.parts / f"part-{self.next_file:05d}{tag}.hdf5", demos)
+        tag, attrs = "", {}
+        if extra and extra.get("hmg/batch"):
+            if len(set(extra["hmg/batch"])) != 1:
+                raise ValueError(f"hmg/batch {sorted(set(extra['hmg/batch']))}: one generator batch per part")
+            tag = f"-b{extra['hmg/batch'][0]}"
+            attrs["hmg/episode"] = json.dumps([int(e) for e in extra.get("hmg/episode", [])])
+        save(self.parts / f"part-{self.next_file:05d}{tag}.hdf5", demos, attrs=attrs)
         self.next_file += 1
         self.num_episodes += len(demos)
         return len(demos)
@@ -361,13 +386,14 @@ def read_lerobot(root) -> dict[str, np.ndarray]:
 
 # Generator options that may differ between the shards of one run.
 MERGE_IGNORED = ("out", "resume", "progress", "device", "shard", "num_demos", "max_attempts", "ray", "ray_address",
-                 "num_gpus", "num_shards", "ray_retries")
+                 "num_gpus", "num_shards", "ray_retries", "flush_s")
 
 
 def merge(inputs, out, num_episodes: int | None = None) -> int:
     """Combine the LeRobot shard datasets ``inputs`` (``generate --shard I/N``) into one dataset
-    at ``out``: episodes ordered by (generator batch, env), so N shards give the dataset one
-    process with the same seed would; ``num_episodes`` keeps the first ones. Shards of different
+    at ``out``: episodes ordered by (generator batch, the step they ended in, episode), the
+    order one process writes them in, so N shards give the dataset one process with the same
+    seed would; ``num_episodes`` keeps the first ones. Shards of different
     runs are refused, naming the differing field. Returns the number of episodes written."""
     import pyarrow.parquet as pq
 
@@ -412,8 +438,9 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
             env = t.get("hmg/env", t["episode_index"])
             episode = t.get("hmg/episode", env)  # its index in the batch (datasets before it: the env's)
             source = t.get("hmg/source", [0] * n)
+            end = t.get("hmg/end_step", [0] * n)  # the generator writes a batch in finish order
             for i in range(n):
-                records.append((int(batch[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
+                records.append((int(batch[i]), int(end[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
                                 int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
                                 int(t["dataset_to_index"][i]), int(source[i]), int(env[i])))
     records.sort()
@@ -436,14 +463,14 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
             cache[key] = (d, int(d["index"][0]) if len(d["index"]) else 0)
         return cache[key]
 
-    keys = ("hmg/batch", "hmg/episode", "hmg/source", "hmg/env")
+    keys = ("hmg/batch", "hmg/end_step", "hmg/episode", "hmg/source", "hmg/env")
     group, meta = [], {k: [] for k in keys}
-    for (batch, episode, si, chunk, file, lo, hi, source, env) in records:
+    for (batch, end, episode, si, chunk, file, lo, hi, source, env) in records:
         d, first = rows(si, chunk, file)
         sl = slice(lo - first, hi - first)
         group.append({k: d[k][sl] for k in ("observation.state", "observation.environment_state", "action",
                                              "timestamp")})
-        for k, v in zip(keys, (batch, episode, source, env)):
+        for k, v in zip(keys, (batch, end, episode, source, env)):
             meta[k].append(v)
         if len(group) == 256:
             w.write_columns(group, meta)

@@ -193,9 +193,9 @@ def load(path: str | pathlib.Path) -> list[Demo]:
         return out
 
 
-def save(path: str | pathlib.Path, demos: list[Demo]):
+def save(path: str | pathlib.Path, demos: list[Demo], attrs: dict[str, str] | None = None):
     """Write ``demos`` (one task and embodiment) to ``path``, atomically (a crash leaves no
-    half-written file)."""
+    half-written file); ``attrs``: more attributes of ``/data``."""
     import h5py
 
     if not demos:
@@ -214,7 +214,7 @@ def save(path: str | pathlib.Path, demos: list[Demo]):
     with h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         data.attrs.update({"format": FORMAT, "version": VERSION, "task": demos[0].task,
-                           "embodiment": demos[0].embodiment, "control_hz": demos[0].control_hz})
+                           "embodiment": demos[0].embodiment, "control_hz": demos[0].control_hz, **(attrs or {})})
         for k, d in enumerate(demos):
             g = data.create_group(f"demo_{k}")
             g.attrs["num_samples"] = d.num_samples

@@ -21,8 +21,9 @@ batch's next episode on a fresh layout while the others go on):
 4. skill adaptation: for every step t of the segment, T_t[e] = s[f] inv(s0[f]) a_t[e] is tracked
    by the IK fast path (torso + arms, warm-started), hands and base commands replayed as
    recorded (optionally with motion noise: a + eps executed, a stored);
-5. the task's success predicate decides; successful episodes are written when their batch ends
-   (:mod:`hmg_warp.datasets`: LeRobot v3 or robomimic HDF5), failed ones are counted by reason.
+5. the task's success predicate decides; a successful episode is written as its env finishes
+   (gathered into one file per ``flush_s``; :mod:`hmg_warp.datasets`: LeRobot v3 or robomimic
+   HDF5), a failed one is counted by reason, and the env starts the batch's next episode.
 
 ``--method dexmimicgen_plus`` is the paper's baseline: IK without collisions with the torso and
 arms free, a straight line to the base goal, linear joint interpolation to the IK solution, no
@@ -31,8 +32,8 @@ joint targets, MimicGen's actions: a squeezing palm was commanded inside the box
 go through the gravity-compensating :class:`~hmg_warp.control.UpperBodyController`. This
 version drives the floating
 embodiment (the legged one needs the trained leg policy of issue 3). Nothing loops over
-environments in Python; every episode is recorded on the device and copied to the host once,
-when its batch ends.
+environments in Python; every env's streams are recorded on the device, and an episode is
+copied to the host once, when it ends successfully.
 """
 
 from __future__ import annotations
@@ -91,6 +92,10 @@ class GenerateCfg:
     max_attempts: int | None = None  # stop after this many attempts (default: 20 x num-demos, at least one batch;
     # a batch is num-envs x episodes-per-env attempts)
     resume: bool = False  # continue the dataset in --out up to --num-demos
+    # Successful episodes are written as their envs finish, gathered into one file every this
+    # many seconds (and when --num-demos is reached or a batch ends); 0 = one write per control
+    # step in which some finished. A kill loses at most the episodes of the last flush_s.
+    flush_s: float = 10.0
     shard: str | None = None  # "I/N": run batches I, I+N, ... (merge shards with python -m hmg_warp.datasets merge)
     progress: bool = True
     base_samples: int = 64
@@ -145,6 +150,8 @@ class GenerateCfg:
             raise ValueError("--ray with --shard: the Ray launcher assigns the shards itself; drop --shard")
         if self.num_shards is not None and self.num_shards < 1:
             raise ValueError(f"--num-shards {self.num_shards}: must be >= 1")
+        if self.flush_s < 0:
+            raise ValueError(f"--flush-s {self.flush_s}: must be >= 0 (0 = write each step's finished episodes)")
         if self.plan_wait_s < 0:
             raise ValueError(f"--plan-wait-s {self.plan_wait_s}: must be >= 0 (0 = plan on arrival)")
         if self.ray_retries < 0:
@@ -262,9 +269,9 @@ class _Sources:
 
 @dataclass
 class Batch:
-    """One finished batch of E episodes (``episodes_per_env`` on each of the N envs, one after
-    another): per episode its success and failure reason (0 = success, else 1 + index in
-    FAILURES), the env that ran it and its frames there (``start``, ``length``), its initial
+    """One batch of E episodes (``episodes_per_env`` on each of the N envs, one after another):
+    per episode its success and failure reason (0 = success, else 1 + index in FAILURES, -1:
+    not finished, for a batch stopped early or one still running), the env that ran it and its frames there (``start``, ``length``), its initial
     state and skill steps; ``data`` holds every recorded stream of every env as (N, T, ...)
     tensors on the generator's device (:meth:`episodes` cuts them into episodes)."""
 
@@ -487,9 +494,14 @@ class Generator:
             self.fallen[torch.as_tensor(rows, device=self.dev)] = False
 
     # -- one batch --------------------------------------------------------------------------
-    def run_batch(self, rng: np.random.Generator) -> Batch:
-        """One episode per env, each env through its own phases (:class:`_Episodes`)."""
-        return _Episodes(self, rng).run()
+    def run_batch(self, rng: np.random.Generator, on_episodes=None) -> Batch:
+        """``num_envs * episodes_per_env`` episodes, each env through its own phases
+        (:class:`_Episodes`). ``on_episodes(batch, rows)``, if given, is called in the control
+        step in which the successful episodes ``rows`` finished, with the batch so far
+        (:meth:`Batch.episodes` cuts them out; the streams are views, valid during the call); a
+        true return stops the batch there: its unfinished episodes keep reason -1 (not
+        attempted)."""
+        return _Episodes(self, rng, on_episodes).run()
 
     def _plan_to_candidates(self, q_np, sol, targets_all, eefs, world, env_ids, rng, q_env):
         """Algorithm 1's loop over the IK batch Q, all at once: the best ``ik_candidates``
@@ -562,10 +574,10 @@ class _Episodes:
     go on, until the batch's ``num_envs * episodes_per_env`` episodes have run. Everything is
     drawn from the batch's ``rng`` in step order, so a batch is the same wherever it runs."""
 
-    def __init__(self, gen: Generator, rng: np.random.Generator):
+    def __init__(self, gen: Generator, rng: np.random.Generator, on_episodes=None):
         from hmg_warp.planning import BasePathFollower, FollowerCfg
 
-        self.g, self.rng = gen, rng
+        self.g, self.rng, self.on_episodes = gen, rng, on_episodes
         cfg, env, dev = gen.cfg, gen.env, gen.dev
         gen.clock.t = {}
         with gen.clock("bookkeeping"):
@@ -592,7 +604,8 @@ class _Episodes:
         self.ep_env[:N] = np.arange(N)
         self.ep_start = np.zeros(E, np.int64)
         self.ep_len = np.zeros(E, np.int64)
-        self.ep_reason = np.zeros(E, np.int64)
+        self.ep_reason = np.full(E, -1, np.int64)  # -1 until it finishes
+        self.succeeded: list[np.ndarray] = []  # successful episodes not yet handed to on_episodes
         self.ep_source = np.zeros(E, np.int64)
         self.ep_source[:N] = self.pick
         init = self.rec.initial()
@@ -659,6 +672,7 @@ class _Episodes:
         ep = self.slot_ep[rows]
         self.ep_len[ep] = self.rec.T - self.ep_start[ep]
         self.ep_reason[ep] = self.reason[self.t(rows)].cpu().numpy()
+        self.succeeded.append(ep[self.ep_reason[ep] == 0])
         for n in self.skill_start:
             self.ep_skill_start[n][ep] = self.skill_start[n][rows] - self.ep_start[ep]
             self.ep_skill_end[n][ep] = self.skill_end[n][rows] - self.ep_start[ep]
@@ -955,11 +969,24 @@ class _Episodes:
         return upper, executed, hands, cmd
 
     def run(self) -> Batch:
+        for eps in self.finished():
+            if self.on_episodes is not None and self.on_episodes(self.batch(), eps):
+                break
+        return self.batch()
+
+    def finished(self) -> Iterator[np.ndarray]:
+        """Run the batch step by step, yielding the successful episodes that ended in a step
+        (stop early by leaving the loop)."""
         g = self.g
         while True:
             walk_cmd = self.advance()
+            if self.succeeded:
+                eps = np.concatenate(self.succeeded)
+                self.succeeded = []
+                if eps.size:
+                    yield eps
             if bool((self.phase == _DONE).all()):
-                break
+                return
             upper, executed, hands, cmd = self.control(walk_cmd)
             self.upper, self.hands = upper, hands
             self.rec.step(upper, hands, cmd)
@@ -969,6 +996,10 @@ class _Episodes:
                 down = torch.nonzero(g.fallen & (self.phase != _DONE)).flatten().cpu().numpy()
                 if down.size:
                     self.fail(down, np.ones(down.size, bool), "fell")
+
+    def batch(self) -> Batch:
+        """The batch so far (its streams are views of the recorder's buffers)."""
+        g = self.g
         with g.clock("bookkeeping"):
             data = self.rec.tensors()
         skills = [dict(sk) for layer in self.layers for sk in layer]
@@ -996,12 +1027,12 @@ def _linear_joint_path(q0: np.ndarray, q1: np.ndarray, vel_rad_s: float = 1.0):
 
 
 class _Recorder:
-    """Per-step observations and (noise-free) actions of every env, kept on the device."""
+    """Per-step observations and (noise-free) actions of every env, kept on the device in
+    time-major buffers (T, N, ...) that double when full, so an episode is a slice."""
 
     def __init__(self, gen: Generator, N: int):
         self.g = gen
-        self.rows: dict[str, list] = {k: [] for k in ("joint_pos", "joint_vel", "base_pose", "eef", "objects",
-                                                      "upper_body", "base_command", "hands")}
+        self.buf: dict[str, torch.Tensor] = {}
         self.T = 0
 
     def initial(self) -> dict[str, torch.Tensor]:
@@ -1012,22 +1043,32 @@ class _Recorder:
             out.update(init_mocap_pos=wp.to_torch(d.mocap_pos).clone(), init_mocap_quat=wp.to_torch(d.mocap_quat).clone())
         return out
 
+    def _observed(self) -> dict[str, torch.Tensor]:
+        o = self.g.obs
+        return {"joint_pos": o.joint_pos(), "joint_vel": o.joint_vel(), "base_pose": o.base_pose(), "eef": o.eef(),
+                "objects": o.objects()}
+
     def step(self, upper, hands, cmd):
-        g, o = self.g, self.g.obs
-        with g.clock("bookkeeping"):
-            r = self.rows
-            r["joint_pos"].append(o.joint_pos())
-            r["joint_vel"].append(o.joint_vel())
-            r["base_pose"].append(o.base_pose())
-            r["eef"].append(o.eef())
-            r["objects"].append(o.objects())
-            r["upper_body"].append(upper.clone())
-            r["base_command"].append(cmd.clone())
-            r["hands"].append(hands.clone())
+        with self.g.clock("bookkeeping"):
+            now = {**self._observed(), "upper_body": upper, "base_command": cmd, "hands": hands}
+            if not self.buf or self.T == len(next(iter(self.buf.values()))):
+                cap = max(256, 2 * self.T)
+                grown = {k: torch.empty((cap, *v.shape), dtype=v.dtype, device=v.device) for k, v in now.items()}
+                for k, v in self.buf.items():
+                    grown[k][: self.T] = v[: self.T]
+                self.buf = grown
+            for k, v in now.items():
+                self.buf[k][self.T] = v
             self.T += 1
 
     def tensors(self) -> dict[str, torch.Tensor]:
-        return {k: torch.stack(v, 1) for k, v in self.rows.items()}
+        """Every stream as an (N, T, ...) view."""
+        if not self.buf:  # nothing recorded yet: empty streams of the right shapes
+            now = {**self._observed(), "upper_body": self.g.env.qpos[:, self.g.upper_qadr_t], "base_command":
+                   torch.zeros(self.g.env.num_envs, 4, device=self.g.dev),
+                   "hands": torch.zeros(self.g.env.num_envs, 2, device=self.g.dev)}
+            return {k: v[:, None][:, :0] for k, v in now.items()}
+        return {k: v[: self.T].transpose(0, 1) for k, v in self.buf.items()}
 
 
 # -- runs ---------------------------------------------------------------------------------------
@@ -1065,50 +1106,51 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
     # next batch (the dataset an uninterrupted run writes), and shard I/N runs g = I, I+N, ...
     shard_i, shard_n = _parse_shard(cfg.shard)
     next_k = int(prev.get("next_batch_k", 0))
-    # A run killed between a batch's episodes and its stats.json: the episodes files say which
-    # batches landed, so none is written twice.
+    # A run killed inside a batch (or before its stats.json) wrote some of its episodes: that
+    # batch runs again and skips them, so none is written twice and none goes missing.
     last = writer.last_batch()
     if last is not None:
-        next_k = max(next_k, (last - shard_i) // shard_n + 1)
+        next_k = max(next_k, (last - shard_i) // shard_n)
     # A shard writes whole batches (the merge takes the first num_demos in batch order).
     quota = cfg.num_demos if shard_n == 1 else -(-cfg.num_demos // shard_n)
     t0 = time.time()
     bar = _progress(cfg, task, writer.num_episodes)
     util = _GpuUtil(gen.wdev)
 
-    def report():
+    def report(live: Batch | None = None):
+        """The run's figures; with ``live``, the batch so far: its finished episodes counted."""
+        a, s = attempts, successes
+        if live is not None:
+            done = live.reason[live.reason >= 0]
+            a, s = a + len(done), s + int((done == 0).sum())
         wall = wall0 + time.time() - t0
         return {"task": task, "embodiment": cfg.embodiment, "method": cfg.method, "format": cfg.format,
-                "source_demo": ",".join(map(str, demo_path)), "num_envs": cfg.num_envs, "attempts": attempts,
-                "successes": successes, "written": writer.num_episodes,
-                "dgsr": successes / attempts if attempts else 0.0, "failures": failures, "wall_s": wall,
+                "source_demo": ",".join(map(str, demo_path)), "num_envs": cfg.num_envs, "attempts": a,
+                "successes": s, "written": writer.num_episodes,
+                "dgsr": s / a if a else 0.0, "failures": failures, "wall_s": wall,
                 "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
                 "time_split_s": split, "device": _device_name(gen), "gpu_util_mean": util.mean(),
                 "next_batch_k": next_k, "cfg": asdict(cfg)}
 
     while writer.num_episodes < quota and attempts < max_attempts:
         g = shard_i + shard_n * next_k
-        batch = gen.run_batch(np.random.default_rng([cfg.seed, g]))
+        sink = _Sink(gen, writer, g, cfg.flush_s, cfg.num_demos if shard_n == 1 else None,
+                     on_flush=lambda n, live: bar.update(n, report(live), live=True))
+        batch = gen.run_batch(np.random.default_rng([cfg.seed, g]), on_episodes=sink)
+        sink.flush()
         next_k += 1
-        attempts += len(batch.reason)
-        counts = torch.bincount(batch.reason, minlength=len(FAILURES) + 1).cpu().numpy()
+        reason = batch.reason[batch.reason >= 0]  # a batch stopped at --num-demos left some unfinished
+        attempts += len(reason)
+        counts = torch.bincount(reason, minlength=len(FAILURES) + 1).cpu().numpy()
         successes += int(counts[0])
         for i, n in enumerate(FAILURES):
             failures[n] += int(counts[i + 1])
-        rows = torch.nonzero(batch.success).flatten()
-        if shard_n == 1:
-            rows = rows[: cfg.num_demos - writer.num_episodes]
-        tw = time.perf_counter()
-        ep_rows = rows.cpu().tolist()
-        writer.write(gen.demos(batch, rows), extra={"hmg/batch": [g] * len(ep_rows), "hmg/episode": ep_rows,
-                                                    "hmg/env": batch.env[ep_rows].tolist(),
-                                                    "hmg/source": batch.source[ep_rows].tolist()})
-        batch.timing["writing"] = time.perf_counter() - tw
+        batch.timing["writing"] = sink.seconds
         for k, v in batch.timing.items():
             split[k] = split.get(k, 0.0) + v
         rep = report()
         _write_json(stats_path, rep)
-        bar.update(len(rows), rep)
+        bar.update(0, rep)
         if on_batch is not None:
             on_batch(task, rep)
     writer.close()
@@ -1117,6 +1159,51 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
     rep = report()
     _write_json(stats_path, rep)
     return rep
+
+
+class _Sink:
+    """Writes batch ``g``'s successful episodes as their envs finish (``on_episodes`` of
+    :meth:`Generator.run_batch`), in finish order (``hmg/end_step``, the batch's control step
+    they ended in, then episode), gathered into one write per ``flush_s``; skips those a killed
+    run already wrote; with ``num_demos`` stops the batch once the dataset has them."""
+
+    def __init__(self, gen: Generator, writer, g: int, flush_s: float, num_demos: int | None, on_flush=None):
+        self.gen, self.writer, self.g, self.flush_s, self.num_demos = gen, writer, g, flush_s, num_demos
+        self.on_flush, self.batch = on_flush, None  # on_flush(n written, the batch so far)
+        self.skip = writer.episodes_of(g)
+        self.pending: list = []
+        self.meta: dict[str, list] = {k: [] for k in ("hmg/batch", "hmg/episode", "hmg/env", "hmg/source",
+                                                      "hmg/end_step")}
+        self.since = time.perf_counter()
+        self.seconds, self.written = 0.0, 0
+
+    def __call__(self, batch: Batch, eps: np.ndarray) -> bool:
+        t0, s0 = time.perf_counter(), self.seconds
+        self.batch = batch
+        eps = np.asarray(sorted(e for e in eps.tolist() if e not in self.skip), np.int64)
+        if self.num_demos is not None:
+            eps = eps[: max(0, self.num_demos - self.writer.num_episodes - len(self.pending))]
+        if eps.size:
+            self.pending += self.gen.demos(batch, torch.as_tensor(eps))
+            for k, v in (("hmg/batch", [self.g] * eps.size), ("hmg/episode", eps.tolist()),
+                         ("hmg/env", batch.env[eps].tolist()), ("hmg/source", batch.source[eps].tolist()),
+                         ("hmg/end_step", (batch.start[eps] + batch.length[eps]).tolist())):
+                self.meta[k] += v
+        full = self.num_demos is not None and self.writer.num_episodes + len(self.pending) >= self.num_demos
+        if full or time.perf_counter() - self.since >= self.flush_s:
+            self.flush()
+        self.seconds = s0 + time.perf_counter() - t0
+        return full
+
+    def flush(self):
+        t0 = time.perf_counter()
+        n = self.writer.write(self.pending, extra=self.meta)
+        self.written += n
+        self.pending, self.meta = [], {k: [] for k in self.meta}
+        self.since = time.perf_counter()
+        self.seconds += time.perf_counter() - t0
+        if n and self.on_flush is not None and self.batch is not None:
+            self.on_flush(n, self.batch)
 
 
 class _GpuUtil:
@@ -1153,8 +1240,8 @@ class _GpuUtil:
 
 
 class _progress:
-    """A tqdm bar of written demos with attempts, DGSR and demos/hour (a plain line per batch
-    when tqdm is missing or the bar is off)."""
+    """A tqdm bar of written demos with attempts, DGSR and demos/hour, moving at every write
+    (a plain line per batch when tqdm is missing or the bar is off)."""
 
     def __init__(self, cfg: GenerateCfg, task: str, done: int, total: int | None = None):
         self.bar = None
@@ -1168,12 +1255,13 @@ class _progress:
             except ImportError:
                 pass
 
-    def update(self, n: int, rep: dict):
+    def update(self, n: int, rep: dict, live: bool = False):
+        """``n`` more demos written; ``live``: inside a batch (the plain line waits for its end)."""
         post = {"tried": rep["attempts"], "dgsr": f"{100 * rep['dgsr']:.0f}%", "demos/h": f"{rep['demos_per_hour']:.0f}"}
         if self.bar is not None:
             self.bar.update(n)
             self.bar.set_postfix(post)
-        else:
+        elif not live:
             print(f"{rep['task']}: {rep['written']} written, " + ", ".join(f"{k} {v}" for k, v in post.items()),
                   flush=True)
 
@@ -1208,34 +1296,50 @@ def generate(cfg: GenerateCfg, on_batch=None) -> dict:
     return reports
 
 
-def stream(cfg: GenerateCfg, num_batches: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
-    """Yield the successful episodes of every batch as torch tensors on the generator's device
-    (no host copy: ``wp.from_torch`` views them from Warp), for a trainer in the same process::
+def stream(cfg: GenerateCfg, num_batches: int | None = None,
+           min_episodes: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
+    """Yield successful episodes as their envs finish, as torch tensors on the generator's
+    device (no host copy: ``wp.from_torch`` views them from Warp), for a trainer in the same
+    process::
 
         for ep in stream(GenerateCfg(task="push_button", num_envs=4096)):
             loss = bc_loss(ep["observation.state"], ep["action"])   # (n, T, D) each
 
-    Keys: observation.state, observation.environment_state, action (the dataset's features),
-    every raw stream (joint_pos, eef, objects, upper_body, base_command, hands, ...) and
-    episode_length (n,): the episodes end at their own step; past it, to the batch's longest,
-    the robot stands still."""
+    Each yield holds at least ``min_episodes`` (default ``num_envs``) episodes, except a batch's
+    last (the rest; empty when a batch had none). Keys: observation.state,
+    observation.environment_state, action (the dataset's features), every raw stream
+    (joint_pos, eef, objects, upper_body, base_command, hands, ...) and episode_length (n,): the
+    episodes end at their own step; past it, to the longest of the yield, the robot stands
+    still."""
     cfg.validate()
     if cfg.task == "all":
         raise ValueError("--task all: stream one task at a time")
+    want = cfg.num_envs if min_episodes is None else min_episodes
+    if want < 1:
+        raise ValueError(f"min_episodes {min_episodes}: must be >= 1")
     gen = Generator(cfg)
     rng = np.random.default_rng(cfg.seed)
     b = 0
     while num_batches is None or b < num_batches:
-        batch = gen.run_batch(rng)
-        rows = torch.nonzero(batch.success).flatten()
-        d = batch.episodes(rows)
-        n, T = d["joint_pos"].shape[:2]
-        d["observation.state"] = torch.cat([d["joint_pos"], d["joint_vel"], d["base_pose"],
-                                            d["eef"].reshape(n, T, -1)], -1)
-        d["observation.environment_state"] = d["objects"].reshape(n, T, -1)
-        d["action"] = torch.cat([d["upper_body"], d["base_command"], d["hands"]], -1)
-        yield d
+        run, pending, sent = _Episodes(gen, rng), [], False
+        for eps in run.finished():
+            pending.append(eps)
+            if sum(map(len, pending)) >= want:
+                yield _features(run.batch().episodes(np.concatenate(pending)))
+                pending, sent = [], True
+        if pending or not sent:
+            yield _features(run.batch().episodes(np.concatenate(pending) if pending else np.zeros(0, np.int64)))
         b += 1
+
+
+def _features(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The dataset's features of episodes cut by :meth:`Batch.episodes`, on their device."""
+    n, T = d["joint_pos"].shape[:2]
+    d["observation.state"] = torch.cat([d["joint_pos"], d["joint_vel"], d["base_pose"],
+                                        d["eef"].reshape(n, T, -1)], -1)
+    d["observation.environment_state"] = d["objects"].reshape(n, T, -1)
+    d["action"] = torch.cat([d["upper_body"], d["base_command"], d["hands"]], -1)
+    return d
 
 
 def main(argv=None):

@@ -66,7 +66,7 @@ def test_lerobot_layout_round_trip(tmp_path, demo):
 
 def test_lerobot_resume_continues_without_duplicates(tmp_path, demo):
     w = _writer(tmp_path)
-    w.write([_short(demo, 10, 0.0), _short(demo, 12, 1.0)])
+    w.write([_short(demo, 10, 0.0), _short(demo, 12, 1.0)], extra={"hmg/batch": [4, 4], "hmg/episode": [7, 2]})
     with pytest.raises(OutputError, match="--resume"):
         _writer(tmp_path)
     # A kill between the data file and its episodes file leaves an orphan; resume drops it.
@@ -74,6 +74,8 @@ def test_lerobot_resume_continues_without_duplicates(tmp_path, demo):
     orphan.write_bytes((tmp_path / "data/chunk-000/file-000.parquet").read_bytes())
     w2 = _writer(tmp_path, resume=True)
     assert (w2.num_episodes, w2.num_frames) == (2, 22) and not orphan.exists()
+    # The generator's batch and episodes, so a resumed batch skips what it wrote.
+    assert (w2.last_batch(), w2.episodes_of(4), w2.episodes_of(3)) == (4, {2, 7}, set())
     w2.write([_short(demo, 8, 2.0)])
     data = read_lerobot(tmp_path)
     np.testing.assert_array_equal(data["index"], np.arange(30))
@@ -95,11 +97,14 @@ def test_lerobot_rejects_another_embodiment_and_unwritable(tmp_path, demo):
 
 def test_hdf5_writer_parts_merge_and_resume(tmp_path, demo):
     w = HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0)
-    w.write([_short(demo, 10, 0.0)])
-    w.write([_short(demo, 11, 1.0)])
+    w.write([_short(demo, 10, 0.0)], extra={"hmg/batch": [1], "hmg/episode": [5]})
+    w.write([_short(demo, 11, 1.0)], extra={"hmg/batch": [1], "hmg/episode": [0]})
+    with pytest.raises(ValueError, match="one generator batch per part"):
+        w.write([_short(demo, 9, 0.0)] * 2, extra={"hmg/batch": [1, 2], "hmg/episode": [3, 3]})
     assert not (tmp_path / "demos.hdf5").exists()  # parts are durable; the merge comes at close
     w2 = HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0, resume=True)
     assert w2.num_episodes == 2
+    assert (w2.last_batch(), w2.episodes_of(1), w2.episodes_of(0)) == (1, {0, 5}, set())
     w2.write([_short(demo, 12, 2.0)])
     w2.close()
     got = load(tmp_path / "demos.hdf5")

@@ -67,7 +67,8 @@ def test_generate_push_button_on_cpu(tmp_path):
     cfg = GenerateCfg(task="push_button", num_envs=2, num_demos=1, device="cpu", out=str(out), base_samples=32,
                       arm_samples=16, seed=1, motion_noise=0.0, format="hdf5", progress=False, episodes_per_env=1)
     rep = generate(cfg)["push_button"]
-    assert rep["written"] == 1 and rep["successes"] >= 1 and rep["attempts"] == 2, rep
+    # The batch stops at its first success (the other env's episode, unfinished, is no attempt).
+    assert rep["written"] == 1 and rep["successes"] >= 1 and rep["attempts"] in (1, 2), rep
     assert sum(rep["failures"].values()) == rep["attempts"] - rep["successes"]
     assert set(rep["time_split_s"]) >= {"physics", "ik", "planning", "bookkeeping", "writing"}
     stats = json.loads((out / "stats.json").read_text())
@@ -261,6 +262,7 @@ def test_legged_runs_use_the_floating_source_demo():
     (["--num-envs", "0"], "--num-envs 0"),
     (["--episodes-per-env", "0"], "--episodes-per-env 0"),
     (["--plan-wait-s=-1"], "--plan-wait-s -1"),
+    (["--flush-s=-1"], "--flush-s -1"),
     (["--base-step-m", "0"], "--base-step-m 0"),
     (["--embodiment", "legged", "--leg-policy", "/no/policy.pt"], "--leg-policy"),
 ])
@@ -301,17 +303,20 @@ def test_cli_unwritable_out_and_corrupt_demo(tmp_path, capsys):
 
 
 def test_stream_feeds_a_trainer_on_the_device():
-    """stream() hands successful episodes to torch on the generator's device; the example
+    """stream() hands successful episodes to torch on the generator's device as their envs
+    finish (min_episodes=1: in the step they end, each cut to its own length); the example
     trainer learns from them."""
     import importlib.util
 
     from hmg_warp.generate import stream
 
-    ep = next(stream(GenerateCfg(task="push_button", num_envs=2, episodes_per_env=1, device="cpu", seed=1,
-                                 base_samples=32,
-                                 arm_samples=16, progress=False), num_batches=1))
+    got = list(stream(GenerateCfg(task="push_button", num_envs=2, episodes_per_env=1, device="cpu", seed=1,
+                                  base_samples=32, arm_samples=16, progress=False), num_batches=1, min_episodes=1))
+    assert got and all(len(e["action"]) >= 1 for e in got) and sum(len(e["action"]) for e in got) <= 2
+    ep = got[0]
     n, T = ep["action"].shape[:2]
-    assert n >= 1 and ep["action"].shape[2] == 23 and ep["observation.state"].shape == (n, T, 17 * 2 + 4 + 14)
+    assert ep["action"].shape[2] == 23 and ep["observation.state"].shape == (n, T, 17 * 2 + 4 + 14)
+    assert (ep["episode_length"] == T).all()  # the episodes of one yield ended in one step
     assert ep["action"].device.type == "cpu" and torch.isfinite(ep["observation.state"]).all()
     spec = importlib.util.spec_from_file_location("stream_bc", "train/stream_bc.py")
     mod = importlib.util.module_from_spec(spec)
@@ -348,6 +353,48 @@ def test_shards_merge_into_the_single_process_dataset(tmp_path):
         merge([tmp_path / "s0", other], tmp_path / "bad")
     with pytest.raises(ValueError, match="--shard"):
         GenerateCfg(shard="2/2").validate()
+
+
+def test_a_run_killed_inside_a_batch_resumes_to_the_same_dataset(tmp_path, monkeypatch):
+    """Episodes are written as their envs finish (flush_s=0: in the step they end); a run killed
+    right after its first write, inside its first batch, resumes that batch, skips what it wrote
+    and ends with the dataset and the counts of a run never killed (written in finish order,
+    the batch stopped once it has num_demos)."""
+    import pyarrow.parquet as pq
+
+    from hmg_warp import generate as G
+    from hmg_warp.datasets import read_lerobot
+
+    kw = dict(task="push_button", num_envs=2, num_demos=3, device="cpu", seed=3, base_samples=32, arm_samples=16,
+              progress=False)
+    one = generate(GenerateCfg(out=str(tmp_path / "one"), **kw))["push_button"]
+    real = G._Sink.flush
+
+    class Killed(Exception):
+        pass
+
+    def flush_then_die(self):
+        n = len(self.pending)
+        real(self)
+        if n:
+            raise Killed
+
+    monkeypatch.setattr(G._Sink, "flush", flush_then_die)
+    with pytest.raises(Killed):
+        generate(GenerateCfg(out=str(tmp_path / "two"), flush_s=0.0, **kw))
+    monkeypatch.setattr(G._Sink, "flush", real)
+    first = read_lerobot(tmp_path / "two")
+    assert 1 <= len(np.unique(first["episode_index"])) < 3 and not (tmp_path / "two/stats.json").exists()
+    two = generate(GenerateCfg(out=str(tmp_path / "two"), flush_s=0.0, resume=True, **kw))["push_button"]
+    a, b = read_lerobot(tmp_path / "one"), read_lerobot(tmp_path / "two")
+    for k in ("action", "observation.state", "observation.environment_state", "episode_index", "index"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert (two["written"], two["attempts"], two["successes"]) == (3, one["attempts"], one["successes"])
+    eps = [pq.read_table(f).to_pydict() for f in sorted((tmp_path / "two/meta/episodes").rglob("*.parquet"))]
+    keys = [(g, e) for t in eps for g, e in zip(t["hmg/batch"], t["hmg/episode"])]
+    assert len(keys) == len(set(keys)) == 3
+    ends = [(g, s) for t in eps for g, s in zip(t["hmg/batch"], t["hmg/end_step"])]
+    assert ends == sorted(ends)
 
 
 def _cut(d, T: int):
@@ -391,8 +438,9 @@ def test_several_source_demos_drawn_per_episode(tmp_path):
     for dm, r in zip(gen.demos(batch, rows), rows.tolist()):
         assert dm.skills[0]["end"] == int(batch.skill_end["press"][r])
     rep = generate(cfg)["push_button"]
-    eps = pq.read_table(next((tmp_path / "out/meta/episodes").rglob("*.parquet"))).to_pydict()
-    assert len(eps["hmg/source"]) == rep["written"] and set(eps["hmg/source"]) <= {0, 1}
+    source = [s for f in sorted((tmp_path / "out/meta/episodes").rglob("*.parquet"))
+              for s in pq.read_table(f).to_pydict()["hmg/source"]]
+    assert len(source) == rep["written"] and set(source) <= {0, 1}
     other = _cut(d, len(d.time))
     other.skills = [{**other.skills[0], "name": "poke"}]
     save(tmp_path / "other.hdf5", [other])

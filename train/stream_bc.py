@@ -2,8 +2,8 @@
 
     python train/stream_bc.py --task push_button --num-envs 4096 --batches 20
 
-`hmg_warp.generate.stream` yields each batch's successful episodes as torch tensors on the
-generator's device; this trains an MLP policy (state + prop poses -> action) on them with no
+`hmg_warp.generate.stream` yields successful episodes as their envs finish (at least
+`--num-envs` at a time), as torch tensors on the generator's device; this trains an MLP policy (state + prop poses -> action) on them with no
 dataset on disk and no host round trip. A small run on the CPU:
 
     python train/stream_bc.py --num-envs 2 --batches 1 --device cpu
@@ -32,13 +32,13 @@ class Args:
 
 
 def train(episodes, a: Args):
-    """Fit the MLP on an iterable of episode batches (``stream``'s dicts); returns it."""
+    """Fit the MLP on an iterable of episode groups (``stream``'s dicts); returns it."""
     torch.manual_seed(a.seed)
     net, opt, norm = None, None, None
     for b, ep in enumerate(episodes):
         n = ep["action"].shape[0]
         if n == 0:
-            print(f"batch {b}: no successful episode")
+            print(f"group {b}: no successful episode")
             continue
         # Each episode's own frames (past its end the robot only stands).
         own = torch.arange(ep["action"].shape[1], device=ep["action"].device)[None] < ep["episode_length"][:, None]
@@ -59,7 +59,7 @@ def train(episodes, a: Args):
             opt.step()
         with torch.no_grad():
             full = torch.nn.functional.mse_loss(net(xn), y).item()
-        print(f"batch {b}: {n} episodes, {len(x)} frames on {x.device}, action MSE {full:.5f}", flush=True)
+        print(f"group {b}: {n} episodes, {len(x)} frames on {x.device}, action MSE {full:.5f}", flush=True)
     if a.save and net is not None:
         torch.save({"model": net.state_dict(), "mean": norm[0], "std": norm[1]}, a.save)
     return net
