@@ -34,6 +34,8 @@ def main():
     ap.add_argument("--tasks", nargs="*", default=None)
     ap.add_argument("--methods", nargs="*", default=["hmg", "dexmimicgen_plus"])
     ap.add_argument("--device", default=None)
+    ap.add_argument("--embodiment", default="floating", choices=["floating", "legged"])
+    ap.add_argument("--leg-policy", default=None, help="legged: an exported policy.pt (default: the shipped one)")
     ap.add_argument("--work", default="/tmp/bench_generate")
     ap.add_argument("--warmup", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--out", default=None)
@@ -52,12 +54,13 @@ def main():
                 t0 = time.time()
                 generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=1, max_attempts=a.num_envs,
                                      episodes_per_env=1, device=a.device, method=m, out=str(work / f"warm_{t}_{m}"),
+                                     embodiment=a.embodiment, leg_policy=a.leg_policy,
                                      progress=False))
                 res.setdefault("warmup_s", {})[f"{t}/{m}"] = time.time() - t0
             rep = generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=a.num_demos,
                                        episodes_per_env=a.episodes_per_env, max_attempts=a.max_attempts,
-                                       device=a.device, method=m,
-                                       out=str(work / f"{t}_{m}"), progress=False))[t]
+                                       device=a.device, method=m, embodiment=a.embodiment,
+                                       leg_policy=a.leg_policy, out=str(work / f"{t}_{m}"), progress=False))[t]
             res["runs"][f"{t}/{m}"] = rep
             print(f"{t:20s} {m:18s} DGSR {100 * rep['dgsr']:5.1f}% ({rep['successes']}/{rep['attempts']}) "
                   f"{rep['demos_per_hour']:10.0f} demos/h  GPU {rep.get('gpu_util_mean')}  "
