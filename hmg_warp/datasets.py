@@ -39,7 +39,7 @@ import numpy as np
 from hmg_warp.demos import Demo, load, save
 from hmg_warp.robot import ARM_JOINTS, LEG_JOINTS, WAIST_JOINTS
 
-__all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "merge", "OutputError",
+__all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "read_episode", "merge", "OutputError",
            "FORMATS", "CHUNK_SIZE", "MERGE_IGNORED"]
 
 FORMATS = ("lerobot", "hdf5")
@@ -382,6 +382,51 @@ def read_lerobot(root) -> dict[str, np.ndarray]:
     out = _table_numpy(pa.concat_tables([pq.read_table(f) for f in files]))
     order = np.argsort(out["index"], kind="stable")
     return {k: v[order] for k, v in out.items()}
+
+
+def read_episode(root, episode: int) -> Demo:
+    """Episode ``episode`` of a LeRobot dataset this package wrote, as a :class:`Demo` (for
+    :mod:`hmg_warp.render`, or to use as a source demo after adding skills). Only its data file
+    is read. LeRobot keeps no initial state: ``init_qpos`` is empty and the static props stand
+    where ``objects`` has them; no skills."""
+    import pyarrow.parquet as pq
+
+    root = pathlib.Path(root)
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        raise FileNotFoundError(f"{root}: no meta/info.json (not a LeRobot dataset)")
+    info = json.loads(info_path.read_text())
+    h = info.get("hmg_warp") or {}
+    if "task" not in h:
+        raise OutputError(f"{info_path}: no 'hmg_warp' entry with the task; this reads datasets hmg_warp wrote")
+    where = None
+    for f in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+        t = pq.read_table(f, columns=["episode_index", "data/chunk_index", "data/file_index", "dataset_from_index",
+                                      "dataset_to_index"]).to_pydict()
+        if episode in t["episode_index"]:
+            i = t["episode_index"].index(episode)
+            where = {k: int(v[i]) for k, v in t.items()}
+            break
+    n = int(info.get("total_episodes", 0))
+    if where is None:
+        raise IndexError(f"episode {episode}: {root} holds episodes 0..{n - 1}")
+    d = _table_numpy(pq.read_table(root / "data" / _FILE.format(chunk=where["data/chunk_index"],
+                                                                file=where["data/file_index"])))
+    rows = (d["index"] >= where["dataset_from_index"]) & (d["index"] < where["dataset_to_index"])
+    order = np.argsort(d["index"][rows], kind="stable")
+    col = {k: d[k][rows][order].astype(np.float64) for k in ("observation.state", "observation.environment_state",
+                                                            "action", "timestamp")}
+    names = info["features"]["observation.environment_state"]["names"]
+    props = [n.rsplit(".", 1)[0] for n in names[::7]]
+    st, act = col["observation.state"], col["action"]
+    nj = len(_joint_names(h.get("embodiment", "floating")))
+    return Demo(task=h["task"], embodiment=h.get("embodiment", "floating"), time=col["timestamp"].reshape(-1),
+                init_qpos=np.zeros(0), joint_pos=st[:, :nj], joint_vel=st[:, nj:2 * nj],
+                base_pose=st[:, 2 * nj:2 * nj + 4],
+                eef={"left_hand": st[:, 2 * nj + 4:2 * nj + 11], "right_hand": st[:, 2 * nj + 11:2 * nj + 18]},
+                objects={p: col["observation.environment_state"][:, 7 * j:7 * j + 7] for j, p in enumerate(props)},
+                upper_body=act[:, :17], base_command=act[:, 17:21], hands=act[:, 21:23],
+                control_hz=float(info.get("fps", 50.0)))
 
 
 # Generator options that may differ between the shards of one run.

@@ -1,10 +1,12 @@
 """Render a demo episode to mp4 with MuJoCo's offscreen renderer.
 
     MUJOCO_GL=egl python -m hmg_warp.render demos/push_button_floating.hdf5 --out push.mp4 [--demo 0]
+    MUJOCO_GL=egl python -m hmg_warp.render data/generated --demo 3 --out ep3.mp4   # a LeRobot dataset
 
 The episode is replayed kinematically in its task scene: robot joints and base from the
 recorded observations, hands from the recorded finger commands, props from their recorded
-poses (static props from the initial layout). EGL works on the GPU machines and, through Mesa's
+poses (static props from the initial layout, or from their first recorded pose when the file
+keeps no initial state, as a LeRobot dataset). EGL works on the GPU machines and, through Mesa's
 software EGL, on CPU machines.
 """
 
@@ -61,23 +63,34 @@ def tracking_camera(m):
 
 
 def render_demo(path, out, demo_index: int = 0, width: int = 640, height: int = 360, every: int = 1) -> int:
-    """Write ``out`` (mp4); returns the number of frames."""
+    """Write ``out`` (mp4) of demo ``demo_index`` of ``path`` (an HDF5 demo file, a shipped
+    demo's name, or a LeRobot dataset folder: its episode ``demo_index``); returns the number of
+    frames."""
     import imageio.v2 as imageio
     import mujoco
 
     import hmg_warp.tasks as tasks
+    from hmg_warp.datasets import read_episode
     from hmg_warp.demos import load, resolve
 
-    demos = load(resolve(path))
-    if not 0 <= demo_index < len(demos):
-        raise IndexError(f"demo_index={demo_index}: {path} holds {len(demos)} demos")
-    demo = demos[demo_index]
+    if pathlib.Path(path).is_dir():
+        demo = read_episode(path, demo_index)
+    else:
+        demos = load(resolve(path))
+        if not 0 <= demo_index < len(demos):
+            raise IndexError(f"demo_index={demo_index}: {path} holds {len(demos)} demos")
+        demo = demos[demo_index]
     env = tasks.make(demo.task, 1, "cpu", demo.embodiment)
     m = env.mjm
     d = mujoco.MjData(m)
     if demo.init_mocap_pos is not None and m.nmocap:
         d.mocap_pos[:] = demo.init_mocap_pos
         d.mocap_quat[:] = demo.init_mocap_quat
+    elif m.nmocap:  # no initial layout kept: the static props' first recorded poses
+        for name, pose in demo.objects.items():
+            mid = m.body_mocapid[m.body(name).id]
+            if mid >= 0:
+                d.mocap_pos[mid], d.mocap_quat[mid] = pose[0, :3], pose[0, 3:]
     qs = demo_qpos(env, demo)
     renderer = mujoco.Renderer(m, height=height, width=width)
     cam = tracking_camera(m)
@@ -98,9 +111,9 @@ import tyro  # noqa: E402
 
 @dataclass
 class Args:
-    path: tyro.conf.Positional[str]  # demo file (HDF5) or the name of a shipped demo
+    path: tyro.conf.Positional[str]  # demo file (HDF5), a shipped demo's name, or a LeRobot dataset folder
     out: str = "demo.mp4"
-    demo: int = 0
+    demo: int = 0  # the demo (HDF5) or episode (LeRobot) index
     width: int = 640
     height: int = 360
     every: int = 1  # render every n-th step

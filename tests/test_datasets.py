@@ -111,3 +111,35 @@ def test_hdf5_writer_parts_merge_and_resume(tmp_path, demo):
     assert [d.num_samples for d in got] == [10, 11, 12]
     with pytest.raises(OutputError, match="--resume"):
         HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0)
+
+
+def test_read_episode_gives_back_the_demo_and_renders(tmp_path, demo):
+    """A LeRobot episode read back as a Demo: the streams it was written from (float32), the
+    static props at their recorded poses; hmg_warp.render draws it from the dataset folder."""
+    from hmg_warp.datasets import read_episode
+    from hmg_warp.render import render_demo
+
+    w = _writer(tmp_path)
+    w.write([_short(demo, 10, 0.0), _short(demo, 40, 0.5)])
+    e = read_episode(tmp_path, 1)
+    src = _short(demo, 40, 0.5)
+    assert (e.task, e.embodiment, e.num_samples) == ("push_button", "floating", 40)
+    for name in ("joint_pos", "joint_vel", "base_pose", "upper_body", "base_command", "hands"):
+        np.testing.assert_allclose(getattr(e, name), getattr(src, name), rtol=1e-6, atol=1e-5, err_msg=name)
+    for k in ("left_hand", "right_hand"):
+        np.testing.assert_allclose(e.eef[k], src.eef[k], rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(e.objects["button_panel"], src.objects["button_panel"], rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(e.time, src.time, atol=1e-6)
+    with pytest.raises(IndexError, match="episodes 0..1"):
+        read_episode(tmp_path, 2)
+    n = render_demo(tmp_path, tmp_path / "ep1.mp4", demo_index=1, width=160, height=96, every=20)
+    assert n == 2 and (tmp_path / "ep1.mp4").stat().st_size > 1000
+    # The same frames as the HDF5 demo (which keeps the initial layout) it was written from.
+    import imageio.v2 as imageio
+
+    from hmg_warp.demos import save
+
+    save(tmp_path / "src.hdf5", [src])
+    render_demo(tmp_path / "src.hdf5", tmp_path / "src.mp4", width=160, height=96, every=20)
+    a, b = (np.stack([x for x in imageio.get_reader(str(tmp_path / f))]).astype(float) for f in ("ep1.mp4", "src.mp4"))
+    assert a.shape == b.shape and np.abs(a - b).mean() < 1.0
