@@ -1106,6 +1106,16 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
     # next batch (the dataset an uninterrupted run writes), and shard I/N runs g = I, I+N, ...
     shard_i, shard_n = _parse_shard(cfg.shard)
     next_k = int(prev.get("next_batch_k", 0))
+    # A batch stopped at --num-demos (``open_batch``) is run again to the new count: its figures
+    # come off the totals, and it skips the episodes it wrote, as an uninterrupted run goes on.
+    open_batch = prev.get("open_batch")
+    if open_batch:
+        next_k = int(open_batch["k"])
+        attempts -= int(open_batch["attempts"])
+        successes -= int(open_batch["successes"])
+        for n in FAILURES:
+            failures[n] -= int(open_batch["failures"].get(n, 0))
+        open_batch = None
     # A run killed inside a batch (or before its stats.json) wrote some of its episodes: that
     # batch runs again and skips them, so none is written twice and none goes missing.
     last = writer.last_batch()
@@ -1130,7 +1140,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
                 "dgsr": s / a if a else 0.0, "failures": failures, "wall_s": wall,
                 "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
                 "time_split_s": split, "device": _device_name(gen), "gpu_util_mean": util.mean(),
-                "next_batch_k": next_k, "cfg": asdict(cfg)}
+                "next_batch_k": next_k, "open_batch": open_batch, "cfg": asdict(cfg)}
 
     while writer.num_episodes < quota and attempts < max_attempts:
         g = shard_i + shard_n * next_k
@@ -1138,13 +1148,16 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
                      on_flush=lambda n, live: bar.update(n, report(live), live=True))
         batch = gen.run_batch(np.random.default_rng([cfg.seed, g]), on_episodes=sink)
         sink.flush()
-        next_k += 1
         reason = batch.reason[batch.reason >= 0]  # a batch stopped at --num-demos left some unfinished
-        attempts += len(reason)
         counts = torch.bincount(reason, minlength=len(FAILURES) + 1).cpu().numpy()
+        attempts += len(reason)
         successes += int(counts[0])
         for i, n in enumerate(FAILURES):
             failures[n] += int(counts[i + 1])
+        open_batch = None if len(reason) == len(batch.reason) else {
+            "k": next_k, "attempts": len(reason), "successes": int(counts[0]),
+            "failures": {n: int(counts[i + 1]) for i, n in enumerate(FAILURES)}}
+        next_k += 1
         batch.timing["writing"] = sink.seconds
         for k, v in batch.timing.items():
             split[k] = split.get(k, 0.0) + v

@@ -80,13 +80,21 @@ def test_generate_push_button_on_cpu(tmp_path):
     assert np.abs(demos[0].objects["button_panel"][0, :2] - src.objects["button_panel"][0, :2]).max() > 1e-3
     assert replay(demos[0])
 
-    # Resume to two demos, LeRobot format this time in a fresh folder, then kill-free resume.
+    # Resume to two demos, LeRobot format this time in a fresh folder. The first run stops its
+    # batch at the first success; the resumed one runs that batch again to the new count,
+    # skipping what it wrote, and its figures are counted once.
     out2 = tmp_path / "gen2"
     cfg2 = GenerateCfg(**{**cfg.__dict__, "out": str(out2), "format": "lerobot", "num_demos": 1, "seed": 2})
-    generate(cfg2)
+    rep1 = generate(cfg2)["push_button"]
     cfg2.num_demos, cfg2.resume = 2, True
     rep2 = generate(cfg2)["push_button"]
     assert rep2["written"] == 2, rep2
+    import pyarrow.parquet as pq
+
+    eps = [pq.read_table(f).to_pydict() for f in sorted((out2 / "meta/episodes").rglob("*.parquet"))]
+    batches = [b for t in eps for b in t["hmg/batch"]]
+    if rep1["open_batch"] and batches == [0, 0]:  # both of batch 0's episodes succeeded
+        assert (rep2["attempts"], rep2["successes"], rep2["open_batch"]) == (2, 2, None), rep2
     data = read_lerobot(out2)
     np.testing.assert_array_equal(data["index"], np.arange(len(data["index"])))
     assert sorted(set(data["episode_index"].tolist())) == [0, 1]
