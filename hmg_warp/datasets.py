@@ -125,7 +125,21 @@ class _Stats:
                 for k, a in self.s.items()}
 
 
-class LeRobotWriter:
+class _Resumable:
+    """What a writer found on resume: the generator batches and their episodes it holds."""
+
+    _written: dict[int, set[int]]  # generator batch -> its episodes (``hmg/episode``)
+
+    def last_batch(self) -> int | None:
+        """The highest generator batch (``hmg/batch``) among the episodes found on resume."""
+        return max(self._written, default=None)
+
+    def episodes_of(self, batch: int) -> set[int]:
+        """The episodes (``hmg/episode``) of generator batch ``batch`` found on resume."""
+        return set(self._written.get(batch, ()))
+
+
+class LeRobotWriter(_Resumable):
     """Writes a LeRobot v3 dataset in ``root``, one data file per :meth:`write`."""
 
     format = "lerobot"
@@ -146,8 +160,7 @@ class LeRobotWriter:
                               "choose an empty folder")
         _check_writable(self.root)
         self.num_episodes, self.num_frames, self.next_file = 0, 0, 0
-        self._last_batch = None
-        self._written: dict[int, set[int]] = {}  # generator batch -> its episodes found on resume
+        self._written = {}
         self.stats = _Stats()
         if info.exists():
             self._reopen(json.loads(info.read_text()))
@@ -167,10 +180,11 @@ class LeRobotWriter:
             t = pq.read_table(f).to_pydict()
             self.num_episodes += len(t["episode_index"])
             self.num_frames += int(sum(t["length"]))
-            if t.get("hmg/batch"):
-                self._last_batch = max(self._last_batch or 0, max(int(g) for g in t["hmg/batch"]))
-                for g, e in zip(t["hmg/batch"], t.get("hmg/episode") or t.get("hmg/env") or []):
-                    self._written.setdefault(int(g), set()).add(int(e))
+            batches = t.get("hmg/batch") or []
+            for g, e in zip(batches, t.get("hmg/episode") or t.get("hmg/env") or [None] * len(batches)):
+                eps = self._written.setdefault(int(g), set())
+                if e is not None:
+                    eps.add(int(e))
             for k in ("observation.state", "observation.environment_state", "action", "timestamp"):
                 for i in range(len(t["episode_index"])):
                     n = int(t[f"stats/{k}/count"][i][0])
@@ -185,14 +199,6 @@ class LeRobotWriter:
                 f.unlink()
         for f in self.root.rglob("*.tmp"):
             f.unlink()
-
-    def last_batch(self) -> int | None:
-        """The highest generator batch (``hmg/batch``) among the episodes found on resume."""
-        return self._last_batch
-
-    def episodes_of(self, batch: int) -> set[int]:
-        """The episodes (``hmg/episode``) of generator batch ``batch`` found on resume."""
-        return set(self._written.get(batch, ()))
 
     @staticmethod
     def _file_index(f: pathlib.Path) -> int:
@@ -300,7 +306,7 @@ class LeRobotWriter:
             self._write_meta()
 
 
-class HDF5Writer:
+class HDF5Writer(_Resumable):
     """robomimic-style HDF5 (the :mod:`hmg_warp.demos` format): durable part files while running,
     ``DIR/demos.hdf5`` (every episode) after :meth:`close`."""
 
@@ -323,25 +329,16 @@ class HDF5Writer:
         self.next_file = 1 + max((int(f.stem.split("-")[1]) for f in existing), default=-1)
         # part-<n>-b<batch>.hdf5: the generator batch of the part; its /data attrs "hmg/episode"
         # (JSON) its episodes, for resume
-        self._written: dict[int, set[int]] = {}
+        self._written = {}
         for f in existing:
             if "-b" in f.stem:
                 with h5py.File(f, "r") as h:
                     eps = json.loads(h["data"].attrs.get("hmg/episode", "[]"))
                 self._written.setdefault(int(f.stem.split("-b")[1]), set()).update(int(e) for e in eps)
-        self._last_batch = max(self._written) if self._written else None
-
-    def last_batch(self) -> int | None:
-        """The highest generator batch among the parts found on resume."""
-        return self._last_batch
-
-    def episodes_of(self, batch: int) -> set[int]:
-        """The episodes (``hmg/episode``) of generator batch ``batch`` found on resume."""
-        return set(self._written.get(batch, ()))
 
     def write(self, demos: list[Demo], extra: dict[str, list] | None = None) -> int:
-        """Append ``demos`` as one part file; of ``extra`` only ``hmg/batch`` (one batch per part)
-        and ``hmg/episode`` are kept (in the name)."""
+        """Append ``demos`` as one part file; of ``extra`` only ``hmg/batch`` (one batch per part,
+        in the name) and ``hmg/episode`` (an attribute of ``/data``) are kept."""
         if not demos:
             return 0
         self.parts.mkdir(parents=True, exist_ok=True)

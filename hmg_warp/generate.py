@@ -605,7 +605,7 @@ class _Episodes:
         self.ep_start = np.zeros(E, np.int64)
         self.ep_len = np.zeros(E, np.int64)
         self.ep_reason = np.full(E, -1, np.int64)  # -1 until it finishes
-        self.succeeded: list[np.ndarray] = []  # successful episodes not yet handed to on_episodes
+        self.succeeded: list[np.ndarray] = []  # successful episodes that ended since the last yield
         self.ep_source = np.zeros(E, np.int64)
         self.ep_source[:N] = self.pick
         init = self.rec.initial()
@@ -1032,7 +1032,10 @@ class _Recorder:
 
     def __init__(self, gen: Generator, N: int):
         self.g = gen
-        self.buf: dict[str, torch.Tensor] = {}
+        f = dict(dtype=torch.float32, device=gen.dev)
+        now = {**self._observed(), "upper_body": torch.zeros(N, len(gen.upper_qadr), **f),
+               "base_command": torch.zeros(N, 4, **f), "hands": torch.zeros(N, 2, **f)}
+        self.buf = {k: torch.empty((256, *v.shape), dtype=v.dtype, device=v.device) for k, v in now.items()}
         self.T = 0
 
     def initial(self) -> dict[str, torch.Tensor]:
@@ -1051,23 +1054,14 @@ class _Recorder:
     def step(self, upper, hands, cmd):
         with self.g.clock("bookkeeping"):
             now = {**self._observed(), "upper_body": upper, "base_command": cmd, "hands": hands}
-            if not self.buf or self.T == len(next(iter(self.buf.values()))):
-                cap = max(256, 2 * self.T)
-                grown = {k: torch.empty((cap, *v.shape), dtype=v.dtype, device=v.device) for k, v in now.items()}
-                for k, v in self.buf.items():
-                    grown[k][: self.T] = v[: self.T]
-                self.buf = grown
+            if self.T == len(self.buf["hands"]):
+                self.buf = {k: torch.cat([v, torch.empty_like(v)]) for k, v in self.buf.items()}
             for k, v in now.items():
                 self.buf[k][self.T] = v
             self.T += 1
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """Every stream as an (N, T, ...) view."""
-        if not self.buf:  # nothing recorded yet: empty streams of the right shapes
-            now = {**self._observed(), "upper_body": self.g.env.qpos[:, self.g.upper_qadr_t], "base_command":
-                   torch.zeros(self.g.env.num_envs, 4, device=self.g.dev),
-                   "hands": torch.zeros(self.g.env.num_envs, 2, device=self.g.dev)}
-            return {k: v[:, None][:, :0] for k, v in now.items()}
         return {k: v[: self.T].transpose(0, 1) for k, v in self.buf.items()}
 
 
@@ -1108,13 +1102,17 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
     next_k = int(prev.get("next_batch_k", 0))
     # A batch stopped at --num-demos (``open_batch``) is run again to the new count: its figures
     # come off the totals, and it skips the episodes it wrote, as an uninterrupted run goes on.
+    def tally(c: dict, sign: int = 1):
+        nonlocal attempts, successes
+        attempts += sign * int(c["attempts"])
+        successes += sign * int(c["successes"])
+        for n in FAILURES:
+            failures[n] += sign * int(c["failures"].get(n, 0))
+
     open_batch = prev.get("open_batch")
     if open_batch:
         next_k = int(open_batch["k"])
-        attempts -= int(open_batch["attempts"])
-        successes -= int(open_batch["successes"])
-        for n in FAILURES:
-            failures[n] -= int(open_batch["failures"].get(n, 0))
+        tally(open_batch, -1)
         open_batch = None
     # A run killed inside a batch (or before its stats.json) wrote some of its episodes: that
     # batch runs again and skips them, so none is written twice and none goes missing.
@@ -1150,13 +1148,10 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
         sink.flush()
         reason = batch.reason[batch.reason >= 0]  # a batch stopped at --num-demos left some unfinished
         counts = torch.bincount(reason, minlength=len(FAILURES) + 1).cpu().numpy()
-        attempts += len(reason)
-        successes += int(counts[0])
-        for i, n in enumerate(FAILURES):
-            failures[n] += int(counts[i + 1])
-        open_batch = None if len(reason) == len(batch.reason) else {
-            "k": next_k, "attempts": len(reason), "successes": int(counts[0]),
-            "failures": {n: int(counts[i + 1]) for i, n in enumerate(FAILURES)}}
+        c = {"attempts": len(reason), "successes": int(counts[0]),
+             "failures": {n: int(counts[i + 1]) for i, n in enumerate(FAILURES)}}
+        tally(c)
+        open_batch = None if len(reason) == len(batch.reason) else {"k": next_k, **c}
         next_k += 1
         batch.timing["writing"] = sink.seconds
         for k, v in batch.timing.items():
@@ -1191,7 +1186,7 @@ class _Sink:
         self.seconds, self.written = 0.0, 0
 
     def __call__(self, batch: Batch, eps: np.ndarray) -> bool:
-        t0, s0 = time.perf_counter(), self.seconds
+        t0 = time.perf_counter()
         self.batch = batch
         eps = np.asarray(sorted(e for e in eps.tolist() if e not in self.skip), np.int64)
         if self.num_demos is not None:
@@ -1203,9 +1198,9 @@ class _Sink:
                          ("hmg/end_step", (batch.start[eps] + batch.length[eps]).tolist())):
                 self.meta[k] += v
         full = self.num_demos is not None and self.writer.num_episodes + len(self.pending) >= self.num_demos
+        self.seconds += time.perf_counter() - t0
         if full or time.perf_counter() - self.since >= self.flush_s:
             self.flush()
-        self.seconds = s0 + time.perf_counter() - t0
         return full
 
     def flush(self):
