@@ -25,7 +25,7 @@ from hmg_warp.kernels import collision as _k
 from hmg_warp.kinematics import Kinematics
 from hmg_warp.spheres import RobotSpheres
 
-__all__ = ["CollisionCfg", "World", "CollisionResult", "TrajectoryResult", "SphereCollision"]
+__all__ = ["CollisionCfg", "World", "CollisionResult", "SphereSubset", "TrajectoryResult", "SphereCollision"]
 
 _BIG = 1.0e9
 
@@ -128,6 +128,18 @@ class CollisionResult:
 
 
 @dataclass
+class SphereSubset:
+    """The spheres a restricted query tests (:meth:`SphereCollision.moving`): self pairs as
+    bitsets, world-test indices without and with the held slots."""
+
+    pair_bits: wp.array
+    robot_idx: wp.array
+    all_idx: wp.array
+    num_pairs: int
+    num_spheres: int
+
+
+@dataclass
 class TrajectoryResult:
     """Per waypoint (B, T') after interpolation, and per trajectory (B,)."""
 
@@ -183,13 +195,11 @@ class SphereCollision:
 
         # Self-collision: the fitted pair list as one bitset row per sphere (bit j of row i,
         # i < j), and for held-object slots a per-hand exclusion of the holding hand's chain.
-        check = np.zeros((S0, max(1, -(-S0 // 32)) * 32), dtype=bool)
-        lo_i = np.minimum(spheres.pairs[:, 0], spheres.pairs[:, 1])
-        hi_i = np.maximum(spheres.pairs[:, 0], spheres.pairs[:, 1])
-        check[lo_i, hi_i] = True
-        words = (check.reshape(S0, -1, 32) * (np.uint64(1) << np.arange(32, dtype=np.uint64))).sum(-1)
-        self.pair_bits = wp.array(words.astype(np.uint32), dtype=wp.uint32, device=d)
+        self._pairs = (np.minimum(spheres.pairs[:, 0], spheres.pairs[:, 1]),
+                       np.maximum(spheres.pairs[:, 0], spheres.pairs[:, 1]))
         self.num_robot = S0
+        self._all = self._subset(np.ones(self.S, bool))
+        self._moving: dict = {}
         slot_side = np.full(self.S, -1, np.int32)
         slot_side[S0:S0 + K] = 0
         slot_side[S0 + K:] = 1
@@ -218,6 +228,40 @@ class SphereCollision:
         self._bufs: dict = {}
 
     # -- helpers --------------------------------------------------------------------------
+    def _subset(self, moves: np.ndarray) -> "SphereSubset":
+        S0, d = self.num_robot, self.device
+        lo_i, hi_i = self._pairs
+        keep = moves[lo_i] | moves[hi_i]
+        check = np.zeros((S0, max(1, -(-S0 // 32)) * 32), dtype=bool)
+        check[lo_i[keep], hi_i[keep]] = True
+        words = (check.reshape(S0, -1, 32) * (np.uint64(1) << np.arange(32, dtype=np.uint64))).sum(-1)
+        idx = np.nonzero(moves)[0].astype(np.int32)
+        return SphereSubset(pair_bits=wp.array(words.astype(np.uint32), dtype=wp.uint32, device=d),
+                            robot_idx=wp.array(idx[idx < S0], dtype=int, device=d),
+                            all_idx=wp.array(idx, dtype=int, device=d), num_pairs=int(keep.sum()),
+                            num_spheres=int(moves[:S0].sum()))
+
+    def moving(self, qadr) -> "SphereSubset":
+        """The spheres that move when only the joints at qpos addresses ``qadr`` move (those on
+        bodies below them, held slots of a hand below them), with the self pairs that have a
+        moving end. A query restricted to it (``launch(..., subset=)``) reports the moving
+        part's distances only: the rest is where it was, so check it once at the start."""
+        key = tuple(sorted(int(a) for a in np.atleast_1d(qadr)))
+        if key not in self._moving:
+            m = self.model
+            jnt = [int(np.nonzero(m.jnt_qposadr <= a)[0][-1]) for a in key]
+            roots = {int(m.jnt_bodyid[j]) for j in jnt}
+            below = np.zeros(m.nbody, bool)
+            for b in range(m.nbody):
+                x = b
+                while x > 0 and x not in roots:
+                    x = int(m.body_parentid[x])
+                below[b] = x in roots
+            if 0 in roots:
+                below[:] = True
+            self._moving[key] = self._subset(below[self.sphere_body_np])
+        return self._moving[key]
+
     def _hand_body(self, side: str) -> int:
         m = self.model
         return int(m.site_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{side}_hand")])
@@ -263,12 +307,15 @@ class SphereCollision:
 
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
-               fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None):
+               fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None,
+               subset: SphereSubset | None = None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
         ``activation_m`` overrides the cost's activation distance for this call, and
-        ``self_collision`` the config's choice (a base path in a fixed posture needs none)."""
+        ``self_collision`` the config's choice (a base path in a fixed posture needs none);
+        ``subset`` (:meth:`moving`) tests only the spheres that move and their pairs."""
         d, B, S = self.device, qpos.shape[0], self.S
+        sub = subset or self._all
         eta = float(self.cfg.activation_m if activation_m is None else activation_m)
         g = int(buf.grad_q is not None)
         fk = fk or self.kin.buffers(B)
@@ -285,7 +332,7 @@ class SphereCollision:
         buf.sphere_min.fill_(_BIG)
         if self.cfg.self_collision if self_collision is None else self_collision:
             wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
-                      inputs=[self.pair_bits, self.num_robot, eta, g, buf.centers, self.radii, row_env],
+                      inputs=[sub.pair_bits, self.num_robot, eta, g, buf.centers, self.radii, row_env],
                       outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
@@ -295,15 +342,15 @@ class SphereCollision:
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
             # Held-object slots only take part while something is held.
-            S_live = S if self.held_active else self.num_robot
-            wp.launch(_k.spheres_vs_world, dim=(B, S_live), device=d,
+            idx = sub.all_idx if self.held_active else sub.robot_idx
+            wp.launch(_k.spheres_vs_world, dim=(B, idx.shape[0]), device=d,
                       inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii,
                               world.box_pos, world.box_quat, world.box_half, world.plane_normal,
-                              world.plane_offset, eta, g], outputs=outs)
+                              world.plane_offset, eta, g, idx], outputs=outs)
             for wm, pos, quat, _ in world.meshes:
-                wp.launch(_k.spheres_vs_mesh, dim=(B, S_live), device=d,
+                wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,
-                                  float(self.cfg.mesh_max_dist_m), eta, g], outputs=outs)
+                                  float(self.cfg.mesh_max_dist_m), eta, g, idx], outputs=outs)
         wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world],
                   outputs=[buf.min_all, buf.hit])
         if buf.grad_q is not None:
@@ -313,15 +360,17 @@ class SphereCollision:
         return fk
 
     # -- checked interface --------------------------------------------------------------------
-    def query(self, qpos, world: World | None = None, row_env=None, grad: bool = False) -> CollisionResult:
-        """Collision of (B, nq) configurations; results come back as the input's kind."""
+    def query(self, qpos, world: World | None = None, row_env=None, grad: bool = False,
+              subset: SphereSubset | None = None) -> CollisionResult:
+        """Collision of (B, nq) configurations; results come back as the input's kind.
+        ``subset`` (:meth:`moving`): only those spheres and their pairs."""
         self._check_world(world)
         inc = as_warp_2d(qpos, "qpos", self.model.nq, device=None)
         if inc.device != self.device:
             raise ValueError(f"qpos: on {inc.device}, but this SphereCollision lives on {self.device}")
         B = inc.array.shape[0]
         buf = _Buffers(B, self.S, self.model.nv, self.device, grad)
-        self.launch(inc.array, world, self._row_env(row_env, B), buf)
+        self.launch(inc.array, world, self._row_env(row_env, B), buf, subset=subset)
         o = inc.out
         hit = o(buf.hit)
         hit = hit.astype(bool) if isinstance(hit, np.ndarray) else (hit.bool() if hasattr(hit, "bool") else hit)

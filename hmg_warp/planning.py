@@ -170,8 +170,10 @@ class _Sampler:
         self.s_grid = wp.array(np.tile(np.linspace(0.0, 1.0, self.T, dtype=np.float32), (B, 1)), dtype=float,
                                device=d)
 
-    def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision):
-        """make_rows(coeffs, s_of) fills qpos rows (and self.violation); returns the qpos array."""
+    def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision,
+            subset=None):
+        """make_rows(coeffs, s_of) fills qpos rows (and self.violation); returns the qpos array.
+        ``subset``: only these spheres move (the rest was checked at the start)."""
         cfg, d = self.cfg, self.d
         sig = wp.array(np.asarray(sigma, np.float32), dtype=float, device=d)
         lq = wp.array(np.asarray(length_qadr, np.int32), dtype=int, device=d)
@@ -185,7 +187,8 @@ class _Sampler:
                           inputs=[self.mean, sig, scale, int(cfg.seed) * 100_003 + r * 1009 + c],
                           outputs=[self.coeffs])
                 qpos = make_rows(self.coeffs, self.s_grid)
-                self.col.launch(qpos, self.world, self.env_rows, self.buf, self_collision=self_collision)
+                self.col.launch(qpos, self.world, self.env_rows, self.buf, self_collision=self_collision,
+                                subset=subset)
                 wp.launch(_k.segment_clear, dim=self.rows, device=d,
                           inputs=[self.buf.centers, self.col.radii, self.buf.sphere_min, self.env_rows,
                                   length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m)],
@@ -330,8 +333,10 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
                   inputs=[qs, qg, coeffs, qadr_w, lo_w, hi_w, s_of], outputs=[qrows, smp.violation])
         return qrows
 
+    # Only the spheres below the free joints move: the rest, and its pairs, is as at the start
+    # (start_clear covers it), so the candidates test the moving part alone.
     mean, ok, dmin, score = smp.run(np.full(nf, cfg.noise_rad), make_rows, lambda: qrows, qadr,
-                                    np.ones(nf), _levers(collision, qadr), None)
+                                    np.ones(nf), _levers(collision, qadr), None, collision.moving(qadr))
     reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
     success = reason == 0
 

@@ -210,6 +210,7 @@ def spheres_vs_world(
     plane_offset: wp.array2d(dtype=float),  # (E, P): free space is n.x > offset
     eta: float,
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
+    sphere_idx: wp.array(dtype=int),  # (n,) the spheres to test (launch dim (B, n))
     # Out:
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
@@ -218,7 +219,8 @@ def spheres_vs_world(
 ):
     """Robot sphere against its environment's object spheres, oriented boxes and half-spaces
     (one pass: the sphere is read once and each output is updated once)."""
-    b, i = wp.tid()
+    b, t = wp.tid()
+    i = sphere_idx[t]
     e = row_env[b]
     ri = radii[e, i]
     if ri <= 0.0:
@@ -281,6 +283,7 @@ def spheres_vs_mesh(
     max_dist: float,
     eta: float,
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
+    sphere_idx: wp.array(dtype=int),  # (n,) the spheres to test (launch dim (B, n))
     # Out:
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
@@ -288,7 +291,8 @@ def spheres_vs_mesh(
     sphere_min_out: wp.array2d(dtype=float),
 ):
     """Robot sphere against a triangle mesh (signed by the angle-weighted pseudo-normal)."""
-    b, i = wp.tid()
+    b, t = wp.tid()
+    i = sphere_idx[t]
     e = row_env[b]
     ri = radii[e, i]
     if ri <= 0.0:

@@ -46,18 +46,20 @@ def quat_mat(q):
     return R.reshape(3, 3)
 
 
-def brute_force(robot, col, world_np, q, env, eta):
-    """Per row: (min self, min world, cost) by explicit loops over all pairs and obstacles."""
+def brute_force(robot, col, world_np, q, env, eta, moves=None):
+    """Per row: (min self, min world, cost) by explicit loops over all pairs and obstacles;
+    ``moves`` (S,) bool: only pairs with a moving sphere and moving spheres against the world."""
     c = world_centers(robot, col, q, env)
     radii = col.radii.numpy()
     pi, pj = col.spheres.pairs.T  # robot_spheres' own pair list (no held objects here)
+    moves = np.ones(col.S, bool) if moves is None else moves
     out = []
     for r in range(len(q)):
         e, rr, cr = env[r], radii[env[r]], c[r]
-        act = (rr[pi] > 0) & (rr[pj] > 0)
+        act = (rr[pi] > 0) & (rr[pj] > 0) & (moves[pi] | moves[pj])
         ds = np.linalg.norm(cr[pi] - cr[pj], axis=-1) - rr[pi] - rr[pj]
         ds = ds[act]
-        live = rr > 0
+        live = (rr > 0) & moves
         dw = []
         sc, sr = world_np["spheres"]
         ok = sr[e] > 0
@@ -114,6 +116,39 @@ def test_queries_match_brute_force(g1_floating, g1f_spheres):
     assert np.abs(res.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max())
     assert np.array_equal(res.in_collision, ref[:, :2].min(1) < 0)
     assert len(set(np.round(res.min_distance, 6))) > 3  # the rows differ
+
+
+def test_moving_subset_matches_brute_force_on_the_spheres_that_move(g1_floating, g1f_spheres):
+    """The planner's restricted query: only the spheres below the free joints and the pairs
+    with a moving end; the rest of the robot is where the start left it."""
+    col = SphereCollision(g1_floating, g1f_spheres, device=CPU, num_envs=2)
+    world, world_np = make_world(2, seed=3)
+    m = g1_floating.model
+    la = g1_floating.group_qpos["left_arm"]
+    sub = col.moving(la)
+    arm_bodies = {int(m.jnt_bodyid[j]) for j in range(m.njnt) if m.jnt_qposadr[j] in set(la.tolist())}
+    below = [b for b in range(m.nbody) if any(x in arm_bodies for x in _chain(m, b))]
+    moves = np.isin(col.sphere_body_np, below)
+    assert set(sub.robot_idx.numpy()) == set(np.nonzero(moves[:col.num_robot])[0])
+    assert 0 < sub.num_spheres < col.num_robot and 0 < sub.num_pairs < len(g1f_spheres.pairs)
+    q = np.tile(g1_floating.stand_qpos(), (10, 1))
+    q[:, la] = random_qpos(g1_floating, 10, seed=5)[:, la]
+    env = np.arange(10) % 2
+    res = col.query(q, world, row_env=env, subset=sub)
+    ref = brute_force(g1_floating, col, world_np, q, env, col.cfg.activation_m, moves=moves)
+    assert np.abs(res.min_self - ref[:, 0]).max() < 1e-5
+    assert np.abs(res.min_world - ref[:, 1]).max() < 1e-5
+    assert np.abs(res.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max())
+    full = col.query(q, world, row_env=env)
+    assert (full.min_distance <= res.min_distance + 1e-6).all()
+    everything = col.moving(np.arange(m.nq))  # the free joint moves every body
+    assert everything.num_pairs == len(g1f_spheres.pairs) and everything.num_spheres == col.num_robot
+
+
+def _chain(m, b):
+    while b > 0:
+        yield b
+        b = int(m.body_parentid[b])
 
 
 def test_gradient_matches_finite_differences(g1_floating, g1f_spheres):
