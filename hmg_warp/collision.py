@@ -130,9 +130,11 @@ class CollisionResult:
 @dataclass
 class SphereSubset:
     """The spheres a restricted query tests (:meth:`SphereCollision.moving`): self pairs as
-    bitsets, world-test indices without and with the held slots."""
+    bitsets (per sphere: its partners and their groups), world-test indices without and with
+    the held slots."""
 
     pair_bits: wp.array
+    group_bits: wp.array
     robot_idx: wp.array
     all_idx: wp.array
     num_pairs: int
@@ -150,9 +152,10 @@ class TrajectoryResult:
 
 
 class _Buffers:
-    def __init__(self, B, S, nv, device, grad):
+    def __init__(self, B, S, G, nv, device, grad):
         d = device
         self.centers = wp.zeros((B, S), dtype=wp.vec3, device=d)
+        self.group_centers = wp.zeros((B, G), dtype=wp.vec3, device=d)
         self.min_self = wp.zeros(B, dtype=float, device=d)
         self.min_world = wp.zeros(B, dtype=float, device=d)
         self.min_all = wp.zeros(B, dtype=float, device=d)
@@ -161,6 +164,12 @@ class _Buffers:
         self.grad_c = wp.zeros((B, S), dtype=wp.vec3, device=d)
         self.sphere_min = wp.zeros((B, S), dtype=float, device=d)
         self.grad_q = wp.zeros((B, nv), dtype=float, device=d) if grad else None
+
+
+def _words(bits: np.ndarray) -> np.ndarray:
+    """(n, 32 w) bool -> (n, w) uint32: bit k of word w is column 32 w + k."""
+    n = bits.shape[0]
+    return (bits.reshape(n, -1, 32) * (np.uint64(1) << np.arange(32, dtype=np.uint64))).sum(-1).astype(np.uint32)
 
 
 class SphereCollision:
@@ -198,6 +207,26 @@ class SphereCollision:
         self._pairs = (np.minimum(spheres.pairs[:, 0], spheres.pairs[:, 1]),
                        np.maximum(spheres.pairs[:, 0], spheres.pairs[:, 1]))
         self.num_robot = S0
+        # Sphere groups: each body's run of robot spheres, with a bounding sphere in the body
+        # frame (the self-collision kernels skip a group whose bound is too far to matter).
+        b0 = np.asarray(spheres.body)
+        if b0.size and (np.diff(b0) < 0).any():
+            raise ValueError("spheres.body: the robot's spheres must be sorted by body (robot_spheres does)")
+        starts = np.r_[0, np.nonzero(np.diff(b0))[0] + 1] if b0.size else np.zeros(0, np.int64)
+        self.group_start_np = np.r_[starts, S0].astype(np.int32)
+        self.group_of = np.repeat(np.arange(len(starts)), np.diff(self.group_start_np))
+        g_local, g_radius = [], []
+        for a, z in zip(self.group_start_np[:-1], self.group_start_np[1:]):
+            c, r = np.asarray(spheres.centers[a:z], np.float64), np.asarray(spheres.radii[a:z], np.float64)
+            mid = 0.5 * (c.min(0) + c.max(0))
+            g_local.append(mid)
+            g_radius.append((np.linalg.norm(c - mid, axis=1) + r).max() * (1 + 1e-5) + 1e-6)
+        self.num_groups = max(1, len(starts))
+        self.group_body = wp.array(b0[starts].astype(np.int32) if b0.size else np.zeros(1, np.int32), dtype=int,
+                                   device=d)
+        self.group_local = wp.array(np.array(g_local or [[0.0, 0.0, 0.0]], np.float32), dtype=wp.vec3, device=d)
+        self.group_radius = wp.array(np.array(g_radius, np.float32), dtype=float, device=d)
+        self.group_start = wp.array(self.group_start_np, dtype=int, device=d)
         self._all = self._subset(np.ones(self.S, bool))
         self._moving: dict = {}
         slot_side = np.full(self.S, -1, np.int32)
@@ -234,9 +263,11 @@ class SphereCollision:
         keep = moves[lo_i] | moves[hi_i]
         check = np.zeros((S0, max(1, -(-S0 // 32)) * 32), dtype=bool)
         check[lo_i[keep], hi_i[keep]] = True
-        words = (check.reshape(S0, -1, 32) * (np.uint64(1) << np.arange(32, dtype=np.uint64))).sum(-1)
+        groups = np.zeros((S0, -(-self.num_groups // 32) * 32), dtype=bool)
+        groups[lo_i[keep], self.group_of[hi_i[keep]]] = True
         idx = np.nonzero(moves)[0].astype(np.int32)
-        return SphereSubset(pair_bits=wp.array(words.astype(np.uint32), dtype=wp.uint32, device=d),
+        return SphereSubset(pair_bits=wp.array(_words(check), dtype=wp.uint32, device=d),
+                            group_bits=wp.array(_words(groups), dtype=wp.uint32, device=d),
                             robot_idx=wp.array(idx[idx < S0], dtype=int, device=d),
                             all_idx=wp.array(idx, dtype=int, device=d), num_pairs=int(keep.sum()),
                             num_spheres=int(moves[:S0].sum()))
@@ -302,7 +333,7 @@ class SphereCollision:
     def buffers(self, B: int, grad: bool) -> _Buffers:
         key = (B, grad)
         if key not in self._bufs:
-            self._bufs[key] = _Buffers(B, self.S, self.model.nv, self.device, grad)
+            self._bufs[key] = _Buffers(B, self.S, self.num_groups, self.model.nv, self.device, grad)
         return self._bufs[key]
 
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
@@ -331,13 +362,17 @@ class SphereCollision:
             buf.grad_c.zero_()
         buf.sphere_min.fill_(_BIG)
         if self.cfg.self_collision if self_collision is None else self_collision:
+            wp.launch(_k.group_bounds, dim=(B, self.num_groups), device=d,
+                      inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat],
+                      outputs=[buf.group_centers])
             wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
-                      inputs=[sub.pair_bits, self.num_robot, eta, g, buf.centers, self.radii, row_env],
+                      inputs=[sub.pair_bits, sub.group_bits, self.group_start, self.group_radius, self.num_robot,
+                              eta, g, buf.centers, buf.group_centers, self.radii, row_env],
                       outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
-                          inputs=[self.slot_side, self.side_exclude, self.both_hands, self.num_robot, eta, g,
-                                  buf.centers,
+                          inputs=[self.slot_side, self.side_exclude, self.both_hands, self.group_start,
+                                  self.group_radius, self.num_robot, eta, g, buf.centers, buf.group_centers,
                                   self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
@@ -369,7 +404,7 @@ class SphereCollision:
         if inc.device != self.device:
             raise ValueError(f"qpos: on {inc.device}, but this SphereCollision lives on {self.device}")
         B = inc.array.shape[0]
-        buf = _Buffers(B, self.S, self.model.nv, self.device, grad)
+        buf = _Buffers(B, self.S, self.num_groups, self.model.nv, self.device, grad)
         self.launch(inc.array, world, self._row_env(row_env, B), buf, subset=subset)
         o = inc.out
         hit = o(buf.hit)
@@ -407,7 +442,7 @@ class SphereCollision:
         env = self._row_env(row_env, B)
         env_np = env.numpy()
         env_rows = wp.array(np.repeat(env_np, Tn).astype(np.int32), dtype=int, device=self.device)
-        buf = _Buffers(B * Tn, self.S, self.model.nv, self.device, False)
+        buf = _Buffers(B * Tn, self.S, self.num_groups, self.model.nv, self.device, False)
         self.launch(flat, world, env_rows, buf)
         dmin = buf.min_all.reshape((B, Tn))
         cost = buf.cost.reshape((B, Tn))
@@ -444,7 +479,7 @@ class SphereCollision:
             self._radii_saved = wp.clone(self.radii)
         allowed = wp.array(self.sphere_bodies(allowed_bodies), dtype=int, device=self.device)
         env = wp.array(np.arange(self.num_envs, dtype=np.int32), dtype=int, device=self.device)
-        buf = _Buffers(self.num_envs, self.S, self.model.nv, self.device, False)
+        buf = _Buffers(self.num_envs, self.S, self.num_groups, self.model.nv, self.device, False)
         self.launch(inc.array, world, env, buf)
         wp.launch(_k.shrink_radii, dim=(self.num_envs, self.S), device=self.device,
                   inputs=[allowed, float(margin_m), buf.sphere_min], outputs=[self.radii])

@@ -59,14 +59,35 @@ def spheres_to_world(
 
 
 @wp.kernel
+def group_bounds(
+    # Model:
+    group_body: wp.array(dtype=int),  # (G,) body of each run of robot spheres
+    group_local: wp.array(dtype=wp.vec3),  # (G,) bounding-sphere centre in that body's frame
+    # In:
+    body_pos: wp.array2d(dtype=wp.vec3),  # (B, nbody)
+    body_quat: wp.array2d(dtype=wp.vec4),  # (B, nbody) wxyz
+    # Out:
+    group_out: wp.array2d(dtype=wp.vec3),  # (B, G)
+):
+    """World centre of every sphere group's bounding sphere in every row."""
+    b, g = wp.tid()
+    k = group_body[g]
+    group_out[b, g] = body_pos[b, k] + wp.quat_rotate(quat_wxyz(body_quat[b, k]), group_local[g])
+
+
+@wp.kernel
 def self_collision(
     # Model:
     pair_bits: wp.array2d(dtype=wp.uint32),  # (S_robot, ceil(S_robot / 32)): bit j of row i = check (i, j)
+    group_bits: wp.array2d(dtype=wp.uint32),  # (S_robot, ceil(G / 32)): bit g = a pair of i lies in group g
+    group_start: wp.array(dtype=int),  # (G + 1,) robot spheres [start[g], start[g + 1]) form group g
+    group_radius: wp.array(dtype=float),  # (G,) encloses every sphere of the group
     num_robot: int,  # spheres [0, num_robot) are the robot's own
     eta: float,
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # In:
     centers: wp.array2d(dtype=wp.vec3),  # (B, S)
+    group_centers: wp.array2d(dtype=wp.vec3),  # (B, G)
     radii: wp.array2d(dtype=float),  # (E, S)
     row_env: wp.array(dtype=int),  # (B,)
     # Out:
@@ -75,11 +96,12 @@ def self_collision(
     grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
 ):
     """Robot self-collision of sphere i against the spheres its row of ``pair_bits`` marks
-    (j > i, bodies not ignored).
+    (j > i, bodies not ignored), one sphere group (a body's run of spheres) at a time.
 
-    Launched over (B, num_robot rounded up to 32) so that a warp holds 32 spheres of one row:
-    all its threads walk the same j, so every load of sphere j is a broadcast, and the pair
-    test costs one bit of a word loaded once per 32 candidates.
+    Exact pruning: the group's bounding sphere gives a lower bound on the distance to each of
+    its spheres, so a group that can neither lower this sphere's minimum nor add cost (bound
+    >= both) is skipped whole. Launched over (B, num_robot rounded up to 32): a warp holds 32
+    spheres of one row, which mostly share their groups.
     """
     b, i = wp.tid()
     if i >= num_robot:
@@ -92,24 +114,28 @@ def self_collision(
     dmin = float(1.0e9)
     cost = float(0.0)
     gi = wp.vec3(0.0)
-    for w in range(i // 32, pair_bits.shape[1]):
-        bits = pair_bits[i, w]
-        if bits != wp.uint32(0):
+    for w in range(group_bits.shape[1]):
+        gbits = group_bits[i, w]
+        if gbits != wp.uint32(0):
             for k in range(32):
-                if (bits >> wp.uint32(k)) & wp.uint32(1) != wp.uint32(0):
-                    j = w * 32 + k
-                    rj = radii[e, j]
-                    v = ci - centers[b, j]
-                    dist = wp.length(v)
-                    d = dist - ri - rj
-                    if rj > 0.0:
-                        dmin = wp.min(dmin, d)
-                        if d < eta:
-                            cost += hinge_cost(d, eta)
-                            if want_grad != 0:
-                                g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-                                gi += g
-                                wp.atomic_sub(grad_c_out, b, j, g)
+                if (gbits >> wp.uint32(k)) & wp.uint32(1) != wp.uint32(0):
+                    g = w * 32 + k
+                    lb = wp.length(ci - group_centers[b, g]) - ri - group_radius[g]
+                    if lb < dmin or lb < eta:
+                        for j in range(wp.max(group_start[g], i + 1), group_start[g + 1]):
+                            if (pair_bits[i, j // 32] >> wp.uint32(j % 32)) & wp.uint32(1) != wp.uint32(0):
+                                rj = radii[e, j]
+                                if rj > 0.0:
+                                    v = ci - centers[b, j]
+                                    dist = wp.length(v)
+                                    d = dist - ri - rj
+                                    dmin = wp.min(dmin, d)
+                                    if d < eta:
+                                        cost += hinge_cost(d, eta)
+                                        if want_grad != 0:
+                                            gr = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+                                            gi += gr
+                                            wp.atomic_sub(grad_c_out, b, j, gr)
     if dmin < 1.0e9:
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
@@ -124,11 +150,14 @@ def held_self_collision(
     slot_side: wp.array(dtype=int),  # (S,) 0 left slot, 1 right slot, -1 robot sphere
     side_exclude: wp.array2d(dtype=int),  # (2, S): 1 where a robot sphere is on that hand's chain
     both_hands: wp.array2d(dtype=int),  # (E, 2): 1 where that hand's object is held in both hands
+    group_start: wp.array(dtype=int),  # (G + 1,) robot sphere groups, as self_collision
+    group_radius: wp.array(dtype=float),
     num_robot: int,
     eta: float,
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # In:
     centers: wp.array2d(dtype=wp.vec3),
+    group_centers: wp.array2d(dtype=wp.vec3),
     radii: wp.array2d(dtype=float),
     row_env: wp.array(dtype=int),
     # Out:
@@ -137,7 +166,7 @@ def held_self_collision(
     grad_c_out: wp.array2d(dtype=wp.vec3),
 ):
     """Held-object sphere (a slot) against the robot's spheres off the holding hand (off both
-    hands for an object carried in both)."""
+    hands for an object carried in both), groups pruned by their bounds as in self_collision."""
     b, k = wp.tid()
     i = num_robot + k
     e = row_env[b]
@@ -150,19 +179,22 @@ def held_self_collision(
     cost = float(0.0)
     gi = wp.vec3(0.0)
     both = both_hands[e, side]
-    for j in range(num_robot):
-        rj = radii[e, j]
-        if side_exclude[side, j] == 0 and (both == 0 or side_exclude[1 - side, j] == 0) and rj > 0.0:
-            v = ci - centers[b, j]
-            dist = wp.length(v)
-            d = dist - ri - rj
-            dmin = wp.min(dmin, d)
-            if d < eta:
-                cost += hinge_cost(d, eta)
-                if want_grad != 0:
-                    g = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-                    gi += g
-                    wp.atomic_sub(grad_c_out, b, j, g)
+    for g in range(group_radius.shape[0]):
+        lb = wp.length(ci - group_centers[b, g]) - ri - group_radius[g]
+        if lb < dmin or lb < eta:
+            for j in range(group_start[g], group_start[g + 1]):
+                rj = radii[e, j]
+                if side_exclude[side, j] == 0 and (both == 0 or side_exclude[1 - side, j] == 0) and rj > 0.0:
+                    v = ci - centers[b, j]
+                    dist = wp.length(v)
+                    d = dist - ri - rj
+                    dmin = wp.min(dmin, d)
+                    if d < eta:
+                        cost += hinge_cost(d, eta)
+                        if want_grad != 0:
+                            gr = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+                            gi += gr
+                            wp.atomic_sub(grad_c_out, b, j, gr)
     if dmin < 1.0e9:
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
