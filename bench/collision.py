@@ -86,6 +86,7 @@ def main():
     t_world = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
     col.cfg.self_collision = True
     S_robot = len(rs)
+    # Pair tests the query answers for (pruned groups count: their pairs are decided by a bound).
     pair_tests = B * (len(rs.pairs) + S_robot * (64 + 8 + 1))
     # The naive all-pairs kernel over the same sphere count (self pairs only, S x S).
     radii0 = wp.array(col.radii.numpy()[0, :S_robot], dtype=float, device=device)
