@@ -47,8 +47,10 @@ class IKCfg:
     seed_noise_base_m: float = 0.3
     collision_weight: float = 1.0  # weight of the sphere-collision cost (with a world)
     # Activation distance of that cost: small, so that a collision-free target near an
-    # obstacle (or near the body itself) is not pushed away from.
-    collision_activation_m: float = 0.005
+    # obstacle (or near the body itself) is not pushed away from. bench/ik.py's collision set
+    # on the CPU (256 problems, 44 with a collision-free goal): 5 mm solved 27/44 (17 ended
+    # collision-free short of the target), 1 mm 43/44.
+    collision_activation_m: float = 0.001
     seed: int = 0
     # On CUDA devices, capture each stage's LM iterations in a CUDA graph, cached per problem
     # shape (batch, seeds, targets, world) and replayed on later solves of that shape.
