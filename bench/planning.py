@@ -1,6 +1,7 @@
 """Benchmark: batched arm and base planning (issue 6), with the straight-line baseline in the same run.
 
-    python bench/planning.py [--batch 4096] [--samples 256] [--waypoints 32] [--no-straight-first] [--out results.json]
+    python bench/planning.py [--batch 4096] [--samples 256] [--waypoints 32] [--no-straight-first]
+                             [--base-step-m 0.05] [--out results.json]
 
 Arm: left-arm motions of the floating G1 between random in-limit configurations whose ends are
 collision-free, in front of a table with 19 boxes on it (20 objects). Base: random start/goal
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 import warp as wp
@@ -51,6 +53,8 @@ def main():
     ap.add_argument("--device", default=None)
     ap.add_argument("--straight-first", action=argparse.BooleanOptionalAction, default=True,
                     help="sample only where the straight line collides (--no-straight-first: every problem)")
+    ap.add_argument("--base-step-m", type=float, default=0.05,
+                    help="also plan the base problems checked this finely (0 = skip that row)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
@@ -106,6 +110,17 @@ def main():
     r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)
     rows["base"] = {"planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
                     "straight_ms": 1e3 * tb0, "straight_success": float(r0.success.mean()), "target_ms": 20.0}
+    # The same problems checked every --base-step-m or closer (BasePlanCfg.max_step_m, as the
+    # generator plans): most failures above are detours the 32 coarse points cannot certify
+    # (the segment test needs a clearance of half the chord), not detours that collide.
+    if a.base_step_m > 0:
+        fcfg = replace(bcfg, max_step_m=a.base_step_m)
+        fline = replace(bline, max_step_m=a.base_step_m)
+        rf, tf = timed(lambda: plan_base_path(bs, bg, room, fcfg, collision=col, posture=post), dev)
+        rf0, tf0 = timed(lambda: plan_base_path(bs, bg, room, fline, collision=col, posture=post), dev)
+        rows["base_fine"] = {"max_step_m": a.base_step_m, "planner_ms": 1e3 * tf,
+                             "planner_success": float(rf.success.mean()), "straight_ms": 1e3 * tf0,
+                             "straight_success": float(rf0.success.mean()), "target_ms": 20.0}
     save_json(rows, a.out, show=True)
 
 
