@@ -207,7 +207,9 @@ class _Sampler:
 def _levers(collision, qadr) -> np.ndarray | float:
     """Upper bounds on how far any robot sphere can be from each joint's axis (any
     configuration): sphere offset + the rigid body offsets along the chain + the joint's offset
-    in its body. A joint moving by dq moves no sphere farther than lever * |dq| (slides: 1).
+    in its body. A joint moving by dq moves no sphere farther than lever * |dq|. A slide with
+    no rotation above it in the chain (the floating G1's base x, y, z) gets 0: it moves every
+    sphere along a straight line and bends no path (the segment test's sag); other slides 1.
     qadr None: the bound from the root body (the base planner's reach for turning)."""
     m = collision.model
     body, local, radii = collision.sphere_body_np, collision.sphere_local.numpy()[0], collision.radii.numpy()[0]
@@ -230,10 +232,20 @@ def _levers(collision, qadr) -> np.ndarray | float:
         return reach_from(root) + 0.05
     out = []
     slide = int(mujoco.mjtJoint.mjJNT_SLIDE)
+
+    def rotation_above(j: int) -> bool:
+        """A rotational joint earlier on j's body or on a body above it."""
+        earlier = [k for k in range(m.njnt) if m.jnt_bodyid[k] == m.jnt_bodyid[j] and k < j]
+        b = int(m.body_parentid[m.jnt_bodyid[j]])
+        while b > 0:
+            earlier += [k for k in range(m.njnt) if m.jnt_bodyid[k] == b]
+            b = int(m.body_parentid[b])
+        return any(int(m.jnt_type[k]) != slide for k in earlier)
+
     for a in qadr:
         j = int(np.nonzero(m.jnt_qposadr == a)[0][0])
         if int(m.jnt_type[j]) == slide:
-            out.append(1.0)
+            out.append(1.0 if rotation_above(j) else 0.0)
         else:
             out.append(reach_from(int(m.jnt_bodyid[j])) + float(np.linalg.norm(m.jnt_pos[j])))
     return np.array(out)
@@ -511,7 +523,7 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
     mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),
-                                    np.array([1.0, 1.0, reach]), False)
+                                    np.array([0.0, 0.0, reach]), False)
     reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
     T = smp.T  # every checked point: the follower walks the path that was certified
     best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)

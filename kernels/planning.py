@@ -102,9 +102,14 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
     """seg_ok[r]: the segment from checked point r - 1 to r cannot hide a world collision.
 
     Per sphere: it moved at most ``resolution`` (consecutive spheres overlap, nothing passes
-    between them), or both ends clear the world by margin + chord / 2 + sag, where the chord
-    is measured and sag <= lever * (sum |dx|)^2 / 8 bounds how far its arc bulges from the
-    chord (signed distance is 1-Lipschitz in the centre)."""
+    between them), or its clearances at the two ends, c_a and c_b, satisfy
+    (c_a + c_b - chord) / 2 - sag >= margin. Signed distance is 1-Lipschitz in the centre, so
+    at a fraction u along the chord it is at least max(c_a - u chord, c_b - (1 - u) chord),
+    never less than the mean of the two, (c_a + c_b - chord) / 2; sag <= lever * (sum |dx|)^2 / 8
+    bounds how far the sphere's arc bulges from the chord, summed over the rotations (lever > 0;
+    lever 0 marks a translation ahead of every rotation in the chain, such as the base's x and
+    y, which moves every sphere along a straight line). (One end near an obstacle is fine
+    when the other is far enough: a start 5 cm from a table does not force fine steps.)"""
     r = wp.tid()
     if r % T == 0:
         seg_ok[r] = 1
@@ -112,8 +117,9 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
     turn = float(0.0)
     lev = float(0.0)
     for j in range(free_qadr.shape[0]):
-        turn += wp.abs(qpos[r, free_qadr[j]] - qpos[r - 1, free_qadr[j]])
-        lev = wp.max(lev, lever[j])
+        if lever[j] > 0.0:  # a rotation (translations before every rotation bend no path)
+            turn += wp.abs(qpos[r, free_qadr[j]] - qpos[r - 1, free_qadr[j]])
+            lev = wp.max(lev, lever[j])
     sag = lev * turn * turn / 8.0
     e = row_env[r]
     ok = int(1)
@@ -121,7 +127,7 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
         if radii[e, s] > 0.0:
             chord = wp.length(centers[r, s] - centers[r - 1, s])
             if chord > resolution:
-                if wp.min(sphere_min[r, s], sphere_min[r - 1, s]) < margin + 0.5 * chord + sag:
+                if 0.5 * (sphere_min[r, s] + sphere_min[r - 1, s] - chord) - sag < margin:
                     ok = 0
     seg_ok[r] = ok
 

@@ -147,6 +147,30 @@ def test_max_step_m_certifies_a_long_walk_along_a_wall(g1_floating, col):
         plan_base_path(start, goal, wall, BasePlanCfg(max_step_m=0.0), collision=col, posture=post)
 
 
+def test_segment_test_uses_both_ends_clearance(g1_floating, col):
+    """One checked segment, 1 m straight away from a wall the start stands 4 cm from: the
+    clearances add up (4 cm + the far end's ~1 m - the 1 m chord >= 2 x margin), so it is
+    certified without substeps; the same segment along the wall at 4 cm all the way is not, and
+    a thin wall in the middle of a 2 m segment whose ends are 1 m clear is not either."""
+    post = g1_floating.stand_qpos()
+    start = np.array([[0.0, 0.0, 0.0, 0.76]])
+    reach = 1.0 - col.query(_base_configs(g1_floating, start).astype(np.float32),
+                            _boxes([[-1.0, 0.0, 0.5]], [[0.05, 2.0, 0.5]])).min_world[0] - 0.05
+    behind = _boxes([[-(reach + 0.04 + 0.05), 0.0, 0.5]], [[0.05, 2.0, 0.5]])  # 4 cm behind the robot
+    one = BasePlanCfg(num_samples=1, num_waypoints=2, refine_rounds=0)
+    away = plan_base_path(start, np.array([[1.0, 0.0, 0.0, 0.76]]), behind, one, collision=col, posture=post)
+    assert away.success.all() and away.min_distance[0] == pytest.approx(0.04, abs=0.005)
+    assert _dense_base_clearance(col, g1_floating, away.waypoints[0], behind) > 0.03
+    along = plan_base_path(start, np.array([[0.0, 1.0, 0.0, 0.76]]), behind, one, collision=col, posture=post)
+    assert along.reason.tolist() == [3]
+    y_ext = 1.0 - col.query(_base_configs(g1_floating, start).astype(np.float32),
+                            _boxes([[0.0, 1.0, 0.5]], [[2.0, 0.05, 0.5]])).min_world[0] - 0.05
+    thin = _boxes([[1.0, 0.0, 0.5]], [[0.01, 1.0, 0.5]])
+    through = plan_base_path(np.array([[0.0, 0.0, 0.0, 0.76]]), np.array([[2.0, 0.0, 0.0, 0.76]]), thin, one,
+                             collision=col, posture=post)
+    assert through.reason.tolist() == [3] and y_ext > 0
+
+
 def test_clear_base_goal_steps_back_the_least_that_clears(g1_floating, col):
     """Row 0 faces a table whose edge its goal overlaps (heading 0.5 rad), row 1 is clear, row 2
     is inside a box deeper than the search: each against the clearance of every backed-off pose
