@@ -100,11 +100,11 @@ class GenerateCfg:
     progress: bool = True
     base_samples: int = 64
     # Base paths are checked every base_step_m or closer along the batch's longest straight move
-    # (BasePlanCfg.max_step_m); a detour twice as long is then checked every 3 cm, the collision
-    # resolution. drill_lift_obstacle (a 2 m move around a shelf, 48 waypoints), CPU, 2 envs:
-    # 0/2 with one substep or base_step_m = 0.03 (its 3 cm clear detours failed the chord bound
-    # between checked points), 1/2 with 0.015.
-    base_step_m: float = 0.015
+    # (BasePlanCfg.max_step_m). drill_lift_obstacle (a 2 m move around a shelf, 48 waypoints),
+    # CPU, 2 envs x rng 0, 1, with the segment test that sums both ends' clearances: 4/4 at
+    # 0.015 (planning 11.8 s in the second batch) and at 0.03 (7.4 s), 3/4 at 0.06 (a base plan
+    # failed). (With the earlier min-clearance test, 0.03 gave 0/2 and 0.015 1/2.)
+    base_step_m: float = 0.03
     # Envs that base_samples left without a base path sample again with this many (0 = off), so
     # only the hard ones pay. drill_lift_obstacle, CPU, 2 envs, one batch: base_plan_failed 1/2
     # with 64 samples, 0/2 with 256 from the start, 1/2 with 64 and this retry (sampling luck:
