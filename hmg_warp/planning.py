@@ -88,7 +88,8 @@ class BasePlanCfg:
     substeps: int = 1  # checked points per waypoint interval
     # If set, more substeps where needed: the batch's longest straight-line move (xy plus the
     # turn at the robot's reach) checked every max_step_m or closer. A long detour checked too
-    # coarsely fails segment certification (chord / 2 of extra clearance) though it is clear.
+    # coarsely fails segment certification (the two ends' clearances must exceed the chord)
+    # though it is clear.
     max_step_m: float | None = None
     # With straight_first: rows that num_samples left without a path are sampled once more with
     # this many (more than num_samples; 0 = off), so only the hard rows pay for them.
