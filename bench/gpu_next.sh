@@ -27,7 +27,7 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
       timeout "${LEG_S:-240}" python bench/generate.py --embodiment legged --leg-policy "$pol" --methods hmg \
         --num-envs "${LEG_ENVS:-1024}" --num-demos "${LEG_DEMOS:-1024}" --tasks ${LEG_TASKS:-push_button} \
         --out "$OUT/generate_legged.json" > "$OUT/generate_legged.log" 2>&1; tail -6 "$OUT/generate_legged.log" ;;
-    planning) timeout "${PLAN_S:-240}" python bench/planning.py --out "$OUT/planning.json" > "$OUT/planning.log" 2>&1; tail -15 "$OUT/planning.log" ;;
+    planning) timeout "${PLAN_S:-360}" python bench/planning.py --out "$OUT/planning.json" > "$OUT/planning.log" 2>&1; tail -15 "$OUT/planning.log" ;;
     collision) timeout 120 python bench/collision.py --out "$OUT/collision.json" > "$OUT/collision.log" 2>&1; tail -12 "$OUT/collision.log" ;;
     ray) timeout "${RAY_S:-400}" python bench/ray_overhead.py --out "$OUT/ray_overhead.json" > "$OUT/ray.log" 2>&1; tail -4 "$OUT/ray.log" ;;
     tasks) timeout 200 python bench/tasks.py --out "$OUT/tasks.json" > "$OUT/tasks.log" 2>&1; tail -12 "$OUT/tasks.log" ;;

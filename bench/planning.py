@@ -91,6 +91,7 @@ def main():
                    "straight_ms": 1e3 * t0, "straight_success": float(res0.success.mean()),
                    "configs_checked": B * a.samples * a.waypoints * (cfg.refine_rounds + 1),
                    "target_ms": 50.0, "target_success": 0.98}
+    save_json(rows, a.out)  # written after each part: a call stopped by its timeout keeps what ran
 
     # -- base --------------------------------------------------------------------------------
     room = World.make(1, boxes=room_scene(rng), device=dev)
@@ -110,6 +111,7 @@ def main():
     r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)
     rows["base"] = {"planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
                     "straight_ms": 1e3 * tb0, "straight_success": float(r0.success.mean()), "target_ms": 20.0}
+    save_json(rows, a.out)
     # The same problems checked every --base-step-m or closer (BasePlanCfg.max_step_m, as the
     # generator plans): most failures above are detours the 32 coarse points cannot certify
     # (the segment test needs a clearance of half the chord), not detours that collide.
