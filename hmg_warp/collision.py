@@ -210,9 +210,9 @@ class SphereCollision:
         # Sphere groups: each body's run of robot spheres, with a bounding sphere in the body
         # frame (the self-collision kernels skip a group whose bound is too far to matter).
         b0 = np.asarray(spheres.body)
-        if b0.size and (np.diff(b0) < 0).any():
+        if (np.diff(b0) < 0).any():
             raise ValueError("spheres.body: the robot's spheres must be sorted by body (robot_spheres does)")
-        starts = np.r_[0, np.nonzero(np.diff(b0))[0] + 1] if b0.size else np.zeros(0, np.int64)
+        starts = np.r_[0, np.nonzero(np.diff(b0))[0] + 1]
         self.group_start_np = np.r_[starts, S0].astype(np.int32)
         self.group_of = np.repeat(np.arange(len(starts)), np.diff(self.group_start_np))
         g_local, g_radius = [], []
@@ -221,10 +221,9 @@ class SphereCollision:
             mid = 0.5 * (c.min(0) + c.max(0))
             g_local.append(mid)
             g_radius.append((np.linalg.norm(c - mid, axis=1) + r).max() * (1 + 1e-5) + 1e-6)
-        self.num_groups = max(1, len(starts))
-        self.group_body = wp.array(b0[starts].astype(np.int32) if b0.size else np.zeros(1, np.int32), dtype=int,
-                                   device=d)
-        self.group_local = wp.array(np.array(g_local or [[0.0, 0.0, 0.0]], np.float32), dtype=wp.vec3, device=d)
+        self.num_groups = len(starts)
+        self.group_body = wp.array(b0[starts].astype(np.int32), dtype=int, device=d)
+        self.group_local = wp.array(np.array(g_local, np.float32), dtype=wp.vec3, device=d)
         self.group_radius = wp.array(np.array(g_radius, np.float32), dtype=float, device=d)
         self.group_start = wp.array(self.group_start_np, dtype=int, device=d)
         self._all = self._subset(np.ones(self.S, bool))
@@ -248,6 +247,7 @@ class SphereCollision:
                 chain.add(x)
                 x = m.body_parentid[x]
             mask[b] = [m.dof_bodyid[k] in chain for k in range(m.nv)]
+        self._body_dof_mask = mask.astype(bool)  # (nbody, nv): the dof moves the body
         self.body_dof_mask = wp.array(mask, dtype=int, device=d)
         free, ball = int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)
         qadr = [int(m.jnt_qposadr[j]) + (3 if int(m.jnt_type[j]) == free else 0)
@@ -280,16 +280,8 @@ class SphereCollision:
         key = tuple(sorted(int(a) for a in np.atleast_1d(qadr)))
         if key not in self._moving:
             m = self.model
-            jnt = [int(np.nonzero(m.jnt_qposadr <= a)[0][-1]) for a in key]
-            roots = {int(m.jnt_bodyid[j]) for j in jnt}
-            below = np.zeros(m.nbody, bool)
-            for b in range(m.nbody):
-                x = b
-                while x > 0 and x not in roots:
-                    x = int(m.body_parentid[x])
-                below[b] = x in roots
-            if 0 in roots:
-                below[:] = True
+            dofs = [int(m.jnt_dofadr[np.nonzero(m.jnt_qposadr <= a)[0][-1]]) for a in key]
+            below = self._body_dof_mask[:, dofs].any(axis=1)  # (nbody,) moved by one of them
             self._moving[key] = self._subset(below[self.sphere_body_np])
         return self._moving[key]
 

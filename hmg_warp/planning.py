@@ -235,13 +235,11 @@ def _levers(collision, qadr) -> np.ndarray | float:
     slide = int(mujoco.mjtJoint.mjJNT_SLIDE)
 
     def rotation_above(j: int) -> bool:
-        """A rotational joint earlier on j's body or on a body above it."""
-        earlier = [k for k in range(m.njnt) if m.jnt_bodyid[k] == m.jnt_bodyid[j] and k < j]
-        b = int(m.body_parentid[m.jnt_bodyid[j]])
-        while b > 0:
-            earlier += [k for k in range(m.njnt) if m.jnt_bodyid[k] == b]
-            b = int(m.body_parentid[b])
-        return any(int(m.jnt_type[k]) != slide for k in earlier)
+        """A rotational dof on the chain above joint j (MuJoCo's dof_parentid)."""
+        k = int(m.dof_parentid[m.jnt_dofadr[j]])
+        while k >= 0 and int(m.jnt_type[m.dof_jntid[k]]) == slide:
+            k = int(m.dof_parentid[k])
+        return k >= 0
 
     for a in qadr:
         j = int(np.nonzero(m.jnt_qposadr == a)[0][0])

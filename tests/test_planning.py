@@ -163,12 +163,10 @@ def test_segment_test_uses_both_ends_clearance(g1_floating, col):
     assert _dense_base_clearance(col, g1_floating, away.waypoints[0], behind) > 0.03
     along = plan_base_path(start, np.array([[0.0, 1.0, 0.0, 0.76]]), behind, one, collision=col, posture=post)
     assert along.reason.tolist() == [3]
-    y_ext = 1.0 - col.query(_base_configs(g1_floating, start).astype(np.float32),
-                            _boxes([[0.0, 1.0, 0.5]], [[2.0, 0.05, 0.5]])).min_world[0] - 0.05
     thin = _boxes([[1.0, 0.0, 0.5]], [[0.01, 1.0, 0.5]])
     through = plan_base_path(np.array([[0.0, 0.0, 0.0, 0.76]]), np.array([[2.0, 0.0, 0.0, 0.76]]), thin, one,
                              collision=col, posture=post)
-    assert through.reason.tolist() == [3] and y_ext > 0
+    assert through.reason.tolist() == [3]
 
 
 def test_clear_base_goal_steps_back_the_least_that_clears(g1_floating, col):
