@@ -331,15 +331,22 @@ class SphereCollision:
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
                fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None,
-               subset: SphereSubset | None = None):
+               subset: SphereSubset | None = None, self_cap_m: float | None = None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
         ``activation_m`` overrides the cost's activation distance for this call, and
         ``self_collision`` the config's choice (a base path in a fixed posture needs none);
-        ``subset`` (:meth:`moving`) tests only the spheres that move and their pairs."""
+        ``subset`` (:meth:`moving`) tests only the spheres that move and their pairs;
+        ``self_cap_m``: self-collision distances are resolved only below this (min_self reads
+        min(true, self_cap_m)), so far sphere groups are skipped; at least ``activation_m``, so
+        the cost is exact. World distances are always exact (the planners' segment test needs
+        them)."""
         d, B, S = self.device, qpos.shape[0], self.S
         sub = subset or self._all
         eta = float(self.cfg.activation_m if activation_m is None else activation_m)
+        cap = _BIG if self_cap_m is None else float(self_cap_m)
+        if cap < eta:
+            raise ValueError(f"self_cap_m={self_cap_m}: must be >= the activation distance {eta} (the cost needs it)")
         g = int(buf.grad_q is not None)
         fk = fk or self.kin.buffers(B)
         if not fk_done:
@@ -347,7 +354,7 @@ class SphereCollision:
         wp.launch(_k.spheres_to_world, dim=(B, S), device=d,
                   inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat],
                   outputs=[buf.centers])
-        buf.min_self.fill_(_BIG)
+        buf.min_self.fill_(cap)
         buf.min_world.fill_(_BIG)
         buf.cost.zero_()
         if g:
@@ -359,12 +366,12 @@ class SphereCollision:
                       outputs=[buf.group_centers])
             wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
                       inputs=[sub.pair_bits, sub.group_bits, self.group_start, self.group_radius, self.num_robot,
-                              eta, g, buf.centers, buf.group_centers, self.radii, row_env],
+                              eta, cap, g, buf.centers, buf.group_centers, self.radii, row_env],
                       outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
                           inputs=[self.slot_side, self.side_exclude, self.both_hands, self.group_start,
-                                  self.group_radius, self.num_robot, eta, g, buf.centers, buf.group_centers,
+                                  self.group_radius, self.num_robot, eta, cap, g, buf.centers, buf.group_centers,
                                   self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
@@ -388,16 +395,17 @@ class SphereCollision:
 
     # -- checked interface --------------------------------------------------------------------
     def query(self, qpos, world: World | None = None, row_env=None, grad: bool = False,
-              subset: SphereSubset | None = None) -> CollisionResult:
+              subset: SphereSubset | None = None, self_cap_m: float | None = None) -> CollisionResult:
         """Collision of (B, nq) configurations; results come back as the input's kind.
-        ``subset`` (:meth:`moving`): only those spheres and their pairs."""
+        ``subset`` (:meth:`moving`): only those spheres and their pairs; ``self_cap_m``:
+        self distances resolved only below it (larger ones read as the cap; see :meth:`launch`)."""
         self._check_world(world)
         inc = as_warp_2d(qpos, "qpos", self.model.nq, device=None)
         if inc.device != self.device:
             raise ValueError(f"qpos: on {inc.device}, but this SphereCollision lives on {self.device}")
         B = inc.array.shape[0]
         buf = _Buffers(B, self.S, self.num_groups, self.model.nv, self.device, grad)
-        self.launch(inc.array, world, self._row_env(row_env, B), buf, subset=subset)
+        self.launch(inc.array, world, self._row_env(row_env, B), buf, subset=subset, self_cap_m=self_cap_m)
         o = inc.out
         hit = o(buf.hit)
         hit = hit.astype(bool) if isinstance(hit, np.ndarray) else (hit.bool() if hasattr(hit, "bool") else hit)

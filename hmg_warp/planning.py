@@ -53,6 +53,9 @@ class PlanCfg:
     refine_shrink: float = 0.5
     margin_m: float = 0.0  # clearance the path must keep (sphere model, signed distance)
     resolution_m: float = 0.01  # spheres moving less than this between checked points need no sweep test
+    # Sampled candidates resolve self-collision clearances only below this (far sphere groups
+    # are skipped; None = exact); the chosen path's min_distance is re-measured exactly.
+    self_cap_m: float | None = 0.05
     smooth_weight: float = 0.05
     collision_weight: float = 10.0
     max_rows: int = 1 << 20  # configurations per collision launch (bounds memory)
@@ -143,7 +146,7 @@ def _group_qadr(robot, free) -> np.ndarray:
 class _Sampler:
     """The sampling loop shared by both planners: rounds x chunks of (B, Kc) candidates."""
 
-    def __init__(self, collision, B, nf, cfg, world, env_np):
+    def __init__(self, collision, B, nf, cfg, world, env_np, self_cap_m=None):
         self.col, self.B, self.nf, self.cfg, self.world = collision, B, nf, cfg, world
         self.d = collision.device
         if cfg.num_waypoints < 2 or cfg.substeps < 1:
@@ -152,6 +155,11 @@ class _Sampler:
         if cfg.num_samples < 1:
             raise ValueError(f"num_samples={cfg.num_samples}: must be >= 1")
         self.Kc = int(max(1, min(cfg.num_samples, cfg.max_rows // (B * self.T))))
+        # A lone straight line is checked exactly; sampling resolves self clearances up to the cap.
+        self.cap_m = self_cap_m if cfg.num_samples > 1 or cfg.refine_rounds > 0 else None
+        if self.cap_m is not None and not self.cap_m > max(cfg.margin_m, collision.cfg.activation_m):
+            raise ValueError(f"self_cap_m={self.cap_m}: must exceed margin_m={cfg.margin_m} and the collision "
+                             f"activation distance {collision.cfg.activation_m} (or None for exact clearances)")
         self.M = int(cfg.num_modes)
         d = self.d
         self.mean = wp.zeros((B, self.M, nf), dtype=float, device=d)
@@ -180,6 +188,7 @@ class _Sampler:
         lq = wp.array(np.asarray(length_qadr, np.int32), dtype=int, device=d)
         lw = wp.array(np.asarray(length_weight, np.float32), dtype=float, device=d)
         lev = wp.array(np.asarray(lever, np.float32), dtype=float, device=d)
+        cap = self.cap_m
         n_chunks = -(-cfg.num_samples // self.Kc)
         for r in range(int(cfg.refine_rounds) + 1):
             scale = float(cfg.refine_shrink) ** r
@@ -189,7 +198,7 @@ class _Sampler:
                           outputs=[self.coeffs])
                 qpos = make_rows(self.coeffs, self.s_grid)
                 self.col.launch(qpos, self.world, self.env_rows, self.buf, self_collision=self_collision,
-                                subset=subset)
+                                subset=subset, self_cap_m=cap)
                 wp.launch(_k.segment_clear, dim=self.rows, device=d,
                           inputs=[self.buf.centers, self.col.radii, self.buf.sphere_min, self.env_rows,
                                   length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m)],
@@ -250,12 +259,13 @@ def _levers(collision, qadr) -> np.ndarray | float:
     return np.array(out)
 
 
-def _endpoint_clearance(collision, q, world, env, self_collision=None) -> np.ndarray:
-    B = q.shape[0]
-    buf = collision.buffers(B, grad=False)
-    rows = wp.array(np.asarray(env, np.int32), dtype=int, device=collision.device)
-    collision.launch(q, world, rows, buf, self_collision=self_collision)
-    return buf.min_all.numpy().copy()
+def _endpoint_clearance(collision, q, world, env, self_collision=None, T=1, subset=None) -> np.ndarray:
+    """Exact clearance of (B * T, nq) rows ``q`` (T points of each problem's path), minimum
+    per problem (B,)."""
+    buf = collision.buffers(q.shape[0], grad=False)
+    rows = wp.array(np.repeat(np.asarray(env, np.int32), T), dtype=int, device=collision.device)
+    collision.launch(q, world, rows, buf, self_collision=self_collision, subset=subset)
+    return buf.min_all.numpy().reshape(-1, T).min(axis=1)
 
 
 def _straight_first(plan, cfg, env, B, collision):
@@ -333,7 +343,7 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
     start_clear = _endpoint_clearance(collision, qs, world, env_np)
     goal_clear = _endpoint_clearance(collision, qg, world, env_np)
 
-    smp = _Sampler(collision, B, nf, cfg, world, env_np)
+    smp = _Sampler(collision, B, nf, cfg, world, env_np, cfg.self_cap_m)
     qadr_w = wp.array(qadr, dtype=int, device=d)
     lo_w = wp.array(lo.astype(np.float32), dtype=float, device=d)
     hi_w = wp.array(hi.astype(np.float32), dtype=float, device=d)
@@ -346,14 +356,20 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
 
     # Only the spheres below the free joints move: the rest, and its pairs, is as at the start
     # (start_clear covers it), so the candidates test the moving part alone.
+    moving = collision.moving(qadr)
     mean, ok, dmin, score = smp.run(np.full(nf, cfg.noise_rad), make_rows, lambda: qrows, qadr,
-                                    np.ones(nf), _levers(collision, qadr), None, collision.moving(qadr))
+                                    np.ones(nf), _levers(collision, qadr), None, moving)
+    best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)
+    if smp.cap_m is not None:  # the chosen path's clearance, exact (sampling saw it capped)
+        q_best = wp.zeros((B * smp.T, robot.model.nq), dtype=float, device=d)
+        wp.launch(_k.joint_paths, dim=(B, 1, smp.T), device=d, inputs=[qs, qg, best, qadr_w, lo_w, hi_w, smp.s_grid],
+                  outputs=[q_best, wp.zeros(B * smp.T, dtype=float, device=d)])
+        dmin = _endpoint_clearance(collision, q_best, world, env_np, T=smp.T, subset=moving)
     reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
     success = reason == 0
 
     # Waypoints of the chosen path and its time parametrisation under the velocity and
     # acceleration limits: s(t) trapezoidal with |q'| s' <= v and |q'| s'' + |q''| s'^2 <= a.
-    best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)
     waypoints = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, np.linspace(0, 1, cfg.num_waypoints), B, robot, d)
     s_of, length, duration = _time_scaling(qs_np[:, qadr], qg_np[:, qadr], mean, cfg)
     traj = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, s_of, B, robot, d)

@@ -84,6 +84,7 @@ def self_collision(
     group_radius: wp.array(dtype=float),  # (G,) encloses every sphere of the group
     num_robot: int,  # spheres [0, num_robot) are the robot's own
     eta: float,
+    cap: float,  # distances at or beyond this are not resolved (read as cap)
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # In:
     centers: wp.array2d(dtype=wp.vec3),  # (B, S)
@@ -99,9 +100,11 @@ def self_collision(
     (j > i, bodies not ignored), one sphere group (a body's run of spheres) at a time.
 
     Exact pruning: the group's bounding sphere gives a lower bound on the distance to each of
-    its spheres, so a group that can neither lower this sphere's minimum nor add cost (bound
-    >= both) is skipped whole. Launched over (B, num_robot rounded up to 32): a warp holds 32
-    spheres of one row, which mostly share their groups.
+    its spheres, so a group that can neither lower this sphere's minimum (which starts at
+    ``cap``) nor add cost (bound >= both) is skipped whole; with a small cap (a planner needs
+    self clearances only up to a few cm) nearly every far group is. Launched over (B,
+    num_robot rounded up to 32): a warp holds 32 spheres of one row, which mostly share their
+    groups.
     """
     b, i = wp.tid()
     if i >= num_robot:
@@ -111,7 +114,7 @@ def self_collision(
     if ri <= 0.0:
         return
     ci = centers[b, i]
-    dmin = float(1.0e9)
+    dmin = cap
     cost = float(0.0)
     gi = wp.vec3(0.0)
     for w in range(group_bits.shape[1]):
@@ -136,7 +139,7 @@ def self_collision(
                                             gr = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
                                             gi += gr
                                             wp.atomic_sub(grad_c_out, b, j, gr)
-    if dmin < 1.0e9:
+    if dmin < cap:
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
         wp.atomic_add(cost_out, b, cost)
@@ -154,6 +157,7 @@ def held_self_collision(
     group_radius: wp.array(dtype=float),
     num_robot: int,
     eta: float,
+    cap: float,  # as self_collision
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # In:
     centers: wp.array2d(dtype=wp.vec3),
@@ -175,7 +179,7 @@ def held_self_collision(
         return
     side = slot_side[i]
     ci = centers[b, i]
-    dmin = float(1.0e9)
+    dmin = cap
     cost = float(0.0)
     gi = wp.vec3(0.0)
     both = both_hands[e, side]
@@ -195,7 +199,7 @@ def held_self_collision(
                             gr = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
                             gi += gr
                             wp.atomic_sub(grad_c_out, b, j, gr)
-    if dmin < 1.0e9:
+    if dmin < cap:
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
         wp.atomic_add(cost_out, b, cost)

@@ -141,6 +141,18 @@ def test_moving_subset_matches_brute_force_on_the_spheres_that_move(g1_floating,
     assert np.abs(res.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max())
     full = col.query(q, world, row_env=env)
     assert (full.min_distance <= res.min_distance + 1e-6).all()
+    # Self distances resolved up to a cap (the planners' candidates): min(true, cap), the world
+    # and the cost unchanged.
+    cap, eta = 0.01, 0.005
+    fine = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(activation_m=eta), device=CPU, num_envs=2)
+    ref = brute_force(g1_floating, fine, world_np, q, env, eta, moves=moves)
+    assert (ref[:, 0] < cap).any() and (ref[:, 0] > cap).any()  # the cap clips some
+    capped = fine.query(q, world, row_env=env, subset=fine.moving(la), self_cap_m=cap)
+    assert np.abs(capped.min_self - np.minimum(ref[:, 0], cap)).max() < 1e-5
+    assert np.abs(capped.min_world - ref[:, 1]).max() < 1e-5
+    assert np.abs(capped.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max())
+    with pytest.raises(ValueError, match="self_cap_m=0.001: must be >= the activation distance"):
+        fine.query(q, world, row_env=env, self_cap_m=0.001)
     everything = col.moving(np.arange(m.nq))  # the free joint moves every body
     assert everything.num_pairs == len(g1f_spheres.pairs) and everything.num_spheres == col.num_robot
 

@@ -1,5 +1,7 @@
 """Motion planning (CPU device, small K): arm motions, base paths, the path follower."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -220,6 +222,12 @@ def test_arm_motion_avoids_the_table_and_respects_limits(g1_floating, col):
     # Independent dense check of the executed trajectory (every control tick, 4 substeps).
     dense = col.query_trajectory(traj[None].astype(np.float32), table, substeps=4)
     assert float(dense.traj_min_distance[0]) >= 0.0
+    # Candidates see self clearances capped (far groups skipped): the same choice as exact
+    # clearances, and min_distance re-measured exactly on the chosen path.
+    exact = plan_joint_motion(qs, qg, "left_arm", table, replace(cfg, self_cap_m=None), collision=col)
+    np.testing.assert_allclose(res.waypoints, exact.waypoints, atol=1e-6)
+    assert res.min_distance[0] == pytest.approx(exact.min_distance[0], abs=1e-6)
+    assert res.min_distance[0] <= col.query(res.waypoints[0].astype(np.float32), table).min_distance.min() + 1e-6
     # Only the left arm moves; limits on velocity and acceleration hold at the controller rate.
     other = np.setdiff1d(np.arange(g1_floating.nq), g1_floating.group_qpos["left_arm"])
     assert np.abs(traj[:, other] - qs[0, other]).max() < 1e-6
