@@ -137,6 +137,8 @@ class SphereSubset:
     group_bits: wp.array
     robot_idx: wp.array
     all_idx: wp.array
+    body_idx: wp.array  # the bodies that move (``launch(moving_only=True)`` recomputes these)
+    group_idx: wp.array  # the sphere groups on them
     num_pairs: int
     num_spheres: int
 
@@ -226,7 +228,7 @@ class SphereCollision:
         self.group_local = wp.array(np.array(g_local, np.float32), dtype=wp.vec3, device=d)
         self.group_radius = wp.array(np.array(g_radius, np.float32), dtype=float, device=d)
         self.group_start = wp.array(self.group_start_np, dtype=int, device=d)
-        self._all = self._subset(np.ones(self.S, bool))
+        self._all = self._subset(np.ones(self.S, bool), np.ones(self.model.nbody, bool))
         self._moving: dict = {}
         slot_side = np.full(self.S, -1, np.int32)
         slot_side[S0:S0 + K] = 0
@@ -257,7 +259,8 @@ class SphereCollision:
         self._bufs: dict = {}
 
     # -- helpers --------------------------------------------------------------------------
-    def _subset(self, moves: np.ndarray) -> "SphereSubset":
+    def _subset(self, moves: np.ndarray, bodies: np.ndarray) -> "SphereSubset":
+        """moves (S,) spheres, bodies (nbody,) bodies that move."""
         S0, d = self.num_robot, self.device
         lo_i, hi_i = self._pairs
         keep = moves[lo_i] | moves[hi_i]
@@ -269,7 +272,10 @@ class SphereCollision:
         return SphereSubset(pair_bits=wp.array(_words(check), dtype=wp.uint32, device=d),
                             group_bits=wp.array(_words(groups), dtype=wp.uint32, device=d),
                             robot_idx=wp.array(idx[idx < S0], dtype=int, device=d),
-                            all_idx=wp.array(idx, dtype=int, device=d), num_pairs=int(keep.sum()),
+                            all_idx=wp.array(idx, dtype=int, device=d),
+                            body_idx=wp.array(np.nonzero(bodies)[0].astype(np.int32), dtype=int, device=d),
+                            group_idx=wp.array(np.nonzero(bodies[self.group_body.numpy()])[0].astype(np.int32),
+                                               dtype=int, device=d), num_pairs=int(keep.sum()),
                             num_spheres=int(moves[:S0].sum()))
 
     def moving(self, qadr) -> "SphereSubset":
@@ -282,7 +288,7 @@ class SphereCollision:
             m = self.model
             dofs = [int(m.jnt_dofadr[np.nonzero(m.jnt_qposadr <= a)[0][-1]]) for a in key]
             below = self._body_dof_mask[:, dofs].any(axis=1)  # (nbody,) moved by one of them
-            self._moving[key] = self._subset(below[self.sphere_body_np])
+            self._moving[key] = self._subset(below[self.sphere_body_np], below)
         return self._moving[key]
 
     def _hand_body(self, side: str) -> int:
@@ -331,7 +337,7 @@ class SphereCollision:
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
                fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None,
-               subset: SphereSubset | None = None, self_cap_m: float | None = None):
+               subset: SphereSubset | None = None, self_cap_m: float | None = None, moving_only: bool = False):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
         ``activation_m`` overrides the cost's activation distance for this call, and
@@ -340,7 +346,9 @@ class SphereCollision:
         ``self_cap_m``: self-collision distances are resolved only below this (min_self reads
         min(true, self_cap_m)), so far sphere groups are skipped; at least ``activation_m``, so
         the cost is exact. World distances are always exact (the planners' segment test needs
-        them)."""
+        them). ``moving_only``: ``fk`` and ``buf`` hold an earlier launch of these rows whose
+        configurations differed only in the joints that move ``subset``, so only its bodies,
+        spheres and groups are recomputed (the planners' later candidate chunks)."""
         d, B, S = self.device, qpos.shape[0], self.S
         sub = subset or self._all
         eta = float(self.cfg.activation_m if activation_m is None else activation_m)
@@ -348,11 +356,14 @@ class SphereCollision:
         if cap < eta:
             raise ValueError(f"self_cap_m={self_cap_m}: must be >= the activation distance {eta} (the cost needs it)")
         g = int(buf.grad_q is not None)
+        if moving_only and (subset is None or fk is None):
+            raise ValueError("moving_only: needs the subset and the fk buffers of the earlier launch")
+        part = sub if moving_only else self._all
         fk = fk or self.kin.buffers(B)
         if not fk_done:
-            self.kin.launch_fk(qpos, fk)
-        wp.launch(_k.spheres_to_world, dim=(B, S), device=d,
-                  inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat],
+            self.kin.launch_fk(qpos, fk, bodies=part.body_idx, sites=False)
+        wp.launch(_k.spheres_to_world, dim=(B, part.all_idx.shape[0]), device=d,
+                  inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat, part.all_idx],
                   outputs=[buf.centers])
         buf.min_self.fill_(cap)
         buf.min_world.fill_(_BIG)
@@ -361,8 +372,8 @@ class SphereCollision:
             buf.grad_c.zero_()
         buf.sphere_min.fill_(_BIG)
         if self.cfg.self_collision if self_collision is None else self_collision:
-            wp.launch(_k.group_bounds, dim=(B, self.num_groups), device=d,
-                      inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat],
+            wp.launch(_k.group_bounds, dim=(B, part.group_idx.shape[0]), device=d,
+                      inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx],
                       outputs=[buf.group_centers])
             wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
                       inputs=[sub.pair_bits, sub.group_bits, self.group_start, self.group_radius, self.num_robot,

@@ -85,6 +85,7 @@ class Kinematics:
         for b, c in enumerate(chains):
             table[b, :len(c)] = c
         self._body_chain = wp.array(table, dtype=int, device=d)
+        self._all_bodies = wp.array(np.arange(model.nbody, dtype=np.int32), dtype=int, device=d)
         self._body_depth = i32([len(c) for c in chains])
         self._body_jntadr = i32(np.maximum(model.body_jntadr, 0))
         self._body_jntnum = i32(model.body_jntnum)
@@ -132,15 +133,18 @@ class Kinematics:
             _quat_work=wp.zeros((B, self.nbody), dtype=wp.quat, device=d),
         )
 
-    def launch_fk(self, qpos: wp.array, out: FKBuffers):
-        """FK of a (B, nq) float32 Warp array on this device into ``out`` (no checks)."""
+    def launch_fk(self, qpos: wp.array, out: FKBuffers, bodies: wp.array | None = None, sites: bool = True):
+        """FK of a (B, nq) float32 Warp array on this device into ``out`` (no checks).
+        ``bodies``: only these body ids (the others' entries in ``out`` are left as they are);
+        ``sites=False`` skips the site poses."""
         B = qpos.shape[0]
-        wp.launch(_fk.fk_bodies, dim=(B, self.nbody), device=self.device,
+        idx = self._all_bodies if bodies is None else bodies
+        wp.launch(_fk.fk_bodies, dim=(B, idx.shape[0]), device=self.device,
                   inputs=[self._body_chain, self._body_depth, self._body_jntadr, self._body_jntnum,
                           self._body_pos, self._body_quat, self._jnt_type, self._jnt_qposadr,
-                          self._jnt_dofadr, self._jnt_pos, self._jnt_axis, self._qpos0, qpos],
+                          self._jnt_dofadr, self._jnt_pos, self._jnt_axis, self._qpos0, qpos, idx],
                   outputs=[out.body_pos, out.body_quat, out._quat_work, out.dof_axis, out.dof_anchor])
-        if self.nsite:
+        if self.nsite and sites:
             wp.launch(_fk.fk_sites, dim=(B, self.nsite), device=self.device,
                       inputs=[self._site_bodyid, self._site_pos, self._site_quat, out.body_pos, out._quat_work],
                       outputs=[out.site_pos, out.site_quat])

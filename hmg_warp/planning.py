@@ -172,6 +172,7 @@ class _Sampler:
         self.violation = wp.zeros(rows, dtype=float, device=d)
         self.env_rows = wp.array(np.repeat(env_np, self.Kc * self.T).astype(np.int32), dtype=int, device=d)
         self.buf = collision.buffers(rows, grad=False)
+        self.fk = collision.kin.buffers(rows)
         self.seg_ok = wp.zeros(rows, dtype=int, device=d)
         self.traj_min = wp.zeros((B, self.Kc), dtype=float, device=d)
         self.traj_score = wp.zeros((B, self.Kc), dtype=float, device=d)
@@ -190,6 +191,9 @@ class _Sampler:
         lev = wp.array(np.asarray(lever, np.float32), dtype=float, device=d)
         cap = self.cap_m
         n_chunks = -(-cfg.num_samples // self.Kc)
+        # Every chunk fills the same rows with the same problems' fixed joints: after the first,
+        # only the bodies and spheres of the subset are recomputed.
+        refresh = False
         for r in range(int(cfg.refine_rounds) + 1):
             scale = float(cfg.refine_shrink) ** r
             for c in range(n_chunks):
@@ -197,8 +201,9 @@ class _Sampler:
                           inputs=[self.mean, sig, scale, int(cfg.seed) * 100_003 + r * 1009 + c],
                           outputs=[self.coeffs])
                 qpos = make_rows(self.coeffs, self.s_grid)
-                self.col.launch(qpos, self.world, self.env_rows, self.buf, self_collision=self_collision,
-                                subset=subset, self_cap_m=cap)
+                self.col.launch(qpos, self.world, self.env_rows, self.buf, fk=self.fk, self_collision=self_collision,
+                                subset=subset, self_cap_m=cap, moving_only=refresh)
+                refresh = subset is not None
                 wp.launch(_k.segment_clear, dim=self.rows, device=d,
                           inputs=[self.buf.centers, self.col.radii, self.buf.sphere_min, self.env_rows,
                                   length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m)],

@@ -49,11 +49,13 @@ def spheres_to_world(
     row_env: wp.array(dtype=int),  # (B,)
     body_pos: wp.array2d(dtype=wp.vec3),  # (B, nbody)
     body_quat: wp.array2d(dtype=wp.vec4),  # (B, nbody) wxyz
+    sphere_idx: wp.array(dtype=int),  # (n,) the spheres to place (launch dim (B, n))
     # Out:
     centers_out: wp.array2d(dtype=wp.vec3),  # (B, S)
 ):
-    """World centre of every robot sphere in every row."""
-    b, s = wp.tid()
+    """World centre of the listed spheres in every row."""
+    b, t = wp.tid()
+    s = sphere_idx[t]
     k = sphere_body[s]
     centers_out[b, s] = body_pos[b, k] + wp.quat_rotate(quat_wxyz(body_quat[b, k]), sphere_local[row_env[b], s])
 
@@ -66,11 +68,13 @@ def group_bounds(
     # In:
     body_pos: wp.array2d(dtype=wp.vec3),  # (B, nbody)
     body_quat: wp.array2d(dtype=wp.vec4),  # (B, nbody) wxyz
+    group_idx: wp.array(dtype=int),  # (n,) the groups to place (launch dim (B, n))
     # Out:
     group_out: wp.array2d(dtype=wp.vec3),  # (B, G)
 ):
-    """World centre of every sphere group's bounding sphere in every row."""
-    b, g = wp.tid()
+    """World centre of the listed sphere groups' bounding spheres in every row."""
+    b, t = wp.tid()
+    g = group_idx[t]
     k = group_body[g]
     group_out[b, g] = body_pos[b, k] + wp.quat_rotate(quat_wxyz(body_quat[b, k]), group_local[g])
 

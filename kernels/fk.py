@@ -47,6 +47,7 @@ def fk_bodies(
     qpos0: wp.array(dtype=float),
     # In:
     qpos: wp.array2d(dtype=float),
+    body_idx: wp.array(dtype=int),  # (n,) the bodies to compute (launch dim (B, n))
     # Out:
     xpos_out: wp.array2d(dtype=wp.vec3),
     xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
@@ -59,7 +60,8 @@ def fk_bodies(
     Each (row, body) thread walks its own chain from the root: a few times more arithmetic
     than a per-row tree walk, but every thread is independent and the writes are coalesced.
     """
-    b, i = wp.tid()
+    b, t = wp.tid()
+    i = body_idx[t]
     pos = wp.vec3(0.0)
     quat = wp.quat_identity()
     for k in range(body_depth[i]):

@@ -153,6 +153,24 @@ def test_moving_subset_matches_brute_force_on_the_spheres_that_move(g1_floating,
     assert np.abs(capped.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max())
     with pytest.raises(ValueError, match="self_cap_m=0.001: must be >= the activation distance"):
         fine.query(q, world, row_env=env, self_cap_m=0.001)
+    # A later launch of the same rows that changes only the moving joints recomputes only what
+    # moves (moving_only) and matches a fresh launch.
+    import warp as wp
+
+    q2 = q.copy()
+    q2[:, la] = random_qpos(g1_floating, 10, seed=6)[:, la]
+    rows = wp.array(env.astype(np.int32), dtype=int, device=CPU)
+    buf, fk = col.buffers(10, grad=False), col.kin.buffers(10)
+    col.launch(wp.array(q.astype(np.float32), dtype=float, device=CPU), world, rows, buf, fk=fk, subset=sub)
+    col.launch(wp.array(q2.astype(np.float32), dtype=float, device=CPU), world, rows, buf, fk=fk, subset=sub,
+               moving_only=True)
+    fresh = col.query(q2, world, row_env=env, subset=sub)
+    assert np.abs(buf.min_all.numpy() - fresh.min_distance).max() < 1e-6
+    assert np.abs(buf.cost.numpy() - fresh.cost).max() < 1e-6
+    ref2 = brute_force(g1_floating, col, world_np, q2, env, col.cfg.activation_m, moves=moves)
+    assert np.abs(buf.min_self.numpy() - ref2[:, 0]).max() < 1e-5
+    with pytest.raises(ValueError, match="moving_only: needs the subset"):
+        col.launch(wp.array(q2.astype(np.float32), dtype=float, device=CPU), world, rows, buf, moving_only=True)
     everything = col.moving(np.arange(m.nq))  # the free joint moves every body
     assert everything.num_pairs == len(g1f_spheres.pairs) and everything.num_spheres == col.num_robot
 
