@@ -13,7 +13,7 @@ its own held objects. Gradients are w.r.t. the dofs (qvel space, MuJoCo's conven
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -33,6 +33,7 @@ _BIG = 1.0e9
 @dataclass
 class CollisionCfg:
     activation_m: float = 0.02  # cost is zero beyond this distance
+    group_size: int = 8  # most spheres of one bounding group (the self-collision pruning)
     self_collision: bool = True
     mesh_max_dist_m: float = 1.0  # mesh queries farther than this report nothing
     held_slots: int = 32  # sphere slots per hand for held objects
@@ -139,6 +140,8 @@ class SphereSubset:
     all_idx: wp.array
     body_idx: wp.array  # the bodies that move (``launch(moving_only=True)`` recomputes these)
     group_idx: wp.array  # the sphere groups on them
+    thread_idx: wp.array  # the spheres whose pair_bits rows are not empty (a moving end of each pair)
+    thread_groups: wp.array  # their groups
     num_pairs: int
     num_spheres: int
 
@@ -158,6 +161,7 @@ class _Buffers:
         d = device
         self.centers = wp.zeros((B, S), dtype=wp.vec3, device=d)
         self.group_centers = wp.zeros((B, G), dtype=wp.vec3, device=d)
+        self.group_near = wp.zeros((B, G, -(-G // 32)), dtype=wp.uint32, device=d)
         self.min_self = wp.zeros(B, dtype=float, device=d)
         self.min_world = wp.zeros(B, dtype=float, device=d)
         self.min_all = wp.zeros(B, dtype=float, device=d)
@@ -174,6 +178,37 @@ def _words(bits: np.ndarray) -> np.ndarray:
     return (bits.reshape(n, -1, 32) * (np.uint64(1) << np.arange(32, dtype=np.uint64))).sum(-1).astype(np.uint32)
 
 
+def _grouped(spheres: RobotSpheres, size: int) -> tuple[RobotSpheres, np.ndarray]:
+    """The spheres reordered into groups: by body, each body's spheres halved along their
+    widest axis until a run holds at most ``size``; returns the reordered set and the first
+    index of every group."""
+    if size < 1:
+        raise ValueError(f"CollisionCfg.group_size={size}: must be >= 1")
+    body, c = np.asarray(spheres.body), np.asarray(spheres.centers, np.float64)
+    order, starts = [], []
+
+    def split(idx):
+        if len(idx) <= size:
+            starts.append(len(order))
+            order.extend(idx.tolist())
+            return
+        p = c[idx]
+        axis = int(np.argmax(p.max(0) - p.min(0)))
+        idx = idx[np.argsort(p[:, axis], kind="stable")]
+        split(idx[:len(idx) // 2])
+        split(idx[len(idx) // 2:])
+
+    for b in np.unique(body):
+        split(np.nonzero(body == b)[0])
+    perm = np.array(order, np.int64)
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    pairs = np.sort(inv[np.asarray(spheres.pairs, np.int64)], axis=1) if len(spheres.pairs) else spheres.pairs
+    out = replace(spheres, body=body[perm], centers=np.asarray(spheres.centers)[perm],
+                  radii=np.asarray(spheres.radii)[perm], pairs=pairs)
+    return out, np.array(starts, np.int64)
+
+
 class SphereCollision:
     """Sphere collision model of one robot on one Warp device, with per-env state."""
 
@@ -186,6 +221,11 @@ class SphereCollision:
         self.kin = Kinematics(self.model, self.device)
         self.num_envs = int(num_envs)
         m, d, E = self.model, self.device, self.num_envs
+        # Sphere groups (the self-collision kernels skip a group whose bound is too far to
+        # matter): each body's spheres split into spatially compact runs of at most
+        # cfg.group_size, so the spheres are reordered (by body, then by run; self.spheres is
+        # the reordered set and every index here refers to it).
+        spheres, starts = _grouped(spheres, int(self.cfg.group_size))
         self.spheres = spheres
         S0 = len(spheres)
         K = int(self.cfg.held_slots)
@@ -209,12 +249,7 @@ class SphereCollision:
         self._pairs = (np.minimum(spheres.pairs[:, 0], spheres.pairs[:, 1]),
                        np.maximum(spheres.pairs[:, 0], spheres.pairs[:, 1]))
         self.num_robot = S0
-        # Sphere groups: each body's run of robot spheres, with a bounding sphere in the body
-        # frame (the self-collision kernels skip a group whose bound is too far to matter).
         b0 = np.asarray(spheres.body)
-        if (np.diff(b0) < 0).any():
-            raise ValueError("spheres.body: the robot's spheres must be sorted by body (robot_spheres does)")
-        starts = np.r_[0, np.nonzero(np.diff(b0))[0] + 1]
         self.group_start_np = np.r_[starts, S0].astype(np.int32)
         self.group_of = np.repeat(np.arange(len(starts)), np.diff(self.group_start_np))
         g_local, g_radius = [], []
@@ -228,6 +263,7 @@ class SphereCollision:
         self.group_local = wp.array(np.array(g_local, np.float32), dtype=wp.vec3, device=d)
         self.group_radius = wp.array(np.array(g_radius, np.float32), dtype=float, device=d)
         self.group_start = wp.array(self.group_start_np, dtype=int, device=d)
+        self.group_of_w = wp.array(self.group_of.astype(np.int32), dtype=int, device=d)
         self._all = self._subset(np.ones(self.S, bool), np.ones(self.model.nbody, bool))
         self._moving: dict = {}
         slot_side = np.full(self.S, -1, np.int32)
@@ -264,10 +300,15 @@ class SphereCollision:
         S0, d = self.num_robot, self.device
         lo_i, hi_i = self._pairs
         keep = moves[lo_i] | moves[hi_i]
+        # Each kept pair lives in the row of a moving end (the lower index where both move), so
+        # only moving spheres run threads.
+        a = np.where(moves[lo_i], lo_i, hi_i)[keep]
+        z = np.where(moves[lo_i], hi_i, lo_i)[keep]
         check = np.zeros((S0, max(1, -(-S0 // 32)) * 32), dtype=bool)
-        check[lo_i[keep], hi_i[keep]] = True
+        check[a, z] = True
         groups = np.zeros((S0, -(-self.num_groups // 32) * 32), dtype=bool)
-        groups[lo_i[keep], self.group_of[hi_i[keep]]] = True
+        groups[a, self.group_of[z]] = True
+        threads = np.unique(a).astype(np.int32)
         idx = np.nonzero(moves)[0].astype(np.int32)
         return SphereSubset(pair_bits=wp.array(_words(check), dtype=wp.uint32, device=d),
                             group_bits=wp.array(_words(groups), dtype=wp.uint32, device=d),
@@ -275,7 +316,10 @@ class SphereCollision:
                             all_idx=wp.array(idx, dtype=int, device=d),
                             body_idx=wp.array(np.nonzero(bodies)[0].astype(np.int32), dtype=int, device=d),
                             group_idx=wp.array(np.nonzero(bodies[self.group_body.numpy()])[0].astype(np.int32),
-                                               dtype=int, device=d), num_pairs=int(keep.sum()),
+                                               dtype=int, device=d),
+                            thread_idx=wp.array(threads, dtype=int, device=d),
+                            thread_groups=wp.array(np.unique(self.group_of[threads]).astype(np.int32), dtype=int,
+                                                   device=d), num_pairs=int(keep.sum()),
                             num_spheres=int(moves[:S0].sum()))
 
     def moving(self, qadr) -> "SphereSubset":
@@ -375,9 +419,15 @@ class SphereCollision:
             wp.launch(_k.group_bounds, dim=(B, part.group_idx.shape[0]), device=d,
                       inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx],
                       outputs=[buf.group_centers])
-            wp.launch(_k.self_collision, dim=(B, -(-self.num_robot // 32) * 32), device=d,
-                      inputs=[sub.pair_bits, sub.group_bits, self.group_start, self.group_radius, self.num_robot,
-                              eta, cap, g, buf.centers, buf.group_centers, self.radii, row_env],
+            near = int(cap < _BIG)  # group pairs farther than the cap (and eta) are skipped whole
+            if near:
+                wp.launch(_k.group_near, dim=(B, sub.thread_groups.shape[0]), device=d,
+                          inputs=[sub.thread_groups, self.group_radius, max(cap, eta), buf.group_centers],
+                          outputs=[buf.group_near])
+            wp.launch(_k.self_collision, dim=(B, sub.thread_idx.shape[0]), device=d,
+                      inputs=[sub.pair_bits, sub.group_bits, self.group_start, self.group_radius, self.group_of_w,
+                              sub.thread_idx, near, eta, cap, g, buf.centers, buf.group_centers, buf.group_near,
+                              self.radii, row_env],
                       outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,

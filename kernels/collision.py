@@ -80,19 +80,50 @@ def group_bounds(
 
 
 @wp.kernel
+def group_near(
+    # Model:
+    group_idx: wp.array(dtype=int),  # (n,) the groups to compute (launch dim (B, n))
+    group_radius: wp.array(dtype=float),  # (G,)
+    reach: float,  # max(cap, eta): a group pair farther apart than this is never resolved
+    # In:
+    group_centers: wp.array2d(dtype=wp.vec3),  # (B, G)
+    # Out:
+    near_out: wp.array3d(dtype=wp.uint32),  # (B, G, ceil(G / 32)): bit h of row g = groups g, h may matter
+):
+    """Per row, which group pairs can hold two spheres closer than ``reach``: a sphere of g is
+    at least |C_g - C_h| - R_g - R_h from any sphere of h (bounding spheres)."""
+    b, t = wp.tid()
+    g = group_idx[t]
+    cg = group_centers[b, g]
+    rg = group_radius[g]
+    G = group_radius.shape[0]
+    for w in range(near_out.shape[2]):
+        bits = wp.uint32(0)
+        for k in range(32):
+            h = w * 32 + k
+            if h < G:
+                if wp.length(cg - group_centers[b, h]) - rg - group_radius[h] < reach:
+                    bits = bits | (wp.uint32(1) << wp.uint32(k))
+        near_out[b, g, w] = bits
+
+
+@wp.kernel
 def self_collision(
     # Model:
     pair_bits: wp.array2d(dtype=wp.uint32),  # (S_robot, ceil(S_robot / 32)): bit j of row i = check (i, j)
     group_bits: wp.array2d(dtype=wp.uint32),  # (S_robot, ceil(G / 32)): bit g = a pair of i lies in group g
     group_start: wp.array(dtype=int),  # (G + 1,) robot spheres [start[g], start[g + 1]) form group g
     group_radius: wp.array(dtype=float),  # (G,) encloses every sphere of the group
-    num_robot: int,  # spheres [0, num_robot) are the robot's own
+    group_of: wp.array(dtype=int),  # (S_robot,) the group of each robot sphere
+    thread_idx: wp.array(dtype=int),  # (n,) the spheres whose rows hold pairs (launch dim (B, n))
+    use_near: int,  # 1: also skip the groups ``near`` rules out for the sphere's own group
     eta: float,
     cap: float,  # distances at or beyond this are not resolved (read as cap)
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # In:
     centers: wp.array2d(dtype=wp.vec3),  # (B, S)
     group_centers: wp.array2d(dtype=wp.vec3),  # (B, G)
+    near: wp.array3d(dtype=wp.uint32),  # (B, G, ceil(G / 32)), group_near's (read if use_near)
     radii: wp.array2d(dtype=float),  # (E, S)
     row_env: wp.array(dtype=int),  # (B,)
     # Out:
@@ -101,35 +132,36 @@ def self_collision(
     grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
 ):
     """Robot self-collision of sphere i against the spheres its row of ``pair_bits`` marks
-    (j > i, bodies not ignored), one sphere group (a body's run of spheres) at a time.
+    (each checked pair in one row only), one sphere group at a time.
 
     Exact pruning: the group's bounding sphere gives a lower bound on the distance to each of
     its spheres, so a group that can neither lower this sphere's minimum (which starts at
     ``cap``) nor add cost (bound >= both) is skipped whole; with a small cap (a planner needs
-    self clearances only up to a few cm) nearly every far group is. Launched over (B,
-    num_robot rounded up to 32): a warp holds 32 spheres of one row, which mostly share their
-    groups.
+    self clearances only up to a few cm) nearly every far group is, and ``near`` (the group
+    pairs within max(cap, eta)) skips most of them before any sphere-level test.
     """
-    b, i = wp.tid()
-    if i >= num_robot:
-        return
+    b, t = wp.tid()
+    i = thread_idx[t]
     e = row_env[b]
     ri = radii[e, i]
     if ri <= 0.0:
         return
     ci = centers[b, i]
+    own = group_of[i]
     dmin = cap
     cost = float(0.0)
     gi = wp.vec3(0.0)
     for w in range(group_bits.shape[1]):
         gbits = group_bits[i, w]
+        if use_near != 0:
+            gbits = gbits & near[b, own, w]
         if gbits != wp.uint32(0):
             for k in range(32):
                 if (gbits >> wp.uint32(k)) & wp.uint32(1) != wp.uint32(0):
                     g = w * 32 + k
                     lb = wp.length(ci - group_centers[b, g]) - ri - group_radius[g]
                     if lb < dmin or lb < eta:
-                        for j in range(wp.max(group_start[g], i + 1), group_start[g + 1]):
+                        for j in range(group_start[g], group_start[g + 1]):
                             if (pair_bits[i, j // 32] >> wp.uint32(j % 32)) & wp.uint32(1) != wp.uint32(0):
                                 rj = radii[e, j]
                                 if rj > 0.0:

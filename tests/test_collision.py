@@ -118,6 +118,20 @@ def test_queries_match_brute_force(g1_floating, g1f_spheres):
     assert len(set(np.round(res.min_distance, 6))) > 3  # the rows differ
 
 
+def test_sphere_groups_are_compact_runs_of_one_body(g1_floating, g1f_spheres):
+    col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(group_size=8), device=CPU)
+    sp, st = col.spheres, col.group_start_np
+    assert (np.diff(st) >= 1).all() and (np.diff(st) <= 8).all() and st[-1] == len(g1f_spheres)
+    for a, z in zip(st[:-1], st[1:]):
+        assert len(set(sp.body[a:z].tolist())) == 1
+    # The same spheres and pairs, reordered.
+    key = lambda s, i: (int(s.body[i]), *np.round(s.centers[i], 6), round(float(s.radii[i]), 6))  # noqa: E731
+    assert sorted(key(sp, i) for i in range(len(sp))) == sorted(key(g1f_spheres, i) for i in range(len(sp)))
+    pairs = lambda s: sorted(tuple(sorted((key(s, i), key(s, j)))) for i, j in s.pairs)  # noqa: E731
+    assert pairs(sp) == pairs(g1f_spheres)
+    assert (sp.pairs[:, 0] < sp.pairs[:, 1]).all()
+
+
 def test_moving_subset_matches_brute_force_on_the_spheres_that_move(g1_floating, g1f_spheres):
     """The planner's restricted query: only the spheres below the free joints and the pairs
     with a moving end; the rest of the robot is where the start left it."""
@@ -258,7 +272,11 @@ def test_shrink_in_collision_and_restore(g1_floating, g1f_spheres):
     hand = col.sphere_bodies(["right_wrist_yaw_link", "right_hand_finger_a", "right_hand_finger_b"])
     centers = world_centers(robot, col, stand[None], [0])[0]
     # An object sphere touching the right hand (a grasped object) in env 0 only.
-    k = int(np.nonzero(hand & (col.radii.numpy()[0] > 0))[0][0])
+    # (one whose object sphere reaches no sphere outside the allowed bodies)
+    r = col.radii.numpy()[0]
+    other = (hand == 0) & (r > 0)
+    gap = np.array([(np.linalg.norm(centers[other] - c, axis=1) - r[other]).min() for c in centers])
+    k = int(np.nonzero((hand != 0) & (r > 0) & (gap > 0.035))[0][0])
     obj = np.zeros((2, 1, 3))
     obj[:] = centers[k]
     rad = np.array([[0.03], [0.0]])
