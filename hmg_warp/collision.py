@@ -381,7 +381,8 @@ class SphereCollision:
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
                fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None,
-               subset: SphereSubset | None = None, self_cap_m: float | None = None, moving_only: bool = False):
+               subset: SphereSubset | None = None, self_cap_m: float | None = None, moving_only: bool = False,
+               centers_done: bool = False):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
         ``activation_m`` overrides the cost's activation distance for this call, and
@@ -392,7 +393,10 @@ class SphereCollision:
         the cost is exact. World distances are always exact (the planners' segment test needs
         them). ``moving_only``: ``fk`` and ``buf`` hold an earlier launch of these rows whose
         configurations differed only in the joints that move ``subset``, so only its bodies,
-        spheres and groups are recomputed (the planners' later candidate chunks)."""
+        spheres and groups are recomputed (the planners' later candidate chunks).
+        ``centers_done``: ``buf.centers`` already holds every sphere's centre (the base planner
+        sweeps a fixed posture rigidly): no FK, and no self-collision (a fixed posture's is
+        checked once)."""
         d, B, S = self.device, qpos.shape[0], self.S
         sub = subset or self._all
         eta = float(self.cfg.activation_m if activation_m is None else activation_m)
@@ -403,19 +407,23 @@ class SphereCollision:
         if moving_only and (subset is None or fk is None):
             raise ValueError("moving_only: needs the subset and the fk buffers of the earlier launch")
         part = sub if moving_only else self._all
-        fk = fk or self.kin.buffers(B)
-        if not fk_done:
-            self.kin.launch_fk(qpos, fk, bodies=part.body_idx, sites=False)
-        wp.launch(_k.spheres_to_world, dim=(B, part.all_idx.shape[0]), device=d,
-                  inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat, part.all_idx],
-                  outputs=[buf.centers])
+        run_self = self.cfg.self_collision if self_collision is None else self_collision
+        if centers_done and (run_self or g):
+            raise ValueError("centers_done: only for world distances (self_collision=False, no gradient)")
+        if not centers_done:
+            fk = fk or self.kin.buffers(B)
+            if not fk_done:
+                self.kin.launch_fk(qpos, fk, bodies=part.body_idx, sites=False)
+            wp.launch(_k.spheres_to_world, dim=(B, part.all_idx.shape[0]), device=d,
+                      inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat,
+                              part.all_idx], outputs=[buf.centers])
         buf.min_self.fill_(cap)
         buf.min_world.fill_(_BIG)
         buf.cost.zero_()
         if g:
             buf.grad_c.zero_()
         buf.sphere_min.fill_(_BIG)
-        if self.cfg.self_collision if self_collision is None else self_collision:
+        if run_self:
             wp.launch(_k.group_bounds, dim=(B, part.group_idx.shape[0]), device=d,
                       inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx],
                       outputs=[buf.group_centers])

@@ -181,9 +181,10 @@ class _Sampler:
                                device=d)
 
     def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision,
-            subset=None):
+            subset=None, place=None):
         """make_rows(coeffs, s_of) fills qpos rows (and self.violation); returns the qpos array.
-        ``subset``: only these spheres move (the rest was checked at the start)."""
+        ``subset``: only these spheres move (the rest was checked at the start); ``place(qpos,
+        centers)``: fills the sphere centres itself (then no FK, world distances only)."""
         cfg, d = self.cfg, self.d
         sig = wp.array(np.asarray(sigma, np.float32), dtype=float, device=d)
         lq = wp.array(np.asarray(length_qadr, np.int32), dtype=int, device=d)
@@ -201,8 +202,10 @@ class _Sampler:
                           inputs=[self.mean, sig, scale, int(cfg.seed) * 100_003 + r * 1009 + c],
                           outputs=[self.coeffs])
                 qpos = make_rows(self.coeffs, self.s_grid)
+                if place is not None:
+                    place(qpos, self.buf.centers)
                 self.col.launch(qpos, self.world, self.env_rows, self.buf, fk=self.fk, self_collision=self_collision,
-                                subset=subset, self_cap_m=cap, moving_only=refresh)
+                                subset=subset, self_cap_m=cap, moving_only=refresh, centers_done=place is not None)
                 refresh = subset is not None
                 wp.launch(_k.segment_clear, dim=self.rows, device=d,
                           inputs=[self.buf.centers, self.col.radii, self.buf.sphere_min, self.env_rows,
@@ -437,6 +440,30 @@ def _base_adr(robot) -> np.ndarray:
     return np.array([m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
 
 
+def _rigid_placer(collision, q_start, env_np, smp):
+    """The base planner's sphere placement: the posture moves rigidly with the root body, so
+    each problem's sphere centres in the root frame are computed once (from its start rows
+    ``q_start`` (B, nq)) and every candidate row needs the root's FK alone."""
+    kin, d, B, S = collision.kin, collision.device, q_start.shape[0], collision.S
+    m = collision.model
+    root = int(m.body_rootid[1]) if m.nbody > 1 else 0
+    fk0, buf0 = kin.buffers(B), collision.buffers(B, grad=False)
+    rows = wp.array(np.asarray(env_np, np.int32), dtype=int, device=d)
+    collision.launch(q_start, None, rows, buf0, fk=fk0, self_collision=False)  # FK + sphere centres
+    local = wp.zeros((B, S), dtype=wp.vec3, device=d)
+    wp.launch(_k.to_root_frame, dim=(B, S), device=d, inputs=[fk0.body_pos, fk0.body_quat, root, buf0.centers],
+              outputs=[local])
+    roots = wp.array(np.array([root], np.int32), dtype=int, device=d)
+    per = smp.Kc * smp.T  # rows of one problem
+
+    def place(qpos, centers):
+        kin.launch_fk(qpos, smp.fk, bodies=roots, sites=False)
+        wp.launch(_k.rigid_spheres, dim=(qpos.shape[0], S), device=d,
+                  inputs=[smp.fk.body_pos, smp.fk.body_quat, root, local, per], outputs=[centers])
+
+    return place
+
+
 def clear_base_goal(base_goal, world, *, collision, posture, env=None, margin_m: float = BasePlanCfg.margin_m,
                     max_back_m: float = 0.25, step_m: float = 0.025):
     """Move base goals (B, 4) [x, y, yaw, z] whose whole-body spheres in ``posture`` touch the
@@ -530,20 +557,24 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
                   inputs=[st, gl, coeffs, post_w, int(legged), adr_w, s_of], outputs=[q_out, p_out])
         return q_out
 
-    def endpoint(pose):
+    def endpoint_rows(pose):
         q = wp.zeros((B, m.nq), dtype=float, device=d)
         p = wp.zeros((B, 4), dtype=float, device=d)
         zero = wp.zeros((B, 1, cfg.num_modes, 3), dtype=float, device=d)
         s0 = wp.array(np.full((B, 1), pose, np.float32), dtype=float, device=d)
         wp.launch(_k.base_paths, dim=(B, 1, 1), device=d, inputs=[st, gl, zero, post_w, int(legged), adr_w, s0],
                   outputs=[q, p])
-        return _endpoint_clearance(collision, q, world, env_np, self_collision=False)
+        return q
+
+    def endpoint(pose):
+        return _endpoint_clearance(collision, endpoint_rows(pose), world, env_np, self_collision=False)
 
     start_clear, goal_clear = endpoint(0.0), endpoint(1.0)
+    place = _rigid_placer(collision, endpoint_rows(0.0), env_np, smp)
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
     mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),
-                                    np.array([0.0, 0.0, reach]), False)
+                                    np.array([0.0, 0.0, reach]), False, place=place)
     reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
     T = smp.T  # every checked point: the follower walks the path that was certified
     best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)

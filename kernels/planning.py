@@ -95,6 +95,27 @@ def base_paths(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), co
 
 
 @wp.kernel
+def rigid_spheres(body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.vec4), root: int,
+                  local: wp.array2d(dtype=wp.vec3), rows_per_problem: int, centers: wp.array2d(dtype=wp.vec3)):
+    """Sphere s of row r = the root body's pose in that row (FK of the root alone) applied to
+    the sphere's centre in the root frame for the row's problem (a fixed posture moves
+    rigidly with its base)."""
+    r, s = wp.tid()
+    q = body_quat[r, root]  # wxyz
+    centers[r, s] = body_pos[r, root] + wp.quat_rotate(wp.quat(q[1], q[2], q[3], q[0]),
+                                                       local[r // rows_per_problem, s])
+
+
+@wp.kernel
+def to_root_frame(body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.vec4), root: int,
+                  centers: wp.array2d(dtype=wp.vec3), local: wp.array2d(dtype=wp.vec3)):
+    """local[b, s]: sphere s of row b in the frame of the root body."""
+    b, s = wp.tid()
+    q = body_quat[b, root]  # wxyz
+    local[b, s] = wp.quat_rotate_inv(wp.quat(q[1], q[2], q[3], q[0]), centers[b, s] - body_pos[b, root])
+
+
+@wp.kernel
 def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=float),
                   sphere_min: wp.array2d(dtype=float), row_env: wp.array(dtype=int), qpos: wp.array2d(dtype=float),
                   free_qadr: wp.array(dtype=int), lever: wp.array(dtype=float), T: int, margin: float,

@@ -60,6 +60,10 @@ def test_base_path_goes_around_a_wall(g1_floating, col):
         np.testing.assert_allclose(wpts[-1], goal[b], atol=1e-5)
         assert np.abs(wpts[:, 1]).max() > 0.6  # it went around the wall's end
         assert _dense_base_clearance(col, g1_floating, wpts, wall) > 0.0
+        # The candidates placed the posture's spheres rigidly (root FK only): the reported
+        # clearance matches a full-FK query at the returned (checked) points.
+        at_points = col.query(_base_configs(g1_floating, wpts).astype(np.float32), wall).min_world.min()
+        assert res.min_distance[b] == pytest.approx(at_points, abs=1e-5)
 
 
 def test_straight_first_samples_only_where_the_line_collides(g1_floating, col):
