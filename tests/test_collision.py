@@ -354,11 +354,34 @@ def test_cuda_matches_cpu(g1_floating, g1f_spheres):
                          planes=World.floor(), device=CPU)
     q = random_qpos(g1_floating, 64, seed=12)
     env = np.arange(64) % 2
-    a = SphereCollision(g1_floating, g1f_spheres, device=CPU, num_envs=2).query(q, world_c, env, grad=True)
     import warp as wp
 
+    a = SphereCollision(g1_floating, g1f_spheres, device=CPU, num_envs=2).query(q, world_c, env, grad=True)
+
     qg = wp.array(q.astype(np.float32), dtype=float, device="cuda:0")
-    b = SphereCollision(g1_floating, g1f_spheres, device="cuda:0", num_envs=2).query(qg, world_g, env, grad=True)
+    col_c = SphereCollision(g1_floating, g1f_spheres, device=CPU, num_envs=2)
+    col_g = SphereCollision(g1_floating, g1f_spheres, device="cuda:0", num_envs=2)
+    b = col_g.query(qg, world_g, env, grad=True)
     assert np.abs(a.min_distance - b.min_distance.numpy()).max() < 1e-5
     assert np.abs(a.cost - b.cost.numpy()).max() < 1e-4 * max(1.0, np.abs(a.cost).max())
     assert np.abs(a.grad - b.grad.numpy()).max() < 1e-3 * max(1.0, np.abs(a.grad).max())
+    # The planners' paths: the moving subset with a self cap, then a moving-only relaunch.
+    la = g1_floating.group_qpos["left_arm"]
+    q1 = np.tile(g1_floating.stand_qpos(), (64, 1))
+    q1[:, la] = q[:, la]
+    q2 = q1.copy()
+    q2[:, la] = random_qpos(g1_floating, 64, seed=13)[:, la]
+    out = []
+    for col, world, dev in ((col_c, world_c, CPU), (col_g, world_g, "cuda:0")):
+        sub = col.moving(la)
+        rows = wp.array(env.astype(np.int32), dtype=int, device=dev)
+        buf, fk = col.buffers(64, grad=False), col.kin.buffers(64)
+        col.launch(wp.array(q1.astype(np.float32), dtype=float, device=dev), world, rows, buf, fk=fk, subset=sub,
+                   self_cap_m=0.05)
+        col.launch(wp.array(q2.astype(np.float32), dtype=float, device=dev), world, rows, buf, fk=fk, subset=sub,
+                   self_cap_m=0.05, moving_only=True)
+        out.append((buf.min_self.numpy(), buf.min_world.numpy(), buf.cost.numpy(), buf.sphere_min.numpy()))
+    for x, y in zip(*out):
+        live = np.abs(x) < 1e8  # untested spheres and rows keep the fill value on both
+        assert np.array_equal(live, np.abs(y) < 1e8)
+        assert np.abs(x[live] - y[live]).max() < 1e-5 * max(1.0, np.abs(x[live]).max())

@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from conftest import CPU
+from conftest import CPU, requires_cuda
 from hmg_warp.collision import SphereCollision, World
 from hmg_warp.planning import (BasePathFollower, BasePlanCfg, FollowerCfg, PlanCfg, clear_base_goal,
                                plan_base_path, plan_joint_motion)
@@ -302,3 +302,31 @@ def test_follower_drives_the_floating_g1_around_an_obstacle(g1_floating, col):
     assert np.hypot(*(visited[-1][:2] - goal[0, :2])) <= 0.05 + 1e-3
     clear = col.query(_base_configs(g1_floating, np.array(visited)).astype(np.float32), box).min_world
     assert float(np.min(clear)) > 0.0
+
+
+@requires_cuda
+def test_cuda_plans_match_cpu(g1_floating, col):
+    """Both planners on CUDA (moving subset, self cap, moving-only chunks, rigid base sweep)
+    solve what they solve on the CPU, with the same clearance to within float rounding."""
+    from hmg_warp.spheres import robot_spheres
+
+    col_g = SphereCollision(g1_floating, robot_spheres(g1_floating, device=CPU), device="cuda:0")
+
+    def boxes(pos, half, dev):
+        pos = np.asarray(pos, float)
+        return World.make(1, boxes=(pos, np.tile([1.0, 0, 0, 0], (len(pos), 1)), np.asarray(half, float)),
+                          device=dev)
+
+    post = g1_floating.stand_qpos()
+    start, goal = np.tile([0.0, 0.0, 0.0, 0.76], (2, 1)), np.tile([2.0, 0.0, 0.0, 0.76], (2, 1))
+    cfg = BasePlanCfg(num_samples=32, num_waypoints=32, refine_rounds=1)
+    base = [plan_base_path(start, goal, boxes([[1.0, 0.0, 0.5]], [[0.1, 0.6, 0.5]], dev), cfg, collision=c,
+                           posture=post) for c, dev in ((col, CPU), (col_g, "cuda:0"))]
+    assert base[0].success.all() and base[1].success.all()
+    np.testing.assert_allclose(base[0].min_distance, base[1].min_distance, atol=2e-3)
+    table, qs, qg = _arm_problem(g1_floating, col)
+    arm = [plan_joint_motion(qs, qg, "left_arm", boxes([[0.6, 0.1, 0.35]], [[0.3, 0.5, 0.35]], dev),
+                             PlanCfg(num_samples=32, refine_rounds=1), collision=c)
+           for c, dev in ((col, CPU), (col_g, "cuda:0"))]
+    assert arm[0].success.all() and arm[1].success.all()
+    np.testing.assert_allclose(arm[0].min_distance, arm[1].min_distance, atol=2e-3)
