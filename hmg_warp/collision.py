@@ -457,7 +457,8 @@ class SphereCollision:
         wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world],
                   outputs=[buf.min_all, buf.hit])
         if buf.grad_q is not None:
-            wp.launch(_k.sphere_grad_to_dofs, dim=(B, self.model.nv), device=d,
+            buf.grad_q.zero_()
+            wp.launch(_k.sphere_grad_to_dofs, dim=(B, S), device=d,
                       inputs=[self.sphere_body, self.body_dof_mask, self.kin._dof_rot, buf.centers, buf.grad_c,
                               fk.dof_axis, fk.dof_anchor], outputs=[buf.grad_q])
         return fk

@@ -7,7 +7,7 @@ bench/collision.py query), so the repetition stays until a faster shared form is
 Conventions: signed distance d (negative = penetration); cost c(d) is CHOMP's smooth hinge with
 activation distance eta: -d + eta/2 (d < 0), (eta - d)^2 / (2 eta) (0 <= d <= eta), 0 beyond;
 gradients are accumulated per sphere centre (``grad_c``) and mapped to joint (dof) space by
-``sphere_grad_to_dofs``. Every query kernel folds into the same per-row outputs with atomics:
+``sphere_grad_to_dofs`` (one thread per sphere with a gradient). Every query kernel folds into the same per-row outputs with atomics:
 ``min_out`` (atomic min), ``cost_out`` (atomic add).
 """
 
@@ -401,22 +401,23 @@ def sphere_grad_to_dofs(
     dof_axis: wp.array2d(dtype=wp.vec3),
     dof_anchor: wp.array2d(dtype=wp.vec3),
     # Out:
-    grad_q_out: wp.array2d(dtype=float),  # (B, nv)
+    grad_q_out: wp.array2d(dtype=float),  # (B, nv), zeroed by the caller
 ):
-    """Joint-space gradient: sum over spheres of grad_c . (d centre / d dof)."""
-    b, d = wp.tid()
-    axis = dof_axis[b, d]
-    anchor = dof_anchor[b, d]
-    rot = dof_rot[d] != 0
-    acc = float(0.0)
-    for s in range(sphere_body.shape[0]):
-        if body_dof_mask[sphere_body[s], d] != 0:
-            g = grad_c[b, s]
-            if rot:
-                acc += wp.dot(g, wp.cross(axis, centers[b, s] - anchor))
+    """Joint-space gradient: sum over spheres of grad_c . (d centre / d dof), one thread per
+    (row, sphere) adding its dofs' terms. Only spheres within the activation distance have a
+    gradient, so nearly every thread returns at once."""
+    b, s = wp.tid()
+    g = grad_c[b, s]
+    if g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0:
+        return
+    body = sphere_body[s]
+    c = centers[b, s]
+    for d in range(grad_q_out.shape[1]):
+        if body_dof_mask[body, d] != 0:
+            if dof_rot[d] != 0:
+                wp.atomic_add(grad_q_out, b, d, wp.dot(g, wp.cross(dof_axis[b, d], c - dof_anchor[b, d])))
             else:
-                acc += wp.dot(g, axis)
-    grad_q_out[b, d] = acc
+                wp.atomic_add(grad_q_out, b, d, wp.dot(g, dof_axis[b, d]))
 
 
 @wp.kernel
