@@ -7,8 +7,8 @@ bench/collision.py query), so the repetition stays until a faster shared form is
 Conventions: signed distance d (negative = penetration); cost c(d) is CHOMP's smooth hinge with
 activation distance eta: -d + eta/2 (d < 0), (eta - d)^2 / (2 eta) (0 <= d <= eta), 0 beyond;
 gradients are accumulated per sphere centre (``grad_c``) and mapped to joint (dof) space by
-``sphere_grad_to_dofs`` (one thread per sphere with a gradient). Every query kernel folds into the same per-row outputs with atomics:
-``min_out`` (atomic min), ``cost_out`` (atomic add).
+``sphere_grad_to_dofs`` (one thread per sphere with a gradient). Every query kernel folds into
+the same per-row outputs with atomics: ``min_out`` (atomic min), ``cost_out`` (atomic add).
 """
 
 import warp as wp
