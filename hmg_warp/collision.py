@@ -382,7 +382,7 @@ class SphereCollision:
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
                fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None,
                subset: SphereSubset | None = None, self_cap_m: float | None = None, moving_only: bool = False,
-               centers_done: bool = False):
+               centers_done: bool = False, world_cap_m: float | None = None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
         ``activation_m`` overrides the cost's activation distance for this call, and
@@ -390,8 +390,9 @@ class SphereCollision:
         ``subset`` (:meth:`moving`) tests only the spheres that move and their pairs;
         ``self_cap_m``: self-collision distances are resolved only below this (min_self reads
         min(true, self_cap_m)), so far sphere groups are skipped; at least ``activation_m``, so
-        the cost is exact. World distances are always exact (the planners' segment test needs
-        them). ``moving_only``: ``fk`` and ``buf`` hold an earlier launch of these rows whose
+        the cost is exact. ``world_cap_m`` does the same for world distances (``min_world``
+        and the per-sphere minima; the IK, which needs nothing farther than its activation;
+        not the planners, whose segment test needs them). ``moving_only``: ``fk`` and ``buf`` hold an earlier launch of these rows whose
         configurations differed only in the joints that move ``subset``, so only its bodies,
         spheres and groups are recomputed (the planners' later candidate chunks).
         ``centers_done``: ``buf.centers`` already holds every sphere's centre (the base planner
@@ -401,8 +402,10 @@ class SphereCollision:
         sub = subset or self._all
         eta = float(self.cfg.activation_m if activation_m is None else activation_m)
         cap = _BIG if self_cap_m is None else float(self_cap_m)
-        if cap < eta:
-            raise ValueError(f"self_cap_m={self_cap_m}: must be >= the activation distance {eta} (the cost needs it)")
+        wcap = _BIG if world_cap_m is None else float(world_cap_m)
+        for name, v, c in (("self_cap_m", self_cap_m, cap), ("world_cap_m", world_cap_m, wcap)):
+            if c < eta:
+                raise ValueError(f"{name}={v}: must be >= the activation distance {eta} (the cost needs it)")
         g = int(buf.grad_q is not None)
         if moving_only and (subset is None or fk is None):
             raise ValueError("moving_only: needs the subset and the fk buffers of the earlier launch")
@@ -418,11 +421,11 @@ class SphereCollision:
                       inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat,
                               part.all_idx], outputs=[buf.centers])
         buf.min_self.fill_(cap)
-        buf.min_world.fill_(_BIG)
+        buf.min_world.fill_(wcap)
         buf.cost.zero_()
         if g:
             buf.grad_c.zero_()
-        buf.sphere_min.fill_(_BIG)
+        buf.sphere_min.fill_(wcap)
         if run_self:
             wp.launch(_k.group_bounds, dim=(B, part.group_idx.shape[0]), device=d,
                       inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx],
@@ -449,11 +452,11 @@ class SphereCollision:
             wp.launch(_k.spheres_vs_world, dim=(B, idx.shape[0]), device=d,
                       inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii,
                               world.box_pos, world.box_quat, world.box_half, world.plane_normal,
-                              world.plane_offset, eta, g, idx], outputs=outs)
+                              world.plane_offset, eta, wcap, g, idx], outputs=outs)
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,
-                                  float(self.cfg.mesh_max_dist_m), eta, g, idx], outputs=outs)
+                                  min(float(self.cfg.mesh_max_dist_m), wcap), eta, g, idx], outputs=outs)
         wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world],
                   outputs=[buf.min_all, buf.hit])
         if buf.grad_q is not None:
@@ -465,17 +468,20 @@ class SphereCollision:
 
     # -- checked interface --------------------------------------------------------------------
     def query(self, qpos, world: World | None = None, row_env=None, grad: bool = False,
-              subset: SphereSubset | None = None, self_cap_m: float | None = None) -> CollisionResult:
+              subset: SphereSubset | None = None, self_cap_m: float | None = None,
+              world_cap_m: float | None = None) -> CollisionResult:
         """Collision of (B, nq) configurations; results come back as the input's kind.
-        ``subset`` (:meth:`moving`): only those spheres and their pairs; ``self_cap_m``:
-        self distances resolved only below it (larger ones read as the cap; see :meth:`launch`)."""
+        ``subset`` (:meth:`moving`): only those spheres and their pairs; ``self_cap_m``,
+        ``world_cap_m``: distances resolved only below them (larger ones read as the cap; see
+        :meth:`launch`)."""
         self._check_world(world)
         inc = as_warp_2d(qpos, "qpos", self.model.nq, device=None)
         if inc.device != self.device:
             raise ValueError(f"qpos: on {inc.device}, but this SphereCollision lives on {self.device}")
         B = inc.array.shape[0]
         buf = _Buffers(B, self.S, self.num_groups, self.model.nv, self.device, grad)
-        self.launch(inc.array, world, self._row_env(row_env, B), buf, subset=subset, self_cap_m=self_cap_m)
+        self.launch(inc.array, world, self._row_env(row_env, B), buf, subset=subset, self_cap_m=self_cap_m,
+                    world_cap_m=world_cap_m)
         o = inc.out
         hit = o(buf.hit)
         hit = hit.astype(bool) if isinstance(hit, np.ndarray) else (hit.bool() if hasattr(hit, "bool") else hit)

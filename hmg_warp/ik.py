@@ -472,11 +472,12 @@ class WholeBodyIK:
                   outputs=[st["H"], st["g"], st["cost"], st["perr"], st["rerr"]])
         if "world" in st:
             cbuf = st["cbuf"]
-            # The IK needs the cost, its gradient and whether a row collides (min >= 0): self
-            # distances past the activation are never read, so far sphere groups are skipped.
+            # The IK needs the cost, its gradient and whether a row collides (min >= 0):
+            # distances past the activation are never read, so far sphere groups and boxes
+            # are skipped.
             eta = self.cfg.collision_activation_m
             self.collision.launch(st["qpos"], st["world"], st["row_env"], cbuf, fk=fk, fk_done=True,
-                                  activation_m=eta, self_cap_m=max(eta, 0.0))
+                                  activation_m=eta, self_cap_m=max(eta, 0.0), world_cap_m=max(eta, 0.0))
             wp.launch(_k.ik_add_collision, dim=R, device=d,
                       inputs=[self.var_kind, self.var_dof, int(self.free_base), float(self.cfg.collision_weight),
                               fk.body_quat, cbuf.cost, cbuf.grad_q], outputs=[st["H"], st["g"], st["cost"]])

@@ -281,6 +281,7 @@ def spheres_vs_world(
     plane_normal: wp.array2d(dtype=wp.vec3),  # (E, P) unit normal pointing to free space
     plane_offset: wp.array2d(dtype=float),  # (E, P): free space is n.x > offset
     eta: float,
+    cap: float,  # distances at or beyond this are not resolved (read as cap)
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     sphere_idx: wp.array(dtype=int),  # (n,) the spheres to test (launch dim (B, n))
     # Out:
@@ -298,7 +299,7 @@ def spheres_vs_world(
     if ri <= 0.0:
         return
     ci = centers[b, i]
-    dmin = float(1.0e9)
+    dmin = cap
     cost = float(0.0)
     gi = wp.vec3(0.0)
     for n in range(obj_centers.shape[1]):
@@ -333,7 +334,7 @@ def spheres_vs_world(
             if d < eta:
                 cost += hinge_cost(d, eta)
                 gi += hinge_slope(d, eta) * nrm
-    if dmin < 1.0e9:
+    if dmin < cap:
         sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
         wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:

@@ -165,8 +165,14 @@ def test_moving_subset_matches_brute_force_on_the_spheres_that_move(g1_floating,
     assert np.abs(capped.min_self - np.minimum(ref[:, 0], cap)).max() < 1e-5
     assert np.abs(capped.min_world - ref[:, 1]).max() < 1e-5
     assert np.abs(capped.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max())
+    both = fine.query(q, world, row_env=env, subset=fine.moving(la), self_cap_m=cap, world_cap_m=cap)
+    assert (ref[:, 1] < cap).any() and (ref[:, 1] > cap).any()
+    assert np.abs(both.min_world - np.minimum(ref[:, 1], cap)).max() < 1e-5
+    assert np.abs(both.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max())
     with pytest.raises(ValueError, match="self_cap_m=0.001: must be >= the activation distance"):
         fine.query(q, world, row_env=env, self_cap_m=0.001)
+    with pytest.raises(ValueError, match="world_cap_m=0.001: must be >= the activation distance"):
+        fine.query(q, world, row_env=env, world_cap_m=0.001)
     # A later launch of the same rows that changes only the moving joints recomputes only what
     # moves (moving_only) and matches a fresh launch.
     import warp as wp
