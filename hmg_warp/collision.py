@@ -139,6 +139,7 @@ class SphereSubset:
     robot_idx: wp.array
     all_idx: wp.array
     body_idx: wp.array  # the bodies that move (``launch(moving_only=True)`` recomputes these)
+    body_start: wp.array  # per body, where its FK chain starts moving (Kinematics.partial)
     group_idx: wp.array  # the sphere groups on them
     thread_idx: wp.array  # the spheres whose pair_bits rows are not empty (a moving end of each pair)
     thread_groups: wp.array  # their groups
@@ -309,12 +310,13 @@ class SphereCollision:
         groups = np.zeros((S0, -(-self.num_groups // 32) * 32), dtype=bool)
         groups[a, self.group_of[z]] = True
         threads = np.unique(a).astype(np.int32)
+        body_idx, body_start = self.kin.partial(bodies)
         idx = np.nonzero(moves)[0].astype(np.int32)
         return SphereSubset(pair_bits=wp.array(_words(check), dtype=wp.uint32, device=d),
                             group_bits=wp.array(_words(groups), dtype=wp.uint32, device=d),
                             robot_idx=wp.array(idx[idx < S0], dtype=int, device=d),
                             all_idx=wp.array(idx, dtype=int, device=d),
-                            body_idx=wp.array(np.nonzero(bodies)[0].astype(np.int32), dtype=int, device=d),
+                            body_idx=body_idx, body_start=body_start,
                             group_idx=wp.array(np.nonzero(bodies[self.group_body.numpy()])[0].astype(np.int32),
                                                dtype=int, device=d),
                             thread_idx=wp.array(threads, dtype=int, device=d),
@@ -416,7 +418,7 @@ class SphereCollision:
         if not centers_done:
             fk = fk or self.kin.buffers(B)
             if not fk_done:
-                self.kin.launch_fk(qpos, fk, bodies=part.body_idx, sites=False)
+                self.kin.launch_fk(qpos, fk, bodies=part.body_idx, start=part.body_start, sites=False)
             wp.launch(_k.spheres_to_world, dim=(B, part.all_idx.shape[0]), device=d,
                       inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat,
                               part.all_idx], outputs=[buf.centers])

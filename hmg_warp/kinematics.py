@@ -85,7 +85,9 @@ class Kinematics:
         for b, c in enumerate(chains):
             table[b, :len(c)] = c
         self._body_chain = wp.array(table, dtype=int, device=d)
+        self._chains = chains
         self._all_bodies = wp.array(np.arange(model.nbody, dtype=np.int32), dtype=int, device=d)
+        self._all_start = wp.zeros(model.nbody, dtype=int, device=d)
         self._body_depth = i32([len(c) for c in chains])
         self._body_jntadr = i32(np.maximum(model.body_jntadr, 0))
         self._body_jntnum = i32(model.body_jntnum)
@@ -133,16 +135,31 @@ class Kinematics:
             _quat_work=wp.zeros((B, self.nbody), dtype=wp.quat, device=d),
         )
 
-    def launch_fk(self, qpos: wp.array, out: FKBuffers, bodies: wp.array | None = None, sites: bool = True):
+    def partial(self, moving: np.ndarray) -> tuple[wp.array, wp.array]:
+        """For a set of bodies (nbody,) bool that holds every descendant of its members: their
+        ids and, per id, the chain depth of its first moving ancestor, so that
+        ``launch_fk(bodies=, start=)`` recomputes them from the static poses ``out`` holds."""
+        ids = np.nonzero(moving)[0]
+        start = [next((k for k, a in enumerate(self._chains[b]) if moving[a]), 0) for b in ids]
+        d = self.device
+        return (wp.array(ids.astype(np.int32), dtype=int, device=d),
+                wp.array(np.array(start, np.int32), dtype=int, device=d))
+
+    def launch_fk(self, qpos: wp.array, out: FKBuffers, bodies: wp.array | None = None, sites: bool = True,
+                  start: wp.array | None = None):
         """FK of a (B, nq) float32 Warp array on this device into ``out`` (no checks).
-        ``bodies``: only these body ids (the others' entries in ``out`` are left as they are);
-        ``sites=False`` skips the site poses."""
+        ``bodies``, ``start``: only these body ids (the others' entries in ``out`` are left as
+        they are), each chain begun at the depth ``start`` gives (an ancestor whose pose ``out``
+        already holds; 0 = from the root; see :meth:`partial`); ``sites=False`` skips the site
+        poses."""
         B = qpos.shape[0]
-        idx = self._all_bodies if bodies is None else bodies
+        if (bodies is None) != (start is None):
+            raise ValueError("launch_fk: pass bodies and start together (Kinematics.partial), or neither")
+        idx, k0 = (self._all_bodies, self._all_start) if bodies is None else (bodies, start)
         wp.launch(_fk.fk_bodies, dim=(B, idx.shape[0]), device=self.device,
                   inputs=[self._body_chain, self._body_depth, self._body_jntadr, self._body_jntnum,
                           self._body_pos, self._body_quat, self._jnt_type, self._jnt_qposadr,
-                          self._jnt_dofadr, self._jnt_pos, self._jnt_axis, self._qpos0, qpos, idx],
+                          self._jnt_dofadr, self._jnt_pos, self._jnt_axis, self._qpos0, qpos, idx, k0],
                   outputs=[out.body_pos, out.body_quat, out._quat_work, out.dof_axis, out.dof_anchor])
         if self.nsite and sites:
             wp.launch(_fk.fk_sites, dim=(B, self.nsite), device=self.device,

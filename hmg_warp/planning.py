@@ -454,10 +454,11 @@ def _rigid_placer(collision, q_start, env_np, smp):
     wp.launch(_k.to_root_frame, dim=(B, S), device=d, inputs=[fk0.body_pos, fk0.body_quat, root, buf0.centers],
               outputs=[local])
     roots = wp.array(np.array([root], np.int32), dtype=int, device=d)
+    from_root = wp.zeros(1, dtype=int, device=d)
     per = smp.Kc * smp.T  # rows of one problem
 
     def place(qpos, centers):
-        kin.launch_fk(qpos, smp.fk, bodies=roots, sites=False)
+        kin.launch_fk(qpos, smp.fk, bodies=roots, start=from_root, sites=False)
         wp.launch(_k.rigid_spheres, dim=(qpos.shape[0], S), device=d,
                   inputs=[smp.fk.body_pos, smp.fk.body_quat, root, local, per], outputs=[centers])
 

@@ -48,6 +48,7 @@ def fk_bodies(
     # In:
     qpos: wp.array2d(dtype=float),
     body_idx: wp.array(dtype=int),  # (n,) the bodies to compute (launch dim (B, n))
+    start_depth: wp.array(dtype=int),  # (n,) k > 0: start from chain entry k - 1's pose in the outputs
     # Out:
     xpos_out: wp.array2d(dtype=wp.vec3),
     xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
@@ -59,12 +60,19 @@ def fk_bodies(
 
     Each (row, body) thread walks its own chain from the root: a few times more arithmetic
     than a per-row tree walk, but every thread is independent and the writes are coalesced.
+    With a start depth k the walk begins at the pose of the chain's entry k - 1, which an
+    earlier launch left in the outputs (an ancestor this launch does not recompute).
     """
     b, t = wp.tid()
     i = body_idx[t]
+    k0 = start_depth[t]
     pos = wp.vec3(0.0)
     quat = wp.quat_identity()
-    for k in range(body_depth[i]):
+    if k0 > 0:
+        a = body_chain[i, k0 - 1]
+        pos = xpos_out[b, a]
+        quat = xquat_work[b, a]
+    for k in range(k0, body_depth[i]):
         c = body_chain[i, k]
         own = c == i
         pos = pos + wp.quat_rotate(quat, body_pos[c])

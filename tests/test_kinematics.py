@@ -132,6 +132,36 @@ def test_nan_row_only_poisons_its_row(g1_legged):
     assert np.array_equal(np.delete(pos, 2, axis=0), clean)
 
 
+def test_partial_fk_recomputes_the_moving_bodies_from_their_static_ancestor(g1_floating):
+    m = g1_floating.model
+    kin = Kinematics(g1_floating, device=CPU)
+    la = g1_floating.group_qpos["left_arm"]
+    q1 = random_qpos(g1_floating, 6, seed=1)
+    q2 = q1.copy()
+    q2[:, la] = random_qpos(g1_floating, 6, seed=2)[:, la]
+    dofs = [int(m.jnt_dofadr[np.nonzero(m.jnt_qposadr == a)[0][0]]) for a in la]
+    moving = np.array([any(m.dof_bodyid[k] in _ancestors(m, b) for k in dofs) for b in range(m.nbody)])
+    ids, start = kin.partial(moving)
+    assert 0 < len(ids) < m.nbody and start.numpy().min() > 0  # each chain starts at the shoulder
+    out, ref = kin.buffers(6), kin.buffers(6)
+    w = lambda q: wp.array(q.astype(np.float32), dtype=float, device=CPU)  # noqa: E731
+    kin.launch_fk(w(q1), out)
+    kin.launch_fk(w(q2), out, bodies=ids, start=start)
+    kin.launch_fk(w(q2), ref)
+    np.testing.assert_allclose(out.body_pos.numpy(), ref.body_pos.numpy(), atol=1e-6)
+    np.testing.assert_allclose(out.body_quat.numpy(), ref.body_quat.numpy(), atol=1e-6)
+    with pytest.raises(ValueError, match="pass bodies and start together"):
+        kin.launch_fk(w(q2), out, bodies=ids)
+
+
+def _ancestors(m, b):
+    out = set()
+    while b > 0:
+        out.add(b)
+        b = int(m.body_parentid[b])
+    return out
+
+
 @requires_cuda
 def test_cuda_matches_cpu(g1_legged):
     q = random_qpos(g1_legged, 256, seed=6)
