@@ -247,8 +247,7 @@ class SphereCollision:
 
         # Self-collision: the fitted pair list as one bitset row per sphere (bit j of row i,
         # i < j), and for held-object slots a per-hand exclusion of the holding hand's chain.
-        self._pairs = (np.minimum(spheres.pairs[:, 0], spheres.pairs[:, 1]),
-                       np.maximum(spheres.pairs[:, 0], spheres.pairs[:, 1]))
+        self._pairs = (spheres.pairs[:, 0], spheres.pairs[:, 1])  # i < j (_grouped sorts them)
         self.num_robot = S0
         b0 = np.asarray(spheres.body)
         self.group_start_np = np.r_[starts, S0].astype(np.int32)
@@ -260,7 +259,8 @@ class SphereCollision:
             g_local.append(mid)
             g_radius.append((np.linalg.norm(c - mid, axis=1) + r).max() * (1 + 1e-5) + 1e-6)
         self.num_groups = len(starts)
-        self.group_body = wp.array(b0[starts].astype(np.int32), dtype=int, device=d)
+        self._group_body_np = b0[starts].astype(np.int32)
+        self.group_body = wp.array(self._group_body_np, dtype=int, device=d)
         self.group_local = wp.array(np.array(g_local, np.float32), dtype=wp.vec3, device=d)
         self.group_radius = wp.array(np.array(g_radius, np.float32), dtype=float, device=d)
         self.group_start = wp.array(self.group_start_np, dtype=int, device=d)
@@ -317,7 +317,7 @@ class SphereCollision:
                             robot_idx=wp.array(idx[idx < S0], dtype=int, device=d),
                             all_idx=wp.array(idx, dtype=int, device=d),
                             body_idx=body_idx, body_start=body_start,
-                            group_idx=wp.array(np.nonzero(bodies[self.group_body.numpy()])[0].astype(np.int32),
+                            group_idx=wp.array(np.nonzero(bodies[self._group_body_np])[0].astype(np.int32),
                                                dtype=int, device=d),
                             thread_idx=wp.array(threads, dtype=int, device=d),
                             thread_groups=wp.array(np.unique(self.group_of[threads]).astype(np.int32), dtype=int,
@@ -394,9 +394,10 @@ class SphereCollision:
         min(true, self_cap_m)), so far sphere groups are skipped; at least ``activation_m``, so
         the cost is exact. ``world_cap_m`` does the same for world distances (``min_world``
         and the per-sphere minima; the IK, which needs nothing farther than its activation;
-        not the planners, whose segment test needs them). ``moving_only``: ``fk`` and ``buf`` hold an earlier launch of these rows whose
-        configurations differed only in the joints that move ``subset``, so only its bodies,
-        spheres and groups are recomputed (the planners' later candidate chunks).
+        not the planners, whose segment test needs them). ``moving_only``: ``fk`` and ``buf``
+        hold an earlier launch of these rows whose configurations differed only in the joints
+        that move ``subset``, so only its bodies, spheres and groups are recomputed (the
+        planners' later candidate chunks).
         ``centers_done``: ``buf.centers`` already holds every sphere's centre (the base planner
         sweeps a fixed posture rigidly): no FK, and no self-collision (a fixed posture's is
         checked once)."""

@@ -222,6 +222,11 @@ class _Sampler:
         return self.mean.numpy(), self.best_ok.numpy().astype(bool), self.best_min.numpy(), self.best_score.numpy()
 
 
+def _root_body(m) -> int:
+    """The robot's root body (the first below the world)."""
+    return int(m.body_rootid[1]) if m.nbody > 1 else 0
+
+
 def _levers(collision, qadr) -> np.ndarray | float:
     """Upper bounds on how far any robot sphere can be from each joint's axis (any
     configuration): sphere offset + the rigid body offsets along the chain + the joint's offset
@@ -246,7 +251,7 @@ def _levers(collision, qadr) -> np.ndarray | float:
         return best
 
     if qadr is None:
-        root = int(m.body_rootid[1]) if m.nbody > 1 else 0
+        root = _root_body(m)
         return reach_from(root) + 0.05
     out = []
     slide = int(mujoco.mjtJoint.mjJNT_SLIDE)
@@ -267,7 +272,7 @@ def _levers(collision, qadr) -> np.ndarray | float:
     return np.array(out)
 
 
-def _endpoint_clearance(collision, q, world, env, self_collision=None, T=1, subset=None) -> np.ndarray:
+def _clearance(collision, q, world, env, self_collision=None, T=1, subset=None) -> np.ndarray:
     """Exact clearance of (B * T, nq) rows ``q`` (T points of each problem's path), minimum
     per problem (B,)."""
     buf = collision.buffers(q.shape[0], grad=False)
@@ -348,8 +353,8 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
     if out_lim.any():
         raise ValueError(f"q_start/q_goal: rows {np.nonzero(out_lim)[0][:5].tolist()} are outside the joint limits")
 
-    start_clear = _endpoint_clearance(collision, qs, world, env_np)
-    goal_clear = _endpoint_clearance(collision, qg, world, env_np)
+    start_clear = _clearance(collision, qs, world, env_np)
+    goal_clear = _clearance(collision, qg, world, env_np)
 
     smp = _Sampler(collision, B, nf, cfg, world, env_np, cfg.self_cap_m)
     qadr_w = wp.array(qadr, dtype=int, device=d)
@@ -369,10 +374,8 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
                                     np.ones(nf), _levers(collision, qadr), None, moving)
     best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)
     if smp.cap_m is not None:  # the chosen path's clearance, exact (sampling saw it capped)
-        q_best = wp.zeros((B * smp.T, robot.model.nq), dtype=float, device=d)
-        wp.launch(_k.joint_paths, dim=(B, 1, smp.T), device=d, inputs=[qs, qg, best, qadr_w, lo_w, hi_w, smp.s_grid],
-                  outputs=[q_best, wp.zeros(B * smp.T, dtype=float, device=d)])
-        dmin = _endpoint_clearance(collision, q_best, world, env_np, T=smp.T, subset=moving)
+        q_best = _joint_rows(qs, qg, best, qadr_w, lo_w, hi_w, smp.s_grid, robot.model.nq, d)
+        dmin = _clearance(collision, q_best, world, env_np, T=smp.T, subset=moving)
     reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
     success = reason == 0
 
@@ -387,15 +390,20 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
                       duration_s=duration, waypoints=waypoints)
 
 
+def _joint_rows(qs, qg, coeffs, qadr_w, lo_w, hi_w, s_w, nq, d) -> wp.array:
+    """(B * L, nq) configurations of path ``coeffs`` (B, 1, M, nf) at s_w (B, L), clamped into
+    the limits."""
+    B, L = s_w.shape
+    out = wp.zeros((B * L, nq), dtype=float, device=d)
+    wp.launch(_k.joint_paths, dim=(B, 1, L), device=d, inputs=[qs, qg, coeffs, qadr_w, lo_w, hi_w, s_w],
+              outputs=[out, wp.zeros(B * L, dtype=float, device=d)])
+    return out
+
+
 def _eval_joint(qs, qg, coeffs, qadr_w, lo_w, hi_w, s, B, robot, d):
     s = np.broadcast_to(np.asarray(s, np.float32), (B, np.shape(s)[-1])).copy()
-    L = s.shape[1]
-    s_w = wp.array(s, dtype=float, device=d)
-    out = wp.zeros((B * L, robot.model.nq), dtype=float, device=d)
-    viol = wp.zeros(B * L, dtype=float, device=d)
-    wp.launch(_k.joint_paths, dim=(B, 1, L), device=d, inputs=[qs, qg, coeffs, qadr_w, lo_w, hi_w, s_w],
-              outputs=[out, viol])
-    return out.numpy().reshape(B, L, -1)
+    out = _joint_rows(qs, qg, coeffs, qadr_w, lo_w, hi_w, wp.array(s, dtype=float, device=d), robot.model.nq, d)
+    return out.numpy().reshape(B, s.shape[1], -1)
 
 
 def _time_scaling(a, g, coeffs, cfg: PlanCfg):
@@ -446,7 +454,7 @@ def _rigid_placer(collision, q_start, env_np, smp):
     ``q_start`` (B, nq)) and every candidate row needs the root's FK alone."""
     kin, d, B, S = collision.kin, collision.device, q_start.shape[0], collision.S
     m = collision.model
-    root = int(m.body_rootid[1]) if m.nbody > 1 else 0
+    root = _root_body(m)
     fk0, buf0 = kin.buffers(B), collision.buffers(B, grad=False)
     rows = wp.array(np.asarray(env_np, np.int32), dtype=int, device=d)
     collision.launch(q_start, None, rows, buf0, fk=fk0, self_collision=False)  # FK + sphere centres
@@ -495,7 +503,7 @@ def clear_base_goal(base_goal, world, *, collision, posture, env=None, margin_m:
                       wp.array(np.ascontiguousarray(np.repeat(post, K, 0)), dtype=float, device=d), int(legged),
                       wp.array(adr, dtype=int, device=d), wp.ones((B * K, 1), dtype=float, device=d)],
               outputs=[q, p])
-    clear = (_endpoint_clearance(collision, q, world, np.repeat(env_np, K), self_collision=False)
+    clear = (_clearance(collision, q, world, np.repeat(env_np, K), self_collision=False)
              >= margin_m).reshape(B, K)
     ok = clear.any(1)
     k = np.where(ok, np.argmax(clear, 1), 0)
@@ -568,7 +576,7 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
         return q
 
     def endpoint(pose):
-        return _endpoint_clearance(collision, endpoint_rows(pose), world, env_np, self_collision=False)
+        return _clearance(collision, endpoint_rows(pose), world, env_np, self_collision=False)
 
     start_clear, goal_clear = endpoint(0.0), endpoint(1.0)
     place = _rigid_placer(collision, endpoint_rows(0.0), env_np, smp)
