@@ -1,0 +1,120 @@
+"""Small same-problem timings for A/B comparisons between two checkouts (run one, check out the
+other, run again): the arm planner on bench/planning.py's table problems, bench/ik.py's
+collision problems, and one generator task. Used for this project's CPU figures.
+
+    python bench/cpu_ab.py arm [--batch 64] [--samples 32]      # min of 3 calls each
+    python bench/cpu_ab.py ik [--batch 128] [--save q.npy]       # compare --save files across checkouts
+    python bench/cpu_ab.py generate [--task drill_lift_obstacle]  # 2 envs x 2 batches, floating
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import warp as wp
+
+
+def arm(a, dev):
+    from planning import table_scene
+
+    from hmg_warp.collision import SphereCollision, World
+    from hmg_warp.planning import PlanCfg, plan_joint_motion
+    from hmg_warp.robot import G1
+    from hmg_warp.spheres import robot_spheres
+
+    rng = np.random.default_rng(0)
+    robot = G1("floating")
+    col = SphereCollision(robot, robot_spheres(robot, device=dev), device=dev)
+    B = a.batch
+    table = World.make(1, boxes=table_scene(rng), planes=World.floor(), device=dev)
+    la = robot.group_qpos["left_arm"]
+    lo, hi = robot.joint_limits()
+    cand = np.tile(robot.stand_qpos(), (8 * B, 1))
+    cand[:, la] = rng.uniform(lo[la], hi[la], (8 * B, la.size))
+    pool = cand[col.query(cand.astype(np.float32), table).min_distance >= 0.0]
+    qs, qg = pool[rng.integers(0, len(pool), B)], pool[rng.integers(0, len(pool), B)]
+    for sf in (True, False):
+        cfg = PlanCfg(num_samples=a.samples, num_waypoints=32, substeps=1, straight_first=sf)
+        plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col)  # warm-up
+        ts = []
+        for _ in range(3):
+            t = time.perf_counter()
+            r = plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col)
+            ts.append(time.perf_counter() - t)
+        print(f"straight_first={sf} batch {B} x {a.samples}: min {min(ts) * 1e3:.0f} ms "
+              f"(of {[round(x * 1e3) for x in ts]}), success {r.success.mean():.3f}, "
+              f"mean clearance of solved {r.min_distance[r.success].mean():.4f} m")
+
+
+def ik(a, dev):
+    from ik import random_upper_body, targets_from
+
+    from hmg_warp.collision import SphereCollision, World
+    from hmg_warp.ik import IKCfg, WholeBodyIK
+    from hmg_warp.robot import G1
+    from hmg_warp.spheres import robot_spheres
+
+    robot, B = G1("legged"), a.batch
+    ik0 = WholeBodyIK(robot, IKCfg(num_seeds=8), device=dev)
+    rng = np.random.default_rng(0)
+    q0, qr, up = random_upper_body(robot, B, rng)
+    lo, hi = robot.joint_limits()
+    x = ik0.variables_of(qr)
+    loco = np.nonzero(ik0.var_group == "locomotion")[0]
+    x[:, loco] = np.c_[rng.uniform(-0.3, 0.3, B), rng.uniform(-0.3, 0.3, B), rng.uniform(0.6, 0.78, B),
+                       rng.uniform(-1, 1, B)]
+    col = SphereCollision(robot, robot_spheres(robot, device=dev), device=dev)
+    ikc = WholeBodyIK(robot, IKCfg(num_seeds=8), device=dev, collision=col)
+    objs = rng.uniform([0.5, -0.8, 0.0], [1.2, 0.8, 1.0], (10, 3))
+    world = World.make(1, boxes=(objs, np.tile([1.0, 0, 0, 0], (10, 1)), np.full((10, 3), 0.08)),
+                       planes=World.floor(), device=dev)
+    qc = q0.copy()
+    qc[:, up] = np.clip(q0[:, up] + rng.uniform(-0.6, 0.6, (B, len(up))), lo[up], hi[up])
+    xc = ik0.variables_of(qc)
+    xc[:, loco] = x[:, loco]
+    goal = ik0.to_qpos(xc, q0)
+    targets = targets_from(robot, goal)
+    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
+    ikc.solve(q0[:4], {k: v[:4] for k, v in targets.items()}, world=world, touch_bodies=feet)  # compile
+    t = time.perf_counter()
+    r = ikc.solve(q0, targets, world=world, touch_bodies=feet)
+    dt = time.perf_counter() - t
+    with col.shrink_in_collision(q0[:1], world, feet):
+        feasible = col.query(goal, world).min_distance >= 0
+    print(f"IK with collisions, {B} x 8 seeds: {dt:.2f} s, success of the {feasible.sum()} feasible "
+          f"{r.success[feasible].mean():.3f}, overall {int(r.success.sum())}/{B}")
+    if a.save:
+        np.save(a.save, r.q)
+
+
+def generate(a, dev):
+    from hmg_warp.generate import GenerateCfg, Generator
+
+    gen = Generator(GenerateCfg(task=a.task, num_envs=2, episodes_per_env=1, device=str(dev)))
+    tot, ok, n = {}, 0, 0
+    for k in (0, 1):
+        b = gen.run_batch(np.random.default_rng(k))
+        ok, n = ok + int(b.success.sum()), n + len(b.success)
+        for key, v in b.timing.items():
+            tot[key] = tot.get(key, 0.0) + v
+    print(a.task, f"{ok}/{n}", {k: round(v, 1) for k, v in sorted(tot.items(), key=lambda kv: -kv[1])})
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=("arm", "ik", "generate"))
+    ap.add_argument("--batch", type=int, default=None)
+    ap.add_argument("--samples", type=int, default=32)
+    ap.add_argument("--task", default="drill_lift_obstacle")
+    ap.add_argument("--save", default=None)
+    ap.add_argument("--device", default="cpu")
+    a = ap.parse_args()
+    a.batch = a.batch or {"arm": 64, "ik": 128}.get(a.what, 0)
+    wp.config.log_level = wp.LOG_WARNING
+    {"arm": arm, "ik": ik, "generate": generate}[a.what](a, wp.get_device(a.device))
+
+
+if __name__ == "__main__":
+    main()
