@@ -2,7 +2,7 @@
 other, run again): the arm planner on bench/planning.py's table problems, bench/ik.py's
 collision problems, and one generator task. Used for this project's CPU figures.
 
-    python bench/cpu_ab.py arm [--batch 64] [--samples 32]      # min of 3 calls each
+    python bench/cpu_ab.py arm [--batch 64] [--samples 32] [--refine-samples K] [--straight-only]  # min of 3
     python bench/cpu_ab.py ik [--batch 128] [--save q.npy]       # compare --save files across checkouts
     python bench/cpu_ab.py generate [--task drill_lift_obstacle]  # 2 envs x 2 batches, floating
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 import warp as wp
@@ -35,8 +36,10 @@ def arm(a, dev):
     cand[:, la] = rng.uniform(lo[la], hi[la], (8 * B, la.size))
     pool = cand[col.query(cand.astype(np.float32), table).min_distance >= 0.0]
     qs, qg = pool[rng.integers(0, len(pool), B)], pool[rng.integers(0, len(pool), B)]
-    for sf in (True, False):
+    for sf in (True, False)[:1 if a.straight_only else 2]:
         cfg = PlanCfg(num_samples=a.samples, num_waypoints=32, substeps=1, straight_first=sf)
+        if a.refine_samples:
+            cfg = replace(cfg, refine_samples=a.refine_samples)
         plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col)  # warm-up
         ts = []
         for _ in range(3):
@@ -45,7 +48,8 @@ def arm(a, dev):
             ts.append(time.perf_counter() - t)
         print(f"straight_first={sf} batch {B} x {a.samples}: min {min(ts) * 1e3:.0f} ms "
               f"(of {[round(x * 1e3) for x in ts]}), success {r.success.mean():.3f}, "
-              f"mean clearance of solved {r.min_distance[r.success].mean():.4f} m")
+              f"mean clearance of solved {r.min_distance[r.success].mean():.4f} m, "
+              f"mean cost {r.cost[r.success].mean():.4f}, mean duration {r.duration_s[r.success].mean():.3f} s")
 
 
 def ik(a, dev):
@@ -107,6 +111,8 @@ def main():
     ap.add_argument("what", choices=("arm", "ik", "generate"))
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--samples", type=int, default=32)
+    ap.add_argument("--refine-samples", type=int, default=0, help="arm: PlanCfg.refine_samples (0: its default)")
+    ap.add_argument("--straight-only", action="store_true", help="arm: only the straight_first=True timing")
     ap.add_argument("--task", default="drill_lift_obstacle")
     ap.add_argument("--save", default=None)
     ap.add_argument("--device", default="cpu")

@@ -87,9 +87,13 @@ def main():
     line = PlanCfg(num_samples=1, num_waypoints=a.waypoints, substeps=1, refine_rounds=0)
     res, t = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col), dev)
     res0, t0 = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, line, collision=col), dev)
+    # straight_first samples only the rows whose straight line collides (reason 3)
+    sampled = int((res0.reason == 3).sum()) if a.straight_first else B
+    kr = cfg.refine_samples or max(1, a.samples // 4)
     rows["arm"] = {"planner_ms": 1e3 * t, "planner_success": float(res.success.mean()),
                    "straight_ms": 1e3 * t0, "straight_success": float(res0.success.mean()),
-                   "configs_checked": B * a.samples * a.waypoints * (cfg.refine_rounds + 1),
+                   "refine_samples": kr, "rows_sampled": sampled,
+                   "configs_checked": a.waypoints * (B * a.straight_first + sampled * (a.samples + cfg.refine_rounds * kr)),
                    "target_ms": 50.0, "target_success": 0.98}
     save_json(rows, a.out)  # written after each part: a call stopped by its timeout keeps what ran
 

@@ -12,7 +12,8 @@ perturbations that vanish at the ends, so start and goal are exact), check all B
 configurations in batched sphere-collision launches (robot self + world for arm motions;
 the whole-body spheres in the walking posture against the world for base paths), keep the
 best collision-free one and refine it by a few rounds of resampling around it with a
-shrinking spread (CEM style, the best is never lost). Nothing loops over problems in Python:
+shrinking spread (CEM style, a quarter as many candidates per round by default; the best is
+never lost). Nothing loops over problems in Python:
 the loops are over sampling rounds and memory-bounded chunks of samples. With
 ``straight_first`` (the default) the straight line is checked for every problem first and only
 the problems where it collides are sampled: a clear straight line is taken as it is, so most
@@ -44,7 +45,11 @@ _BIG = 1.0e9
 class PlanCfg:
     """Arm (joint-space) planning."""
 
-    num_samples: int = 256  # K candidates per problem and round
+    num_samples: int = 256  # K candidates per problem in the first round
+    # Per refinement round (None: num_samples // 4): the first round finds the path, the
+    # refinement around it only shortens it (CPU, 64 table problems x 256: 4.9 -> 2.8 s,
+    # success and clearance the same, cost +0.4%).
+    refine_samples: int | None = None
     num_waypoints: int = 32  # T waypoints per candidate
     substeps: int = 2  # checked points per waypoint interval: (T - 1) * substeps + 1
     num_modes: int = 4  # sine modes of the perturbation
@@ -87,6 +92,7 @@ class BasePlanCfg:
     """Base (SE(2) + height) path planning."""
 
     num_samples: int = 256
+    refine_samples: int | None = None  # per refinement round (None: num_samples // 4)
     num_waypoints: int = 48
     substeps: int = 1  # checked points per waypoint interval
     # If set, more substeps where needed: the batch's longest straight-line move (xy plus the
@@ -143,8 +149,16 @@ def _group_qadr(robot, free) -> np.ndarray:
     return qadr.astype(np.int32)
 
 
+def _chunks(n: int, most: int) -> tuple[int, int]:
+    """(chunks, width): n samples in the fewest chunks of at most ``most``, widths balanced
+    (256 in chunks of at most 79 is 4 x 64, not 4 x 79)."""
+    c = -(-n // max(1, most))
+    return c, -(-n // c)
+
+
 class _Sampler:
-    """The sampling loop shared by both planners: rounds x chunks of (B, Kc) candidates."""
+    """The sampling loop shared by both planners: rounds x chunks of (B, K) candidates. Round 0
+    draws num_samples per problem, the refinement rounds refine_samples."""
 
     def __init__(self, collision, B, nf, cfg, world, env_np, self_cap_m=None):
         self.col, self.B, self.nf, self.cfg, self.world = collision, B, nf, cfg, world
@@ -152,9 +166,14 @@ class _Sampler:
         if cfg.num_waypoints < 2 or cfg.substeps < 1:
             raise ValueError(f"num_waypoints={cfg.num_waypoints} (must be >= 2), substeps={cfg.substeps} (>= 1)")
         self.T = (cfg.num_waypoints - 1) * cfg.substeps + 1
-        if cfg.num_samples < 1:
-            raise ValueError(f"num_samples={cfg.num_samples}: must be >= 1")
-        self.Kc = int(max(1, min(cfg.num_samples, cfg.max_rows // (B * self.T))))
+        n_refine = max(1, cfg.num_samples // 4) if cfg.refine_samples is None else cfg.refine_samples
+        for name, v in (("num_samples", cfg.num_samples), ("refine_samples", n_refine)):
+            if v < 1:
+                raise ValueError(f"{name}={v}: must be >= 1")
+        most = cfg.max_rows // (B * self.T)
+        # (chunks, width) per round; every width is one row layout of the shared buffers.
+        self.plan = [_chunks(cfg.num_samples, most)] + [_chunks(n_refine, most)] * int(cfg.refine_rounds)
+        self.Kc = max(w for _, w in self.plan)
         # A lone straight line is checked exactly; sampling resolves self clearances up to the cap.
         self.cap_m = self_cap_m if cfg.num_samples > 1 or cfg.refine_rounds > 0 else None
         if self.cap_m is not None and not self.cap_m > max(cfg.margin_m, collision.cfg.activation_m):
@@ -166,60 +185,86 @@ class _Sampler:
         self.best_score = wp.full(B, _BIG, dtype=float, device=d)
         self.best_ok = wp.zeros(B, dtype=int, device=d)
         self.best_min = wp.full(B, -_BIG, dtype=float, device=d)
-        self.coeffs = wp.zeros((B, self.Kc, self.M, nf), dtype=float, device=d)
-        rows = B * self.Kc * self.T
-        self.rows = rows
-        self.violation = wp.zeros(rows, dtype=float, device=d)
-        self.env_rows = wp.array(np.repeat(env_np, self.Kc * self.T).astype(np.int32), dtype=int, device=d)
-        self.buf = collision.buffers(rows, grad=False)
-        self.fk = collision.kin.buffers(rows)
-        self.seg_ok = wp.zeros(rows, dtype=int, device=d)
-        self.traj_min = wp.zeros((B, self.Kc), dtype=float, device=d)
-        self.traj_score = wp.zeros((B, self.Kc), dtype=float, device=d)
-        self.traj_ok = wp.zeros((B, self.Kc), dtype=int, device=d)
+        self.rows = B * self.Kc * self.T  # the widest layout
+        self.violation = wp.zeros(self.rows, dtype=float, device=d)
+        self._buf = collision.buffers(self.rows, grad=False)
+        self._fk = collision.kin.buffers(self.rows)
+        self._seg_ok = wp.zeros(self.rows, dtype=int, device=d)
+        self._env_np = env_np
+        self._layouts = {}
         self.s_grid = wp.array(np.tile(np.linspace(0.0, 1.0, self.T, dtype=np.float32), (B, 1)), dtype=float,
                                device=d)
+
+    def layout(self, K: int) -> "_Layout":
+        """Rows (b, k, t) of K candidates per problem: the first B * K * T rows of the buffers."""
+        if K not in self._layouts:
+            d, n = self.d, self.B * K * self.T
+            self._layouts[K] = _Layout(
+                K=K, rows=n, per_problem=K * self.T,
+                env_rows=wp.array(np.repeat(self._env_np, K * self.T).astype(np.int32), dtype=int, device=d),
+                buf=self._buf.head(n), fk=self._fk.head(n), seg_ok=self._seg_ok[:n],
+                coeffs=wp.zeros((self.B, K, self.M, self.nf), dtype=float, device=d),
+                traj_min=wp.zeros((self.B, K), dtype=float, device=d),
+                traj_score=wp.zeros((self.B, K), dtype=float, device=d),
+                traj_ok=wp.zeros((self.B, K), dtype=int, device=d))
+        return self._layouts[K]
 
     def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision,
             subset=None, place=None):
         """make_rows(coeffs, s_of) fills qpos rows (and self.violation); returns the qpos array.
         ``subset``: only these spheres move (the rest was checked at the start); ``place(qpos,
-        centers)``: fills the sphere centres itself (then no FK, world distances only)."""
+        layout)``: fills the layout's sphere centres itself (then no FK, world distances only)."""
         cfg, d = self.cfg, self.d
         sig = wp.array(np.asarray(sigma, np.float32), dtype=float, device=d)
         lq = wp.array(np.asarray(length_qadr, np.int32), dtype=int, device=d)
         lw = wp.array(np.asarray(length_weight, np.float32), dtype=float, device=d)
         lev = wp.array(np.asarray(lever, np.float32), dtype=float, device=d)
         cap = self.cap_m
-        n_chunks = -(-cfg.num_samples // self.Kc)
-        # Every chunk fills the same rows with the same problems' fixed joints: after the first,
-        # only the bodies and spheres of the subset are recomputed.
-        refresh = False
-        for r in range(int(cfg.refine_rounds) + 1):
+        # Every chunk of a layout fills the same rows with the same problems' fixed joints:
+        # after its first, only the bodies and spheres of the subset are recomputed.
+        fresh = None
+        for r, (n_chunks, K) in enumerate(self.plan):
+            lay = self.layout(K)
             scale = float(cfg.refine_shrink) ** r
             for c in range(n_chunks):
-                wp.launch(_k.sample_coeffs, dim=(self.B, self.Kc, self.M, self.nf), device=d,
+                wp.launch(_k.sample_coeffs, dim=(self.B, K, self.M, self.nf), device=d,
                           inputs=[self.mean, sig, scale, int(cfg.seed) * 100_003 + r * 1009 + c],
-                          outputs=[self.coeffs])
-                qpos = make_rows(self.coeffs, self.s_grid)
+                          outputs=[lay.coeffs])
+                qpos = make_rows(lay.coeffs, self.s_grid)[:lay.rows]
                 if place is not None:
-                    place(qpos, self.buf.centers)
-                self.col.launch(qpos, self.world, self.env_rows, self.buf, fk=self.fk, self_collision=self_collision,
-                                subset=subset, self_cap_m=cap, moving_only=refresh, centers_done=place is not None)
-                refresh = subset is not None
-                wp.launch(_k.segment_clear, dim=self.rows, device=d,
-                          inputs=[self.buf.centers, self.col.radii, self.buf.sphere_min, self.env_rows,
+                    place(qpos, lay)
+                self.col.launch(qpos, self.world, lay.env_rows, lay.buf, fk=lay.fk, self_collision=self_collision,
+                                subset=subset, self_cap_m=cap, moving_only=subset is not None and fresh == K,
+                                centers_done=place is not None)
+                fresh = K
+                wp.launch(_k.segment_clear, dim=lay.rows, device=d,
+                          inputs=[lay.buf.centers, self.col.radii, lay.buf.sphere_min, lay.env_rows,
                                   length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m)],
-                          outputs=[self.seg_ok])
-                wp.launch(_k.score_paths, dim=(self.B, self.Kc), device=d,
-                          inputs=[self.buf.min_all, self.buf.cost, self.violation, length_rows(), lq, lw,
-                                  self.seg_ok, self.coeffs, self.T, float(cfg.margin_m), float(cfg.smooth_weight),
+                          outputs=[lay.seg_ok])
+                wp.launch(_k.score_paths, dim=(self.B, K), device=d,
+                          inputs=[lay.buf.min_all, lay.buf.cost, self.violation, length_rows(), lq, lw,
+                                  lay.seg_ok, lay.coeffs, self.T, float(cfg.margin_m), float(cfg.smooth_weight),
                                   float(cfg.collision_weight)],
-                          outputs=[self.traj_min, self.traj_score, self.traj_ok])
+                          outputs=[lay.traj_min, lay.traj_score, lay.traj_ok])
                 wp.launch(_k.select_best, dim=self.B, device=d,
-                          inputs=[self.traj_min, self.traj_score, self.traj_ok, self.coeffs],
+                          inputs=[lay.traj_min, lay.traj_score, lay.traj_ok, lay.coeffs],
                           outputs=[self.best_score, self.best_ok, self.best_min, self.mean])
         return self.mean.numpy(), self.best_ok.numpy().astype(bool), self.best_min.numpy(), self.best_score.numpy()
+
+
+@dataclass
+class _Layout:
+    K: int
+    rows: int
+    per_problem: int
+    env_rows: wp.array
+    buf: object
+    fk: object
+    seg_ok: wp.array
+    coeffs: wp.array
+    traj_min: wp.array
+    traj_score: wp.array
+    traj_ok: wp.array
 
 
 def _root_body(m) -> int:
@@ -448,7 +493,7 @@ def _base_adr(robot) -> np.ndarray:
     return np.array([m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
 
 
-def _rigid_placer(collision, q_start, env_np, smp):
+def _rigid_placer(collision, q_start, env_np):
     """The base planner's sphere placement: the posture moves rigidly with the root body, so
     each problem's sphere centres in the root frame are computed once (from its start rows
     ``q_start`` (B, nq)) and every candidate row needs the root's FK alone."""
@@ -463,12 +508,11 @@ def _rigid_placer(collision, q_start, env_np, smp):
               outputs=[local])
     roots = wp.array(np.array([root], np.int32), dtype=int, device=d)
     from_root = wp.zeros(1, dtype=int, device=d)
-    per = smp.Kc * smp.T  # rows of one problem
-
-    def place(qpos, centers):
-        kin.launch_fk(qpos, smp.fk, bodies=roots, start=from_root, sites=False)
+    def place(qpos, lay):
+        kin.launch_fk(qpos, lay.fk, bodies=roots, start=from_root, sites=False)
         wp.launch(_k.rigid_spheres, dim=(qpos.shape[0], S), device=d,
-                  inputs=[smp.fk.body_pos, smp.fk.body_quat, root, local, per], outputs=[centers])
+                  inputs=[lay.fk.body_pos, lay.fk.body_quat, root, local, lay.per_problem],
+                  outputs=[lay.buf.centers])
 
     return place
 
@@ -579,7 +623,7 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
         return _clearance(collision, endpoint_rows(pose), world, env_np, self_collision=False)
 
     start_clear, goal_clear = endpoint(0.0), endpoint(1.0)
-    place = _rigid_placer(collision, endpoint_rows(0.0), env_np, smp)
+    place = _rigid_placer(collision, endpoint_rows(0.0), env_np)
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
     mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),

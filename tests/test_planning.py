@@ -244,6 +244,39 @@ def test_arm_motion_avoids_the_table_and_respects_limits(g1_floating, col):
     assert (traj[:, la] >= lo[la] - 1e-6).all() and (traj[:, la] <= hi[la] + 1e-6).all()
 
 
+def test_chunks_and_refine_layouts_reuse_only_what_still_holds(g1_floating, col, monkeypatch):
+    """Round 0 in two chunks of 24, refinement in one of 20 (another row layout of the same
+    buffers): every launch that recomputes only the moving part equals a fresh one."""
+    from hmg_warp.collision import _Buffers
+    from hmg_warp.planning import _chunks
+
+    assert _chunks(256, 79) == (4, 64) and _chunks(48, 24) == (2, 24) and _chunks(20, 24) == (1, 20)
+    table, qs, qg = _arm_problem(g1_floating, col)
+    ra = g1_floating.group_qpos["right_arm"]
+    qs, qg = np.r_[qs, qs], np.r_[qg, qg]
+    qs[1, ra[0]] = qg[1, ra[0]] = qs[0, ra[0]] + 0.3  # the problems differ in a fixed joint
+    orig, checked, widths = col.launch, [], []
+
+    def launch(qpos, world, row_env, buf, fk=None, moving_only=False, **kw):
+        out = orig(qpos, world, row_env, buf, fk=fk, moving_only=moving_only, **kw)
+        widths.append(qpos.shape[0])
+        if moving_only:
+            ref = _Buffers(qpos.shape[0], col.S, col.num_groups, col.model.nv, CPU, False)
+            orig(qpos, world, row_env, ref, **kw)
+            for name in ("min_all", "sphere_min", "centers"):
+                np.testing.assert_allclose(getattr(buf, name).numpy(), getattr(ref, name).numpy(), atol=1e-6)
+            checked.append(qpos.shape[0])
+        return out
+
+    monkeypatch.setattr(col, "launch", launch)
+    cfg = PlanCfg(num_samples=48, refine_samples=20, refine_rounds=2, straight_first=False)
+    T = (cfg.num_waypoints - 1) * cfg.substeps + 1
+    res = plan_joint_motion(qs, qg, "left_arm", table, replace(cfg, max_rows=2 * 24 * T), collision=col)
+    assert 2 * 24 * T in widths and 2 * 20 * T in widths
+    assert checked.count(2 * 24 * T) == 1 and checked.count(2 * 20 * T) == 1  # each layout's second launch
+    assert res.success[0] and res.min_distance[0] >= 0.0  # a hard problem: few candidates clear it
+
+
 def test_arm_start_in_collision_fails_with_that_reason(g1_floating, col):
     table, qs, qg = _arm_problem(g1_floating, col)
     inside = _boxes([[0.42, 0.22, 0.85]], [[0.05, 0.05, 0.05]])  # around the start hand
