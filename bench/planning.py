@@ -59,7 +59,7 @@ def main():
     a = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     from hmg_warp.collision import SphereCollision, World
-    from hmg_warp.planning import BasePlanCfg, PlanCfg, plan_base_path, plan_joint_motion
+    from hmg_warp.planning import BasePlanCfg, PlanCfg, plan_base_path, plan_joint_motion, refine_samples
     from hmg_warp.robot import G1
     from hmg_warp.spheres import robot_spheres
 
@@ -89,7 +89,7 @@ def main():
     res0, t0 = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, line, collision=col), dev)
     # straight_first samples only the rows whose straight line collides (reason 3)
     sampled = int((res0.reason == 3).sum()) if a.straight_first else B
-    kr = cfg.refine_samples or max(1, a.samples // 4)
+    kr = refine_samples(cfg)
     rows["arm"] = {"planner_ms": 1e3 * t, "planner_success": float(res.success.mean()),
                    "straight_ms": 1e3 * t0, "straight_success": float(res0.success.mean()),
                    "refine_samples": kr, "rows_sampled": sampled,

@@ -12,7 +12,7 @@ perturbations that vanish at the ends, so start and goal are exact), check all B
 configurations in batched sphere-collision launches (robot self + world for arm motions;
 the whole-body spheres in the walking posture against the world for base paths), keep the
 best collision-free one and refine it by a few rounds of resampling around it with a
-shrinking spread (CEM style, a quarter as many candidates per round by default; the best is
+shrinking spread (CEM style, ``refine_fraction`` as many candidates per round; the best is
 never lost). Nothing loops over problems in Python:
 the loops are over sampling rounds and memory-bounded chunks of samples. With
 ``straight_first`` (the default) the straight line is checked for every problem first and only
@@ -46,10 +46,10 @@ class PlanCfg:
     """Arm (joint-space) planning."""
 
     num_samples: int = 256  # K candidates per problem in the first round
-    # Per refinement round (None: num_samples // 4): the first round finds the path, the
-    # refinement around it only shortens it (CPU, 64 table problems x 256: 4.9 -> 2.8 s,
-    # success and clearance the same, cost +0.4%).
-    refine_samples: int | None = None
+    # Candidates per refinement round, as a fraction of num_samples: the first round finds the
+    # path, the rounds around it only shorten it (CPU, 64 table problems x 256: 1.0 -> 0.25 is
+    # 4.9 -> 2.8 s, success and clearance the same, path cost +0.4%).
+    refine_fraction: float = 0.25
     num_waypoints: int = 32  # T waypoints per candidate
     substeps: int = 2  # checked points per waypoint interval: (T - 1) * substeps + 1
     num_modes: int = 4  # sine modes of the perturbation
@@ -92,7 +92,9 @@ class BasePlanCfg:
     """Base (SE(2) + height) path planning."""
 
     num_samples: int = 256
-    refine_samples: int | None = None  # per refinement round (None: num_samples // 4)
+    # Candidates per refinement round / num_samples: 1, since base rows still without a path
+    # keep searching there (CPU, 64 room problems x 64: 0.25 solved 54/64 in 4.9 s, 1.0 57/64 in 12 s).
+    refine_fraction: float = 1.0
     num_waypoints: int = 48
     substeps: int = 1  # checked points per waypoint interval
     # If set, more substeps where needed: the batch's longest straight-line move (xy plus the
@@ -149,6 +151,11 @@ def _group_qadr(robot, free) -> np.ndarray:
     return qadr.astype(np.int32)
 
 
+def refine_samples(cfg) -> int:
+    """Candidates per problem in each refinement round of ``cfg`` (PlanCfg or BasePlanCfg)."""
+    return max(1, int(round(cfg.num_samples * cfg.refine_fraction)))
+
+
 def _chunks(n: int, most: int) -> tuple[int, int]:
     """(chunks, width): n samples in the fewest chunks of at most ``most``, widths balanced
     (256 in chunks of at most 79 is 4 x 64, not 4 x 79)."""
@@ -158,7 +165,7 @@ def _chunks(n: int, most: int) -> tuple[int, int]:
 
 class _Sampler:
     """The sampling loop shared by both planners: rounds x chunks of (B, K) candidates. Round 0
-    draws num_samples per problem, the refinement rounds refine_samples."""
+    draws num_samples per problem, each refinement round refine_samples(cfg)."""
 
     def __init__(self, collision, B, nf, cfg, world, env_np, self_cap_m=None):
         self.col, self.B, self.nf, self.cfg, self.world = collision, B, nf, cfg, world
@@ -166,10 +173,10 @@ class _Sampler:
         if cfg.num_waypoints < 2 or cfg.substeps < 1:
             raise ValueError(f"num_waypoints={cfg.num_waypoints} (must be >= 2), substeps={cfg.substeps} (>= 1)")
         self.T = (cfg.num_waypoints - 1) * cfg.substeps + 1
-        n_refine = max(1, cfg.num_samples // 4) if cfg.refine_samples is None else cfg.refine_samples
-        for name, v in (("num_samples", cfg.num_samples), ("refine_samples", n_refine)):
-            if v < 1:
-                raise ValueError(f"{name}={v}: must be >= 1")
+        if cfg.num_samples < 1 or not 0.0 < cfg.refine_fraction <= 1.0:
+            raise ValueError(f"num_samples={cfg.num_samples} (must be >= 1), refine_fraction={cfg.refine_fraction} "
+                             "(must lie in (0, 1])")
+        n_refine = refine_samples(cfg)
         most = cfg.max_rows // (B * self.T)
         # (chunks, width) per round; every width is one row layout of the shared buffers.
         self.plan = [_chunks(cfg.num_samples, most)] + [_chunks(n_refine, most)] * int(cfg.refine_rounds)

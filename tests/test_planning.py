@@ -269,7 +269,7 @@ def test_chunks_and_refine_layouts_reuse_only_what_still_holds(g1_floating, col,
         return out
 
     monkeypatch.setattr(col, "launch", launch)
-    cfg = PlanCfg(num_samples=48, refine_samples=20, refine_rounds=2, straight_first=False)
+    cfg = PlanCfg(num_samples=48, refine_fraction=20 / 48, refine_rounds=2, straight_first=False)
     T = (cfg.num_waypoints - 1) * cfg.substeps + 1
     res = plan_joint_motion(qs, qg, "left_arm", table, replace(cfg, max_rows=2 * 24 * T), collision=col)
     assert 2 * 24 * T in widths and 2 * 20 * T in widths
