@@ -46,6 +46,8 @@ def timed(fn, device):
 
 
 def main():
+    from hmg_warp.planning import BasePlanCfg, PlanCfg, plan_base_path, plan_joint_motion, refine_samples
+
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--samples", type=int, default=256)
@@ -55,11 +57,12 @@ def main():
                     help="sample only where the straight line collides (--no-straight-first: every problem)")
     ap.add_argument("--base-step-m", type=float, default=0.05,
                     help="also plan the base problems checked this finely (0 = skip that row)")
+    ap.add_argument("--base-refine-fraction", type=float, default=BasePlanCfg.refine_fraction)
+    ap.add_argument("--base-retry-samples", type=int, default=BasePlanCfg.retry_samples)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     from hmg_warp.collision import SphereCollision, World
-    from hmg_warp.planning import BasePlanCfg, PlanCfg, plan_base_path, plan_joint_motion, refine_samples
     from hmg_warp.robot import G1
     from hmg_warp.spheres import robot_spheres
 
@@ -109,11 +112,13 @@ def main():
     pool = st[ok]
     bs = pool[rng.integers(0, len(pool), B)]
     bg = pool[rng.integers(0, len(pool), B)]
-    bcfg = BasePlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, straight_first=a.straight_first)
+    bcfg = BasePlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, straight_first=a.straight_first,
+                       refine_fraction=a.base_refine_fraction, retry_samples=a.base_retry_samples)
     bline = BasePlanCfg(num_samples=1, num_waypoints=a.waypoints, refine_rounds=0)
     r, tb = timed(lambda: plan_base_path(bs, bg, room, bcfg, collision=col, posture=post), dev)
     r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)
-    rows["base"] = {"planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
+    rows["base"] = {"refine_fraction": bcfg.refine_fraction, "retry_samples": bcfg.retry_samples,
+                    "planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
                     "straight_ms": 1e3 * tb0, "straight_success": float(r0.success.mean()), "target_ms": 20.0}
     save_json(rows, a.out)
     # The same problems checked every --base-step-m or closer (BasePlanCfg.max_step_m, as the

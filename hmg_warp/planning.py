@@ -92,8 +92,10 @@ class BasePlanCfg:
     """Base (SE(2) + height) path planning."""
 
     num_samples: int = 256
-    # Candidates per refinement round / num_samples: 1, since base rows still without a path
-    # keep searching there (CPU, 64 room problems x 64: 0.25 solved 54/64 in 4.9 s, 1.0 57/64 in 12 s).
+    # Candidates per refinement round / num_samples (as PlanCfg). 1 for the base: its rows still
+    # without a path go on searching in those rounds (CPU, 64 room problems x 64 samples: 57/64
+    # in 12.0 s at 1, 54/64 in 4.9 s at 0.25; with 256 retry samples, as the generator plans,
+    # 63/64 in 20.4 s at 1, 61/64 in 17.0 s at 0.25).
     refine_fraction: float = 1.0
     num_waypoints: int = 48
     substeps: int = 1  # checked points per waypoint interval
@@ -103,7 +105,7 @@ class BasePlanCfg:
     # though it is clear.
     max_step_m: float | None = None
     # With straight_first: rows that num_samples left without a path are sampled once more with
-    # this many (more than num_samples; 0 = off), so only the hard rows pay for them.
+    # this many, refinement rounds at the full count (0 = off), so only the hard rows pay.
     retry_samples: int = 0
     num_modes: int = 4
     noise_m: float = 1.0  # lateral spread of the first round (x and y modes)
@@ -585,10 +587,10 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
                                               posture=post[i], env=e)
         res = _straight_first(plan, cfg, env, B, collision)
         again = np.nonzero(res.reason == 3)[0]  # sampled, still without a path
-        if cfg.retry_samples > cfg.num_samples and again.size:
+        if cfg.retry_samples > 0 and again.size:
             env_np = _env(env, B, collision)
-            _merge(res, plan(replace(cfg, num_samples=cfg.retry_samples, straight_first=False), again,
-                             env_np[again]), again)
+            retry = replace(cfg, num_samples=cfg.retry_samples, refine_fraction=1.0, straight_first=False)
+            _merge(res, plan(retry, again, env_np[again]), again)
         return res
     env_np = _env(env, B, collision)
     legged = robot.embodiment == "legged"
