@@ -2,7 +2,7 @@
 other, run again): the arm planner on bench/planning.py's table problems, bench/ik.py's
 collision problems, and one generator task. Used for this project's CPU figures.
 
-    python bench/cpu_ab.py arm [--batch 64] [--samples 32] [--refine-fraction F] [--straight-only]  # min of 3
+    python bench/cpu_ab.py arm [--batch 64] [--samples 32] [--refine-fraction F] [--retry-samples N] [--straight-only]  # min of 3
     python bench/cpu_ab.py ik [--batch 128] [--save q.npy]       # compare --save files across checkouts
     python bench/cpu_ab.py generate [--task drill_lift_obstacle]  # 2 envs x 2 batches, floating
 """
@@ -40,6 +40,7 @@ def arm(a, dev):
         cfg = PlanCfg(num_samples=a.samples, num_waypoints=32, substeps=1, straight_first=sf)
         if a.refine_fraction:
             cfg = replace(cfg, refine_fraction=a.refine_fraction)
+        cfg = replace(cfg, retry_samples=a.retry_samples)
         plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col)  # warm-up
         ts = []
         for _ in range(3):
@@ -112,6 +113,7 @@ def main():
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--samples", type=int, default=32)
     ap.add_argument("--refine-fraction", type=float, default=0, help="arm: PlanCfg.refine_fraction (0: its default)")
+    ap.add_argument("--retry-samples", type=int, default=0, help="arm: PlanCfg.retry_samples")
     ap.add_argument("--straight-only", action="store_true", help="arm: only the straight_first=True timing")
     ap.add_argument("--task", default="drill_lift_obstacle")
     ap.add_argument("--save", default=None)

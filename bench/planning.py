@@ -1,13 +1,14 @@
 """Benchmark: batched arm and base planning (issue 6), with the straight-line baseline in the same run.
 
     python bench/planning.py [--batch 4096] [--samples 256] [--waypoints 32] [--no-straight-first]
-                             [--base-step-m 0.05] [--out results.json]
+                             [--arm-retry-samples 256] [--base-step-m 0.05] [--out results.json]
 
 Arm: left-arm motions of the floating G1 between random in-limit configurations whose ends are
 collision-free, in front of a table with 19 boxes on it (20 objects). Base: random start/goal
 poses in a 6 m x 6 m room with 10 box obstacles, whole-body spheres in the standing posture.
 Rows: wall time per call (after a warm-up call of the same shape, host work included) and
-success rates of the planner and of the straight line (the DexMimicGen+ behaviour).
+success rates of the planner and of the straight line (the DexMimicGen+ behaviour); arm_retry:
+the planner again with the rows it left without a path sampled once more.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ def main():
                     help="sample only where the straight line collides (--no-straight-first: every problem)")
     ap.add_argument("--base-step-m", type=float, default=0.05,
                     help="also plan the base problems checked this finely (0 = skip that row)")
+    ap.add_argument("--arm-retry-samples", type=int, default=256,
+                    help="also plan the arm with PlanCfg.retry_samples (0 = skip that row)")
     ap.add_argument("--base-refine-fraction", type=float, default=BasePlanCfg.refine_fraction)
     ap.add_argument("--base-retry-samples", type=int, default=BasePlanCfg.retry_samples)
     ap.add_argument("--out", default=None)
@@ -99,6 +102,13 @@ def main():
                    "configs_checked": a.waypoints * (B * a.straight_first + sampled * (a.samples + cfg.refine_rounds * kr)),
                    "target_ms": 50.0, "target_success": 0.98}
     save_json(rows, a.out)  # written after each part: a call stopped by its timeout keeps what ran
+    if a.arm_retry_samples > 0 and a.straight_first:  # the rows left without a path sampled again
+        rcfg = replace(cfg, retry_samples=a.arm_retry_samples)
+        rr, tr = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, rcfg, collision=col), dev)
+        rows["arm_retry"] = {"retry_samples": a.arm_retry_samples, "rows_retried": int((res.reason == 3).sum()),
+                             "planner_ms": 1e3 * tr, "planner_success": float(rr.success.mean()),
+                             "target_ms": 50.0, "target_success": 0.98}
+        save_json(rows, a.out)
 
     # -- base --------------------------------------------------------------------------------
     room = World.make(1, boxes=room_scene(rng), device=dev)

@@ -68,6 +68,9 @@ class PlanCfg:
     vel_limit: float = 1.0  # rad/s, every free joint
     acc_limit: float = 4.0  # rad/s^2
     straight_first: bool = True  # sample only where the straight line collides
+    # With straight_first: rows that num_samples left without a path are sampled once more with
+    # this many, refinement rounds at the full count (0 = off), so only the hard rows pay.
+    retry_samples: int = 0
     seed: int = 0
 
 
@@ -95,7 +98,7 @@ class BasePlanCfg:
     # Candidates per refinement round / num_samples (as PlanCfg). 1 for the base: its rows still
     # without a path go on searching in those rounds (CPU, 64 room problems x 64 samples: 57/64
     # in 12.0 s at 1, 54/64 in 4.9 s at 0.25; with 256 retry samples, as the generator plans,
-    # 63/64 in 20.4 s at 1, 61/64 in 17.0 s at 0.25).
+    # 63/64 in 18.4 s at 1, 62/64 in 16.9 s at 0.25).
     refine_fraction: float = 1.0
     num_waypoints: int = 48
     substeps: int = 1  # checked points per waypoint interval
@@ -337,15 +340,22 @@ def _clearance(collision, q, world, env, self_collision=None, T=1, subset=None) 
 
 def _straight_first(plan, cfg, env, B, collision):
     """``plan(cfg, rows, env)`` on the straight line (one candidate, one round) for all B
-    problems, then with ``cfg`` (K samples) on the rows whose straight line collides (reason 3);
-    their results are written back into the first result. Arrays with a time axis of another
-    length (the arm trajectory) are padded with their last row."""
+    problems, then with ``cfg`` (K samples) on the rows whose straight line collides (reason 3),
+    then (``cfg.retry_samples``) once more on the rows still without a path, with that many
+    samples, other random draws and refinement at the full count; results are written back into
+    the first result. Arrays with a time axis of another length (the arm trajectory) are padded
+    with their last row."""
     env_np = _env(env, B, collision)
     first = plan(replace(cfg, num_samples=1, refine_rounds=0, straight_first=False), np.arange(B), env_np)
     redo = np.nonzero(first.reason == 3)[0]
     if redo.size == 0 or cfg.num_samples <= 1 and cfg.refine_rounds == 0:
         return first
     _merge(first, plan(replace(cfg, straight_first=False), redo, env_np[redo]), redo)
+    again = np.nonzero(first.reason == 3)[0]  # sampled, still without a path
+    if cfg.retry_samples > 0 and again.size:
+        retry = replace(cfg, num_samples=cfg.retry_samples, refine_fraction=1.0, straight_first=False,
+                        seed=cfg.seed + 1)
+        _merge(first, plan(retry, again, env_np[again]), again)
     return first
 
 
@@ -585,13 +595,7 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
         st_np, gl_np = st.numpy(), gl.numpy()
         plan = lambda c, i, e: plan_base_path(st_np[i], gl_np[i], world, c, collision=collision,  # noqa: E731
                                               posture=post[i], env=e)
-        res = _straight_first(plan, cfg, env, B, collision)
-        again = np.nonzero(res.reason == 3)[0]  # sampled, still without a path
-        if cfg.retry_samples > 0 and again.size:
-            env_np = _env(env, B, collision)
-            retry = replace(cfg, num_samples=cfg.retry_samples, refine_fraction=1.0, straight_first=False)
-            _merge(res, plan(retry, again, env_np[again]), again)
-        return res
+        return _straight_first(plan, cfg, env, B, collision)
     env_np = _env(env, B, collision)
     legged = robot.embodiment == "legged"
     m = robot.model

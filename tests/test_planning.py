@@ -127,6 +127,21 @@ def test_retry_samples_replan_only_the_rows_left_without_a_path(g1_floating, col
         assert _dense_base_clearance(col, g1_floating, res.waypoints[b], wall) > 0.0
 
 
+def test_arm_retry_samples_replan_only_the_rows_left_without_a_path(g1_floating, col):
+    """Three copies of the hard table problem: 16 samples leave some without a path; retry
+    samples those rows again (other draws), the solved rows stay as they were."""
+    table, qs, qg = _arm_problem(g1_floating, col)
+    qs, qg = np.repeat(qs, 3, 0), np.repeat(qg, 3, 0)
+    cfg = PlanCfg(num_samples=16, refine_rounds=1)
+    few = plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col)
+    res = plan_joint_motion(qs, qg, "left_arm", table, replace(cfg, retry_samples=128), collision=col)
+    assert (few.reason == 3).any() and res.success.sum() > few.success.sum()
+    np.testing.assert_array_equal(res.waypoints[few.success], few.waypoints[few.success])
+    for b in np.nonzero(res.success)[0]:
+        dense = col.query_trajectory(res.traj[b:b + 1, :int(res.length[b])].astype(np.float32), table, substeps=4)
+        assert float(dense.traj_min_distance[0]) >= 0.0
+
+
 def test_max_step_m_certifies_a_long_walk_along_a_wall(g1_floating, col):
     """A 4 m straight walk 5 cm from a wall, 8 waypoints: checked every 57 cm, the chord bound
     between checked points cannot certify it (reason 3); with max_step_m = 2 cm the planner
