@@ -17,7 +17,8 @@ never lost). Nothing loops over problems in Python:
 the loops are over sampling rounds and memory-bounded chunks of samples. With
 ``straight_first`` (the default) the straight line is checked for every problem first and only
 the problems where it collides are sampled: a clear straight line is taken as it is, so most
-easy motions cost one candidate instead of K x rounds.
+easy motions cost one candidate instead of K x rounds; ``retry_samples`` then samples the rows
+still without a path once more, so only the hardest rows pay for more candidates.
 
 Failure is reported, not hidden: ``reason`` is 0 (solved), 1 (start in collision),
 2 (goal in collision) or 3 (no collision-free candidate found).
