@@ -37,10 +37,10 @@ def arm(a, dev):
     pool = cand[col.query(cand.astype(np.float32), table).min_distance >= 0.0]
     qs, qg = pool[rng.integers(0, len(pool), B)], pool[rng.integers(0, len(pool), B)]
     for sf in (True, False)[:1 if a.straight_only else 2]:
-        cfg = PlanCfg(num_samples=a.samples, num_waypoints=32, substeps=1, straight_first=sf)
+        cfg = PlanCfg(num_samples=a.samples, num_waypoints=32, substeps=1, straight_first=sf,
+                      retry_samples=a.retry_samples)
         if a.refine_fraction:
             cfg = replace(cfg, refine_fraction=a.refine_fraction)
-        cfg = replace(cfg, retry_samples=a.retry_samples)
         plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col)  # warm-up
         ts = []
         for _ in range(3):
@@ -54,9 +54,9 @@ def arm(a, dev):
 
 
 def ik(a, dev):
-    from ik import random_upper_body, targets_from
+    from ik import FEET, collision_problems, problems
 
-    from hmg_warp.collision import SphereCollision, World
+    from hmg_warp.collision import SphereCollision
     from hmg_warp.ik import IKCfg, WholeBodyIK
     from hmg_warp.robot import G1
     from hmg_warp.spheres import robot_spheres
@@ -64,29 +64,15 @@ def ik(a, dev):
     robot, B = G1("legged"), a.batch
     ik0 = WholeBodyIK(robot, IKCfg(num_seeds=8), device=dev)
     rng = np.random.default_rng(0)
-    q0, qr, up = random_upper_body(robot, B, rng)
-    lo, hi = robot.joint_limits()
-    x = ik0.variables_of(qr)
-    loco = np.nonzero(ik0.var_group == "locomotion")[0]
-    x[:, loco] = np.c_[rng.uniform(-0.3, 0.3, B), rng.uniform(-0.3, 0.3, B), rng.uniform(0.6, 0.78, B),
-                       rng.uniform(-1, 1, B)]
+    q0, _, up, x = problems(robot, ik0, B, rng)
     col = SphereCollision(robot, robot_spheres(robot, device=dev), device=dev)
     ikc = WholeBodyIK(robot, IKCfg(num_seeds=8), device=dev, collision=col)
-    objs = rng.uniform([0.5, -0.8, 0.0], [1.2, 0.8, 1.0], (10, 3))
-    world = World.make(1, boxes=(objs, np.tile([1.0, 0, 0, 0], (10, 1)), np.full((10, 3), 0.08)),
-                       planes=World.floor(), device=dev)
-    qc = q0.copy()
-    qc[:, up] = np.clip(q0[:, up] + rng.uniform(-0.6, 0.6, (B, len(up))), lo[up], hi[up])
-    xc = ik0.variables_of(qc)
-    xc[:, loco] = x[:, loco]
-    goal = ik0.to_qpos(xc, q0)
-    targets = targets_from(robot, goal)
-    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
-    ikc.solve(q0[:4], {k: v[:4] for k, v in targets.items()}, world=world, touch_bodies=feet)  # compile
+    world, goal, targets = collision_problems(robot, ik0, q0, up, x, rng, dev)
+    ikc.solve(q0[:4], {k: v[:4] for k, v in targets.items()}, world=world, touch_bodies=FEET)  # compile
     t = time.perf_counter()
-    r = ikc.solve(q0, targets, world=world, touch_bodies=feet)
+    r = ikc.solve(q0, targets, world=world, touch_bodies=FEET)
     dt = time.perf_counter() - t
-    with col.shrink_in_collision(q0[:1], world, feet):
+    with col.shrink_in_collision(q0[:1], world, FEET):
         feasible = col.query(goal, world).min_distance >= 0
     print(f"IK with collisions, {B} x 8 seeds: {dt:.2f} s, success of the {feasible.sum()} feasible "
           f"{r.success[feasible].mean():.3f}, overall {int(r.success.sum())}/{B}")

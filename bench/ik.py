@@ -140,6 +140,40 @@ def newton_ik(robot, q0, targets, free_joint_names, seeds, iterations, device):
     return qout.numpy()[:, to_newton].astype(np.float64), dt
 
 
+FEET = ["left_ankle_roll_link", "right_ankle_roll_link"]  # stand on the floor: may touch it
+
+
+def problems(robot, ik, B, rng):
+    """B whole-body problems: q0 (random upper bodies at the stand pose), qr (other random upper
+    bodies), the upper-body qpos indices, and goal variables x (qr's upper body, a random base)."""
+    q0, qr, up = random_upper_body(robot, B, rng)
+    x = ik.variables_of(qr)
+    loco = np.nonzero(ik.var_group == "locomotion")[0]
+    x[:, loco] = np.c_[rng.uniform(-0.3, 0.3, B), rng.uniform(-0.3, 0.3, B), rng.uniform(0.6, 0.78, B),
+                       rng.uniform(-1, 1, B)]
+    return q0, qr, up, x
+
+
+def collision_problems(robot, ik, q0, up, x, rng, device):
+    """The collision set: 10 boxes of 16 cm in front of the robot and the floor; goals near the
+    stand pose (random upper bodies mostly collide with themselves) with x's base. Returns
+    (world, goal qpos, targets)."""
+    from hmg_warp.collision import World
+
+    B = q0.shape[0]
+    lo, hi = robot.joint_limits()
+    objs = rng.uniform([0.5, -0.8, 0.0], [1.2, 0.8, 1.0], (10, 3))
+    world = World.make(1, boxes=(objs, np.tile([1.0, 0, 0, 0], (10, 1)), np.full((10, 3), 0.08)),
+                       planes=World.floor(), device=device)
+    qc = q0.copy()
+    qc[:, up] = np.clip(q0[:, up] + rng.uniform(-0.6, 0.6, (B, len(up))), lo[up], hi[up])
+    xc = ik.variables_of(qc)
+    loco = np.nonzero(ik.var_group == "locomotion")[0]
+    xc[:, loco] = x[:, loco]
+    goal = ik.to_qpos(xc, q0)
+    return world, goal, targets_from(robot, goal)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=4096)
@@ -150,7 +184,7 @@ def main():
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
 
-    from hmg_warp.collision import SphereCollision, World
+    from hmg_warp.collision import SphereCollision
     from hmg_warp.ik import IKCfg, WholeBodyIK
     from hmg_warp.robot import G1
     from hmg_warp.spheres import robot_spheres
@@ -162,12 +196,7 @@ def main():
     B = args.batch
     ik = WholeBodyIK(robot, IKCfg(num_seeds=args.seeds), device=device)
     rng = np.random.default_rng(0)
-    q0, qr, up = random_upper_body(robot, B, rng)
-    lo, hi = robot.joint_limits()
-    x = ik.variables_of(qr)
-    loco = np.nonzero(ik.var_group == "locomotion")[0]
-    x[:, loco] = np.c_[rng.uniform(-0.3, 0.3, B), rng.uniform(-0.3, 0.3, B), rng.uniform(0.6, 0.78, B),
-                       rng.uniform(-1, 1, B)]
+    q0, qr, up, x = problems(robot, ik, B, rng)
     goal_all = ik.to_qpos(x, q0)
     goal_upper = qr  # reachable by waist + arms alone (for the baselines that move only those)
     t_all, t_up = targets_from(robot, goal_all), targets_from(robot, goal_upper)
@@ -195,22 +224,11 @@ def main():
     rs = robot_spheres(robot, device=device)
     col = SphereCollision(robot, rs, device=device)
     ikc = WholeBodyIK(robot, IKCfg(num_seeds=args.seeds), device=device, collision=col)
-    objs = rng.uniform([0.5, -0.8, 0.0], [1.2, 0.8, 1.0], (10, 3))
-    world = World.make(1, boxes=(objs, np.tile([1.0, 0, 0, 0], (10, 1)), np.full((10, 3), 0.08)),
-                       planes=World.floor(), device=device)
-    # Goals near the stand pose (random upper bodies mostly collide with themselves), judged
-    # only where the goal configuration is itself collision-free (a free solution exists).
-    qc = q0.copy()
-    qc[:, up] = np.clip(q0[:, up] + rng.uniform(-0.6, 0.6, (B, len(up))), lo[up], hi[up])
-    xc = ik.variables_of(qc)
-    xc[:, loco] = x[:, loco]
-    goal_col = ik.to_qpos(xc, q0)
-    t_col = targets_from(robot, goal_col)
-    # The feet stand on the floor: they may touch it (shrink-in-collision of their spheres).
-    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
-    r_col, t = timed(lambda: ikc.solve(q0, t_col, world=world, touch_bodies=feet))
+    # Judged only where the goal configuration is itself collision-free (a free solution exists).
+    world, goal_col, t_col = collision_problems(robot, ik, q0, up, x, rng, device)
+    r_col, t = timed(lambda: ikc.solve(q0, t_col, world=world, touch_bodies=FEET))
     res["collision_ms"] = t * 1e3
-    with col.shrink_in_collision(q0[:1], world, feet):
+    with col.shrink_in_collision(q0[:1], world, FEET):
         feasible = col.query(goal_col, world).min_distance >= 0
     res["collision_feasible_problems"] = int(feasible.sum())
     res["collision_success"] = float(r_col.success[feasible].mean()) if feasible.any() else float("nan")

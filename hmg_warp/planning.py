@@ -169,6 +169,22 @@ def _chunks(n: int, most: int) -> tuple[int, int]:
     return c, -(-n // c)
 
 
+@dataclass
+class _Layout:
+    """Rows (b, k, t) of K candidates per problem: views of the first B * K * T rows of the
+    sampler's buffers, with the per-candidate arrays of that width."""
+
+    rows: int
+    env_rows: wp.array
+    buf: object
+    fk: object
+    seg_ok: wp.array
+    coeffs: wp.array
+    traj_min: wp.array
+    traj_score: wp.array
+    traj_ok: wp.array
+
+
 class _Sampler:
     """The sampling loop shared by both planners: rounds x chunks of (B, K) candidates. Round 0
     draws num_samples per problem, each refinement round refine_samples(cfg)."""
@@ -182,11 +198,9 @@ class _Sampler:
         if cfg.num_samples < 1 or not 0.0 < cfg.refine_fraction <= 1.0:
             raise ValueError(f"num_samples={cfg.num_samples} (must be >= 1), refine_fraction={cfg.refine_fraction} "
                              "(must lie in (0, 1])")
-        n_refine = refine_samples(cfg)
         most = cfg.max_rows // (B * self.T)
         # (chunks, width) per round; every width is one row layout of the shared buffers.
-        self.plan = [_chunks(cfg.num_samples, most)] + [_chunks(n_refine, most)] * int(cfg.refine_rounds)
-        self.Kc = max(w for _, w in self.plan)
+        self.plan = [_chunks(cfg.num_samples, most)] + [_chunks(refine_samples(cfg), most)] * int(cfg.refine_rounds)
         # A lone straight line is checked exactly; sampling resolves self clearances up to the cap.
         self.cap_m = self_cap_m if cfg.num_samples > 1 or cfg.refine_rounds > 0 else None
         if self.cap_m is not None and not self.cap_m > max(cfg.margin_m, collision.cfg.activation_m):
@@ -198,7 +212,7 @@ class _Sampler:
         self.best_score = wp.full(B, _BIG, dtype=float, device=d)
         self.best_ok = wp.zeros(B, dtype=int, device=d)
         self.best_min = wp.full(B, -_BIG, dtype=float, device=d)
-        self.rows = B * self.Kc * self.T  # the widest layout
+        self.rows = B * max(w for _, w in self.plan) * self.T  # the widest layout
         self.violation = wp.zeros(self.rows, dtype=float, device=d)
         self._buf = collision.buffers(self.rows, grad=False)
         self._fk = collision.kin.buffers(self.rows)
@@ -208,13 +222,11 @@ class _Sampler:
         self.s_grid = wp.array(np.tile(np.linspace(0.0, 1.0, self.T, dtype=np.float32), (B, 1)), dtype=float,
                                device=d)
 
-    def layout(self, K: int) -> "_Layout":
-        """Rows (b, k, t) of K candidates per problem: the first B * K * T rows of the buffers."""
+    def layout(self, K: int) -> _Layout:
         if K not in self._layouts:
             d, n = self.d, self.B * K * self.T
             self._layouts[K] = _Layout(
-                K=K, rows=n, per_problem=K * self.T,
-                env_rows=wp.array(np.repeat(self._env_np, K * self.T).astype(np.int32), dtype=int, device=d),
+                rows=n, env_rows=wp.array(np.repeat(self._env_np, K * self.T).astype(np.int32), dtype=int, device=d),
                 buf=self._buf.head(n), fk=self._fk.head(n), seg_ok=self._seg_ok[:n],
                 coeffs=wp.zeros((self.B, K, self.M, self.nf), dtype=float, device=d),
                 traj_min=wp.zeros((self.B, K), dtype=float, device=d),
@@ -263,21 +275,6 @@ class _Sampler:
                           inputs=[lay.traj_min, lay.traj_score, lay.traj_ok, lay.coeffs],
                           outputs=[self.best_score, self.best_ok, self.best_min, self.mean])
         return self.mean.numpy(), self.best_ok.numpy().astype(bool), self.best_min.numpy(), self.best_score.numpy()
-
-
-@dataclass
-class _Layout:
-    K: int
-    rows: int
-    per_problem: int
-    env_rows: wp.array
-    buf: object
-    fk: object
-    seg_ok: wp.array
-    coeffs: wp.array
-    traj_min: wp.array
-    traj_score: wp.array
-    traj_ok: wp.array
 
 
 def _root_body(m) -> int:
@@ -528,10 +525,11 @@ def _rigid_placer(collision, q_start, env_np):
               outputs=[local])
     roots = wp.array(np.array([root], np.int32), dtype=int, device=d)
     from_root = wp.zeros(1, dtype=int, device=d)
+
     def place(qpos, lay):
         kin.launch_fk(qpos, lay.fk, bodies=roots, start=from_root, sites=False)
         wp.launch(_k.rigid_spheres, dim=(qpos.shape[0], S), device=d,
-                  inputs=[lay.fk.body_pos, lay.fk.body_quat, root, local, lay.per_problem],
+                  inputs=[lay.fk.body_pos, lay.fk.body_quat, root, local, lay.rows // B],
                   outputs=[lay.buf.centers])
 
     return place
