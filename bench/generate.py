@@ -64,7 +64,8 @@ def main():
             res["runs"][f"{t}/{m}"] = rep
             print(f"{t:20s} {m:18s} DGSR {100 * rep['dgsr']:5.1f}% ({rep['successes']}/{rep['attempts']}) "
                   f"{rep['demos_per_hour']:10.0f} demos/h  GPU {rep.get('gpu_util_mean')}  "
-                  f"split {({k: round(v, 1) for k, v in rep['time_split_s'].items()})}", flush=True)
+                  f"split {({k: round(v, 1) for k, v in rep['time_split_s'].items()})}  "
+                  f"failures {({k: v for k, v in rep['failures'].items() if v})}", flush=True)
     save_json(res, a.out)
 
 
