@@ -390,7 +390,7 @@ class SphereCollision:
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
                fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None,
                subset: SphereSubset | None = None, self_cap_m: float | None = None, moving_only: bool = False,
-               centers_done: bool = False, world_cap_m: float | None = None):
+               centers_done: bool = False, world_cap_m: float | None = None, row_on: wp.array | None = None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
         ``activation_m`` overrides the cost's activation distance for this call, and
@@ -406,8 +406,11 @@ class SphereCollision:
         planners' later candidate chunks).
         ``centers_done``: ``buf.centers`` already holds every sphere's centre (the base planner
         sweeps a fixed posture rigidly): no FK, and no self-collision (a fixed posture's is
-        checked once)."""
+        checked once). ``row_on`` (B,) int: only the rows marked non-zero are computed, the
+        others keep every result of their last launch (the IK's solved and converged rows)."""
         d, B, S = self.device, qpos.shape[0], self.S
+        masked = row_on is not None
+        on = self.kin.every_row if row_on is None else row_on
         sub = subset or self._all
         eta = float(self.cfg.activation_m if activation_m is None else activation_m)
         cap = _BIG if self_cap_m is None else float(self_cap_m)
@@ -425,35 +428,41 @@ class SphereCollision:
         if not centers_done:
             fk = fk or self.kin.buffers(B)
             if not fk_done:
-                self.kin.launch_fk(qpos, fk, bodies=part.body_idx, start=part.body_start, sites=False)
+                self.kin.launch_fk(qpos, fk, bodies=part.body_idx, start=part.body_start, sites=False,
+                                   row_on=row_on)
             wp.launch(_k.spheres_to_world, dim=(B, part.all_idx.shape[0]), device=d,
                       inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat,
-                              part.all_idx], outputs=[buf.centers])
-        buf.min_self.fill_(cap)
-        buf.min_world.fill_(wcap)
-        buf.cost.zero_()
-        if g:
-            buf.grad_c.zero_()
-        buf.sphere_min.fill_(wcap)
+                              part.all_idx, on], outputs=[buf.centers])
+        if masked:
+            wp.launch(_k.reset_rows, dim=(B, max(S, self.model.nv)), device=d, inputs=[cap, wcap, g, on],
+                      outputs=[buf.min_self, buf.min_world, buf.cost, buf.grad_c, buf.sphere_min,
+                               buf.grad_q if g else buf.sphere_min])
+        else:
+            buf.min_self.fill_(cap)
+            buf.min_world.fill_(wcap)
+            buf.cost.zero_()
+            if g:
+                buf.grad_c.zero_()
+            buf.sphere_min.fill_(wcap)
         if run_self:
             wp.launch(_k.group_bounds, dim=(B, part.group_idx.shape[0]), device=d,
-                      inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx],
+                      inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx, on],
                       outputs=[buf.group_centers])
             near = int(cap < _BIG)  # group pairs farther than the cap (and eta) are skipped whole
             if near:
                 wp.launch(_k.group_near, dim=(B, sub.thread_groups.shape[0]), device=d,
-                          inputs=[sub.thread_groups, self.group_radius, max(cap, eta), buf.group_centers],
+                          inputs=[sub.thread_groups, self.group_radius, max(cap, eta), buf.group_centers, on],
                           outputs=[buf.group_near])
             wp.launch(_k.self_collision, dim=(B, sub.thread_idx.shape[0]), device=d,
                       inputs=[sub.pair_bits, sub.group_bits, self.group_start, self.group_radius, self.group_of_w,
                               sub.thread_idx, near, eta, cap, g, buf.centers, buf.group_centers, buf.group_near,
-                              self.radii, row_env],
+                              self.radii, row_env, on],
                       outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
                           inputs=[self.slot_side, self.side_exclude, self.both_hands, self.group_start,
                                   self.group_radius, self.num_robot, eta, cap, g, buf.centers, buf.group_centers,
-                                  self.radii, row_env], outputs=[buf.min_self, buf.cost, buf.grad_c])
+                                  self.radii, row_env, on], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
             # Held-object slots only take part while something is held.
@@ -461,18 +470,19 @@ class SphereCollision:
             wp.launch(_k.spheres_vs_world, dim=(B, idx.shape[0]), device=d,
                       inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii,
                               world.box_pos, world.box_quat, world.box_half, world.plane_normal,
-                              world.plane_offset, eta, wcap, g, idx], outputs=outs)
+                              world.plane_offset, eta, wcap, g, idx, on], outputs=outs)
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,
-                                  min(float(self.cfg.mesh_max_dist_m), wcap), eta, g, idx], outputs=outs)
-        wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world],
+                                  min(float(self.cfg.mesh_max_dist_m), wcap), eta, g, idx, on], outputs=outs)
+        wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world, on],
                   outputs=[buf.min_all, buf.hit])
         if buf.grad_q is not None:
-            buf.grad_q.zero_()
+            if not masked:
+                buf.grad_q.zero_()
             wp.launch(_k.sphere_grad_to_dofs, dim=(B, S), device=d,
                       inputs=[self.sphere_body, self.body_dof_mask, self.kin._dof_rot, buf.centers, buf.grad_c,
-                              fk.dof_axis, fk.dof_anchor], outputs=[buf.grad_q])
+                              fk.dof_axis, fk.dof_anchor, on], outputs=[buf.grad_q])
         return fk
 
     # -- checked interface --------------------------------------------------------------------

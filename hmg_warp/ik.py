@@ -225,7 +225,8 @@ class WholeBodyIK:
         wp.launch(_k.ik_vars_to_qpos, dim=B, device=d,
                   inputs=[self.var_kind, self.var_qadr, int(self.free_base), int(locomotion), self.leg_qadr,
                           self.leg_table, self.table_z0, self.table_dz, wp.array(x, dtype=float, device=d),
-                          wp.array(q0, dtype=float, device=d), wp.array(np.arange(B, dtype=np.int32), dtype=int, device=d)],
+                          wp.array(q0, dtype=float, device=d), wp.array(np.arange(B, dtype=np.int32), dtype=int, device=d),
+                          self.kin.every_row],
                   outputs=[out])
         return out.numpy()
 
@@ -401,10 +402,7 @@ class WholeBodyIK:
         # generator calls this every control step).
         ws = self._workspace(B, 1, len(sites), None)
         st, tp, tq, wpw, wrw = ws["st"], ws["tp"], ws["tq"], ws["wpw"], ws["wrw"]
-        key = tuple(int(v) for v in mask)
-        free_w = ws["free"].get(key)
-        if free_w is None:
-            free_w = ws["free"][key] = wp.array(mask.astype(np.int32), dtype=int, device=d)
+        key, free_w = self._free(ws, mask)
         target_site = ws["target_site"]
         target_site.assign(np.asarray(sites, np.int32))
         for dst, src in ((tp, tpos), (tq, tquat), (wpw, wpos), (wrw, wrot)):
@@ -416,7 +414,7 @@ class WholeBodyIK:
         loco = int(mask[self.var_group == "locomotion"].any())
         wp.launch(_k.ik_seed, dim=B, device=d,
                   inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi, self.var_noise,
-                          free_w, 1, 0, float(self.cfg.lambda0), inc.array, st["row_problem"], st["active"],
+                          free_w[0], 1, 0, float(self.cfg.lambda0), inc.array, st["row_problem"], st["active"],
                           ws["loco_seed"], 0],
                   outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
         # Each row's damping carries over from its previous call: a few iterations from a fresh
@@ -426,11 +424,12 @@ class WholeBodyIK:
         if lam is None:
             lam = ws["track_lam"] = wp.clone(st["lam"])
         wp.copy(st["lam"], lam)
+        args = (inc.array, loco, free_w[1], self._chain(sites), target_site, tp, tq, wpw, wrw)
         for _ in range(int(iterations)):
-            self._evaluate(st, st["x"], inc.array, loco, target_site, tp, tq, wpw, wrw)
-            self._step(st, free_w)
+            self._evaluate(st, st["x"], *args)
+            self._step(st, free_w[1])
         wp.copy(lam, st["lam"])
-        self._evaluate(st, st["best_x"], inc.array, loco, target_site, tp, tq, wpw, wrw)
+        self._evaluate(st, st["best_x"], *args)
         # Copies: the buffers are reused by the next call (which may get this result as its q).
         return inc.out(wp.clone(st["qpos"])), inc.out(wp.clone(st["perr"])), inc.out(wp.clone(st["rerr"]))
 
@@ -446,7 +445,7 @@ class WholeBodyIK:
             st[k] = wp.zeros((nx, R), dtype=float, device=d)
         for k in ("best_cost", "lam", "cost", "perr", "rerr"):
             st[k] = wp.zeros(R, dtype=float, device=d)
-        for k in ("H", "Hb", "A"):
+        for k in ("H", "Hb", "A"):  # A and dx hold the free variables only (compact)
             st[k] = wp.zeros((nx, nx, R), dtype=float, device=d)
         st["qpos"] = wp.zeros((R, self.model.nq), dtype=float, device=d)
         st["fk"] = self.kin.buffers(R)
@@ -455,20 +454,35 @@ class WholeBodyIK:
         st["jx"] = wp.zeros((T, 6, nx, R), dtype=float, device=d)
         return st
 
-    def _evaluate(self, st, xx, q0w, loco, target_site, tp, tq, wpw, wrw):
-        d, R = self.device, st["x"].shape[0]
+    def _chain(self, sites) -> tuple[wp.array, wp.array]:
+        """FK bodies and start depths for these target sites alone (see Kinematics.site_chains),
+        cached per site set (CUDA graphs keep the arrays they were captured with)."""
+        key = tuple(sorted({int(v) for v in sites}))
+        cache = self.__dict__.setdefault("_site_chains", {})
+        if key not in cache:
+            cache[key] = self.kin.site_chains(key)
+        return cache[key]
+
+    def _evaluate(self, st, xx, q0w, loco, free_idx, chain, target_site, tp, tq, wpw, wrw):
+        """Cost, errors and normal equations (over the free variables ``free_idx``) at ``xx``,
+        in the rows still active (the others keep their last evaluation). ``chain``: FK of the
+        target sites' chains alone (no world); the collision term needs every body."""
+        d, R, on = self.device, st["x"].shape[0], st["active"]
         fk = st["fk"]
+        bodies, start = (None, None) if "world" in st else chain
         wp.launch(_k.ik_vars_to_qpos, dim=R, device=d,
                   inputs=[self.var_kind, self.var_qadr, int(self.free_base), int(loco), self.leg_qadr,
-                          self.leg_table, self.table_z0, self.table_dz, xx, q0w, st["row_problem"]],
+                          self.leg_table, self.table_z0, self.table_dz, xx, q0w, st["row_problem"], on],
                   outputs=[st["qpos"]])
-        self.kin.launch_fk(st["qpos"], fk)
-        self.kin.launch_jacobians(fk, target_site, st["jacp"], st["jacr"])
-        wp.launch(_k.ik_var_jacobian, dim=(target_site.shape[0], self.nx, R), device=d,
-                  inputs=[self.var_kind, self.var_dof, int(self.free_base), fk.body_quat, st["jacp"], st["jacr"]],
+        self.kin.launch_fk(st["qpos"], fk, bodies=bodies, start=start, row_on=on)
+        self.kin.launch_jacobians(fk, target_site, st["jacp"], st["jacr"], row_on=on)
+        wp.launch(_k.ik_var_jacobian, dim=(target_site.shape[0], free_idx.shape[0], R), device=d,
+                  inputs=[self.var_kind, self.var_dof, int(self.free_base), fk.body_quat, st["jacp"], st["jacr"],
+                          free_idx, on],
                   outputs=[st["jx"]])
         wp.launch(_k.ik_normal_equations, dim=R, device=d,
-                  inputs=[st["row_problem"], fk.site_pos, fk.site_quat, target_site, st["jx"], tp, tq, wpw, wrw],
+                  inputs=[st["row_problem"], fk.site_pos, fk.site_quat, target_site, st["jx"], tp, tq, wpw, wrw,
+                          free_idx, on],
                   outputs=[st["H"], st["g"], st["cost"], st["perr"], st["rerr"]])
         if "world" in st:
             cbuf = st["cbuf"]
@@ -477,10 +491,11 @@ class WholeBodyIK:
             # are skipped.
             eta = self.cfg.collision_activation_m
             self.collision.launch(st["qpos"], st["world"], st["row_env"], cbuf, fk=fk, fk_done=True,
-                                  activation_m=eta, self_cap_m=max(eta, 0.0), world_cap_m=max(eta, 0.0))
+                                  activation_m=eta, self_cap_m=max(eta, 0.0), world_cap_m=max(eta, 0.0), row_on=on)
             wp.launch(_k.ik_add_collision, dim=R, device=d,
                       inputs=[self.var_kind, self.var_dof, int(self.free_base), float(self.cfg.collision_weight),
-                              fk.body_quat, cbuf.cost, cbuf.grad_q], outputs=[st["H"], st["g"], st["cost"]])
+                              fk.body_quat, cbuf.cost, cbuf.grad_q, free_idx, on],
+                      outputs=[st["H"], st["g"], st["cost"]])
 
     def _workspace(self, B: int, K: int, T: int, world) -> dict:
         """Buffers (and CUDA graphs) of one problem shape, reused by later solves of that shape."""
@@ -506,15 +521,27 @@ class WholeBodyIK:
         cache[key] = ws
         return ws
 
-    def _iterate(self, ws: dict, key, free_w, loco: int):
+    def _free(self, ws: dict, mask: np.ndarray):
+        """(key, (mask (nx,), free variable indices (nf,))) of a stage mask, as Warp arrays
+        cached in the workspace."""
+        key = tuple(int(v) for v in mask)
+        free_w = ws["free"].get(key)
+        if free_w is None:
+            free_w = ws["free"][key] = (wp.array(mask.astype(np.int32), dtype=int, device=self.device),
+                                        wp.array(np.flatnonzero(mask).astype(np.int32), dtype=int, device=self.device))
+        return key, free_w
+
+    def _iterate(self, ws: dict, key, free_idx, loco: int, sites):
         """One stage's LM iterations and the final evaluation of the best variables."""
         st = ws["st"]
-        args = (ws["q0w"], loco, ws["target_site"], ws["tp"], ws["tq"], ws["wpw"], ws["wrw"])
+        args = (ws["q0w"], loco, free_idx, self._chain(sites), ws["target_site"], ws["tp"], ws["tq"], ws["wpw"],
+                ws["wrw"])
+        key = (key, tuple(int(v) for v in sites))
 
         def run():
             for _ in range(self.cfg.iterations):
                 self._evaluate(st, st["x"], *args)
-                self._step(st, free_w)
+                self._step(st, free_idx)
             self._evaluate(st, st["best_x"], *args)
 
         if not (self.device.is_cuda and self.cfg.graph):
@@ -527,10 +554,10 @@ class WholeBodyIK:
             graph = ws["graphs"][key] = cap.graph
         wp.capture_launch(graph)
 
-    def _step(self, st, free_w):
+    def _step(self, st, free_idx):
         wp.launch(_k.ik_lm_step, dim=st["x"].shape[0], device=self.device,
-                  inputs=[self.var_lo, self.var_hi, float(self.cfg.max_step), free_w, st["active"], st["H"], st["g"],
-                          st["cost"]],
+                  inputs=[self.var_lo, self.var_hi, float(self.cfg.max_step), free_idx, st["H"], st["g"], st["cost"],
+                          st["active"]],
                   outputs=[st["x"], st["best_x"], st["best_cost"], st["Hb"], st["gb"], st["lam"], st["A"], st["dx"]])
 
     def _solve(self, q0, targets, free, world, env_np, num_seeds) -> IKResult:
@@ -574,17 +601,14 @@ class WholeBodyIK:
             if not todo.any():
                 break
             st["active"].assign(np.repeat(todo, K).astype(np.int32))
-            key = tuple(int(v) for v in mask)
-            free_w = ws["free"].get(key)
-            if free_w is None:
-                free_w = ws["free"][key] = wp.array(mask.astype(np.int32), dtype=int, device=d)
+            key, (free_w, free_idx) = self._free(ws, mask)
             loco = int(mask[self.var_group == "locomotion"].any())
             wp.launch(_k.ik_seed, dim=R, device=d,
                       inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
                               self.var_noise, free_w, K, int(cfg.seed) * 7919 + si, float(cfg.lambda0), q0w,
                               st["row_problem"], st["active"], ws["loco_seed"], loco],
                       outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
-            self._iterate(ws, key, free_w, loco)
+            self._iterate(ws, key, free_idx, loco, sites)
             c = st["cost"].numpy().reshape(B, K)
             pe = st["perr"].numpy().reshape(B, K)
             re = st["rerr"].numpy().reshape(B, K)

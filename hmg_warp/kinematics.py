@@ -92,6 +92,7 @@ class Kinematics:
         self._chains = chains
         self._all_bodies = wp.array(np.arange(model.nbody, dtype=np.int32), dtype=int, device=d)
         self._all_start = wp.zeros(model.nbody, dtype=int, device=d)
+        self.every_row = wp.zeros(0, dtype=int, device=d)  # a launch's row_on that computes every row
         self._body_depth = i32([len(c) for c in chains])
         self._body_jntadr = i32(np.maximum(model.body_jntadr, 0))
         self._body_jntnum = i32(model.body_jntnum)
@@ -149,13 +150,23 @@ class Kinematics:
         return (wp.array(ids.astype(np.int32), dtype=int, device=d),
                 wp.array(np.array(start, np.int32), dtype=int, device=d))
 
+    def site_chains(self, site_ids) -> tuple[wp.array, wp.array]:
+        """The bodies whose poses these sites' poses and Jacobians need (the root, every
+        ancestor of the sites' bodies), each from the root: ``launch_fk(bodies=, start=)``
+        computes them alone (the IK without collisions needs no other body)."""
+        ids = sorted({0}.union(*(self._chains[int(self.model.site_bodyid[s])] for s in site_ids)))
+        d = self.device
+        return (wp.array(np.array(ids, np.int32), dtype=int, device=d), wp.zeros(len(ids), dtype=int, device=d))
+
     def launch_fk(self, qpos: wp.array, out: FKBuffers, bodies: wp.array | None = None, sites: bool = True,
-                  start: wp.array | None = None):
+                  start: wp.array | None = None, row_on: wp.array | None = None):
         """FK of a (B, nq) float32 Warp array on this device into ``out`` (no checks).
         ``bodies``, ``start``: only these body ids (the others' entries in ``out`` are left as
         they are), each chain begun at the depth ``start`` gives (an ancestor whose pose ``out``
         already holds; 0 = from the root; see :meth:`partial`); ``sites=False`` skips the site
-        poses."""
+        poses; ``row_on`` (B,) int: only the rows marked non-zero (the others' entries are left
+        as they are)."""
+        row_on = self.every_row if row_on is None else row_on
         B = qpos.shape[0]
         if (bodies is None) != (start is None):
             raise ValueError("launch_fk: pass bodies and start together (Kinematics.partial), or neither")
@@ -163,18 +174,20 @@ class Kinematics:
         wp.launch(_fk.fk_bodies, dim=(B, idx.shape[0]), device=self.device,
                   inputs=[self._body_chain, self._body_depth, self._body_jntadr, self._body_jntnum,
                           self._body_pos, self._body_quat, self._jnt_type, self._jnt_qposadr,
-                          self._jnt_dofadr, self._jnt_pos, self._jnt_axis, self._qpos0, qpos, idx, k0],
+                          self._jnt_dofadr, self._jnt_pos, self._jnt_axis, self._qpos0, qpos, idx, k0, row_on],
                   outputs=[out.body_pos, out.body_quat, out._quat_work, out.dof_axis, out.dof_anchor])
         if self.nsite and sites:
             wp.launch(_fk.fk_sites, dim=(B, self.nsite), device=self.device,
-                      inputs=[self._site_bodyid, self._site_pos, self._site_quat, out.body_pos, out._quat_work],
+                      inputs=[self._site_bodyid, self._site_pos, self._site_quat, out.body_pos, out._quat_work, row_on],
                       outputs=[out.site_pos, out.site_quat])
 
-    def launch_jacobians(self, fk_out: FKBuffers, site_ids: wp.array, jacp: wp.array, jacr: wp.array):
-        """Jacobians of ``site_ids`` from a finished FK into (B, S, 3, nv) arrays (no checks)."""
+    def launch_jacobians(self, fk_out: FKBuffers, site_ids: wp.array, jacp: wp.array, jacr: wp.array,
+                         row_on: wp.array | None = None):
+        """Jacobians of ``site_ids`` from a finished FK into (B, S, 3, nv) arrays (no checks);
+        ``row_on`` as in :meth:`launch_fk`."""
         wp.launch(_fk.site_jacobian, dim=(fk_out.batch, site_ids.shape[0], self.nv), device=self.device,
                   inputs=[self._dof_rot, site_ids, self._site_dof_mask, fk_out.site_pos,
-                          fk_out.dof_axis, fk_out.dof_anchor],
+                          fk_out.dof_axis, fk_out.dof_anchor, self.every_row if row_on is None else row_on],
                   outputs=[jacp, jacr])
 
     def site_index(self, sites: Sequence[str | int] | None) -> np.ndarray:

@@ -13,6 +13,8 @@ the same per-row outputs with atomics: ``min_out`` (atomic min), ``cost_out`` (a
 
 import warp as wp
 
+from .fk import row_skipped
+
 wp.set_module_options({"enable_backward": False})
 
 
@@ -50,11 +52,14 @@ def spheres_to_world(
     body_pos: wp.array2d(dtype=wp.vec3),  # (B, nbody)
     body_quat: wp.array2d(dtype=wp.vec4),  # (B, nbody) wxyz
     sphere_idx: wp.array(dtype=int),  # (n,) the spheres to place (launch dim (B, n))
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     centers_out: wp.array2d(dtype=wp.vec3),  # (B, S)
 ):
     """World centre of the listed spheres in every row."""
     b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
     s = sphere_idx[t]
     k = sphere_body[s]
     centers_out[b, s] = body_pos[b, k] + wp.quat_rotate(quat_wxyz(body_quat[b, k]), sphere_local[row_env[b], s])
@@ -69,11 +74,14 @@ def group_bounds(
     body_pos: wp.array2d(dtype=wp.vec3),  # (B, nbody)
     body_quat: wp.array2d(dtype=wp.vec4),  # (B, nbody) wxyz
     group_idx: wp.array(dtype=int),  # (n,) the groups to place (launch dim (B, n))
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     group_out: wp.array2d(dtype=wp.vec3),  # (B, G)
 ):
     """World centre of the listed sphere groups' bounding spheres in every row."""
     b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
     g = group_idx[t]
     k = group_body[g]
     group_out[b, g] = body_pos[b, k] + wp.quat_rotate(quat_wxyz(body_quat[b, k]), group_local[g])
@@ -87,12 +95,15 @@ def group_near(
     reach: float,  # max(cap, eta): a group pair farther apart than this is never resolved
     # In:
     group_centers: wp.array2d(dtype=wp.vec3),  # (B, G)
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     near_out: wp.array3d(dtype=wp.uint32),  # (B, G, ceil(G / 32)): bit h of row g = groups g, h may matter
 ):
     """Per row, which group pairs can hold two spheres closer than ``reach``: a sphere of g is
     at least |C_g - C_h| - R_g - R_h from any sphere of h (bounding spheres)."""
     b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
     g = group_idx[t]
     cg = group_centers[b, g]
     rg = group_radius[g]
@@ -126,6 +137,7 @@ def self_collision(
     near: wp.array3d(dtype=wp.uint32),  # (B, G, ceil(G / 32)), group_near's (read if use_near)
     radii: wp.array2d(dtype=float),  # (E, S)
     row_env: wp.array(dtype=int),  # (B,)
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     min_out: wp.array(dtype=float),  # (B,)
     cost_out: wp.array(dtype=float),  # (B,)
@@ -141,6 +153,8 @@ def self_collision(
     pairs within max(cap, eta)) skips most of them before any sphere-level test.
     """
     b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
     i = thread_idx[t]
     e = row_env[b]
     ri = radii[e, i]
@@ -200,6 +214,7 @@ def held_self_collision(
     group_centers: wp.array2d(dtype=wp.vec3),
     radii: wp.array2d(dtype=float),
     row_env: wp.array(dtype=int),
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
@@ -208,6 +223,8 @@ def held_self_collision(
     """Held-object sphere (a slot) against the robot's spheres off the holding hand (off both
     hands for an object carried in both), groups pruned by their bounds as in self_collision."""
     b, k = wp.tid()
+    if row_skipped(row_on, b):
+        return
     i = num_robot + k
     e = row_env[b]
     ri = radii[e, i]
@@ -284,6 +301,7 @@ def spheres_vs_world(
     cap: float,  # distances at or beyond this are not resolved (read as cap)
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     sphere_idx: wp.array(dtype=int),  # (n,) the spheres to test (launch dim (B, n))
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
@@ -293,6 +311,8 @@ def spheres_vs_world(
     """Robot sphere against its environment's object spheres, oriented boxes and half-spaces
     (one pass: the sphere is read once and each output is updated once)."""
     b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
     i = sphere_idx[t]
     e = row_env[b]
     ri = radii[e, i]
@@ -357,6 +377,7 @@ def spheres_vs_mesh(
     eta: float,
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     sphere_idx: wp.array(dtype=int),  # (n,) the spheres to test (launch dim (B, n))
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
@@ -365,6 +386,8 @@ def spheres_vs_mesh(
 ):
     """Robot sphere against a triangle mesh (signed by the angle-weighted pseudo-normal)."""
     b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
     i = sphere_idx[t]
     e = row_env[b]
     ri = radii[e, i]
@@ -401,6 +424,7 @@ def sphere_grad_to_dofs(
     grad_c: wp.array2d(dtype=wp.vec3),
     dof_axis: wp.array2d(dtype=wp.vec3),
     dof_anchor: wp.array2d(dtype=wp.vec3),
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     grad_q_out: wp.array2d(dtype=float),  # (B, nv), zeroed by the caller
 ):
@@ -408,6 +432,8 @@ def sphere_grad_to_dofs(
     (row, sphere) adding its dofs' terms. Only spheres within the activation distance have a
     gradient, so nearly every thread returns at once."""
     b, s = wp.tid()
+    if row_skipped(row_on, b):
+        return
     g = grad_c[b, s]
     if g[0] == 0.0 and g[1] == 0.0 and g[2] == 0.0:
         return
@@ -470,14 +496,48 @@ def combine_min(
     # In:
     min_self: wp.array(dtype=float),
     min_world: wp.array(dtype=float),
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     min_out: wp.array(dtype=float),
     hit_out: wp.array(dtype=wp.int8),
 ):
     b = wp.tid()
+    if row_skipped(row_on, b):
+        return
     d = wp.min(min_self[b], min_world[b])
     min_out[b] = d
     hit_out[b] = wp.int8(1) if d < 0.0 else wp.int8(0)
+
+
+@wp.kernel
+def reset_rows(
+    cap: float,
+    wcap: float,
+    want_grad: int,
+    row_on: wp.array(dtype=int),  # (B,) the rows to reset (the others keep their results)
+    # Out:
+    min_self: wp.array(dtype=float),
+    min_world: wp.array(dtype=float),
+    cost: wp.array(dtype=float),
+    grad_c: wp.array2d(dtype=wp.vec3),  # (B, S)
+    sphere_min: wp.array2d(dtype=float),  # (B, S)
+    grad_q: wp.array2d(dtype=float),  # (B, nv) (unread without want_grad)
+):
+    """The per-row accumulators of a query, reset in the rows it computes (a masked launch;
+    launch dim (B, max(S, nv)))."""
+    b, s = wp.tid()
+    if row_skipped(row_on, b):
+        return
+    if s == 0:
+        min_self[b] = cap
+        min_world[b] = wcap
+        cost[b] = 0.0
+    if s < sphere_min.shape[1]:
+        sphere_min[b, s] = wcap
+        if want_grad != 0:
+            grad_c[b, s] = wp.vec3(0.0)
+    if want_grad != 0 and s < grad_q.shape[1]:
+        grad_q[b, s] = 0.0
 
 
 @wp.kernel

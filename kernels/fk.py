@@ -16,6 +16,13 @@ JNT_HINGE = wp.constant(3)
 
 
 @wp.func
+def row_skipped(row_on: wp.array(dtype=int), b: int) -> bool:
+    """A launch over rows leaves row b as it is: ``row_on`` (B,) marks the rows to compute
+    (an empty array computes every row; the IK's rows whose problem is solved or converged)."""
+    return row_on.shape[0] > 0 and row_on[b] == 0
+
+
+@wp.func
 def _quat_wxyz(q: wp.quat) -> wp.vec4:
     return wp.vec4(q[3], q[0], q[1], q[2])
 
@@ -49,6 +56,7 @@ def fk_bodies(
     qpos: wp.array2d(dtype=float),
     body_idx: wp.array(dtype=int),  # (n,) the bodies to compute (launch dim (B, n))
     start_depth: wp.array(dtype=int),  # (n,) k > 0: start from chain entry k - 1's pose in the outputs
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     xpos_out: wp.array2d(dtype=wp.vec3),
     xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
@@ -64,6 +72,8 @@ def fk_bodies(
     earlier launch left in the outputs (an ancestor this launch does not recompute).
     """
     b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
     i = body_idx[t]
     k0 = start_depth[t]
     pos = wp.vec3(0.0)
@@ -134,12 +144,15 @@ def fk_sites(
     # In:
     xpos: wp.array2d(dtype=wp.vec3),
     xquat_work: wp.array2d(dtype=wp.quat),
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     site_xpos_out: wp.array2d(dtype=wp.vec3),
     site_xquat_out: wp.array2d(dtype=wp.vec4),  # wxyz
 ):
     """World pose of one site of one row, from its body's pose."""
     b, s = wp.tid()
+    if row_skipped(row_on, b):
+        return
     bid = site_bodyid[s]
     q = xquat_work[b, bid]
     site_xpos_out[b, s] = xpos[b, bid] + wp.quat_rotate(q, site_pos[s])
@@ -156,12 +169,15 @@ def site_jacobian(
     site_xpos: wp.array2d(dtype=wp.vec3),
     dof_axis: wp.array2d(dtype=wp.vec3),
     dof_anchor: wp.array2d(dtype=wp.vec3),
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
     # Out:
     jacp_out: wp.array4d(dtype=float),  # (B, S, 3, nv)
     jacr_out: wp.array4d(dtype=float),  # (B, S, 3, nv)
 ):
     """Translational and rotational Jacobian columns of one (row, site, dof)."""
     b, k, d = wp.tid()
+    if row_skipped(row_on, b):
+        return
     s = site_ids[k]
     jp = wp.vec3(0.0)
     jr = wp.vec3(0.0)

@@ -7,6 +7,8 @@ yaw, pelvis height z). ``var_kind`` says how each variable enters qpos and the J
 
 import warp as wp
 
+from .fk import row_skipped
+
 wp.set_module_options({"enable_backward": False})
 
 VAR_JOINT = wp.constant(0)
@@ -42,11 +44,14 @@ def ik_vars_to_qpos(
     x: wp.array2d(dtype=float),  # (R, nx)
     q0: wp.array2d(dtype=float),  # (P, nq)
     row_problem: wp.array(dtype=int),  # (R,)
+    row_on: wp.array(dtype=int),  # (R,) 0 = leave this row as it is (solved or converged)
     # Out:
     qpos_out: wp.array2d(dtype=float),  # (R, nq)
 ):
     """qpos of each row: its problem's q0 with the variables written in (legs from the table)."""
     r = wp.tid()
+    if row_skipped(row_on, r):
+        return
     p = row_problem[r]
     nq = q0.shape[1]
     for k in range(nq):
@@ -134,12 +139,17 @@ def ik_var_jacobian(
     body_quat: wp.array2d(dtype=wp.vec4),  # (R, nbody) wxyz (pelvis = body 1)
     jacp: wp.array4d(dtype=float),  # (R, T, 3, nv)
     jacr: wp.array4d(dtype=float),
+    free_idx: wp.array(dtype=int),  # (nf,) the variables to differentiate (launch dim (T, nf, R))
+    row_on: wp.array(dtype=int),  # (R,) 0 = leave this row as it is (solved or converged)
     # Out:
     jx_out: wp.array4d(dtype=float),  # (T, 6, nx, R): position rows, then rotation rows; rows last (coalesced)
 ):
     """Jacobian of each target w.r.t. one IK variable: a dof column, or for the yaw of a
     free base the world-z turn expressed in its body-frame angular dofs."""
-    t, v, r = wp.tid()
+    t, vi, r = wp.tid()
+    if row_skipped(row_on, r):
+        return
+    v = free_idx[vi]
     ez = _pelvis_z_in_body(body_quat[r, 1])
     kind = var_kind[v]
     d = var_dof[v]
@@ -162,6 +172,8 @@ def ik_normal_equations(
     target_quat: wp.array2d(dtype=wp.vec4),  # (P, T) wxyz
     w_pos: wp.array2d(dtype=float),  # (P, T); 0 = target inactive
     w_rot: wp.array2d(dtype=float),  # (P, T); 0 = orientation free
+    free_idx: wp.array(dtype=int),  # (nf,) the variables free in this stage: H and g are written only there
+    row_on: wp.array(dtype=int),  # (R,) 0 = leave this row as it is (solved or converged)
     # Out:
     H_out: wp.array3d(dtype=float),  # (nx, nx, R) J^T W J (upper triangle); rows last (coalesced)
     g_out: wp.array2d(dtype=float),  # (nx, R) J^T W r
@@ -171,12 +183,15 @@ def ik_normal_equations(
 ):
     """Residuals of every target of a row and the Gauss-Newton normal equations in x."""
     r = wp.tid()
+    if row_skipped(row_on, r):
+        return
     p = row_problem[r]
-    nx = jx.shape[2]
-    for a in range(nx):
+    nf = free_idx.shape[0]
+    for i in range(nf):
+        a = free_idx[i]
         g_out[a, r] = 0.0
-        for b in range(nx):
-            H_out[a, b, r] = 0.0
+        for j in range(i, nf):
+            H_out[a, free_idx[j], r] = 0.0
     cost = float(0.0)
     perr = float(0.0)
     rerr = float(0.0)
@@ -193,11 +208,13 @@ def ik_normal_equations(
             if wrot > 0.0:
                 rerr = wp.max(rerr, wp.length(er))
             cost += wpos * wp.dot(ep, ep) + wrot * wp.dot(er, er)
-            for a in range(nx):
+            for i in range(nf):
+                a = free_idx[i]
                 ja_p = wp.vec3(jx[t, 0, a, r], jx[t, 1, a, r], jx[t, 2, a, r])
                 ja_r = wp.vec3(jx[t, 3, a, r], jx[t, 4, a, r], jx[t, 5, a, r])
                 g_out[a, r] = g_out[a, r] + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
-                for b in range(a, nx):
+                for j in range(i, nf):
+                    b = free_idx[j]
                     jb_p = wp.vec3(jx[t, 0, b, r], jx[t, 1, b, r], jx[t, 2, b, r])
                     jb_r = wp.vec3(jx[t, 3, b, r], jx[t, 4, b, r], jx[t, 5, b, r])
                     H_out[a, b, r] = H_out[a, b, r] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
@@ -213,11 +230,11 @@ def ik_lm_step(
     var_hi: wp.array(dtype=float),
     max_step: float,
     # In:
-    free: wp.array(dtype=int),  # (nx,) 1 = variable free in this stage
-    active: wp.array(dtype=int),  # (R,) 0 = frozen row (its problem is solved)
-    H: wp.array3d(dtype=float),  # (nx, nx, R) trial normal equations (at x)
+    free_idx: wp.array(dtype=int),  # (nf,) the variables free in this stage, ascending
+    H: wp.array3d(dtype=float),  # (nx, nx, R) trial normal equations (at x; free entries)
     g: wp.array2d(dtype=float),
     cost: wp.array(dtype=float),
+    active: wp.array(dtype=int),  # (R,) 0 = frozen row (its problem is solved)
     # In/Out:
     x: wp.array2d(dtype=float),  # trial point in, next trial point out
     best_x: wp.array2d(dtype=float),
@@ -225,14 +242,16 @@ def ik_lm_step(
     H_best: wp.array3d(dtype=float),
     g_best: wp.array2d(dtype=float),
     lam: wp.array(dtype=float),
-    A: wp.array3d(dtype=float),  # (nx, nx, R) scratch for the factorisation
+    A: wp.array3d(dtype=float),  # (nf, nf, R) scratch for the factorisation
     # Out:
-    dx: wp.array2d(dtype=float),  # (nx, R) scratch
+    dx: wp.array2d(dtype=float),  # (nf, R) scratch
 ):
     """One Levenberg-Marquardt iteration: accept or reject the trial, then a damped step
-    (H + lam (diag H + 1e-6)) dx = g over the free variables, clamped to the limits."""
+    (H + lam (diag H + 1e-6)) dx = g over the free variables (a compact system of the nf
+    of them), clamped to the limits."""
     r = wp.tid()
     nx = x.shape[1]
+    nf = free_idx.shape[0]
     if active[r] == 0:
         for a in range(nx):
             x[r, a] = best_x[r, a]
@@ -241,64 +260,62 @@ def ik_lm_step(
         best_cost[r] = cost[r]
         for a in range(nx):
             best_x[r, a] = x[r, a]
+        for i in range(nf):
+            a = free_idx[i]
             g_best[a, r] = g[a, r]
-            for b in range(nx):
+            for j in range(i, nf):
+                b = free_idx[j]
                 H_best[a, b, r] = H[a, b, r]
         lam[r] = wp.max(lam[r] * 0.3, 1.0e-6)
     else:
         lam[r] = wp.min(lam[r] * 5.0, 1.0e6)
     l = lam[r]
-    # Damped system over the free variables; frozen variables get an identity row.
-    for a in range(nx):
-        for b in range(nx):
-            v = float(0.0)
-            if free[a] != 0 and free[b] != 0:
-                if b >= a:
-                    v = H_best[a, b, r]
-                else:
-                    v = H_best[b, a, r]
-            A[a, b, r] = v
-        if free[a] != 0:
-            A[a, a, r] = A[a, a, r] * (1.0 + l) + l * 1.0e-3 + 1.0e-9
-            dx[a, r] = g_best[a, r]
-        else:
-            A[a, a, r] = 1.0
-            dx[a, r] = 0.0
+    # Damped system over the free variables (compact: row i is variable free_idx[i]).
+    for i in range(nf):
+        a = free_idx[i]
+        for j in range(nf):
+            b = free_idx[j]
+            if j >= i:
+                A[i, j, r] = H_best[a, b, r]
+            else:
+                A[i, j, r] = H_best[b, a, r]
+        A[i, i, r] = A[i, i, r] * (1.0 + l) + l * 1.0e-3 + 1.0e-9
+        dx[i, r] = g_best[a, r]
     # In-place Cholesky (lower) and two triangular solves.
-    for j in range(nx):
+    for j in range(nf):
         s = A[j, j, r]
         for k in range(j):
             s -= A[j, k, r] * A[j, k, r]
         s = wp.sqrt(wp.max(s, 1.0e-12))
         A[j, j, r] = s
-        for i in range(j + 1, nx):
+        for i in range(j + 1, nf):
             t = A[i, j, r]
             for k in range(j):
                 t -= A[i, k, r] * A[j, k, r]
             A[i, j, r] = t / s
-    for i in range(nx):
+    for i in range(nf):
         t = dx[i, r]
         for k in range(i):
             t -= A[i, k, r] * dx[k, r]
         dx[i, r] = t / A[i, i, r]
-    for ii in range(nx):
-        i = nx - 1 - ii
+    for ii in range(nf):
+        i = nf - 1 - ii
         t = dx[i, r]
-        for k in range(i + 1, nx):
+        for k in range(i + 1, nf):
             t -= A[k, i, r] * dx[k, r]
         dx[i, r] = t / A[i, i, r]
     # Trust region on the step size, then the limits.
     n2 = float(0.0)
-    for a in range(nx):
-        n2 += dx[a, r] * dx[a, r]
+    for i in range(nf):
+        n2 += dx[i, r] * dx[i, r]
     sc = float(1.0)
     if n2 > max_step * max_step:
         sc = max_step / wp.sqrt(n2)
     for a in range(nx):
-        v = best_x[r, a]
-        if free[a] != 0:
-            v = wp.clamp(v + sc * dx[a, r], var_lo[a], var_hi[a])
-        x[r, a] = v
+        x[r, a] = best_x[r, a]
+    for i in range(nf):
+        a = free_idx[i]
+        x[r, a] = wp.clamp(best_x[r, a] + sc * dx[i, r], var_lo[a], var_hi[a])
 
 
 @wp.kernel
@@ -367,6 +384,8 @@ def ik_add_collision(
     body_quat: wp.array2d(dtype=wp.vec4),  # (R, nbody) wxyz (pelvis = body 1)
     col_cost: wp.array(dtype=float),  # (R,) hinge cost c >= 0
     col_grad: wp.array2d(dtype=float),  # (R, nv) dc/d(dof)
+    free_idx: wp.array(dtype=int),  # (nf,) the variables free in this stage
+    row_on: wp.array(dtype=int),  # (R,) 0 = leave this row as it is (solved or converged)
     # In/Out:
     H: wp.array3d(dtype=float),
     g: wp.array2d(dtype=float),
@@ -374,18 +393,22 @@ def ik_add_collision(
 ):
     """Add w*c to the cost as the squared residual sqrt(w c): J = w grad / (2 sqrt(w c))."""
     r = wp.tid()
+    if row_skipped(row_on, r):
+        return
     c = col_cost[r]
     if c <= 0.0:
         return
     cost[r] = cost[r] + weight * c
-    nx = var_kind.shape[0]
+    nf = free_idx.shape[0]
     ez = _pelvis_z_in_body(body_quat[r, 1])
     scale = weight / (4.0 * weight * c + 1.0e-12)
-    for a in range(nx):
+    for i in range(nf):
+        a = free_idx[i]
         ga = _dof_to_var(var_kind[a], free_base, ez, col_grad[r, 3], col_grad[r, 4], col_grad[r, 5],
                          col_grad[r, var_dof[a]])
         g[a, r] = g[a, r] - 0.5 * weight * ga
-        for b in range(a, nx):
+        for j in range(i, nf):
+            b = free_idx[j]
             gb = _dof_to_var(var_kind[b], free_base, ez, col_grad[r, 3], col_grad[r, 4], col_grad[r, 5],
                              col_grad[r, var_dof[b]])
             H[a, b, r] = H[a, b, r] + scale * weight * ga * gb

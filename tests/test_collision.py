@@ -223,6 +223,45 @@ def test_gradient_matches_finite_differences(g1_floating, g1f_spheres):
     assert checked >= 5  # the test exercised real gradients
 
 
+def test_masked_launch_computes_only_the_marked_rows(g1_floating, g1f_spheres):
+    """row_on (the IK's solved rows): the marked rows equal a fresh launch at the new
+    configurations, every output of the others stays what the earlier launch left, FK included."""
+    import warp as wp
+
+    from hmg_warp.collision import _Buffers
+
+    col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(activation_m=0.05), device=CPU, num_envs=2)
+    world, _ = make_world(2, seed=4, mesh=True)
+    q1, q2 = random_qpos(g1_floating, 8, seed=7), random_qpos(g1_floating, 8, seed=8)
+    for q in (q1, q2):
+        q[:, g1_floating.group_qpos["base"]] = [0.0, 0.0, 0.7, 0.0]
+    env = np.arange(8) % 2
+    rows = wp.array(env.astype(np.int32), dtype=int, device=CPU)
+    on = np.array([1, 0, 1, 1, 0, 0, 1, 0], np.int32)
+    fields = ("centers", "min_self", "min_world", "min_all", "hit", "cost", "grad_q", "sphere_min")
+
+    def launch(q, row_on=None, buf=None, fk=None):
+        buf, fk = buf or col.buffers(8, grad=True), fk or col.kin.buffers(8)
+        mask = None if row_on is None else wp.array(row_on, dtype=int, device=CPU)
+        col.launch(wp.array(q.astype(np.float32), dtype=float, device=CPU), world, rows, buf, fk=fk, row_on=mask)
+        return buf, fk
+
+    def snap(buf, fk):
+        out = {k: getattr(buf, k).numpy().copy() for k in fields}
+        out["body_pos"] = fk.body_pos.numpy().copy()
+        return out
+
+    buf, fk = launch(q1)
+    before = snap(buf, fk)
+    launch(q2, on, buf, fk)
+    after = snap(buf, fk)
+    fresh = snap(*launch(q2, buf=_Buffers(8, col.S, col.num_groups, col.model.nv, CPU, True), fk=col.kin.buffers(8)))
+    assert (before["min_all"][on == 1] != fresh["min_all"][on == 1]).all()  # the rows did change
+    for k in after:
+        np.testing.assert_allclose(after[k][on == 1], fresh[k][on == 1], atol=1e-6, err_msg=k)
+        np.testing.assert_array_equal(after[k][on == 0], before[k][on == 0], err_msg=k)
+
+
 def test_trajectory_matches_waypoint_queries(g1_floating, g1f_spheres):
     col = SphereCollision(g1_floating, g1f_spheres, device=CPU)
     world, _ = make_world(1, seed=3)
