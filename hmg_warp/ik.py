@@ -376,20 +376,24 @@ class WholeBodyIK:
         """Forget the damping that :meth:`track` carries from call to call (a new skill): of
         every row, or of ``rows`` (indices into the batch) only."""
         for ws in self.__dict__.get("_workspaces", {}).values():
+            lam = ws.get("track_lam")
+            if lam is None:
+                continue
             if rows is None:
-                ws.pop("track_lam", None)
-            elif "track_lam" in ws:
+                lam.fill_(float(self.cfg.lambda0))  # in place: a captured graph holds this buffer
+            else:
                 import torch
 
-                lam = wp.to_torch(ws["track_lam"])
-                lam[torch.as_tensor(rows, device=lam.device)] = float(self.cfg.lambda0)
+                t = wp.to_torch(lam)
+                t[torch.as_tensor(rows, device=t.device)] = float(self.cfg.lambda0)
 
     def track(self, q, targets: dict, iterations: int = 3, free=("arms", "waist")):
         """The per-step skill-adaptation fast path: from the previous solution ``q`` (B, nq),
         ``iterations`` LM steps on torso and arms towards ``targets`` for every env at once (one
         seed, no stages, no host sync until the result). Each row's LM damping carries over to
-        the next call of the same shape (:meth:`reset_tracking` starts afresh). Returns (q (B,
-        nq), pos_err, rot_err) in the input's array kind."""
+        the next call of the same shape (:meth:`reset_tracking` starts afresh). On CUDA the
+        launches of a call replay as one graph per shape. Returns (q (B, nq), pos_err, rot_err)
+        in the input's array kind."""
         inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
         B = inc.array.shape[0]
         specs = self._target_specs(targets)
@@ -402,36 +406,53 @@ class WholeBodyIK:
         # generator calls this every control step).
         ws = self._workspace(B, 1, len(sites), None)
         st, tp, tq, wpw, wrw = ws["st"], ws["tp"], ws["tq"], ws["wpw"], ws["wrw"]
-        key, free_w = self._free(ws, mask)
-        target_site = ws["target_site"]
-        target_site.assign(np.asarray(sites, np.int32))
+        key, (free_w, free_idx) = self._free(ws, mask)
+        ws["target_site"].assign(np.asarray(sites, np.int32))
         for dst, src in ((tp, tpos), (tq, tquat), (wpw, wpos), (wrw, wrot)):
             if on_device:  # device to device, no host round trip
                 wp.copy(dst, wp.from_torch(src.to(wp.device_to_torch(d)).contiguous(), dtype=dst.dtype))
             else:
                 dst.assign(src)
-        st["active"].fill_(1)
-        loco = int(mask[self.var_group == "locomotion"].any())
-        wp.launch(_k.ik_seed, dim=B, device=d,
-                  inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi, self.var_noise,
-                          free_w[0], 1, 0, float(self.cfg.lambda0), inc.array, st["row_problem"], st["active"],
-                          ws["loco_seed"], 0],
-                  outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
+        q0w = ws["q0w"]
+        wp.copy(q0w, inc.array)
         # Each row's damping carries over from its previous call: a few iterations from a fresh
         # lambda0 can reject every trial step of a strongly nonlinear target (both palms turned
         # and moved at once), and the next call would repeat them exactly and never move.
         lam = ws.get("track_lam")
         if lam is None:
-            lam = ws["track_lam"] = wp.clone(st["lam"])
-        wp.copy(st["lam"], lam)
-        args = (inc.array, loco, free_w[1], self._chain(sites), target_site, tp, tq, wpw, wrw)
-        for _ in range(int(iterations)):
-            self._evaluate(st, st["x"], *args)
-            self._step(st, free_w[1])
-        wp.copy(lam, st["lam"])
-        self._evaluate(st, st["best_x"], *args)
+            lam = ws["track_lam"] = wp.full(B, float(self.cfg.lambda0), dtype=float, device=d)
+        loco = int(mask[self.var_group == "locomotion"].any())
+        args = (q0w, loco, free_idx, self._chain(sites), ws["target_site"], tp, tq, wpw, wrw)
+
+        def run():
+            st["active"].fill_(1)
+            wp.launch(_k.ik_seed, dim=B, device=d,
+                      inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
+                              self.var_noise, free_w, 1, 0, float(self.cfg.lambda0), q0w, st["row_problem"],
+                              st["active"], ws["loco_seed"], 0],
+                      outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
+            wp.copy(st["lam"], lam)
+            for _ in range(int(iterations)):
+                self._evaluate(st, st["x"], *args)
+                self._step(st, free_idx)
+            wp.copy(lam, st["lam"])
+            self._evaluate(st, st["best_x"], *args)
+
+        self._replay(ws, ("track", key, tuple(int(v) for v in sites), int(iterations)), run)
         # Copies: the buffers are reused by the next call (which may get this result as its q).
         return inc.out(wp.clone(st["qpos"])), inc.out(wp.clone(st["perr"])), inc.out(wp.clone(st["rerr"]))
+
+    def _replay(self, ws: dict, key, run):
+        """run() as is, or on CUDA (cfg.graph) as a graph captured on its first call per key."""
+        if not (self.device.is_cuda and self.cfg.graph):
+            run()
+            return
+        graph = ws["graphs"].get(key)
+        if graph is None:
+            with wp.ScopedCapture(device=self.device) as cap:
+                run()
+            graph = ws["graphs"][key] = cap.graph
+        wp.capture_launch(graph)
 
     def _state(self, P, K, T):
         d, R, nx, nv = self.device, P * K, self.nx, self.model.nv
@@ -544,15 +565,7 @@ class WholeBodyIK:
                 self._step(st, free_idx)
             self._evaluate(st, st["best_x"], *args)
 
-        if not (self.device.is_cuda and self.cfg.graph):
-            run()
-            return
-        graph = ws["graphs"].get(key)
-        if graph is None:
-            with wp.ScopedCapture(device=self.device) as cap:
-                run()
-            graph = ws["graphs"][key] = cap.graph
-        wp.capture_launch(graph)
+        self._replay(ws, key, run)
 
     def _step(self, st, free_idx):
         wp.launch(_k.ik_lm_step, dim=st["x"].shape[0], device=self.device,

@@ -304,3 +304,28 @@ def test_cuda_graph_solve_matches_uncaptured(g1_floating):
     np.testing.assert_array_equal(a.success, b.success)
     np.testing.assert_allclose(a.q, b.q, atol=1e-5)
     np.testing.assert_allclose(a2.q, b.q, atol=1e-5)
+
+
+@requires_cuda
+def test_cuda_graph_tracking_matches_uncaptured(g1_floating):
+    """The tracking fast path replays one captured graph per shape: the same results as plain
+    launches over calls that move the targets, carry the damping and reset some rows."""
+    import torch
+
+    robot = g1_floating
+    q = torch.as_tensor(np.tile(robot.stand_qpos(), (16, 1)), dtype=torch.float32, device="cuda:0")
+    t0 = hand_targets(robot, q.cpu().numpy().astype(np.float64))
+    graphed = WholeBodyIK(robot, IKCfg(graph=True), device="cuda:0")
+    plain = WholeBodyIK(robot, IKCfg(graph=False), device="cuda:0")
+    qa, qb = q.clone(), q.clone()
+    for k in range(4):
+        t = {s: torch.as_tensor(v, dtype=torch.float32, device="cuda:0") for s, v in t0.items()}
+        t["right_hand"][:, 2] += 0.02 * (k + 1)
+        if k == 2:
+            graphed.reset_tracking([1, 5])
+            plain.reset_tracking([1, 5])
+        qa, pa, _ = graphed.track(qa, t)
+        qb, pb, _ = plain.track(qb, t)
+        torch.testing.assert_close(qa, qb, atol=1e-5, rtol=0)
+        torch.testing.assert_close(pa, pb, atol=1e-6, rtol=0)
+    assert len(next(iter(graphed._workspaces.values()))["graphs"]) == 1
