@@ -444,8 +444,8 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
     # Waypoints of the chosen path and its time parametrisation under the velocity and
     # acceleration limits: s(t) trapezoidal with |q'| s' <= v and |q'| s'' + |q''| s'^2 <= a.
     waypoints = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, np.linspace(0, 1, cfg.num_waypoints), B, robot, d)
-    s_of, length, duration = _time_scaling(qs_np[:, qadr], qg_np[:, qadr], mean, cfg)
-    traj = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, s_of, B, robot, d)
+    s_w, length, duration = _time_scaling(qs, qg, best, qadr_w, cfg)
+    traj = _joint_rows(qs, qg, best, qadr_w, lo_w, hi_w, s_w, robot.model.nq, d).numpy().reshape(B, s_w.shape[1], -1)
     return PlanResult(traj=traj, length=length, success=success,
                       min_distance=np.minimum(dmin, np.minimum(start_clear, goal_clear)),
                       cost=np.where(ok, score, np.inf), reason=reason.astype(np.int32),
@@ -468,15 +468,18 @@ def _eval_joint(qs, qg, coeffs, qadr_w, lo_w, hi_w, s, B, robot, d):
     return out.numpy().reshape(B, s.shape[1], -1)
 
 
-def _time_scaling(a, g, coeffs, cfg: PlanCfg):
-    """Per problem: s at every control tick (B, L) (1 after the end), ticks, duration [s]."""
-    s = np.linspace(0.0, 1.0, 513)
-    M = coeffs.shape[1]
-    w = np.arange(1, M + 1) * np.pi  # (M,)
-    dq = (g - a)[:, None, :] + np.einsum("m,sm,bmj->bsj", w, np.cos(np.outer(s, w)), coeffs)
-    ddq = -np.einsum("m,sm,bmj->bsj", w * w, np.sin(np.outer(s, w)), coeffs)
-    d1 = np.abs(dq).max(axis=1).max(axis=1)  # (B,) max over s and joints of |dq/ds|
-    d2 = np.abs(ddq).max(axis=1).max(axis=1)
+def _time_scaling(qs, qg, coeffs, qadr_w, cfg: PlanCfg, num_s: int = 513):
+    """Per problem (path 0 of ``coeffs`` (B, 1, M, nf) on the device): s at every control
+    tick (B, L) as a device array (1 after the end), ticks (B,), duration [s] (B,).
+
+    s(t) is trapezoidal with |q'| s' <= v and |q'| s'' + |q''| s'^2 <= a, |q'| and |q''| the
+    path's largest slopes over num_s points (path_slope_bounds); only those (B,) bounds and
+    the profile's parameters pass through the host."""
+    d, B = qs.device, qs.shape[0]
+    d1_w, d2_w = wp.zeros(B, dtype=float, device=d), wp.zeros(B, dtype=float, device=d)
+    wp.launch(_k.path_slope_bounds, dim=B, device=d, inputs=[qs, qg, coeffs, qadr_w, int(num_s)],
+              outputs=[d1_w, d2_w])
+    d1, d2 = d1_w.numpy().astype(np.float64), d2_w.numpy().astype(np.float64)
     tiny = 1e-9
     vs = np.minimum(cfg.vel_limit / np.maximum(d1, tiny), np.sqrt(cfg.acc_limit / (2 * np.maximum(d2, tiny))))
     acc = cfg.acc_limit / (2 * np.maximum(d1, tiny))
@@ -486,19 +489,12 @@ def _time_scaling(a, g, coeffs, cfg: PlanCfg):
     duration = np.where(tri, 2 * t_acc, 1.0 / vs + vs / acc)
     duration = np.where(d1 < 1e-6, 0.0, duration)
     ticks = np.ceil(duration / cfg.dt_s).astype(np.int64) + 1
-    L = int(ticks.max())
-    t = np.arange(L)[None, :] * cfg.dt_s
-    T = duration[:, None]
-    ta = t_acc[:, None]
-    a_ = acc[:, None]
-    v_ = vpk[:, None]
-    s_acc = 0.5 * a_ * t * t
-    s_cruise = 0.5 * a_ * ta * ta + v_ * (t - ta)
-    tr = np.maximum(T - t, 0.0)
-    s_dec = 1.0 - 0.5 * a_ * tr * tr
-    st = np.where(t < ta, s_acc, np.where(t <= T - ta, s_cruise, s_dec))
-    st = np.where(t >= T, 1.0, np.clip(st, 0.0, 1.0))
-    return st.astype(np.float32), ticks.astype(np.int32), duration
+    L = int(ticks.max()) if B else 1
+    f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=d)  # noqa: E731
+    s_w = wp.zeros((B, L), dtype=float, device=d)
+    wp.launch(_k.trapezoid_s, dim=(B, L), device=d, inputs=[f32(t_acc), f32(vpk), f32(acc), f32(duration),
+                                                             float(cfg.dt_s)], outputs=[s_w])
+    return s_w, ticks.astype(np.int32), duration
 
 
 def _base_adr(robot) -> np.ndarray:

@@ -58,6 +58,55 @@ def joint_paths(q_start: wp.array2d(dtype=float), q_goal: wp.array2d(dtype=float
 
 
 @wp.kernel
+def path_slope_bounds(q_start: wp.array2d(dtype=float), q_goal: wp.array2d(dtype=float),
+                      coeffs: wp.array4d(dtype=float), free_qadr: wp.array(dtype=int), num_s: int,
+                      d1: wp.array(dtype=float), d2: wp.array(dtype=float)):
+    """Per problem b, path 0: the largest |dx_j/ds| (d1) and |d2x_j/ds2| (d2) over the free
+    joints j and num_s evenly spaced s in [0, 1] (the time scaling's bounds)."""
+    b = wp.tid()
+    m1 = float(0.0)
+    m2 = float(0.0)
+    for i in range(num_s):
+        s = float(i) / float(num_s - 1)
+        for j in range(free_qadr.shape[0]):
+            a = free_qadr[j]
+            v = q_goal[b, a] - q_start[b, a]
+            acc = float(0.0)
+            for m in range(coeffs.shape[2]):
+                w = float(m + 1) * PI
+                c = coeffs[b, 0, m, j]
+                v += w * wp.cos(w * s) * c
+                acc -= w * w * wp.sin(w * s) * c
+            m1 = wp.max(m1, wp.abs(v))
+            m2 = wp.max(m2, wp.abs(acc))
+    d1[b] = m1
+    d2[b] = m2
+
+
+@wp.kernel
+def trapezoid_s(t_acc: wp.array(dtype=float), v_peak: wp.array(dtype=float), acc: wp.array(dtype=float),
+                duration: wp.array(dtype=float), dt: float, s_out: wp.array2d(dtype=float)):
+    """s at control tick k of problem b under a trapezoidal (or triangular) speed profile:
+    accelerate at acc to v_peak, cruise, decelerate; 1 from the duration on."""
+    b, k = wp.tid()
+    t = float(k) * dt
+    T = duration[b]
+    ta = t_acc[b]
+    a = acc[b]
+    s = float(1.0)
+    if t < T:
+        if t < ta:
+            s = 0.5 * a * t * t
+        elif t <= T - ta:
+            s = 0.5 * a * ta * ta + v_peak[b] * (t - ta)
+        else:
+            tr = wp.max(T - t, 0.0)
+            s = 1.0 - 0.5 * a * tr * tr
+        s = wp.clamp(s, 0.0, 1.0)
+    s_out[b, k] = s
+
+
+@wp.kernel
 def base_paths(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), coeffs: wp.array4d(dtype=float),
                posture: wp.array2d(dtype=float), legged: int, adr: wp.array(dtype=int),
                s_of: wp.array2d(dtype=float), qpos: wp.array2d(dtype=float), pose: wp.array2d(dtype=float)):

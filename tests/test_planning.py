@@ -259,6 +259,55 @@ def test_arm_motion_avoids_the_table_and_respects_limits(g1_floating, col):
     assert (traj[:, la] >= lo[la] - 1e-6).all() and (traj[:, la] <= hi[la] + 1e-6).all()
 
 
+def _time_scaling_reference(a, g, coeffs, cfg, num_s=513):
+    """numpy: s at every control tick of the trapezoidal profile under cfg's limits, from the
+    path's largest slopes over num_s points; (s (B, L), ticks, duration)."""
+    s = np.linspace(0.0, 1.0, num_s)
+    w = np.arange(1, coeffs.shape[1] + 1) * np.pi
+    dq = (g - a)[:, None, :] + np.matmul(w * np.cos(np.outer(s, w)), coeffs)
+    ddq = -np.matmul(w * w * np.sin(np.outer(s, w)), coeffs)
+    d1, d2 = np.abs(dq).max(axis=(1, 2)), np.abs(ddq).max(axis=(1, 2))
+    vs = np.minimum(cfg.vel_limit / d1, np.sqrt(cfg.acc_limit / (2 * np.maximum(d2, 1e-9))))
+    acc = cfg.acc_limit / (2 * d1)
+    tri = vs * vs / acc >= 1.0
+    ta = np.where(tri, np.sqrt(1.0 / acc), vs / acc)
+    vp = np.where(tri, np.sqrt(acc), vs)
+    T = np.where(tri, 2 * ta, 1.0 / vs + vs / acc)
+    ticks = np.ceil(T / cfg.dt_s).astype(int) + 1
+    t = np.arange(ticks.max())[None] * cfg.dt_s
+    ta, vp, acc, T = ta[:, None], vp[:, None], acc[:, None], T[:, None]
+    st = np.where(t < ta, 0.5 * acc * t * t,
+                  np.where(t <= T - ta, 0.5 * acc * ta * ta + vp * (t - ta), 1.0 - 0.5 * acc * np.maximum(T - t, 0) ** 2))
+    return np.where(t >= T, 1.0, np.clip(st, 0.0, 1.0)), ticks, T[:, 0]
+
+
+def test_time_scaling_matches_numpy(g1_floating):
+    """The arm trajectory's time scaling on the device (slope bounds, trapezoid) against numpy."""
+    import warp as wp
+
+    from hmg_warp.planning import _time_scaling
+
+    rng = np.random.default_rng(3)
+    B, M, nq = 6, 4, g1_floating.nq
+    qadr = g1_floating.group_qpos["left_arm"]
+    qs, qg = rng.uniform(-0.5, 0.5, (B, nq)), rng.uniform(-0.5, 0.5, (B, nq))
+    coeffs = rng.normal(0.0, 0.2, (B, M, qadr.size))
+    coeffs[0] *= 4.0  # a curly path: the acceleration bound decides
+    qg[1, qadr] = qs[1, qadr] + 0.05  # short and straight: a triangular profile
+    coeffs[1] = 0.0
+    cfg = PlanCfg(vel_limit=1.0, acc_limit=4.0)
+    f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=CPU)  # noqa: E731
+    s_w, ticks, dur = _time_scaling(f32(qs), f32(qg), f32(coeffs[:, None]), wp.array(qadr, dtype=int, device=CPU),
+                                    cfg)
+    ref_s, ref_ticks, ref_dur = _time_scaling_reference(qs[:, qadr].astype(np.float32).astype(np.float64),
+                                                        qg[:, qadr].astype(np.float32).astype(np.float64),
+                                                        coeffs.astype(np.float32).astype(np.float64), cfg)
+    np.testing.assert_allclose(dur, ref_dur, rtol=1e-5)
+    np.testing.assert_array_equal(ticks, ref_ticks)
+    assert ticks[1] == ticks.min() and len(set(ticks)) > 2  # the rows differ
+    np.testing.assert_allclose(s_w.numpy(), ref_s, atol=2e-5)
+
+
 def test_chunks_and_refine_layouts_reuse_only_what_still_holds(g1_floating, col, monkeypatch):
     """Round 0 in two chunks of 24, refinement in one of 20 (another row layout of the same
     buffers): every launch that recomputes only the moving part equals a fresh one."""
