@@ -358,15 +358,22 @@ def _straight_first(plan, cfg, env, B, collision):
 
 
 def _merge(first, rest, redo):
-    """Write result ``rest`` into rows ``redo`` of ``first``, in place."""
+    """Write result ``rest`` into rows ``redo`` of ``first``, in place (a time axis shorter
+    than the other's is padded with its last row; only a longer ``rest`` reallocates)."""
     for f in fields(first):
         a, b = getattr(first, f.name), getattr(rest, f.name)
-        if a.ndim >= 2 and a.shape[1] != b.shape[1]:
-            L = max(a.shape[1], b.shape[1])
-            pad = lambda x: np.concatenate([x, np.repeat(x[:, -1:], L - x.shape[1], axis=1)], axis=1)  # noqa: E731
-            a, b = pad(a), pad(b)
-        a = a.copy()
-        a[redo] = b
+        if a.ndim >= 2 and a.shape[1] < b.shape[1]:
+            grown = np.empty((a.shape[0], b.shape[1]) + a.shape[2:], a.dtype)
+            grown[:, :a.shape[1]] = a
+            grown[:, a.shape[1]:] = a[:, -1:]
+            a = grown
+        elif not a.flags.writeable:
+            a = a.copy()
+        if a.ndim >= 2 and b.shape[1] < a.shape[1]:
+            a[redo, :b.shape[1]] = b
+            a[redo, b.shape[1]:] = b[:, -1:]
+        else:
+            a[redo] = b
         setattr(first, f.name, a)
 
 

@@ -308,6 +308,30 @@ def test_time_scaling_matches_numpy(g1_floating):
     np.testing.assert_allclose(s_w.numpy(), ref_s, atol=2e-5)
 
 
+def test_merge_pads_time_axes_with_the_last_row():
+    """straight_first's write-back: the redo rows take the later result; a shorter time axis
+    (either side's) is padded with its last row; the other rows are untouched."""
+    from hmg_warp.planning import PlanResult, _merge
+
+    def result(n, L, v):
+        traj = np.full((n, L, 2), v, np.float32)
+        traj[:, -1] = v + 0.5
+        return PlanResult(traj=traj, length=np.full(n, L, np.int32), success=np.zeros(n, bool),
+                          min_distance=np.zeros(n), cost=np.zeros(n), reason=np.full(n, 3, np.int32),
+                          duration_s=np.zeros(n), waypoints=np.full((n, 4, 2), v, np.float32))
+
+    first, redo = result(5, 3, 0.0), np.array([1, 3])
+    _merge(first, result(2, 6, 1.0), redo)  # longer: the others padded with their last row
+    assert first.traj.shape == (5, 6, 2)
+    np.testing.assert_array_equal(first.traj[0, :, 0], [0, 0, 0.5, 0.5, 0.5, 0.5])
+    np.testing.assert_array_equal(first.traj[1, :, 0], [1, 1, 1, 1, 1, 1.5])
+    np.testing.assert_array_equal(first.length, [3, 6, 3, 6, 3])
+    _merge(first, result(2, 2, 2.0), np.array([0, 3]))  # shorter: its rows padded
+    np.testing.assert_array_equal(first.traj[0, :, 0], [2, 2.5, 2.5, 2.5, 2.5, 2.5])
+    np.testing.assert_array_equal(first.traj[1, :, 0], [1, 1, 1, 1, 1, 1.5])
+    np.testing.assert_array_equal(first.waypoints[:, 0, 0], [2, 1, 0, 2, 0])
+
+
 def test_chunks_and_refine_layouts_reuse_only_what_still_holds(g1_floating, col, monkeypatch):
     """Round 0 in two chunks of 24, refinement in one of 20 (another row layout of the same
     buffers): every launch that recomputes only the moving part equals a fresh one."""
