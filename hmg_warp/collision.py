@@ -407,7 +407,7 @@ class SphereCollision:
         ``centers_done``: ``buf.centers`` already holds every sphere's centre (the base planner
         sweeps a fixed posture rigidly): no FK, and no self-collision (a fixed posture's is
         checked once). ``row_on`` (B,) int: only the rows marked non-zero are computed, the
-        others keep every result of their last launch (the IK's solved and converged rows)."""
+        others keep every result of their last launch (the IK's rows of solved problems)."""
         d, B, S = self.device, qpos.shape[0], self.S
         masked = row_on is not None
         on = self.kin.every_row if row_on is None else row_on

@@ -466,7 +466,7 @@ class WholeBodyIK:
             st[k] = wp.zeros((nx, R), dtype=float, device=d)
         for k in ("best_cost", "lam", "cost", "perr", "rerr"):
             st[k] = wp.zeros(R, dtype=float, device=d)
-        for k in ("H", "Hb", "A"):  # A and dx hold the free variables only (compact)
+        for k in ("H", "Hb", "A"):  # A (and dx) hold the stage's free variables first (compact)
             st[k] = wp.zeros((nx, nx, R), dtype=float, device=d)
         st["qpos"] = wp.zeros((R, self.model.nq), dtype=float, device=d)
         st["fk"] = self.kin.buffers(R)

@@ -452,7 +452,7 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
     # acceleration limits: s(t) trapezoidal with |q'| s' <= v and |q'| s'' + |q''| s'^2 <= a.
     waypoints = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, np.linspace(0, 1, cfg.num_waypoints), B, robot, d)
     s_w, length, duration = _time_scaling(qs, qg, best, qadr_w, cfg)
-    traj = _joint_rows(qs, qg, best, qadr_w, lo_w, hi_w, s_w, robot.model.nq, d).numpy().reshape(B, s_w.shape[1], -1)
+    traj = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, s_w, B, robot, d)
     return PlanResult(traj=traj, length=length, success=success,
                       min_distance=np.minimum(dmin, np.minimum(start_clear, goal_clear)),
                       cost=np.where(ok, score, np.inf), reason=reason.astype(np.int32),
@@ -470,8 +470,11 @@ def _joint_rows(qs, qg, coeffs, qadr_w, lo_w, hi_w, s_w, nq, d) -> wp.array:
 
 
 def _eval_joint(qs, qg, coeffs, qadr_w, lo_w, hi_w, s, B, robot, d):
-    s = np.broadcast_to(np.asarray(s, np.float32), (B, np.shape(s)[-1])).copy()
-    out = _joint_rows(qs, qg, coeffs, qadr_w, lo_w, hi_w, wp.array(s, dtype=float, device=d), robot.model.nq, d)
+    """(B, L, nq) host configurations of path ``coeffs`` at s: (L,) or (B, L) on the host, or a
+    (B, L) device array."""
+    if not isinstance(s, wp.array):
+        s = wp.array(np.broadcast_to(np.asarray(s, np.float32), (B, np.shape(s)[-1])).copy(), dtype=float, device=d)
+    out = _joint_rows(qs, qg, coeffs, qadr_w, lo_w, hi_w, s, robot.model.nq, d)
     return out.numpy().reshape(B, s.shape[1], -1)
 
 

@@ -18,7 +18,7 @@ JNT_HINGE = wp.constant(3)
 @wp.func
 def row_skipped(row_on: wp.array(dtype=int), b: int) -> bool:
     """A launch over rows leaves row b as it is: ``row_on`` (B,) marks the rows to compute
-    (an empty array computes every row; the IK's rows whose problem is solved or converged)."""
+    (an empty array computes every row; the IK leaves out the rows of solved problems)."""
     return row_on.shape[0] > 0 and row_on[b] == 0
 
 
