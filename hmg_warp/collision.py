@@ -138,6 +138,7 @@ class SphereSubset:
     group_bits: wp.array
     robot_idx: wp.array
     all_idx: wp.array
+    held_idx: wp.array  # the held-object slots among all_idx
     body_idx: wp.array  # the bodies that move (``launch(moving_only=True)`` recomputes these)
     body_start: wp.array  # per body, where its FK chain starts moving (Kinematics.partial)
     group_idx: wp.array  # the sphere groups on them
@@ -272,6 +273,7 @@ class SphereCollision:
         self.group_start = wp.array(self.group_start_np, dtype=int, device=d)
         self.group_of_w = wp.array(self.group_of.astype(np.int32), dtype=int, device=d)
         self._all = self._subset(np.ones(self.S, bool), np.ones(self.model.nbody, bool))
+        self._no_caps = wp.empty(0, dtype=float, device=d)
         self._moving: dict = {}
         slot_side = np.full(self.S, -1, np.int32)
         slot_side[S0:S0 + K] = 0
@@ -322,6 +324,7 @@ class SphereCollision:
                             group_bits=wp.array(_words(groups), dtype=wp.uint32, device=d),
                             robot_idx=wp.array(idx[idx < S0], dtype=int, device=d),
                             all_idx=wp.array(idx, dtype=int, device=d),
+                            held_idx=wp.array(idx[idx >= S0], dtype=int, device=d),
                             body_idx=body_idx, body_start=body_start,
                             group_idx=wp.array(np.nonzero(bodies[self._group_body_np])[0].astype(np.int32),
                                                dtype=int, device=d),
@@ -390,7 +393,8 @@ class SphereCollision:
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
                fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None,
                subset: SphereSubset | None = None, self_cap_m: float | None = None, moving_only: bool = False,
-               centers_done: bool = False, world_cap_m: float | None = None, row_on: wp.array | None = None):
+               centers_done: bool = False, world_cap_m: float | None = None, row_on: wp.array | None = None,
+               world_cap_rows: wp.array | None = None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
         ``activation_m`` overrides the cost's activation distance for this call, and
@@ -407,7 +411,12 @@ class SphereCollision:
         ``centers_done``: ``buf.centers`` already holds every sphere's centre (the base planner
         sweeps a fixed posture rigidly): no FK, and no self-collision (a fixed posture's is
         checked once). ``row_on`` (B,) int: only the rows marked non-zero are computed, the
-        others keep every result of their last launch (the IK's rows of solved problems)."""
+        others keep every result of their last launch (the IK's rows of solved problems).
+        ``world_cap_rows`` (B,) float: a world cap per row (each at least ``activation_m``)
+        under which every sphere's world minimum (``buf.sphere_min``) is resolved, as the
+        planners' segment test needs; without it a sphere's minimum is exact only below the
+        activation distance (``min_world`` and the cost always are), which lets a sphere group
+        skip every obstacle farther than the group's nearest."""
         d, B, S = self.device, qpos.shape[0], self.S
         masked = row_on is not None
         on = self.kin.every_row if row_on is None else row_on
@@ -419,6 +428,8 @@ class SphereCollision:
             if c < eta:
                 raise ValueError(f"{name}={v}: must be >= the activation distance {eta} (the cost needs it)")
         g = int(buf.grad_q is not None)
+        if world_cap_rows is not None and (world_cap_rows.shape != (B,) or world_cap_m is not None):
+            raise ValueError(f"world_cap_rows: expected ({B},) caps and no world_cap_m, got {world_cap_rows.shape}")
         if moving_only and (subset is None or fk is None):
             raise ValueError("moving_only: needs the subset and the fk buffers of the earlier launch")
         part = sub if moving_only else self._all
@@ -433,8 +444,9 @@ class SphereCollision:
             wp.launch(_k.spheres_to_world, dim=(B, part.all_idx.shape[0]), device=d,
                       inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat,
                               part.all_idx, on], outputs=[buf.centers])
+        caps = self._no_caps if world_cap_rows is None else world_cap_rows
         if masked:
-            wp.launch(_k.reset_rows, dim=(B, max(S, self.model.nv)), device=d, inputs=[cap, wcap, g, on],
+            wp.launch(_k.reset_rows, dim=(B, max(S, self.model.nv)), device=d, inputs=[cap, wcap, caps, g, on],
                       outputs=[buf.min_self, buf.min_world, buf.cost, buf.grad_c, buf.sphere_min,
                                buf.grad_q if g else buf.sphere_min])
         else:
@@ -465,12 +477,16 @@ class SphereCollision:
                                   self.radii, row_env, on], outputs=[buf.min_self, buf.cost, buf.grad_c])
         if world is not None:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
-            # Held-object slots only take part while something is held.
+            scene = [world.sphere_centers, world.sphere_radii, world.box_pos, world.box_quat, world.box_half,
+                     world.plane_normal, world.plane_offset, eta, wcap]
+            wp.launch(_k.groups_vs_world, dim=(B, sub.group_idx.shape[0]), device=d,
+                      inputs=[self.group_start, sub.group_idx, buf.centers, self.radii, row_env, *scene, caps,
+                              int(world_cap_rows is not None), g, on], outputs=outs)
+            # Held-object slots (no groups) only take part while something is held.
+            if self.held_active and sub.held_idx.shape[0]:
+                wp.launch(_k.spheres_vs_world, dim=(B, sub.held_idx.shape[0]), device=d,
+                          inputs=[buf.centers, self.radii, row_env, *scene, g, sub.held_idx, on], outputs=outs)
             idx = sub.all_idx if self.held_active else sub.robot_idx
-            wp.launch(_k.spheres_vs_world, dim=(B, idx.shape[0]), device=d,
-                      inputs=[buf.centers, self.radii, row_env, world.sphere_centers, world.sphere_radii,
-                              world.box_pos, world.box_quat, world.box_half, world.plane_normal,
-                              world.plane_offset, eta, wcap, g, idx, on], outputs=outs)
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,

@@ -179,6 +179,7 @@ class _Layout:
     buf: object
     fk: object
     seg_ok: wp.array
+    world_caps: wp.array
     coeffs: wp.array
     traj_min: wp.array
     traj_score: wp.array
@@ -201,8 +202,10 @@ class _Sampler:
         most = cfg.max_rows // (B * self.T)
         # (chunks, width) per round; every width is one row layout of the shared buffers.
         self.plan = [_chunks(cfg.num_samples, most)] + [_chunks(refine_samples(cfg), most)] * int(cfg.refine_rounds)
-        # A lone straight line is checked exactly; sampling resolves self clearances up to the cap.
-        self.cap_m = self_cap_m if cfg.num_samples > 1 or cfg.refine_rounds > 0 else None
+        # A lone straight line is checked exactly; sampling resolves self clearances up to the cap
+        # and world clearances up to what the segment test needs (segment_caps).
+        self.sampling = cfg.num_samples > 1 or cfg.refine_rounds > 0
+        self.cap_m = self_cap_m if self.sampling else None
         if self.cap_m is not None and not self.cap_m > max(cfg.margin_m, collision.cfg.activation_m):
             raise ValueError(f"self_cap_m={self.cap_m}: must exceed margin_m={cfg.margin_m} and the collision "
                              f"activation distance {collision.cfg.activation_m} (or None for exact clearances)")
@@ -217,6 +220,7 @@ class _Sampler:
         self._buf = collision.buffers(self.rows, grad=False)
         self._fk = collision.kin.buffers(self.rows)
         self._seg_ok = wp.zeros(self.rows, dtype=int, device=d)
+        self._world_caps = wp.zeros(self.rows, dtype=float, device=d)
         self._env_np = env_np
         self._layouts = {}
         self.s_grid = wp.array(np.tile(np.linspace(0.0, 1.0, self.T, dtype=np.float32), (B, 1)), dtype=float,
@@ -227,7 +231,7 @@ class _Sampler:
             d, n = self.d, self.B * K * self.T
             self._layouts[K] = _Layout(
                 rows=n, env_rows=wp.array(np.repeat(self._env_np, K * self.T).astype(np.int32), dtype=int, device=d),
-                buf=self._buf.head(n), fk=self._fk.head(n), seg_ok=self._seg_ok[:n],
+                buf=self._buf.head(n), fk=self._fk.head(n), seg_ok=self._seg_ok[:n], world_caps=self._world_caps[:n],
                 coeffs=wp.zeros((self.B, K, self.M, self.nf), dtype=float, device=d),
                 traj_min=wp.zeros((self.B, K), dtype=float, device=d),
                 traj_score=wp.zeros((self.B, K), dtype=float, device=d),
@@ -235,15 +239,20 @@ class _Sampler:
         return self._layouts[K]
 
     def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision,
-            subset=None, place=None):
+            subset=None, place=None, moved_qadr=None, moved_lever=None):
         """make_rows(coeffs, s_of) fills qpos rows (and self.violation); returns the qpos array.
         ``subset``: only these spheres move (the rest was checked at the start); ``place(qpos,
-        layout)``: fills the layout's sphere centres itself (then no FK, world distances only)."""
+        layout)``: fills the layout's sphere centres itself (then no FK, world distances only).
+        ``moved_qadr``/``moved_lever``: every coordinate of length_rows() that changes along a
+        path, with its lever (0: a translation), if more than length_qadr (the world caps'
+        chord bound needs them all)."""
         cfg, d = self.cfg, self.d
         sig = wp.array(np.asarray(sigma, np.float32), dtype=float, device=d)
         lq = wp.array(np.asarray(length_qadr, np.int32), dtype=int, device=d)
         lw = wp.array(np.asarray(length_weight, np.float32), dtype=float, device=d)
         lev = wp.array(np.asarray(lever, np.float32), dtype=float, device=d)
+        mq = lq if moved_qadr is None else wp.array(np.asarray(moved_qadr, np.int32), dtype=int, device=d)
+        ml = lev if moved_lever is None else wp.array(np.asarray(moved_lever, np.float32), dtype=float, device=d)
         cap = self.cap_m
         # Every chunk of a layout fills the same rows with the same problems' fixed joints:
         # after its first, only the bodies and spheres of the subset are recomputed.
@@ -258,9 +267,15 @@ class _Sampler:
                 qpos = make_rows(lay.coeffs, self.s_grid)[:lay.rows]
                 if place is not None:
                     place(qpos, lay)
+                caps = None
+                if self.sampling:
+                    caps = lay.world_caps
+                    wp.launch(_k.segment_caps, dim=lay.rows, device=d,
+                              inputs=[length_rows(), mq, ml, self.T, float(cfg.margin_m),
+                                      float(self.col.cfg.activation_m)], outputs=[caps])
                 self.col.launch(qpos, self.world, lay.env_rows, lay.buf, fk=lay.fk, self_collision=self_collision,
                                 subset=subset, self_cap_m=cap, moving_only=subset is not None and fresh == K,
-                                centers_done=place is not None)
+                                centers_done=place is not None, world_cap_rows=caps)
                 fresh = K
                 wp.launch(_k.segment_clear, dim=lay.rows, device=d,
                           inputs=[lay.buf.centers, self.col.radii, lay.buf.sphere_min, lay.env_rows,
@@ -645,7 +660,8 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
     mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),
-                                    np.array([0.0, 0.0, reach]), False, place=place)
+                                    np.array([0.0, 0.0, reach]), False, place=place, moved_qadr=np.arange(4),
+                                    moved_lever=np.array([0.0, 0.0, reach, 0.0]))
     reason = np.where(start_clear < cfg.margin_m, 1, np.where(goal_clear < cfg.margin_m, 2, np.where(ok, 0, 3)))
     T = smp.T  # every checked point: the follower walks the path that was certified
     best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)
@@ -653,6 +669,8 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     p1 = wp.zeros((B * T, 4), dtype=float, device=d)
     grid = wp.array(np.tile(np.linspace(0.0, 1.0, T, dtype=np.float32), (B, 1)), dtype=float, device=d)
     make_rows(best, grid, q1, p1)
+    if smp.sampling:  # the chosen path's clearance, exact (sampling saw it capped)
+        dmin = _clearance(collision, q1, world, env_np, self_collision=False, T=T)
     return BasePathResult(waypoints=p1.numpy().reshape(B, T, 4), success=reason == 0,
                           min_distance=np.minimum(dmin, np.minimum(start_clear, goal_clear)),
                           cost=np.where(ok, score, np.inf), reason=reason.astype(np.int32))

@@ -363,6 +363,141 @@ def spheres_vs_world(
             wp.atomic_add(grad_c_out, b, i, gi)
 
 
+@wp.func
+def group_reach(gd: float, cap: float, eta: float, sphere_exact: int) -> float:
+    """How near an obstacle must come to be resolved: the group's running minimum gd (only the
+    row minimum is exact), or the cap (every sphere's minimum exact below it); never under eta
+    (the cost needs every pair closer)."""
+    if sphere_exact != 0:
+        return wp.max(cap, eta)
+    return wp.max(gd, eta)
+
+
+@wp.kernel
+def groups_vs_world(
+    # Model:
+    group_start: wp.array(dtype=int),  # (G + 1,) robot sphere groups (one body each)
+    group_idx: wp.array(dtype=int),  # (n,) the groups to test (launch dim (B, n))
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),  # (B, S) robot
+    radii: wp.array2d(dtype=float),  # (E, S)
+    row_env: wp.array(dtype=int),
+    obj_centers: wp.array2d(dtype=wp.vec3),  # (E, N) world frame
+    obj_radii: wp.array2d(dtype=float),  # (E, N); <= 0 marks an unused slot
+    box_pos: wp.array2d(dtype=wp.vec3),  # (E, K)
+    box_quat: wp.array2d(dtype=wp.vec4),  # (E, K) wxyz
+    box_half: wp.array2d(dtype=wp.vec3),  # (E, K); a zero extent marks an unused slot
+    plane_normal: wp.array2d(dtype=wp.vec3),  # (E, P) unit normal pointing to free space
+    plane_offset: wp.array2d(dtype=float),  # (E, P): free space is n.x > offset
+    eta: float,
+    cap: float,  # distances at or beyond this are not resolved (read as cap)
+    row_cap: wp.array(dtype=float),  # (B,) per-row cap instead of cap; empty = cap everywhere
+    sphere_exact: int,  # 1: every sphere's minimum exact below the cap; 0: below eta only
+    want_grad: int,  # 0: distances and cost only (no gradient atomics)
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
+    # Out:
+    min_out: wp.array(dtype=float),
+    cost_out: wp.array(dtype=float),
+    grad_c_out: wp.array2d(dtype=wp.vec3),
+    sphere_min_out: wp.array2d(dtype=float),  # (B, S) at most the cap (the caller's fill)
+):
+    """One sphere group against its environment's object spheres, oriented boxes and
+    half-spaces, obstacle by obstacle: an obstacle farther from the group's bounding sphere
+    than group_reach skips all of the group's spheres (branch and bound on the group's running
+    minimum). Same distances as spheres_vs_world wherever they are resolved: the row minimum
+    and cost exactly, a sphere's minimum below eta (sphere_exact 0) or below the cap (1);
+    farther sphere minima read at least eta, or the cap. With row caps every row's min_out
+    ends at most its cap, and the group's spheres' minima start at it (the caller fills both
+    with anything larger)."""
+    b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
+    g = group_idx[t]
+    e = row_env[b]
+    s0 = group_start[g]
+    s1 = group_start[g + 1]
+    c = cap
+    if row_cap.shape[0] > 0:
+        c = row_cap[b]
+    # The bounding sphere of the group's live spheres in this row.
+    gc = wp.vec3(0.0)
+    live = int(0)
+    for s in range(s0, s1):
+        if radii[e, s] > 0.0:
+            gc += centers[b, s]
+            live += 1
+    if live == 0:
+        return
+    gc = gc / float(live)
+    gr = float(0.0)
+    for s in range(s0, s1):
+        rs = radii[e, s]
+        if rs > 0.0:
+            gr = wp.max(gr, wp.length(centers[b, s] - gc) + rs)
+            sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], c)
+    gd = c
+    cost = float(0.0)
+    for n in range(obj_centers.shape[1]):
+        rn = obj_radii[e, n]
+        if rn > 0.0:
+            oc = obj_centers[e, n]
+            if wp.length(gc - oc) - rn - gr < group_reach(gd, c, eta, sphere_exact):
+                for s in range(s0, s1):
+                    rs = radii[e, s]
+                    if rs > 0.0:
+                        v = centers[b, s] - oc
+                        dist = wp.length(v)
+                        d = dist - rs - rn
+                        if d < c:
+                            gd = wp.min(gd, d)
+                            sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], d)
+                        if d < eta:
+                            cost += hinge_cost(d, eta)
+                            if want_grad != 0:
+                                wp.atomic_add(grad_c_out, b, s, hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9)))
+    for k in range(box_pos.shape[1]):
+        h = box_half[e, k]
+        if h[0] > 0.0:
+            bp = box_pos[e, k]
+            hr = wp.length(h)  # the box lies inside its circumscribed sphere
+            if wp.length(gc - bp) - hr - gr < group_reach(gd, c, eta, sphere_exact):
+                q = quat_wxyz(box_quat[e, k])
+                for s in range(s0, s1):
+                    rs = radii[e, s]
+                    if rs > 0.0:
+                        cs = centers[b, s]
+                        if wp.length(cs - bp) - hr - rs < group_reach(gd, c, eta, sphere_exact):
+                            sd, gl = box_sdf_grad(wp.quat_rotate_inv(q, cs - bp), h)
+                            d = sd - rs
+                            if d < c:
+                                gd = wp.min(gd, d)
+                                sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], d)
+                            if d < eta:
+                                cost += hinge_cost(d, eta)
+                                if want_grad != 0:
+                                    wp.atomic_add(grad_c_out, b, s, hinge_slope(d, eta) * wp.quat_rotate(q, gl))
+    for k in range(plane_normal.shape[1]):
+        nrm = plane_normal[e, k]
+        if wp.dot(nrm, nrm) > 0.0:
+            off = plane_offset[e, k]
+            if wp.dot(nrm, gc) - off - gr < group_reach(gd, c, eta, sphere_exact):
+                for s in range(s0, s1):
+                    rs = radii[e, s]
+                    if rs > 0.0:
+                        d = wp.dot(nrm, centers[b, s]) - off - rs
+                        if d < c:
+                            gd = wp.min(gd, d)
+                            sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], d)
+                        if d < eta:
+                            cost += hinge_cost(d, eta)
+                            if want_grad != 0:
+                                wp.atomic_add(grad_c_out, b, s, hinge_slope(d, eta) * nrm)
+    if gd < c or row_cap.shape[0] > 0:
+        wp.atomic_min(min_out, b, gd)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+
+
 @wp.kernel
 def spheres_vs_mesh(
     # Model:
@@ -513,8 +648,9 @@ def combine_min(
 def reset_rows(
     cap: float,
     wcap: float,
+    wcap_rows: wp.array(dtype=float),  # (B,) per-row world cap instead of wcap; empty = wcap
     want_grad: int,
-    row_on: wp.array(dtype=int),  # (B,) the rows to reset (the others keep their results)
+    row_on: wp.array(dtype=int),  # (B,) the rows to reset (the others keep their results); empty = all
     # Out:
     min_self: wp.array(dtype=float),
     min_world: wp.array(dtype=float),
@@ -528,12 +664,15 @@ def reset_rows(
     b, s = wp.tid()
     if row_skipped(row_on, b):
         return
+    w = wcap
+    if wcap_rows.shape[0] > 0:
+        w = wcap_rows[b]
     if s == 0:
         min_self[b] = cap
-        min_world[b] = wcap
+        min_world[b] = w
         cost[b] = 0.0
     if s < sphere_min.shape[1]:
-        sphere_min[b, s] = wcap
+        sphere_min[b, s] = w
         if want_grad != 0:
             grad_c[b, s] = wp.vec3(0.0)
     if want_grad != 0 and s < grad_q.shape[1]:

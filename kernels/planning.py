@@ -203,6 +203,39 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
 
 
 @wp.kernel
+def segment_caps(qpos: wp.array2d(dtype=float), qadr: wp.array(dtype=int), lever: wp.array(dtype=float), T: int,
+                 margin: float, eta: float, caps_out: wp.array(dtype=float)):
+    """caps_out[r]: a world cap for checked point r under which segment_clear decides both of
+    its segments as with exact clearances, so the world query may skip whatever lies farther.
+
+    A segment's test reads c_a + c_b >= 2 (margin + sag) + chord at every sphere (c the end
+    clearances). Capping an end at W >= margin + 2 sag + chord_max changes no outcome where
+    both ends clear the margin (the capped end alone then passes it; a point below the margin
+    fails its path anyway). chord_max <= sum_j reach_j |dq_j| (a joint moves no sphere farther
+    than its lever times its change; a translation, lever 0, by its change); sag as in
+    segment_clear. Never below eta (the cost needs that far), plus 1 mm for rounding."""
+    r = wp.tid()
+    t = r % T
+    w = eta
+    for side in range(2):
+        a = r - 1 + side  # the segment from row a to row a + 1
+        if (side == 0 and t > 0) or (side == 1 and t < T - 1):
+            turn = float(0.0)
+            lev = float(0.0)
+            chord = float(0.0)
+            for j in range(qadr.shape[0]):
+                dq = wp.abs(qpos[a + 1, qadr[j]] - qpos[a, qadr[j]])
+                if lever[j] > 0.0:
+                    turn += dq
+                    lev = wp.max(lev, lever[j])
+                    chord += lever[j] * dq
+                else:
+                    chord += dq
+            w = wp.max(w, margin + 0.25 * lev * turn * turn + chord)
+    caps_out[r] = w + 1.0e-3
+
+
+@wp.kernel
 def score_paths(min_dist: wp.array(dtype=float), cost: wp.array(dtype=float), violation: wp.array(dtype=float),
                 qpos: wp.array2d(dtype=float), free_qadr: wp.array(dtype=int), weight: wp.array(dtype=float),
                 seg_ok: wp.array(dtype=int), coeffs: wp.array4d(dtype=float), T: int, margin: float, smooth_weight: float,

@@ -118,6 +118,58 @@ def test_queries_match_brute_force(g1_floating, g1f_spheres):
     assert len(set(np.round(res.min_distance, 6))) > 3  # the rows differ
 
 
+def sphere_world_minima(robot, col, world_np, q, env):
+    """(B, num_robot) every robot sphere's world minimum by brute force (no meshes)."""
+    c = world_centers(robot, col, q, env)[:, :col.num_robot]
+    out = np.full(c.shape[:2], np.inf)
+    for r in range(len(q)):
+        e, rr, cr = env[r], col.radii.numpy()[env[r], :col.num_robot], c[r]
+        sc, sr = world_np["spheres"]
+        ok = sr[e] > 0
+        out[r] = (np.linalg.norm(cr[:, None] - sc[e][ok][None], axis=-1) - rr[:, None] - sr[e][ok][None]).min(1)
+        bp, bq, bh = world_np["boxes"]
+        for k in range(bp.shape[1]):
+            out[r] = np.minimum(out[r], box_sdf((cr - bp[e, k]) @ quat_mat(bq[e, k]), bh[e, k]) - rr)
+        pn, po = world_np["planes"]
+        out[r] = np.minimum(out[r], (cr @ pn[0].T - po[0]).min(1) - rr)
+    return out
+
+
+def test_per_sphere_world_minima_are_exact_below_their_cap(g1_floating, g1f_spheres):
+    """buf.sphere_min: exact below the activation distance in a plain launch (a sphere group
+    skips obstacles farther than its nearest one), below each row's cap with world_cap_rows (the
+    planners' segment test), reading that cap beyond; min_world and the cost exact either way."""
+    import warp as wp
+
+    E, B, eta = 2, 10, 0.05
+    col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(activation_m=eta), device=CPU, num_envs=E)
+    world, world_np = make_world(E, seed=5)
+    q = random_qpos(g1_floating, B, seed=21)
+    q[:, g1_floating.group_qpos["base"]] = np.random.default_rng(2).uniform([-0.2, -0.2, 0.6, -0.5],
+                                                                             [0.2, 0.2, 0.8, 0.5], (B, 4))
+    env = np.arange(B) % E
+    ref = sphere_world_minima(g1_floating, col, world_np, q, env)
+    full = brute_force(g1_floating, col, world_np, q, env, eta)
+    caps = np.linspace(0.06, 0.6, B)
+    rows = wp.array(env.astype(np.int32), dtype=int, device=CPU)
+    for row_caps in (None, caps):
+        buf = col.buffers(B, grad=False)
+        col.launch(wp.array(q.astype(np.float32), dtype=float, device=CPU), world, rows, buf,
+                   world_cap_rows=None if row_caps is None else wp.array(row_caps, dtype=float, device=CPU))
+        got = buf.sphere_min.numpy()[:, :col.num_robot]
+        lim = np.full((B, 1), eta) if row_caps is None else row_caps[:, None]
+        below = ref < lim
+        assert below.sum() > 20 and (~below).sum() > 20
+        assert np.abs(got[below] - ref[below]).max() < 1e-5
+        if row_caps is None:
+            assert (got[~below] >= eta - 1e-6).all()
+            np.testing.assert_allclose(buf.min_world.numpy(), full[:, 1], atol=1e-5)
+        else:
+            np.testing.assert_allclose(got[~below], np.broadcast_to(lim, got.shape)[~below], rtol=1e-6)
+            np.testing.assert_allclose(buf.min_world.numpy(), np.minimum(full[:, 1], caps), atol=1e-5)
+        np.testing.assert_allclose(buf.cost.numpy(), full[:, 2], rtol=1e-4, atol=1e-6)
+
+
 def test_sphere_groups_are_compact_runs_of_one_body(g1_floating, g1f_spheres):
     col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(group_size=8), device=CPU)
     sp, st = col.spheres, col.group_start_np

@@ -190,6 +190,50 @@ def test_segment_test_uses_both_ends_clearance(g1_floating, col):
     assert through.reason.tolist() == [3]
 
 
+def test_world_caps_leave_every_segment_decision_as_exact_clearances_do(g1_floating, col):
+    """segment_caps: with each checked point's world clearances capped where its two segments
+    stop needing them, segment_clear decides every segment whose ends clear the margin as it
+    does with exact clearances (random arm paths by a table with boxes: some segments pass, some not,
+    and the caps cut most per-sphere distances)."""
+    import warp as wp
+
+    from hmg_warp import planning as pl
+    from hmg_warp.planning import _k
+
+    table = _boxes([[0.6, 0.1, 0.35], [0.4, 0.3, 0.9], [0.3, 0.45, 1.1]],
+                   [[0.3, 0.5, 0.35], [0.05, 0.05, 0.05], [0.04, 0.06, 0.05]])
+    la = g1_floating.group_qpos["left_arm"]
+    lo, hi = g1_floating.joint_limits()
+    rng = np.random.default_rng(3)
+    P, T, margin, eta = 8, 33, 0.0, col.cfg.activation_m
+    ends = rng.uniform(lo[la], hi[la], (P, 2, la.size))
+    q = np.tile(g1_floating.stand_qpos(), (P * T, 1))
+    s = np.tile(np.linspace(0, 1, T), P)[:, None]
+    q[:, la] = np.repeat(ends[:, 0], T, 0) * (1 - s) + np.repeat(ends[:, 1], T, 0) * s
+    qw = wp.array(q.astype(np.float32), dtype=float, device=CPU)
+    qadr = wp.array(la.astype(np.int32), dtype=int, device=CPU)
+    lever = wp.array(pl._levers(col, la).astype(np.float32), dtype=float, device=CPU)
+    env = wp.zeros(P * T, dtype=int, device=CPU)
+    caps = wp.zeros(P * T, dtype=float, device=CPU)
+    wp.launch(_k.segment_caps, dim=P * T, device=CPU, inputs=[qw, qadr, lever, T, margin, eta], outputs=[caps])
+    out = {}
+    for name, row_caps in (("exact", wp.full(P * T, 1.0e9, dtype=float, device=CPU)), ("capped", caps)):
+        buf = col.buffers(P * T, grad=False)
+        col.launch(qw, table, env, buf, world_cap_rows=row_caps)
+        ok = wp.zeros(P * T, dtype=int, device=CPU)
+        wp.launch(_k.segment_clear, dim=P * T, device=CPU,
+                  inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, margin, 0.01],
+                  outputs=[ok])
+        out[name] = (ok.numpy(), buf.min_all.numpy().copy(), buf.sphere_min.numpy()[:, :col.num_robot].copy())
+    ok_e, min_e, sph_e = out["exact"]
+    ok_c, _, sph_c = out["capped"]
+    clear = min_e >= margin
+    seg = (np.arange(P * T) % T > 0) & clear & np.roll(clear, 1)
+    assert seg.sum() > 50 and 0 < ok_e[seg].sum() < seg.sum()
+    np.testing.assert_array_equal(ok_c[seg], ok_e[seg])
+    assert (sph_c < sph_e - 1e-3).mean() > 0.5
+
+
 def test_clear_base_goal_steps_back_the_least_that_clears(g1_floating, col):
     """Row 0 faces a table whose edge its goal overlaps (heading 0.5 rad), row 1 is clear, row 2
     is inside a box deeper than the search: each against the clearance of every backed-off pose
