@@ -149,6 +149,18 @@ class SphereSubset:
 
 
 @dataclass
+class RigidSweep:
+    """A posture moving rigidly with the root body (the base planner's candidates): a row's
+    sphere centres are its root pose (the root's FK alone, in the launch's ``fk``) applied to
+    its problem's centres in the root frame, never stored (:meth:`SphereCollision.rigid_sweep`)."""
+
+    local: wp.array  # (P, S) vec3: centres in the root frame per problem
+    groups: wp.array  # (P, G) vec4: group bounding spheres there (centre, radius; 0: none live)
+    root: int
+    rows_per_problem: int = 1
+
+
+@dataclass
 class TrajectoryResult:
     """Per waypoint (B, T') after interpolation, and per trajectory (B,)."""
 
@@ -274,6 +286,8 @@ class SphereCollision:
         self.group_of_w = wp.array(self.group_of.astype(np.int32), dtype=int, device=d)
         self._all = self._subset(np.ones(self.S, bool), np.ones(self.model.nbody, bool))
         self._no_caps = wp.empty(0, dtype=float, device=d)
+        self._no_local = wp.empty((0, 0), dtype=wp.vec3, device=d)
+        self._no_groups = wp.empty((0, 0), dtype=wp.vec4, device=d)
         self._moving: dict = {}
         slot_side = np.full(self.S, -1, np.int32)
         slot_side[S0:S0 + K] = 0
@@ -332,6 +346,22 @@ class SphereCollision:
                             thread_groups=wp.array(np.unique(self.group_of[threads]).astype(np.int32), dtype=int,
                                                    device=d), num_pairs=int(keep.sum()),
                             num_spheres=int(moves[:S0].sum()))
+
+    def rigid_sweep(self, qpos: wp.array, row_env: wp.array) -> RigidSweep:
+        """The sphere centres and group bounds of the (P, nq) configurations ``qpos`` in their
+        root body's frame, for launches that move each of these postures rigidly
+        (``launch(rigid=replace(sweep, rows_per_problem=n))``, row r is problem r // n)."""
+        d, P = self.device, qpos.shape[0]
+        root = int(self.model.body_rootid[1]) if self.model.nbody > 1 else 0
+        fk, buf = self.kin.buffers(P), self.buffers(P, grad=False)
+        self.launch(qpos, None, row_env, buf, fk=fk, self_collision=False)  # FK + sphere centres
+        local = wp.zeros((P, self.S), dtype=wp.vec3, device=d)
+        wp.launch(_k.to_root_frame, dim=(P, self.S), device=d, inputs=[fk.body_pos, fk.body_quat, root, buf.centers],
+                  outputs=[local])
+        groups = wp.zeros((P, self.num_groups), dtype=wp.vec4, device=d)
+        wp.launch(_k.local_group_bounds, dim=(P, self.num_groups), device=d,
+                  inputs=[local, self.radii, row_env, self.group_start], outputs=[groups])
+        return RigidSweep(local=local, groups=groups, root=root)
 
     def moving(self, qadr) -> "SphereSubset":
         """The spheres that move when only the joints at qpos addresses ``qadr`` move (those on
@@ -393,7 +423,7 @@ class SphereCollision:
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,
                fk_done: bool = False, activation_m: float | None = None, self_collision: bool | None = None,
                subset: SphereSubset | None = None, self_cap_m: float | None = None, moving_only: bool = False,
-               centers_done: bool = False, world_cap_m: float | None = None, row_on: wp.array | None = None,
+               rigid: RigidSweep | None = None, world_cap_m: float | None = None, row_on: wp.array | None = None,
                world_cap_rows: wp.array | None = None):
         """All queries for (B, nq) float32 ``qpos`` into ``buf`` (no host sync, no checks).
         ``fk_done``: ``fk`` already holds this qpos's FK (the IK computed it);
@@ -403,14 +433,15 @@ class SphereCollision:
         ``self_cap_m``: self-collision distances are resolved only below this (min_self reads
         min(true, self_cap_m)), so far sphere groups are skipped; at least ``activation_m``, so
         the cost is exact. ``world_cap_m`` does the same for world distances (``min_world``
-        and the per-sphere minima; the IK, which needs nothing farther than its activation;
-        not the planners, whose segment test needs them). ``moving_only``: ``fk`` and ``buf``
+        and the per-sphere minima; the IK, which needs nothing farther than its activation).
+        ``moving_only``: ``fk`` and ``buf``
         hold an earlier launch of these rows whose configurations differed only in the joints
         that move ``subset``, so only its bodies, spheres and groups are recomputed (the
         planners' later candidate chunks).
-        ``centers_done``: ``buf.centers`` already holds every sphere's centre (the base planner
-        sweeps a fixed posture rigidly): no FK, and no self-collision (a fixed posture's is
-        checked once). ``row_on`` (B,) int: only the rows marked non-zero are computed, the
+        ``rigid`` (:meth:`rigid_sweep`): the rows are one posture moved rigidly, ``fk`` holds
+        their root's FK, and centres are placed where needed, not stored in ``buf.centers``
+        (but for held-object slots; the base planner's candidates): no self-collision (a fixed posture's is checked
+        once), world distances only. ``row_on`` (B,) int: only the rows marked non-zero are computed, the
         others keep every result of their last launch (the IK's rows of solved problems).
         ``world_cap_rows`` (B,) float: a world cap per row (each at least ``activation_m``)
         under which every sphere's world minimum (``buf.sphere_min``) is resolved, as the
@@ -434,9 +465,10 @@ class SphereCollision:
             raise ValueError("moving_only: needs the subset and the fk buffers of the earlier launch")
         part = sub if moving_only else self._all
         run_self = self.cfg.self_collision if self_collision is None else self_collision
-        if centers_done and (run_self or g):
-            raise ValueError("centers_done: only for world distances (self_collision=False, no gradient)")
-        if not centers_done:
+        if rigid is not None and (run_self or g or fk is None):
+            raise ValueError("rigid: only for world distances (self_collision=False, no gradient), with the root's "
+                             "FK in fk")
+        if rigid is None:
             fk = fk or self.kin.buffers(B)
             if not fk_done:
                 self.kin.launch_fk(qpos, fk, bodies=part.body_idx, start=part.body_start, sites=False,
@@ -479,14 +511,22 @@ class SphereCollision:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
             scene = [world.sphere_centers, world.sphere_radii, world.box_pos, world.box_quat, world.box_half,
                      world.plane_normal, world.plane_offset, eta, wcap]
+            sweep = ([self._no_local, self._no_groups, self._no_local, self._no_groups, 0, 1] if rigid is None else
+                     [rigid.local, rigid.groups, fk.body_pos, fk.body_quat, rigid.root, rigid.rows_per_problem])
             wp.launch(_k.groups_vs_world, dim=(B, sub.group_idx.shape[0]), device=d,
                       inputs=[self.group_start, sub.group_idx, buf.centers, self.radii, row_env, *scene, caps,
-                              int(world_cap_rows is not None), g, on], outputs=outs)
+                              int(world_cap_rows is not None), g, on, *sweep], outputs=outs)
             # Held-object slots (no groups) only take part while something is held.
             if self.held_active and sub.held_idx.shape[0]:
+                if rigid is not None:
+                    wp.launch(_k.place_rigid, dim=(B, sub.held_idx.shape[0]), device=d,
+                              inputs=[rigid.local, fk.body_pos, fk.body_quat, rigid.root, rigid.rows_per_problem,
+                                      sub.held_idx], outputs=[buf.centers])
                 wp.launch(_k.spheres_vs_world, dim=(B, sub.held_idx.shape[0]), device=d,
                           inputs=[buf.centers, self.radii, row_env, *scene, g, sub.held_idx, on], outputs=outs)
             idx = sub.all_idx if self.held_active else sub.robot_idx
+            if rigid is not None and world.meshes:
+                raise ValueError("rigid: meshes need the stored centres (launch without rigid)")
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,

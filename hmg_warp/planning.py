@@ -221,6 +221,7 @@ class _Sampler:
         self._fk = collision.kin.buffers(self.rows)
         self._seg_ok = wp.zeros(self.rows, dtype=int, device=d)
         self._world_caps = wp.zeros(self.rows, dtype=float, device=d)
+        self._no_caps = wp.empty(0, dtype=float, device=d)
         self._env_np = env_np
         self._layouts = {}
         self.s_grid = wp.array(np.tile(np.linspace(0.0, 1.0, self.T, dtype=np.float32), (B, 1)), dtype=float,
@@ -238,11 +239,19 @@ class _Sampler:
                 traj_ok=wp.zeros((self.B, K), dtype=int, device=d))
         return self._layouts[K]
 
+    def _sweep_args(self, rigid, lay):
+        """segment_clear's rigid-sweep inputs (empty: it reads the stored centres)."""
+        if rigid is None:
+            e3, e4 = wp.empty((0, 0), dtype=wp.vec3, device=self.d), wp.empty((0, 0), dtype=wp.vec4, device=self.d)
+            return [e3, e3, e4, 0, 1]
+        return [rigid.local, lay.fk.body_pos, lay.fk.body_quat, rigid.root, rigid.rows_per_problem]
+
     def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision,
             subset=None, place=None, moved_qadr=None, moved_lever=None):
         """make_rows(coeffs, s_of) fills qpos rows (and self.violation); returns the qpos array.
         ``subset``: only these spheres move (the rest was checked at the start); ``place(qpos,
-        layout)``: fills the layout's sphere centres itself (then no FK, world distances only).
+        layout)``: computes the rows' root FK into the layout and returns their RigidSweep
+        (a fixed posture moved rigidly: world distances only).
         ``moved_qadr``/``moved_lever``: every coordinate of length_rows() that changes along a
         path, with its lever (0: a translation), if more than length_qadr (the world caps'
         chord bound needs them all)."""
@@ -265,8 +274,7 @@ class _Sampler:
                           inputs=[self.mean, sig, scale, int(cfg.seed) * 100_003 + r * 1009 + c],
                           outputs=[lay.coeffs])
                 qpos = make_rows(lay.coeffs, self.s_grid)[:lay.rows]
-                if place is not None:
-                    place(qpos, lay)
+                rigid = place(qpos, lay) if place is not None else None
                 caps = None
                 if self.sampling:
                     caps = lay.world_caps
@@ -275,11 +283,12 @@ class _Sampler:
                                       float(self.col.cfg.activation_m)], outputs=[caps])
                 self.col.launch(qpos, self.world, lay.env_rows, lay.buf, fk=lay.fk, self_collision=self_collision,
                                 subset=subset, self_cap_m=cap, moving_only=subset is not None and fresh == K,
-                                centers_done=place is not None, world_cap_rows=caps)
+                                rigid=rigid, world_cap_rows=caps)
                 fresh = K
                 wp.launch(_k.segment_clear, dim=lay.rows, device=d,
                           inputs=[lay.buf.centers, self.col.radii, lay.buf.sphere_min, lay.env_rows,
-                                  length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m)],
+                                  length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m),
+                                  self._no_caps if caps is None else caps, *self._sweep_args(rigid, lay)],
                           outputs=[lay.seg_ok])
                 wp.launch(_k.score_paths, dim=(self.B, K), device=d,
                           inputs=[lay.buf.min_all, lay.buf.cost, self.violation, length_rows(), lq, lw,
@@ -535,23 +544,14 @@ def _rigid_placer(collision, q_start, env_np):
     """The base planner's sphere placement: the posture moves rigidly with the root body, so
     each problem's sphere centres in the root frame are computed once (from its start rows
     ``q_start`` (B, nq)) and every candidate row needs the root's FK alone."""
-    kin, d, B, S = collision.kin, collision.device, q_start.shape[0], collision.S
-    m = collision.model
-    root = _root_body(m)
-    fk0, buf0 = kin.buffers(B), collision.buffers(B, grad=False)
-    rows = wp.array(np.asarray(env_np, np.int32), dtype=int, device=d)
-    collision.launch(q_start, None, rows, buf0, fk=fk0, self_collision=False)  # FK + sphere centres
-    local = wp.zeros((B, S), dtype=wp.vec3, device=d)
-    wp.launch(_k.to_root_frame, dim=(B, S), device=d, inputs=[fk0.body_pos, fk0.body_quat, root, buf0.centers],
-              outputs=[local])
-    roots = wp.array(np.array([root], np.int32), dtype=int, device=d)
+    d, B = collision.device, q_start.shape[0]
+    sweep = collision.rigid_sweep(q_start, wp.array(np.asarray(env_np, np.int32), dtype=int, device=d))
+    roots = wp.array(np.array([sweep.root], np.int32), dtype=int, device=d)
     from_root = wp.zeros(1, dtype=int, device=d)
 
     def place(qpos, lay):
-        kin.launch_fk(qpos, lay.fk, bodies=roots, start=from_root, sites=False)
-        wp.launch(_k.rigid_spheres, dim=(qpos.shape[0], S), device=d,
-                  inputs=[lay.fk.body_pos, lay.fk.body_quat, root, local, lay.rows // B],
-                  outputs=[lay.buf.centers])
+        collision.kin.launch_fk(qpos, lay.fk, bodies=roots, start=from_root, sites=False)
+        return replace(sweep, rows_per_problem=lay.rows // B)
 
     return place
 

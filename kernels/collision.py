@@ -364,6 +364,26 @@ def spheres_vs_world(
 
 
 @wp.func
+def placed(b: int, s: int, centers: wp.array2d(dtype=wp.vec3), local: wp.array2d(dtype=wp.vec3), per: int,
+           p: wp.vec3, q: wp.quat) -> wp.vec3:
+    """Sphere s's centre in row b: from ``centers``, or (``local`` not empty: a posture moving
+    rigidly with the root body) the row's root pose (p, q) applied to the centre in the root
+    frame of the row's problem (``per`` rows each)."""
+    if local.shape[0] == 0:
+        return centers[b, s]
+    return p + wp.quat_rotate(q, local[b // per, s])
+
+
+@wp.func
+def root_pose(b: int, local: wp.array2d(dtype=wp.vec3), body_pos: wp.array2d(dtype=wp.vec3),
+              body_quat: wp.array2d(dtype=wp.vec4), root: int):
+    """Row b's root body pose for ``placed`` (identity when centres are read, not placed)."""
+    if local.shape[0] == 0:
+        return wp.vec3(0.0), wp.quat_identity()
+    return body_pos[b, root], quat_wxyz(body_quat[b, root])
+
+
+@wp.func
 def group_reach(gd: float, cap: float, eta: float, sphere_exact: int) -> float:
     """How near an obstacle must come to be resolved: the group's running minimum gd (only the
     row minimum is exact), or the cap (every sphere's minimum exact below it); never under eta
@@ -395,6 +415,13 @@ def groups_vs_world(
     sphere_exact: int,  # 1: every sphere's minimum exact below the cap; 0: below eta only
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
+    # A rigid sweep (empty local: centres are read from ``centers``):
+    local: wp.array2d(dtype=wp.vec3),  # (P, S) centres in the root frame per problem
+    local_groups: wp.array2d(dtype=wp.vec4),  # (P, G) group bounding spheres there (centre, radius)
+    body_pos: wp.array2d(dtype=wp.vec3),  # (B, nbody): the root's FK in each row
+    body_quat: wp.array2d(dtype=wp.vec4),
+    root: int,
+    per: int,  # rows per problem
     # Out:
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
@@ -419,21 +446,31 @@ def groups_vs_world(
     c = cap
     if row_cap.shape[0] > 0:
         c = row_cap[b]
+    rp, rq = root_pose(b, local, body_pos, body_quat, root)
     # The bounding sphere of the group's live spheres in this row.
     gc = wp.vec3(0.0)
-    live = int(0)
+    gr = float(0.0)
+    if local.shape[0] == 0:
+        live = int(0)
+        for s in range(s0, s1):
+            if radii[e, s] > 0.0:
+                gc += centers[b, s]
+                live += 1
+        if live == 0:
+            return
+        gc = gc / float(live)
+        for s in range(s0, s1):
+            rs = radii[e, s]
+            if rs > 0.0:
+                gr = wp.max(gr, wp.length(centers[b, s] - gc) + rs)
+    else:
+        lg = local_groups[b // per, g]
+        gr = lg[3]
+        if gr <= 0.0:
+            return
+        gc = rp + wp.quat_rotate(rq, wp.vec3(lg[0], lg[1], lg[2]))
     for s in range(s0, s1):
         if radii[e, s] > 0.0:
-            gc += centers[b, s]
-            live += 1
-    if live == 0:
-        return
-    gc = gc / float(live)
-    gr = float(0.0)
-    for s in range(s0, s1):
-        rs = radii[e, s]
-        if rs > 0.0:
-            gr = wp.max(gr, wp.length(centers[b, s] - gc) + rs)
             sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], c)
     gd = c
     cost = float(0.0)
@@ -445,7 +482,7 @@ def groups_vs_world(
                 for s in range(s0, s1):
                     rs = radii[e, s]
                     if rs > 0.0:
-                        v = centers[b, s] - oc
+                        v = placed(b, s, centers, local, per, rp, rq) - oc
                         dist = wp.length(v)
                         d = dist - rs - rn
                         if d < c:
@@ -465,7 +502,7 @@ def groups_vs_world(
                 for s in range(s0, s1):
                     rs = radii[e, s]
                     if rs > 0.0:
-                        cs = centers[b, s]
+                        cs = placed(b, s, centers, local, per, rp, rq)
                         if wp.length(cs - bp) - hr - rs < group_reach(gd, c, eta, sphere_exact):
                             sd, gl = box_sdf_grad(wp.quat_rotate_inv(q, cs - bp), h)
                             d = sd - rs
@@ -484,7 +521,7 @@ def groups_vs_world(
                 for s in range(s0, s1):
                     rs = radii[e, s]
                     if rs > 0.0:
-                        d = wp.dot(nrm, centers[b, s]) - off - rs
+                        d = wp.dot(nrm, placed(b, s, centers, local, per, rp, rq)) - off - rs
                         if d < c:
                             gd = wp.min(gd, d)
                             sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], d)
@@ -496,6 +533,49 @@ def groups_vs_world(
         wp.atomic_min(min_out, b, gd)
     if cost > 0.0:
         wp.atomic_add(cost_out, b, cost)
+
+
+@wp.kernel
+def to_root_frame(body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.vec4), root: int,
+                  centers: wp.array2d(dtype=wp.vec3), local: wp.array2d(dtype=wp.vec3)):
+    """local[b, s]: sphere s of row b in the frame of the root body."""
+    b, s = wp.tid()
+    local[b, s] = wp.quat_rotate_inv(quat_wxyz(body_quat[b, root]), centers[b, s] - body_pos[b, root])
+
+
+@wp.kernel
+def place_rigid(local: wp.array2d(dtype=wp.vec3), body_pos: wp.array2d(dtype=wp.vec3),
+                body_quat: wp.array2d(dtype=wp.vec4), root: int, per: int, sphere_idx: wp.array(dtype=int),
+                centers: wp.array2d(dtype=wp.vec3)):
+    """centers[b, i] of the listed spheres of a rigid sweep (see placed); launch dim (B, n)."""
+    b, t = wp.tid()
+    i = sphere_idx[t]
+    p, q = root_pose(b, local, body_pos, body_quat, root)
+    centers[b, i] = placed(b, i, centers, local, per, p, q)
+
+
+@wp.kernel
+def local_group_bounds(local: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=float),
+                       row_env: wp.array(dtype=int), group_start: wp.array(dtype=int),
+                       out: wp.array2d(dtype=wp.vec4)):
+    """out[b, g]: group g's bounding sphere (centre, radius) over its live spheres in row b's
+    frame; radius 0 where none is live."""
+    b, g = wp.tid()
+    e = row_env[b]
+    c = wp.vec3(0.0)
+    live = int(0)
+    for s in range(group_start[g], group_start[g + 1]):
+        if radii[e, s] > 0.0:
+            c += local[b, s]
+            live += 1
+    r = float(0.0)
+    if live > 0:
+        c = c / float(live)
+        for s in range(group_start[g], group_start[g + 1]):
+            if radii[e, s] > 0.0:
+                r = wp.max(r, wp.length(local[b, s] - c) + radii[e, s])
+        r = r * (1.0 + 1.0e-5) + 1.0e-6
+    out[b, g] = wp.vec4(c[0], c[1], c[2], r)
 
 
 @wp.kernel

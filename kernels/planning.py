@@ -11,6 +11,8 @@ curve is smooth with analytic derivatives). Sample 0 of every problem is the cur
 
 import warp as wp
 
+from .collision import placed, root_pose
+
 PI = wp.constant(3.14159265358979)
 
 
@@ -144,31 +146,12 @@ def base_paths(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), co
 
 
 @wp.kernel
-def rigid_spheres(body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.vec4), root: int,
-                  local: wp.array2d(dtype=wp.vec3), rows_per_problem: int, centers: wp.array2d(dtype=wp.vec3)):
-    """Sphere s of row r = the root body's pose in that row (FK of the root alone) applied to
-    the sphere's centre in the root frame for the row's problem (a fixed posture moves
-    rigidly with its base)."""
-    r, s = wp.tid()
-    q = body_quat[r, root]  # wxyz
-    centers[r, s] = body_pos[r, root] + wp.quat_rotate(wp.quat(q[1], q[2], q[3], q[0]),
-                                                       local[r // rows_per_problem, s])
-
-
-@wp.kernel
-def to_root_frame(body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.vec4), root: int,
-                  centers: wp.array2d(dtype=wp.vec3), local: wp.array2d(dtype=wp.vec3)):
-    """local[b, s]: sphere s of row b in the frame of the root body."""
-    b, s = wp.tid()
-    q = body_quat[b, root]  # wxyz
-    local[b, s] = wp.quat_rotate_inv(wp.quat(q[1], q[2], q[3], q[0]), centers[b, s] - body_pos[b, root])
-
-
-@wp.kernel
 def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=float),
                   sphere_min: wp.array2d(dtype=float), row_env: wp.array(dtype=int), qpos: wp.array2d(dtype=float),
                   free_qadr: wp.array(dtype=int), lever: wp.array(dtype=float), T: int, margin: float,
-                  resolution: float, seg_ok: wp.array(dtype=int)):
+                  resolution: float, caps: wp.array(dtype=float), local: wp.array2d(dtype=wp.vec3),
+                  body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.vec4), root: int, per: int,
+                  seg_ok: wp.array(dtype=int)):
     """seg_ok[r]: the segment from checked point r - 1 to r cannot hide a world collision.
 
     Per sphere: it moved at most ``resolution`` (consecutive spheres overlap, nothing passes
@@ -179,7 +162,11 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
     bounds how far the sphere's arc bulges from the chord, summed over the rotations (lever > 0;
     lever 0 marks a translation ahead of every rotation in the chain, such as the base's x and
     y, which moves every sphere along a straight line). (One end near an obstacle is fine
-    when the other is far enough: a start 5 cm from a table does not force fine steps.)"""
+    when the other is far enough: a start 5 cm from a table does not force fine steps.)
+    ``caps`` (rows,): the world caps of segment_caps (empty: exact clearances); a sphere at its
+    cap at both ends passes by their construction, so its centres are not read. ``local``,
+    ``body_pos``, ``body_quat``, ``root``, ``per``: a rigid sweep's centres (collision.placed);
+    an empty ``local`` reads ``centers``."""
     r = wp.tid()
     if r % T == 0:
         seg_ok[r] = 1
@@ -193,9 +180,15 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
     sag = lev * turn * turn / 8.0
     e = row_env[r]
     ok = int(1)
-    for s in range(centers.shape[1]):
+    capped = caps.shape[0] > 0
+    pa, qa = root_pose(r - 1, local, body_pos, body_quat, root)
+    pb, qb = root_pose(r, local, body_pos, body_quat, root)
+    for s in range(radii.shape[1]):
         if radii[e, s] > 0.0:
-            chord = wp.length(centers[r, s] - centers[r - 1, s])
+            if capped:
+                if sphere_min[r, s] >= caps[r] and sphere_min[r - 1, s] >= caps[r - 1]:
+                    continue
+            chord = wp.length(placed(r, s, centers, local, per, pb, qb) - placed(r - 1, s, centers, local, per, pa, qa))
             if chord > resolution:
                 if 0.5 * (sphere_min[r, s] + sphere_min[r - 1, s] - chord) - sag < margin:
                     ok = 0

@@ -190,10 +190,70 @@ def test_segment_test_uses_both_ends_clearance(g1_floating, col):
     assert through.reason.tolist() == [3]
 
 
+def _stored_centres():
+    """segment_clear's rigid-sweep inputs for centres read from the buffer."""
+    import warp as wp
+
+    e3 = wp.empty((0, 0), dtype=wp.vec3, device=CPU)
+    return [e3, e3, wp.empty((0, 0), dtype=wp.vec4, device=CPU), 0, 1]
+
+
+def test_rigid_sweep_equals_the_stored_centres(g1_floating, col):
+    """launch(rigid=): a fixed posture moved with the root, centres placed where needed, gives
+    the world distances, per-sphere minima and segment decisions of the stored-centre launch
+    (full FK of every row), held-object slots included."""
+    import warp as wp
+
+    from hmg_warp.planning import _k
+
+    room = World.make(1, boxes=(np.array([[0.8, 0.0, 0.5], [0.0, 0.9, 0.5], [-0.6, -0.5, 0.3]]),
+                                np.tile([1.0, 0, 0, 0], (3, 1)), np.array([[0.1, 0.6, 0.5], [0.5, 0.1, 0.5],
+                                                                            [0.2, 0.2, 0.3]])),
+                      planes=World.floor(), device=CPU)
+    P, T = 3, 12
+    rng = np.random.default_rng(4)
+    ends = np.c_[rng.uniform(-0.5, 0.5, (P, 2, 2)), rng.uniform(-np.pi, np.pi, (P, 2, 1)), np.full((P, 2, 1), 0.76)]
+    s = np.linspace(0, 1, T)[None, :, None]
+    poses = (ends[:, :1] * (1 - s) + ends[:, 1:] * s).reshape(P * T, 4)
+    q = _base_configs(g1_floating, poses).astype(np.float32)
+    qw = wp.array(q, dtype=float, device=CPU)
+    env = wp.zeros(P * T, dtype=int, device=CPU)
+    caps = wp.array(rng.uniform(0.05, 0.4, P * T).astype(np.float32), dtype=float, device=CPU)
+    m = g1_floating.model
+    qadr = wp.array(np.array([m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_yaw")], np.int32),
+                    dtype=int, device=CPU)
+    lever = wp.array(np.array([0.0, 0.0, 1.0], np.float32), dtype=float, device=CPU)
+    col.attach("left", [0], np.array([[0.0, 0.0, 0.1], [0.05, 0.0, 0.1]]), np.array([0.05, 0.04]), np.eye(4))
+    try:
+        sweep = col.rigid_sweep(wp.array(q[::T].copy(), dtype=float, device=CPU), wp.zeros(P, dtype=int, device=CPU))
+        out = []
+        for rigid in (None, replace(sweep, rows_per_problem=T)):
+            buf, fk = col.buffers(P * T, grad=False), col.kin.buffers(P * T)
+            if rigid is not None:
+                buf.centers.zero_()
+                root = wp.array(np.array([rigid.root], np.int32), dtype=int, device=CPU)
+                col.kin.launch_fk(qw, fk, bodies=root, start=wp.zeros(1, dtype=int, device=CPU), sites=False)
+            col.launch(qw, room, env, buf, fk=fk, self_collision=False, rigid=rigid, world_cap_rows=caps)
+            ok = wp.zeros(P * T, dtype=int, device=CPU)
+            sweep_in = _stored_centres() if rigid is None else [rigid.local, fk.body_pos, fk.body_quat, rigid.root, T]
+            wp.launch(_k.segment_clear, dim=P * T, device=CPU,
+                      inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, 0.02, 0.03, caps,
+                              *sweep_in], outputs=[ok])
+            out.append((buf.min_world.numpy().copy(), buf.sphere_min.numpy().copy(), ok.numpy()))
+    finally:
+        col.detach("left", [0])
+    lo = col.held_range["left"][0]
+    assert (out[0][1][:, lo:lo + 2] < 1e8).all()  # the held slots took part
+    np.testing.assert_allclose(out[1][0], out[0][0], atol=1e-5)
+    np.testing.assert_allclose(out[1][1], out[0][1], atol=1e-5)
+    np.testing.assert_array_equal(out[1][2], out[0][2])
+    assert (out[0][0] < caps.numpy()).mean() > 0.2 and 0 < out[0][2].sum() < P * T
+
+
 def test_world_caps_leave_every_segment_decision_as_exact_clearances_do(g1_floating, col):
     """segment_caps: with each checked point's world clearances capped where its two segments
     stop needing them, segment_clear decides every segment whose ends clear the margin as it
-    does with exact clearances (random arm paths by a table with boxes: some segments pass, some not,
+    does with exact clearances, also when it skips the spheres at their caps (random arm paths by a table with boxes: some segments pass, some not,
     and the caps cut most per-sphere distances)."""
     import warp as wp
 
@@ -217,13 +277,14 @@ def test_world_caps_leave_every_segment_decision_as_exact_clearances_do(g1_float
     caps = wp.zeros(P * T, dtype=float, device=CPU)
     wp.launch(_k.segment_caps, dim=P * T, device=CPU, inputs=[qw, qadr, lever, T, margin, eta], outputs=[caps])
     out = {}
-    for name, row_caps in (("exact", wp.full(P * T, 1.0e9, dtype=float, device=CPU)), ("capped", caps)):
+    exact = wp.full(P * T, 1.0e9, dtype=float, device=CPU)
+    for name, row_caps, seg_caps in (("exact", exact, wp.empty(0, dtype=float, device=CPU)), ("capped", caps, caps)):
         buf = col.buffers(P * T, grad=False)
         col.launch(qw, table, env, buf, world_cap_rows=row_caps)
         ok = wp.zeros(P * T, dtype=int, device=CPU)
         wp.launch(_k.segment_clear, dim=P * T, device=CPU,
-                  inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, margin, 0.01],
-                  outputs=[ok])
+                  inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, margin, 0.01, seg_caps,
+                          *_stored_centres()], outputs=[ok])
         out[name] = (ok.numpy(), buf.min_all.numpy().copy(), buf.sphere_min.numpy()[:, :col.num_robot].copy())
     ok_e, min_e, sph_e = out["exact"]
     ok_c, _, sph_c = out["capped"]
