@@ -175,6 +175,7 @@ class _Buffers:
         d = device
         self.centers = wp.zeros((B, S), dtype=wp.vec3, device=d)
         self.group_centers = wp.zeros((B, G), dtype=wp.vec3, device=d)
+        self.group_min = wp.zeros((B, G), dtype=float, device=d)  # world, with row caps only
         self.group_near = wp.zeros((B, G, -(-G // 32)), dtype=wp.uint32, device=d)
         self.min_self = wp.zeros(B, dtype=float, device=d)
         self.min_world = wp.zeros(B, dtype=float, device=d)
@@ -286,6 +287,7 @@ class SphereCollision:
         self.group_of_w = wp.array(self.group_of.astype(np.int32), dtype=int, device=d)
         self._all = self._subset(np.ones(self.S, bool), np.ones(self.model.nbody, bool))
         self._no_caps = wp.empty(0, dtype=float, device=d)
+        self._no_groups_of = wp.empty(0, dtype=int, device=d)
         self._no_local = wp.empty((0, 0), dtype=wp.vec3, device=d)
         self._no_groups = wp.empty((0, 0), dtype=wp.vec4, device=d)
         self._moving: dict = {}
@@ -444,10 +446,14 @@ class SphereCollision:
         once), world distances only. ``row_on`` (B,) int: only the rows marked non-zero are computed, the
         others keep every result of their last launch (the IK's rows of solved problems).
         ``world_cap_rows`` (B,) float: a world cap per row (each at least ``activation_m``)
-        under which every sphere's world minimum (``buf.sphere_min``) is resolved, as the
-        planners' segment test needs; without it a sphere's minimum is exact only below the
-        activation distance (``min_world`` and the cost always are), which lets a sphere group
-        skip every obstacle farther than the group's nearest."""
+        under which every sphere's world minimum is resolved, as the planners' segment test
+        needs; without it a sphere's minimum is exact only below the activation distance
+        (``min_world`` and the cost always are), which lets a sphere group skip every obstacle
+        farther than the group's nearest. With it, ``buf.group_min`` holds each robot group's
+        world minimum (at most the cap) and a sphere's is min(``buf.sphere_min``, cap) where its
+        group's is below the cap, the cap elsewhere (:meth:`sphere_world_minima`): a group that never
+        comes within the cap writes no sphere minimum (nothing is filled unless held slots or
+        meshes take part)."""
         d, B, S = self.device, qpos.shape[0], self.S
         masked = row_on is not None
         on = self.kin.every_row if row_on is None else row_on
@@ -487,7 +493,8 @@ class SphereCollision:
             buf.cost.zero_()
             if g:
                 buf.grad_c.zero_()
-            buf.sphere_min.fill_(wcap)
+            if world_cap_rows is None or self.held_active or (world is not None and world.meshes):
+                buf.sphere_min.fill_(wcap)
         if run_self:
             wp.launch(_k.group_bounds, dim=(B, part.group_idx.shape[0]), device=d,
                       inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx, on],
@@ -515,7 +522,7 @@ class SphereCollision:
                      [rigid.local, rigid.groups, fk.body_pos, fk.body_quat, rigid.root, rigid.rows_per_problem])
             wp.launch(_k.groups_vs_world, dim=(B, sub.group_idx.shape[0]), device=d,
                       inputs=[self.group_start, sub.group_idx, buf.centers, self.radii, row_env, *scene, caps,
-                              int(world_cap_rows is not None), g, on, *sweep], outputs=outs)
+                              int(world_cap_rows is not None), g, on, *sweep], outputs=outs + [buf.group_min])
             # Held-object slots (no groups) only take part while something is held.
             if self.held_active and sub.held_idx.shape[0]:
                 if rigid is not None:
@@ -527,10 +534,12 @@ class SphereCollision:
             idx = sub.all_idx if self.held_active else sub.robot_idx
             if rigid is not None and world.meshes:
                 raise ValueError("rigid: meshes need the stored centres (launch without rigid)")
+            groups = self.group_of_w if world_cap_rows is not None else self._no_groups_of
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,
-                                  min(float(self.cfg.mesh_max_dist_m), wcap), eta, g, idx, on], outputs=outs)
+                                  min(float(self.cfg.mesh_max_dist_m), wcap), eta, g, idx, on],
+                          outputs=outs + [groups, buf.group_min])
         wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world, on],
                   outputs=[buf.min_all, buf.hit])
         if buf.grad_q is not None:
@@ -540,6 +549,20 @@ class SphereCollision:
                       inputs=[self.sphere_body, self.body_dof_mask, self.kin._dof_rot, buf.centers, buf.grad_c,
                               fk.dof_axis, fk.dof_anchor, on], outputs=[buf.grad_q])
         return fk
+
+    def sphere_world_minima(self, buf: _Buffers, world_cap_rows: wp.array | None = None) -> np.ndarray:
+        """(B, S) every sphere's world minimum as a launch left it in ``buf`` (host copy):
+        ``buf.sphere_min``, or, for a launch with ``world_cap_rows``, the robot spheres' values
+        where their group came within the cap and the cap elsewhere."""
+        sm = buf.sphere_min.numpy()
+        if world_cap_rows is None:
+            return sm
+        c = world_cap_rows.numpy()[:, None]
+        out = np.minimum(sm, c)
+        S0 = self.num_robot
+        near = buf.group_min.numpy()[:, self.group_of] < c
+        out[:, :S0] = np.where(near, out[:, :S0], c)
+        return out
 
     # -- checked interface --------------------------------------------------------------------
     def query(self, qpos, world: World | None = None, row_env=None, grad: bool = False,

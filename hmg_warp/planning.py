@@ -288,7 +288,8 @@ class _Sampler:
                 wp.launch(_k.segment_clear, dim=lay.rows, device=d,
                           inputs=[lay.buf.centers, self.col.radii, lay.buf.sphere_min, lay.env_rows,
                                   length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m),
-                                  self._no_caps if caps is None else caps, *self._sweep_args(rigid, lay)],
+                                  self._no_caps if caps is None else caps, lay.buf.group_min, self.col.group_start,
+                                  *self._sweep_args(rigid, lay)],
                           outputs=[lay.seg_ok])
                 wp.launch(_k.score_paths, dim=(self.B, K), device=d,
                           inputs=[lay.buf.min_all, lay.buf.cost, self.violation, length_rows(), lq, lw,

@@ -384,6 +384,19 @@ def root_pose(b: int, local: wp.array2d(dtype=wp.vec3), body_pos: wp.array2d(dty
 
 
 @wp.func
+def record(b: int, s: int, d: float, gd: float, c: float, s0: int, s1: int, lazy: int,
+           sphere_min_out: wp.array2d(dtype=float)) -> float:
+    """Sphere s of the group [s0, s1) is d < c from an obstacle: its minimum, and the group's
+    (returned). ``lazy``: the group's spheres were not filled; they start at the cap with its
+    first distance below it (a group that never comes within the cap writes none)."""
+    if lazy != 0 and gd >= c:
+        for j in range(s0, s1):
+            sphere_min_out[b, j] = c
+    sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], d)
+    return wp.min(gd, d)
+
+
+@wp.func
 def group_reach(gd: float, cap: float, eta: float, sphere_exact: int) -> float:
     """How near an obstacle must come to be resolved: the group's running minimum gd (only the
     row minimum is exact), or the cap (every sphere's minimum exact below it); never under eta
@@ -426,16 +439,18 @@ def groups_vs_world(
     min_out: wp.array(dtype=float),
     cost_out: wp.array(dtype=float),
     grad_c_out: wp.array2d(dtype=wp.vec3),
-    sphere_min_out: wp.array2d(dtype=float),  # (B, S) at most the cap (the caller's fill)
+    sphere_min_out: wp.array2d(dtype=float),  # (B, S) filled with the cap, or lazily (row caps)
+    group_min_out: wp.array2d(dtype=float),  # (B, G): with row caps, the group's minimum (or its cap)
 ):
     """One sphere group against its environment's object spheres, oriented boxes and
     half-spaces, obstacle by obstacle: an obstacle farther from the group's bounding sphere
     than group_reach skips all of the group's spheres (branch and bound on the group's running
     minimum). Same distances as spheres_vs_world wherever they are resolved: the row minimum
     and cost exactly, a sphere's minimum below eta (sphere_exact 0) or below the cap (1);
-    farther sphere minima read at least eta, or the cap. With row caps every row's min_out
-    ends at most its cap, and the group's spheres' minima start at it (the caller fills both
-    with anything larger)."""
+    farther sphere minima read at least eta, or the cap. With row caps (``sphere_exact``) every
+    row's min_out ends at most its cap, group_min_out holds each group's minimum (at most the
+    cap), and the caller need not fill sphere_min_out: a group's spheres are written only where
+    the group came within the cap (read min(sphere_min, cap) there, the cap elsewhere)."""
     b, t = wp.tid()
     if row_skipped(row_on, b):
         return
@@ -469,9 +484,7 @@ def groups_vs_world(
         if gr <= 0.0:
             return
         gc = rp + wp.quat_rotate(rq, wp.vec3(lg[0], lg[1], lg[2]))
-    for s in range(s0, s1):
-        if radii[e, s] > 0.0:
-            sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], c)
+    lazy = sphere_exact
     gd = c
     cost = float(0.0)
     for n in range(obj_centers.shape[1]):
@@ -486,8 +499,7 @@ def groups_vs_world(
                         dist = wp.length(v)
                         d = dist - rs - rn
                         if d < c:
-                            gd = wp.min(gd, d)
-                            sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], d)
+                            gd = record(b, s, d, gd, c, s0, s1, lazy, sphere_min_out)
                         if d < eta:
                             cost += hinge_cost(d, eta)
                             if want_grad != 0:
@@ -507,8 +519,7 @@ def groups_vs_world(
                             sd, gl = box_sdf_grad(wp.quat_rotate_inv(q, cs - bp), h)
                             d = sd - rs
                             if d < c:
-                                gd = wp.min(gd, d)
-                                sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], d)
+                                gd = record(b, s, d, gd, c, s0, s1, lazy, sphere_min_out)
                             if d < eta:
                                 cost += hinge_cost(d, eta)
                                 if want_grad != 0:
@@ -523,12 +534,13 @@ def groups_vs_world(
                     if rs > 0.0:
                         d = wp.dot(nrm, placed(b, s, centers, local, per, rp, rq)) - off - rs
                         if d < c:
-                            gd = wp.min(gd, d)
-                            sphere_min_out[b, s] = wp.min(sphere_min_out[b, s], d)
+                            gd = record(b, s, d, gd, c, s0, s1, lazy, sphere_min_out)
                         if d < eta:
                             cost += hinge_cost(d, eta)
                             if want_grad != 0:
                                 wp.atomic_add(grad_c_out, b, s, hinge_slope(d, eta) * nrm)
+    if sphere_exact != 0:
+        group_min_out[b, g] = gd
     if gd < c or row_cap.shape[0] > 0:
         wp.atomic_min(min_out, b, gd)
     if cost > 0.0:
@@ -598,6 +610,8 @@ def spheres_vs_mesh(
     cost_out: wp.array(dtype=float),
     grad_c_out: wp.array2d(dtype=wp.vec3),
     sphere_min_out: wp.array2d(dtype=float),
+    group_of: wp.array(dtype=int),  # (num_robot,) a robot sphere's group; empty = no group minima
+    group_min_out: wp.array2d(dtype=float),  # (B, G) lowered where a robot sphere comes closer
 ):
     """Robot sphere against a triangle mesh (signed by the angle-weighted pseudo-normal)."""
     b, t = wp.tid()
@@ -619,6 +633,8 @@ def spheres_vs_mesh(
     sd = res.sign * dist
     d = sd - ri
     sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], d)
+    if group_of.shape[0] > 0 and i < group_of.shape[0]:
+        wp.atomic_min(group_min_out, b, group_of[i], d)
     wp.atomic_min(min_out, b, d)
     if d < eta:
         wp.atomic_add(cost_out, b, hinge_cost(d, eta))

@@ -145,11 +145,23 @@ def base_paths(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), co
     pose[row, 3] = z
 
 
+@wp.func
+def sphere_clear(r: int, s: int, ca: float, cb: float, centers: wp.array2d(dtype=wp.vec3),
+                 local: wp.array2d(dtype=wp.vec3), per: int, pa: wp.vec3, qa: wp.quat, pb: wp.vec3, qb: wp.quat,
+                 resolution: float, sag: float, margin: float) -> int:
+    """segment_clear's test of one sphere with end clearances ca (row r - 1) and cb (row r)."""
+    chord = wp.length(placed(r, s, centers, local, per, pb, qb) - placed(r - 1, s, centers, local, per, pa, qa))
+    if chord > resolution and 0.5 * (ca + cb - chord) - sag < margin:
+        return 0
+    return 1
+
+
 @wp.kernel
 def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=float),
                   sphere_min: wp.array2d(dtype=float), row_env: wp.array(dtype=int), qpos: wp.array2d(dtype=float),
                   free_qadr: wp.array(dtype=int), lever: wp.array(dtype=float), T: int, margin: float,
-                  resolution: float, caps: wp.array(dtype=float), local: wp.array2d(dtype=wp.vec3),
+                  resolution: float, caps: wp.array(dtype=float), group_min: wp.array2d(dtype=float),
+                  group_start: wp.array(dtype=int), local: wp.array2d(dtype=wp.vec3),
                   body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.vec4), root: int, per: int,
                   seg_ok: wp.array(dtype=int)):
     """seg_ok[r]: the segment from checked point r - 1 to r cannot hide a world collision.
@@ -163,10 +175,12 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
     lever 0 marks a translation ahead of every rotation in the chain, such as the base's x and
     y, which moves every sphere along a straight line). (One end near an obstacle is fine
     when the other is far enough: a start 5 cm from a table does not force fine steps.)
-    ``caps`` (rows,): the world caps of segment_caps (empty: exact clearances); a sphere at its
-    cap at both ends passes by their construction, so its centres are not read. ``local``,
-    ``body_pos``, ``body_quat``, ``root``, ``per``: a rigid sweep's centres (collision.placed);
-    an empty ``local`` reads ``centers``."""
+    ``caps`` (rows,): the world caps of segment_caps, with the launch's ``group_min`` (empty:
+    exact clearances in ``sphere_min``): a group at its cap at both ends passes by their
+    construction, so neither its spheres' minima nor their centres are read; held-object
+    slots (past the groups) are read one by one. ``local``, ``body_pos``, ``body_quat``,
+    ``root``, ``per``: a rigid sweep's centres (collision.placed); an empty ``local`` reads
+    ``centers``."""
     r = wp.tid()
     if r % T == 0:
         seg_ok[r] = 1
@@ -180,18 +194,36 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
     sag = lev * turn * turn / 8.0
     e = row_env[r]
     ok = int(1)
-    capped = caps.shape[0] > 0
     pa, qa = root_pose(r - 1, local, body_pos, body_quat, root)
     pb, qb = root_pose(r, local, body_pos, body_quat, root)
-    for s in range(radii.shape[1]):
+    if caps.shape[0] == 0:
+        for s in range(radii.shape[1]):
+            if radii[e, s] > 0.0:
+                ok = wp.min(ok, sphere_clear(r, s, sphere_min[r - 1, s], sphere_min[r, s], centers, local, per,
+                                             pa, qa, pb, qb, resolution, sag, margin))
+        seg_ok[r] = ok
+        return
+    wa = caps[r - 1]
+    wb = caps[r]
+    G = group_min.shape[1]
+    for g in range(G):
+        ga = group_min[r - 1, g]
+        gb = group_min[r, g]
+        if ga < wa or gb < wb:
+            for s in range(group_start[g], group_start[g + 1]):
+                if radii[e, s] > 0.0:
+                    ca = wa
+                    if ga < wa:
+                        ca = wp.min(sphere_min[r - 1, s], wa)
+                    cb = wb
+                    if gb < wb:
+                        cb = wp.min(sphere_min[r, s], wb)
+                    ok = wp.min(ok, sphere_clear(r, s, ca, cb, centers, local, per, pa, qa, pb, qb, resolution,
+                                                 sag, margin))
+    for s in range(group_start[G], radii.shape[1]):
         if radii[e, s] > 0.0:
-            if capped:
-                if sphere_min[r, s] >= caps[r] and sphere_min[r - 1, s] >= caps[r - 1]:
-                    continue
-            chord = wp.length(placed(r, s, centers, local, per, pb, qb) - placed(r - 1, s, centers, local, per, pa, qa))
-            if chord > resolution:
-                if 0.5 * (sphere_min[r, s] + sphere_min[r - 1, s] - chord) - sag < margin:
-                    ok = 0
+            ok = wp.min(ok, sphere_clear(r, s, wp.min(sphere_min[r - 1, s], wa), wp.min(sphere_min[r, s], wb),
+                                         centers, local, per, pa, qa, pb, qb, resolution, sag, margin))
     seg_ok[r] = ok
 
 

@@ -156,7 +156,8 @@ def test_per_sphere_world_minima_are_exact_below_their_cap(g1_floating, g1f_sphe
         buf = col.buffers(B, grad=False)
         col.launch(wp.array(q.astype(np.float32), dtype=float, device=CPU), world, rows, buf,
                    world_cap_rows=None if row_caps is None else wp.array(row_caps, dtype=float, device=CPU))
-        got = buf.sphere_min.numpy()[:, :col.num_robot]
+        got = col.sphere_world_minima(buf, None if row_caps is None else wp.array(row_caps, dtype=float, device=CPU))
+        got = got[:, :col.num_robot]
         lim = np.full((B, 1), eta) if row_caps is None else row_caps[:, None]
         below = ref < lim
         assert below.sum() > 20 and (~below).sum() > 20

@@ -223,38 +223,46 @@ def test_rigid_sweep_equals_the_stored_centres(g1_floating, col):
     qadr = wp.array(np.array([m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_yaw")], np.int32),
                     dtype=int, device=CPU)
     lever = wp.array(np.array([0.0, 0.0, 1.0], np.float32), dtype=float, device=CPU)
-    col.attach("left", [0], np.array([[0.0, 0.0, 0.1], [0.05, 0.0, 0.1]]), np.array([0.05, 0.04]), np.eye(4))
-    try:
-        sweep = col.rigid_sweep(wp.array(q[::T].copy(), dtype=float, device=CPU), wp.zeros(P, dtype=int, device=CPU))
-        out = []
-        for rigid in (None, replace(sweep, rows_per_problem=T)):
-            buf, fk = col.buffers(P * T, grad=False), col.kin.buffers(P * T)
-            if rigid is not None:
-                buf.centers.zero_()
-                root = wp.array(np.array([rigid.root], np.int32), dtype=int, device=CPU)
-                col.kin.launch_fk(qw, fk, bodies=root, start=wp.zeros(1, dtype=int, device=CPU), sites=False)
-            col.launch(qw, room, env, buf, fk=fk, self_collision=False, rigid=rigid, world_cap_rows=caps)
-            ok = wp.zeros(P * T, dtype=int, device=CPU)
-            sweep_in = _stored_centres() if rigid is None else [rigid.local, fk.body_pos, fk.body_quat, rigid.root, T]
-            wp.launch(_k.segment_clear, dim=P * T, device=CPU,
-                      inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, 0.02, 0.03, caps,
-                              *sweep_in], outputs=[ok])
-            out.append((buf.min_world.numpy().copy(), buf.sphere_min.numpy().copy(), ok.numpy()))
-    finally:
-        col.detach("left", [0])
     lo = col.held_range["left"][0]
-    assert (out[0][1][:, lo:lo + 2] < 1e8).all()  # the held slots took part
-    np.testing.assert_allclose(out[1][0], out[0][0], atol=1e-5)
-    np.testing.assert_allclose(out[1][1], out[0][1], atol=1e-5)
-    np.testing.assert_array_equal(out[1][2], out[0][2])
+    for held in (False, True):  # nothing held: sphere minima written lazily; held: filled
+        if held:
+            col.attach("left", [0], np.array([[0.0, 0.0, 0.1], [0.05, 0.0, 0.1]]), np.array([0.05, 0.04]), np.eye(4))
+        try:
+            sweep = col.rigid_sweep(wp.array(q[::T].copy(), dtype=float, device=CPU), wp.zeros(P, dtype=int, device=CPU))
+            out = []
+            for rigid in (None, replace(sweep, rows_per_problem=T)):
+                buf, fk = col.buffers(P * T, grad=False), col.kin.buffers(P * T)
+                buf.sphere_min.fill_(-7.0)  # stale values a lazy launch must not read
+                if rigid is not None:
+                    buf.centers.zero_()
+                    root = wp.array(np.array([rigid.root], np.int32), dtype=int, device=CPU)
+                    col.kin.launch_fk(qw, fk, bodies=root, start=wp.zeros(1, dtype=int, device=CPU), sites=False)
+                col.launch(qw, room, env, buf, fk=fk, self_collision=False, rigid=rigid, world_cap_rows=caps)
+                ok = wp.zeros(P * T, dtype=int, device=CPU)
+                sweep_in = _stored_centres() if rigid is None else [rigid.local, fk.body_pos, fk.body_quat, rigid.root, T]
+                wp.launch(_k.segment_clear, dim=P * T, device=CPU,
+                          inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, 0.02, 0.03, caps,
+                                  buf.group_min, col.group_start, *sweep_in], outputs=[ok])
+                out.append((buf.min_world.numpy().copy(), col.sphere_world_minima(buf, caps), ok.numpy()))
+        finally:
+            if held:
+                col.detach("left", [0])
+        if held:  # the held slots took part
+            assert (np.abs(out[0][1][:, lo:lo + 2]) < 5.0).all()
+        np.testing.assert_allclose(out[1][0], out[0][0], atol=1e-5)
+        np.testing.assert_allclose(out[1][1], out[0][1], atol=1e-5)
+        np.testing.assert_array_equal(out[1][2], out[0][2])
+        S0 = col.num_robot
+        assert (out[1][1][:, :S0] > -5.0).all() and (out[0][1][:, :S0] > -5.0).all()  # no stale value read
     assert (out[0][0] < caps.numpy()).mean() > 0.2 and 0 < out[0][2].sum() < P * T
 
 
 def test_world_caps_leave_every_segment_decision_as_exact_clearances_do(g1_floating, col):
     """segment_caps: with each checked point's world clearances capped where its two segments
     stop needing them, segment_clear decides every segment whose ends clear the margin as it
-    does with exact clearances, also when it skips the spheres at their caps (random arm paths by a table with boxes: some segments pass, some not,
-    and the caps cut most per-sphere distances)."""
+    does with exact clearances, also when it skips the groups at their caps (random arm paths
+    by a table with boxes: some segments pass, some not, and the caps cut most per-sphere
+    distances)."""
     import warp as wp
 
     from hmg_warp import planning as pl
@@ -284,8 +292,9 @@ def test_world_caps_leave_every_segment_decision_as_exact_clearances_do(g1_float
         ok = wp.zeros(P * T, dtype=int, device=CPU)
         wp.launch(_k.segment_clear, dim=P * T, device=CPU,
                   inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, margin, 0.01, seg_caps,
+                          buf.group_min, col.group_start,
                           *_stored_centres()], outputs=[ok])
-        out[name] = (ok.numpy(), buf.min_all.numpy().copy(), buf.sphere_min.numpy()[:, :col.num_robot].copy())
+        out[name] = (ok.numpy(), buf.min_all.numpy().copy(), col.sphere_world_minima(buf, row_caps)[:, :col.num_robot])
     ok_e, min_e, sph_e = out["exact"]
     ok_c, _, sph_c = out["capped"]
     clear = min_e >= margin
@@ -456,8 +465,11 @@ def test_chunks_and_refine_layouts_reuse_only_what_still_holds(g1_floating, col,
         if moving_only:
             ref = _Buffers(qpos.shape[0], col.S, col.num_groups, col.model.nv, CPU, False)
             orig(qpos, world, row_env, ref, **kw)
-            for name in ("min_all", "sphere_min", "centers"):
+            for name in ("min_all", "centers"):
                 np.testing.assert_allclose(getattr(buf, name).numpy(), getattr(ref, name).numpy(), atol=1e-6)
+            caps = kw.get("world_cap_rows")
+            np.testing.assert_allclose(col.sphere_world_minima(buf, caps), col.sphere_world_minima(ref, caps),
+                                       atol=1e-6)
             checked.append(qpos.shape[0])
         return out
 
