@@ -442,7 +442,7 @@ class SphereCollision:
         planners' later candidate chunks).
         ``rigid`` (:meth:`rigid_sweep`): the rows are one posture moved rigidly, ``fk`` holds
         their root's FK, and centres are placed where needed, not stored in ``buf.centers``
-        (but for held-object slots; the base planner's candidates): no self-collision (a fixed posture's is checked
+        (but where held-object slots or meshes need them; the base planner's candidates): no self-collision (a fixed posture's is checked
         once), world distances only. ``row_on`` (B,) int: only the rows marked non-zero are computed, the
         others keep every result of their last launch (the IK's rows of solved problems).
         ``world_cap_rows`` (B,) float: a world cap per row (each at least ``activation_m``)
@@ -523,17 +523,18 @@ class SphereCollision:
             wp.launch(_k.groups_vs_world, dim=(B, sub.group_idx.shape[0]), device=d,
                       inputs=[self.group_start, sub.group_idx, buf.centers, self.radii, row_env, *scene, caps,
                               int(world_cap_rows is not None), g, on, *sweep], outputs=outs + [buf.group_min])
-            # Held-object slots (no groups) only take part while something is held.
-            if self.held_active and sub.held_idx.shape[0]:
-                if rigid is not None:
-                    wp.launch(_k.place_rigid, dim=(B, sub.held_idx.shape[0]), device=d,
-                              inputs=[rigid.local, fk.body_pos, fk.body_quat, rigid.root, rigid.rows_per_problem,
-                                      sub.held_idx], outputs=[buf.centers])
+            # Held-object slots (no groups) only take part while something is held; they and
+            # the meshes read stored centres (a rigid sweep stores theirs first).
+            idx = sub.all_idx if self.held_active else sub.robot_idx
+            held = self.held_active and sub.held_idx.shape[0] > 0
+            if rigid is not None and (held or world.meshes):
+                need = idx if world.meshes else sub.held_idx
+                wp.launch(_k.place_rigid, dim=(B, need.shape[0]), device=d,
+                          inputs=[rigid.local, fk.body_pos, fk.body_quat, rigid.root, rigid.rows_per_problem, need],
+                          outputs=[buf.centers])
+            if held:
                 wp.launch(_k.spheres_vs_world, dim=(B, sub.held_idx.shape[0]), device=d,
                           inputs=[buf.centers, self.radii, row_env, *scene, g, sub.held_idx, on], outputs=outs)
-            idx = sub.all_idx if self.held_active else sub.robot_idx
-            if rigid is not None and world.meshes:
-                raise ValueError("rigid: meshes need the stored centres (launch without rigid)")
             groups = self.group_of_w if world_cap_rows is not None else self._no_groups_of
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,

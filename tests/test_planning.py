@@ -201,15 +201,16 @@ def _stored_centres():
 def test_rigid_sweep_equals_the_stored_centres(g1_floating, col):
     """launch(rigid=): a fixed posture moved with the root, centres placed where needed, gives
     the world distances, per-sphere minima and segment decisions of the stored-centre launch
-    (full FK of every row), held-object slots included."""
+    (full FK of every row), with held-object slots and with a mesh."""
     import warp as wp
 
     from hmg_warp.planning import _k
 
-    room = World.make(1, boxes=(np.array([[0.8, 0.0, 0.5], [0.0, 0.9, 0.5], [-0.6, -0.5, 0.3]]),
-                                np.tile([1.0, 0, 0, 0], (3, 1)), np.array([[0.1, 0.6, 0.5], [0.5, 0.1, 0.5],
-                                                                            [0.2, 0.2, 0.3]])),
-                      planes=World.floor(), device=CPU)
+    import trimesh
+
+    boxes = (np.array([[0.8, 0.0, 0.5], [0.0, 0.9, 0.5], [-0.6, -0.5, 0.3]]), np.tile([1.0, 0, 0, 0], (3, 1)),
+             np.array([[0.1, 0.6, 0.5], [0.5, 0.1, 0.5], [0.2, 0.2, 0.3]]))
+    shelf = [(trimesh.creation.box((0.3, 0.3, 1.0)), np.array([-0.7, 0.6, 0.5]), np.array([1.0, 0, 0, 0]))]
     P, T = 3, 12
     rng = np.random.default_rng(4)
     ends = np.c_[rng.uniform(-0.5, 0.5, (P, 2, 2)), rng.uniform(-np.pi, np.pi, (P, 2, 1)), np.full((P, 2, 1), 0.76)]
@@ -224,7 +225,9 @@ def test_rigid_sweep_equals_the_stored_centres(g1_floating, col):
                     dtype=int, device=CPU)
     lever = wp.array(np.array([0.0, 0.0, 1.0], np.float32), dtype=float, device=CPU)
     lo = col.held_range["left"][0]
-    for held in (False, True):  # nothing held: sphere minima written lazily; held: filled
+    # Nothing held, no mesh: sphere minima written lazily; held slots or a mesh: filled.
+    for held, meshes in ((False, []), (True, []), (False, shelf)):
+        room = World.make(1, boxes=boxes, planes=World.floor(), meshes=meshes, device=CPU)
         if held:
             col.attach("left", [0], np.array([[0.0, 0.0, 0.1], [0.05, 0.0, 0.1]]), np.array([0.05, 0.04]), np.eye(4))
         try:
