@@ -8,6 +8,7 @@
 # Steps: ik (issue 5, re-measures the coalesced IK layout), loco (issue 3: train or RESUME, then
 # eval), generate (issue 8: DGSR and demos/h, HMG vs DexMimicGen+), legged (issue 8: the legged
 # generator with the policy loco just trained, else the shipped one), planning (issue 6),
+# planning_small (the same at PLAN_SAMPLES=64 candidates: the base's 20 ms target against success),
 # collision (issue 4), tasks (issue 7), ray (issue 10: needs Ray in the bundle; build it from
 # a pyproject whose dependencies include ray):
 #   mkdir /tmp/proj && cd /tmp/proj && git init -q && sed -e '/imageio-ffmpeg/d' \
@@ -28,6 +29,8 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
         --num-envs "${LEG_ENVS:-1024}" --num-demos "${LEG_DEMOS:-1024}" --tasks ${LEG_TASKS:-push_button} \
         --out "$OUT/generate_legged.json" > "$OUT/generate_legged.log" 2>&1; tail -6 "$OUT/generate_legged.log" ;;
     planning) timeout "${PLAN_S:-360}" python bench/planning.py --out "$OUT/planning.json" > "$OUT/planning.log" 2>&1; tail -15 "$OUT/planning.log" ;;
+    planning_small) timeout "${PLAN_S:-360}" python bench/planning.py --samples "${PLAN_SAMPLES:-64}" --arm-retry-samples 0 \
+        --out "$OUT/planning_s${PLAN_SAMPLES:-64}.json" > "$OUT/planning_small.log" 2>&1; tail -15 "$OUT/planning_small.log" ;;
     collision) timeout 120 python bench/collision.py --out "$OUT/collision.json" > "$OUT/collision.log" 2>&1; tail -12 "$OUT/collision.log" ;;
     ray) timeout "${RAY_S:-400}" python bench/ray_overhead.py --out "$OUT/ray_overhead.json" > "$OUT/ray.log" 2>&1; tail -4 "$OUT/ray.log" ;;
     tasks) timeout 200 python bench/tasks.py --out "$OUT/tasks.json" > "$OUT/tasks.log" 2>&1; tail -12 "$OUT/tasks.log" ;;
