@@ -148,6 +148,11 @@ class SphereSubset:
     num_spheres: int
 
 
+def root_body(model) -> int:
+    """The robot's root body (the first below the world)."""
+    return int(model.body_rootid[1]) if model.nbody > 1 else 0
+
+
 @dataclass
 class RigidSweep:
     """A posture moving rigidly with the root body (the base planner's candidates): a row's
@@ -354,7 +359,7 @@ class SphereCollision:
         root body's frame, for launches that move each of these postures rigidly
         (``launch(rigid=replace(sweep, rows_per_problem=n))``, row r is problem r // n)."""
         d, P = self.device, qpos.shape[0]
-        root = int(self.model.body_rootid[1]) if self.model.nbody > 1 else 0
+        root = root_body(self.model)
         fk, buf = self.kin.buffers(P), self.buffers(P, grad=False)
         self.launch(qpos, None, row_env, buf, fk=fk, self_collision=False)  # FK + sphere centres
         local = wp.zeros((P, self.S), dtype=wp.vec3, device=d)
@@ -364,6 +369,14 @@ class SphereCollision:
         wp.launch(_k.local_group_bounds, dim=(P, self.num_groups), device=d,
                   inputs=[local, self.radii, row_env, self.group_start], outputs=[groups])
         return RigidSweep(local=local, groups=groups, root=root)
+
+    def sweep_inputs(self, rigid: RigidSweep | None, fk=None) -> list:
+        """A rigid sweep's kernel inputs (local, body_pos, body_quat, root, rows per problem)
+        with ``fk`` holding the rows' root FK; empty arrays (centres read from the buffer)
+        without one."""
+        if rigid is None:
+            return [self._no_local, self._no_local, self._no_groups, 0, 1]
+        return [rigid.local, fk.body_pos, fk.body_quat, rigid.root, rigid.rows_per_problem]
 
     def moving(self, qadr) -> "SphereSubset":
         """The spheres that move when only the joints at qpos addresses ``qadr`` move (those on
@@ -436,24 +449,24 @@ class SphereCollision:
         min(true, self_cap_m)), so far sphere groups are skipped; at least ``activation_m``, so
         the cost is exact. ``world_cap_m`` does the same for world distances (``min_world``
         and the per-sphere minima; the IK, which needs nothing farther than its activation).
-        ``moving_only``: ``fk`` and ``buf``
-        hold an earlier launch of these rows whose configurations differed only in the joints
-        that move ``subset``, so only its bodies, spheres and groups are recomputed (the
-        planners' later candidate chunks).
+        ``moving_only``: ``fk`` and ``buf`` hold an earlier launch of these rows whose
+        configurations differed only in the joints that move ``subset``, so only its bodies,
+        spheres and groups are recomputed (the planners' later candidate chunks).
         ``rigid`` (:meth:`rigid_sweep`): the rows are one posture moved rigidly, ``fk`` holds
         their root's FK, and centres are placed where needed, not stored in ``buf.centers``
-        (but where held-object slots or meshes need them; the base planner's candidates): no self-collision (a fixed posture's is checked
-        once), world distances only. ``row_on`` (B,) int: only the rows marked non-zero are computed, the
-        others keep every result of their last launch (the IK's rows of solved problems).
+        (but where held-object slots or meshes need them; the base planner's candidates): no
+        self-collision (a fixed posture's is checked once), world distances only.
+        ``row_on`` (B,) int: only the rows marked non-zero are computed, the others keep every
+        result of their last launch (the IK's rows of solved problems).
         ``world_cap_rows`` (B,) float: a world cap per row (each at least ``activation_m``)
         under which every sphere's world minimum is resolved, as the planners' segment test
         needs; without it a sphere's minimum is exact only below the activation distance
         (``min_world`` and the cost always are), which lets a sphere group skip every obstacle
         farther than the group's nearest. With it, ``buf.group_min`` holds each robot group's
         world minimum (at most the cap) and a sphere's is min(``buf.sphere_min``, cap) where its
-        group's is below the cap, the cap elsewhere (:meth:`sphere_world_minima`): a group that never
-        comes within the cap writes no sphere minimum (nothing is filled unless held slots or
-        meshes take part)."""
+        group's is below the cap, the cap elsewhere (:meth:`sphere_world_minima`): a group that
+        never comes within the cap writes no sphere minimum (nothing is filled unless held slots
+        or meshes take part)."""
         d, B, S = self.device, qpos.shape[0], self.S
         masked = row_on is not None
         on = self.kin.every_row if row_on is None else row_on
@@ -518,11 +531,12 @@ class SphereCollision:
             outs = [buf.min_world, buf.cost, buf.grad_c, buf.sphere_min]
             scene = [world.sphere_centers, world.sphere_radii, world.box_pos, world.box_quat, world.box_half,
                      world.plane_normal, world.plane_offset, eta, wcap]
-            sweep = ([self._no_local, self._no_groups, self._no_local, self._no_groups, 0, 1] if rigid is None else
-                     [rigid.local, rigid.groups, fk.body_pos, fk.body_quat, rigid.root, rigid.rows_per_problem])
+            local, *pose = self.sweep_inputs(rigid, fk)
+            groups = self._no_groups if rigid is None else rigid.groups
             wp.launch(_k.groups_vs_world, dim=(B, sub.group_idx.shape[0]), device=d,
                       inputs=[self.group_start, sub.group_idx, buf.centers, self.radii, row_env, *scene, caps,
-                              int(world_cap_rows is not None), g, on, *sweep], outputs=outs + [buf.group_min])
+                              int(world_cap_rows is not None), g, on, local, groups, *pose],
+                      outputs=outs + [buf.group_min])
             # Held-object slots (no groups) only take part while something is held; they and
             # the meshes read stored centres (a rigid sweep stores theirs first).
             idx = sub.all_idx if self.held_active else sub.robot_idx
@@ -530,17 +544,16 @@ class SphereCollision:
             if rigid is not None and (held or world.meshes):
                 need = idx if world.meshes else sub.held_idx
                 wp.launch(_k.place_rigid, dim=(B, need.shape[0]), device=d,
-                          inputs=[rigid.local, fk.body_pos, fk.body_quat, rigid.root, rigid.rows_per_problem, need],
-                          outputs=[buf.centers])
+                          inputs=[*self.sweep_inputs(rigid, fk), need], outputs=[buf.centers])
             if held:
                 wp.launch(_k.spheres_vs_world, dim=(B, sub.held_idx.shape[0]), device=d,
                           inputs=[buf.centers, self.radii, row_env, *scene, g, sub.held_idx, on], outputs=outs)
-            groups = self.group_of_w if world_cap_rows is not None else self._no_groups_of
+            group_of = self.group_of_w if world_cap_rows is not None else self._no_groups_of
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,
                           inputs=[wm.id, buf.centers, self.radii, row_env, pos, quat,
                                   min(float(self.cfg.mesh_max_dist_m), wcap), eta, g, idx, on],
-                          outputs=outs + [groups, buf.group_min])
+                          outputs=outs + [group_of, buf.group_min])
         wp.launch(_k.combine_min, dim=B, device=d, inputs=[buf.min_self, buf.min_world, on],
                   outputs=[buf.min_all, buf.hit])
         if buf.grad_q is not None:

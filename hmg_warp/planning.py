@@ -33,6 +33,7 @@ import numpy as np
 import warp as wp
 
 from hmg_warp._arrays import as_warp_2d
+from hmg_warp.collision import root_body
 from hmg_warp.kernels import planning as _k
 
 __all__ = ["PlanCfg", "PlanResult", "BasePlanCfg", "BasePathResult", "FollowerCfg", "BasePathFollower",
@@ -239,13 +240,6 @@ class _Sampler:
                 traj_ok=wp.zeros((self.B, K), dtype=int, device=d))
         return self._layouts[K]
 
-    def _sweep_args(self, rigid, lay):
-        """segment_clear's rigid-sweep inputs (empty: it reads the stored centres)."""
-        if rigid is None:
-            e3, e4 = wp.empty((0, 0), dtype=wp.vec3, device=self.d), wp.empty((0, 0), dtype=wp.vec4, device=self.d)
-            return [e3, e3, e4, 0, 1]
-        return [rigid.local, lay.fk.body_pos, lay.fk.body_quat, rigid.root, rigid.rows_per_problem]
-
     def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision,
             subset=None, place=None, moved_qadr=None, moved_lever=None):
         """make_rows(coeffs, s_of) fills qpos rows (and self.violation); returns the qpos array.
@@ -289,7 +283,7 @@ class _Sampler:
                           inputs=[lay.buf.centers, self.col.radii, lay.buf.sphere_min, lay.env_rows,
                                   length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m),
                                   self._no_caps if caps is None else caps, lay.buf.group_min, self.col.group_start,
-                                  *self._sweep_args(rigid, lay)],
+                                  *self.col.sweep_inputs(rigid, lay.fk)],
                           outputs=[lay.seg_ok])
                 wp.launch(_k.score_paths, dim=(self.B, K), device=d,
                           inputs=[lay.buf.min_all, lay.buf.cost, self.violation, length_rows(), lq, lw,
@@ -300,11 +294,6 @@ class _Sampler:
                           inputs=[lay.traj_min, lay.traj_score, lay.traj_ok, lay.coeffs],
                           outputs=[self.best_score, self.best_ok, self.best_min, self.mean])
         return self.mean.numpy(), self.best_ok.numpy().astype(bool), self.best_min.numpy(), self.best_score.numpy()
-
-
-def _root_body(m) -> int:
-    """The robot's root body (the first below the world)."""
-    return int(m.body_rootid[1]) if m.nbody > 1 else 0
 
 
 def _levers(collision, qadr) -> np.ndarray | float:
@@ -331,7 +320,7 @@ def _levers(collision, qadr) -> np.ndarray | float:
         return best
 
     if qadr is None:
-        root = _root_body(m)
+        root = root_body(m)
         return reach_from(root) + 0.05
     out = []
     slide = int(mujoco.mjtJoint.mjJNT_SLIDE)

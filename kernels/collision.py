@@ -397,6 +397,27 @@ def record(b: int, s: int, d: float, gd: float, c: float, s0: int, s1: int, lazy
 
 
 @wp.func
+def bounding_sphere(pts: wp.array2d(dtype=wp.vec3), row: int, s0: int, s1: int, radii: wp.array2d(dtype=float),
+                    e: int):
+    """Centre and radius of a sphere holding spheres [s0, s1) of ``pts`` row ``row`` (their
+    live radii in environment e), inflated for rounding; radius 0 where none is live."""
+    c = wp.vec3(0.0)
+    live = int(0)
+    for s in range(s0, s1):
+        if radii[e, s] > 0.0:
+            c += pts[row, s]
+            live += 1
+    r = float(0.0)
+    if live > 0:
+        c = c / float(live)
+        for s in range(s0, s1):
+            if radii[e, s] > 0.0:
+                r = wp.max(r, wp.length(pts[row, s] - c) + radii[e, s])
+        r = r * (1.0 + 1.0e-5) + 1.0e-6
+    return c, r
+
+
+@wp.func
 def group_reach(gd: float, cap: float, eta: float, sphere_exact: int) -> float:
     """How near an obstacle must come to be resolved: the group's running minimum gd (only the
     row minimum is exact), or the cap (every sphere's minimum exact below it); never under eta
@@ -466,25 +487,13 @@ def groups_vs_world(
     gc = wp.vec3(0.0)
     gr = float(0.0)
     if local.shape[0] == 0:
-        live = int(0)
-        for s in range(s0, s1):
-            if radii[e, s] > 0.0:
-                gc += centers[b, s]
-                live += 1
-        if live == 0:
-            return
-        gc = gc / float(live)
-        for s in range(s0, s1):
-            rs = radii[e, s]
-            if rs > 0.0:
-                gr = wp.max(gr, wp.length(centers[b, s] - gc) + rs)
+        gc, gr = bounding_sphere(centers, b, s0, s1, radii, e)
     else:
         lg = local_groups[b // per, g]
         gr = lg[3]
-        if gr <= 0.0:
-            return
         gc = rp + wp.quat_rotate(rq, wp.vec3(lg[0], lg[1], lg[2]))
-    lazy = sphere_exact
+    if gr <= 0.0:
+        return
     gd = c
     cost = float(0.0)
     for n in range(obj_centers.shape[1]):
@@ -499,7 +508,7 @@ def groups_vs_world(
                         dist = wp.length(v)
                         d = dist - rs - rn
                         if d < c:
-                            gd = record(b, s, d, gd, c, s0, s1, lazy, sphere_min_out)
+                            gd = record(b, s, d, gd, c, s0, s1, sphere_exact, sphere_min_out)
                         if d < eta:
                             cost += hinge_cost(d, eta)
                             if want_grad != 0:
@@ -519,7 +528,7 @@ def groups_vs_world(
                             sd, gl = box_sdf_grad(wp.quat_rotate_inv(q, cs - bp), h)
                             d = sd - rs
                             if d < c:
-                                gd = record(b, s, d, gd, c, s0, s1, lazy, sphere_min_out)
+                                gd = record(b, s, d, gd, c, s0, s1, sphere_exact, sphere_min_out)
                             if d < eta:
                                 cost += hinge_cost(d, eta)
                                 if want_grad != 0:
@@ -534,7 +543,7 @@ def groups_vs_world(
                     if rs > 0.0:
                         d = wp.dot(nrm, placed(b, s, centers, local, per, rp, rq)) - off - rs
                         if d < c:
-                            gd = record(b, s, d, gd, c, s0, s1, lazy, sphere_min_out)
+                            gd = record(b, s, d, gd, c, s0, s1, sphere_exact, sphere_min_out)
                         if d < eta:
                             cost += hinge_cost(d, eta)
                             if want_grad != 0:
@@ -573,20 +582,7 @@ def local_group_bounds(local: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype
     """out[b, g]: group g's bounding sphere (centre, radius) over its live spheres in row b's
     frame; radius 0 where none is live."""
     b, g = wp.tid()
-    e = row_env[b]
-    c = wp.vec3(0.0)
-    live = int(0)
-    for s in range(group_start[g], group_start[g + 1]):
-        if radii[e, s] > 0.0:
-            c += local[b, s]
-            live += 1
-    r = float(0.0)
-    if live > 0:
-        c = c / float(live)
-        for s in range(group_start[g], group_start[g + 1]):
-            if radii[e, s] > 0.0:
-                r = wp.max(r, wp.length(local[b, s] - c) + radii[e, s])
-        r = r * (1.0 + 1.0e-5) + 1.0e-6
+    c, r = bounding_sphere(local, b, group_start[g], group_start[g + 1], radii, row_env[b])
     out[b, g] = wp.vec4(c[0], c[1], c[2], r)
 
 

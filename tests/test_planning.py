@@ -190,14 +190,6 @@ def test_segment_test_uses_both_ends_clearance(g1_floating, col):
     assert through.reason.tolist() == [3]
 
 
-def _stored_centres():
-    """segment_clear's rigid-sweep inputs for centres read from the buffer."""
-    import warp as wp
-
-    e3 = wp.empty((0, 0), dtype=wp.vec3, device=CPU)
-    return [e3, e3, wp.empty((0, 0), dtype=wp.vec4, device=CPU), 0, 1]
-
-
 def test_rigid_sweep_equals_the_stored_centres(g1_floating, col):
     """launch(rigid=): a fixed posture moved with the root, centres placed where needed, gives
     the world distances, per-sphere minima and segment decisions of the stored-centre launch
@@ -242,7 +234,7 @@ def test_rigid_sweep_equals_the_stored_centres(g1_floating, col):
                     col.kin.launch_fk(qw, fk, bodies=root, start=wp.zeros(1, dtype=int, device=CPU), sites=False)
                 col.launch(qw, room, env, buf, fk=fk, self_collision=False, rigid=rigid, world_cap_rows=caps)
                 ok = wp.zeros(P * T, dtype=int, device=CPU)
-                sweep_in = _stored_centres() if rigid is None else [rigid.local, fk.body_pos, fk.body_quat, rigid.root, T]
+                sweep_in = col.sweep_inputs(rigid, fk)
                 wp.launch(_k.segment_clear, dim=P * T, device=CPU,
                           inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, 0.02, 0.03, caps,
                                   buf.group_min, col.group_start, *sweep_in], outputs=[ok])
@@ -296,7 +288,7 @@ def test_world_caps_leave_every_segment_decision_as_exact_clearances_do(g1_float
         wp.launch(_k.segment_clear, dim=P * T, device=CPU,
                   inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, margin, 0.01, seg_caps,
                           buf.group_min, col.group_start,
-                          *_stored_centres()], outputs=[ok])
+                          *col.sweep_inputs(None)], outputs=[ok])
         out[name] = (ok.numpy(), buf.min_all.numpy().copy(), col.sphere_world_minima(buf, row_caps)[:, :col.num_robot])
     ok_e, min_e, sph_e = out["exact"]
     ok_c, _, sph_c = out["capped"]
