@@ -239,7 +239,8 @@ def main():
 
     names = [robot.model.joint(j).name for g in ("waist", "left_arm", "right_arm") for j in robot.groups[g]]
     try:
-        qn, t = newton_ik(robot, q0, t_up, names, args.seeds, ik.cfg.iterations, device)
+        # The baseline keeps the 60 LM iterations it was measured with (0.98 success on an H100).
+        qn, t = newton_ik(robot, q0, t_up, names, args.seeds, 60, device)
         res["newton_ms"] = t * 1e3
         res["newton_success"] = float(judge(robot, qn[:J], {k: v[:J] for k, v in t_up.items()}).mean())
     except Exception as e:  # noqa: BLE001 - the baseline's failure is reported, not hidden

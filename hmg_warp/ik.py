@@ -10,8 +10,9 @@ height -> leg-joint table (feet flat on the floor), so the configuration that is
 the one the leg policy will stand in. Problems run the stages [arms], [arms + waist],
 [arms + locomotion], [all] in turn and stop at the first stage where a seed succeeds; seeds are
 q0 and random perturbations of the stage's free variables. Each iteration is a
-Levenberg-Marquardt step (analytic site Jacobians, per-row damping, accept/reject) in Warp
-kernels; there is no Python loop over problems or seeds.
+Levenberg-Marquardt step (analytic site Jacobians, per-row damping, accept/reject, variables
+held at a limit they are pushed against) in Warp kernels, up to ``IKCfg.iterations``: a row
+stops when it has converged or stalled. There is no Python loop over problems or seeds.
 """
 
 from __future__ import annotations
@@ -37,9 +38,14 @@ _LEG_TABLE_JOINTS = ("hip_pitch", "knee", "ankle_pitch")
 @dataclass
 class IKCfg:
     num_seeds: int = 8
-    iterations: int = 60  # LM iterations per stage
+    iterations: int = 30  # LM iterations per stage (at most: rows stop on their own)
     pos_tol_m: float = 2e-3
     rot_tol_rad: float = 0.02
+    # A row stops iterating once an accepted point is within stop_fraction of both tolerances
+    # (and collision-free with a world), or once its LM step is shorter than stop_step (a
+    # stationary point, or the damping at its cap); the other rows go on.
+    stop_fraction: float = 0.1
+    stop_step: float = 1e-5
     rot_weight: float = 0.1  # cost weight of 1 rad^2 relative to 1 m^2
     lambda0: float = 1e-3
     max_step: float = 1.0  # per-iteration step norm in variable space
@@ -426,6 +432,7 @@ class WholeBodyIK:
 
         def run():
             st["active"].fill_(1)
+            st["stage_on"].fill_(1)
             wp.launch(_k.ik_seed, dim=B, device=d,
                       inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
                               self.var_noise, free_w, 1, 0, float(self.cfg.lambda0), q0w, st["row_problem"],
@@ -436,7 +443,7 @@ class WholeBodyIK:
                 self._evaluate(st, st["x"], *args)
                 self._step(st, free_idx)
             wp.copy(lam, st["lam"])
-            self._evaluate(st, st["best_x"], *args)
+            self._evaluate(st, st["best_x"], *args, final=True)
 
         self._replay(ws, ("track", key, tuple(int(v) for v in sites), int(iterations)), run)
         # Copies: the buffers are reused by the next call (which may get this result as its q).
@@ -458,6 +465,8 @@ class WholeBodyIK:
         d, R, nx, nv = self.device, P * K, self.nx, self.model.nv
         st = {"row_problem": wp.array(np.repeat(np.arange(P, dtype=np.int32), K), dtype=int, device=d),
               "active": wp.array(np.ones(R, np.int32), dtype=int, device=d),
+              "stage_on": wp.array(np.ones(R, np.int32), dtype=int, device=d),
+              "no_world": wp.zeros(0, dtype=float, device=d),
               "x": wp.zeros((R, nx), dtype=float, device=d)}
         # The normal equations and their factorisation keep the row index last: one thread per
         # row walks nx^2 entries, so neighbouring threads read neighbouring words (coalesced).
@@ -484,11 +493,12 @@ class WholeBodyIK:
             cache[key] = self.kin.site_chains(key)
         return cache[key]
 
-    def _evaluate(self, st, xx, q0w, loco, free_idx, chain, target_site, tp, tq, wpw, wrw):
+    def _evaluate(self, st, xx, q0w, loco, free_idx, chain, target_site, tp, tq, wpw, wrw, final=False):
         """Cost, errors and normal equations (over the free variables ``free_idx``) at ``xx``,
-        in the rows still active (the others keep their last evaluation). ``chain``: FK of the
-        target sites' chains alone (no world); the collision term needs every body."""
-        d, R, on = self.device, st["x"].shape[0], st["active"]
+        in the rows still active (the others keep their last evaluation), or with ``final`` in
+        every row of the stage. ``chain``: FK of the target sites' chains alone (no world); the
+        collision term needs every body."""
+        d, R, on = self.device, st["x"].shape[0], st["stage_on" if final else "active"]
         fk = st["fk"]
         bodies, start = (None, None) if "world" in st else chain
         wp.launch(_k.ik_vars_to_qpos, dim=R, device=d,
@@ -563,15 +573,19 @@ class WholeBodyIK:
             for _ in range(self.cfg.iterations):
                 self._evaluate(st, st["x"], *args)
                 self._step(st, free_idx)
-            self._evaluate(st, st["best_x"], *args)
+            self._evaluate(st, st["best_x"], *args, final=True)
 
         self._replay(ws, key, run)
 
     def _step(self, st, free_idx):
+        cfg = self.cfg
+        col_min = st["cbuf"].min_all if "world" in st else st["no_world"]
         wp.launch(_k.ik_lm_step, dim=st["x"].shape[0], device=self.device,
-                  inputs=[self.var_lo, self.var_hi, float(self.cfg.max_step), free_idx, st["H"], st["g"], st["cost"],
-                          st["active"]],
-                  outputs=[st["x"], st["best_x"], st["best_cost"], st["Hb"], st["gb"], st["lam"], st["A"], st["dx"]])
+                  inputs=[self.var_lo, self.var_hi, float(cfg.max_step), free_idx, st["H"], st["g"], st["cost"],
+                          st["perr"], st["rerr"], col_min, float(cfg.stop_fraction * cfg.pos_tol_m),
+                          float(cfg.stop_fraction * cfg.rot_tol_rad), float(cfg.stop_step)],
+                  outputs=[st["active"], st["x"], st["best_x"], st["best_cost"], st["Hb"], st["gb"], st["lam"], st["A"],
+                           st["dx"]])
 
     def _solve(self, q0, targets, free, world, env_np, num_seeds) -> IKResult:
         cfg = self.cfg
@@ -614,6 +628,7 @@ class WholeBodyIK:
             if not todo.any():
                 break
             st["active"].assign(np.repeat(todo, K).astype(np.int32))
+            wp.copy(st["stage_on"], st["active"])
             key, (free_w, free_idx) = self._free(ws, mask)
             loco = int(mask[self.var_group == "locomotion"].any())
             wp.launch(_k.ik_seed, dim=R, device=d,

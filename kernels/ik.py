@@ -234,8 +234,14 @@ def ik_lm_step(
     H: wp.array3d(dtype=float),  # (nx, nx, R) trial normal equations (at x; free entries)
     g: wp.array2d(dtype=float),
     cost: wp.array(dtype=float),
-    active: wp.array(dtype=int),  # (R,) 0 = frozen row (its problem is solved)
+    perr: wp.array(dtype=float),  # (R,) errors at the trial point
+    rerr: wp.array(dtype=float),
+    col_min: wp.array(dtype=float),  # (R,) sphere-model clearance at the trial (empty: no world)
+    stop_pos: float,  # a row whose accepted trial is within these errors (and collision-free) stops
+    stop_rot: float,
+    stop_step: float,  # ... as does a row whose next step is shorter than this
     # In/Out:
+    active: wp.array(dtype=int),  # (R,) 0 = frozen row (its problem is solved, or it stopped)
     x: wp.array2d(dtype=float),  # trial point in, next trial point out
     best_x: wp.array2d(dtype=float),
     best_cost: wp.array(dtype=float),
@@ -248,7 +254,9 @@ def ik_lm_step(
 ):
     """One Levenberg-Marquardt iteration: accept or reject the trial, then a damped step
     (H + lam (diag H + 1e-6)) dx = g over the free variables (a compact system of the nf
-    of them), clamped to the limits."""
+    of them) with the variables held that sit at a limit they are pushed against, clamped to
+    the limits. A row stops (``active`` 0, x = best_x) once an accepted trial meets the stop
+    errors or its step falls below ``stop_step``."""
     r = wp.tid()
     nx = x.shape[1]
     nf = free_idx.shape[0]
@@ -260,6 +268,9 @@ def ik_lm_step(
         best_cost[r] = cost[r]
         for a in range(nx):
             best_x[r, a] = x[r, a]
+        if perr[r] <= stop_pos and rerr[r] <= stop_rot and (col_min.shape[0] == 0 or col_min[r] >= 0.0):
+            active[r] = 0  # x is best_x
+            return
         for i in range(nf):
             a = free_idx[i]
             g_best[a, r] = g[a, r]
@@ -281,6 +292,19 @@ def ik_lm_step(
                 A[i, j, r] = H_best[b, a, r]
         A[i, i, r] = A[i, i, r] * (1.0 + l) + l * 1.0e-3 + 1.0e-9
         dx[i, r] = g_best[a, r]
+    # A variable at a limit whose descent direction points out of it is held there (its row and
+    # column leave the system): the step of the others then accounts for it instead of being
+    # clamped after the fact.
+    for i in range(nf):
+        a = free_idx[i]
+        ga = g_best[a, r]
+        xa = best_x[r, a]
+        if (xa <= var_lo[a] + 1.0e-6 and ga < 0.0) or (xa >= var_hi[a] - 1.0e-6 and ga > 0.0):
+            for j in range(nf):
+                A[i, j, r] = 0.0
+                A[j, i, r] = 0.0
+            A[i, i, r] = 1.0
+            dx[i, r] = 0.0
     # In-place Cholesky (lower) and two triangular solves.
     for j in range(nf):
         s = A[j, j, r]
@@ -313,6 +337,9 @@ def ik_lm_step(
         sc = max_step / wp.sqrt(n2)
     for a in range(nx):
         x[r, a] = best_x[r, a]
+    if sc * sc * n2 < stop_step * stop_step:
+        active[r] = 0
+        return
     for i in range(nf):
         a = free_idx[i]
         x[r, a] = wp.clamp(best_x[r, a] + sc * dx[i, r], var_lo[a], var_hi[a])

@@ -231,38 +231,50 @@ def _solve_twice(robot, ik, seed):
 
 def test_lm_step_solves_the_free_block_as_numpy_does():
     """ik_lm_step against numpy: accept/reject, the damped system over the free variables
-    only (a compact block), the trust region and the limits; a frozen row keeps its best."""
+    only (a compact block) with the variables held that sit at a limit they are pushed
+    against, the trust region and the limits; a frozen row keeps its best; a row stops on an
+    accepted point within the stop errors (collision-free) or on a step below stop_step."""
     import warp as wp
 
     from hmg_warp.kernels import ik as _k
 
     rng = np.random.default_rng(0)
-    R, nx = 5, 7
+    R, nx = 8, 7
     free = np.array([1, 0, 1, 1, 0, 1, 1], bool)
     idx = np.flatnonzero(free)
     J = rng.normal(size=(R, 9, nx))
     H = np.einsum("rka,rkb->abr", J, J)  # (nx, nx, R), rows last
     g = rng.normal(size=(nx, R))
-    cost = np.array([1.0, 5.0, 1.0, 1.0, 1.0])
-    best_cost = np.array([2.0, 2.0, 2.0, 2.0, 2.0])  # row 1 rejects its trial
-    active = np.array([1, 1, 1, 1, 0])
+    cost = np.array([1.0, 5.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    best_cost = np.full(R, 2.0)  # row 1 rejects its trial
+    active = np.array([1, 1, 1, 1, 0, 1, 1, 1])
+    perr = np.full(R, 1.0)
+    rerr = np.full(R, 1.0)
+    perr[5] = rerr[5] = 1e-4  # row 5's accepted trial is within the stop errors: it stops there
+    perr[7] = rerr[7] = 1e-4  # ... but row 7's collides: it goes on
+    col_min = np.full(R, 0.1)
+    col_min[7] = -0.01
     x = rng.uniform(-0.5, 0.5, (R, nx))
     best_x = rng.uniform(-0.5, 0.5, (R, nx))
     Hb = np.einsum("rka,rkb->abr", *(2 * [rng.normal(size=(R, 9, nx))]))
     gb = rng.normal(size=(nx, R))
-    lam = np.array([1e-2, 1e-2, 1e-2, 10.0, 1e-2])
+    lam = np.array([1e-2, 1e-2, 1e-2, 10.0, 1e-2, 1e-2, 1e6, 1e-2])
     lo, hi = np.full(nx, -0.6), np.full(nx, 0.6)
     g[:, 2] *= 1e3  # row 2's step is cut by the trust region
-    max_step = 0.3
+    x[3, idx[0]], g[idx[0], 3] = -0.6, -5.0  # row 3: at its lower limit, pushed below it (held)
+    x[3, idx[1]], g[idx[1], 3] = 0.6, -5.0  # ... at its upper limit, pulled back in (free)
+    cost[6], gb[:, 6] = 5.0, 1e-9  # row 6 rejects, and its damped step is below stop_step: it stops
+    max_step, stop_pos, stop_rot, stop_step = 0.3, 2e-4, 2e-3, 1e-5
     f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=CPU)  # noqa: E731
-    arrs = {"x": f32(x), "best_x": f32(best_x), "best_cost": f32(best_cost), "Hb": f32(Hb), "gb": f32(gb),
-            "lam": f32(lam), "A": wp.zeros((nx, nx, R), dtype=float, device=CPU),
-            "dx": wp.zeros((nx, R), dtype=float, device=CPU)}
+    arrs = {"active": wp.array(active.astype(np.int32), dtype=int, device=CPU), "x": f32(x), "best_x": f32(best_x),
+            "best_cost": f32(best_cost), "Hb": f32(Hb), "gb": f32(gb), "lam": f32(lam),
+            "A": wp.zeros((nx, nx, R), dtype=float, device=CPU), "dx": wp.zeros((nx, R), dtype=float, device=CPU)}
     wp.launch(_k.ik_lm_step, dim=R, device=CPU,
               inputs=[f32(lo), f32(hi), max_step, wp.array(idx.astype(np.int32), dtype=int, device=CPU), f32(H),
-                      f32(g), f32(cost), wp.array(active.astype(np.int32), dtype=int, device=CPU)],
-              outputs=[arrs[k] for k in ("x", "best_x", "best_cost", "Hb", "gb", "lam", "A", "dx")])
+                      f32(g), f32(cost), f32(perr), f32(rerr), f32(col_min), stop_pos, stop_rot, stop_step],
+              outputs=[arrs[k] for k in ("active", "x", "best_x", "best_cost", "Hb", "gb", "lam", "A", "dx")])
     got = {k: v.numpy() for k, v in arrs.items()}
+    np.testing.assert_array_equal(got["active"], [1, 1, 1, 1, 0, 0, 0, 1])
     for r in range(R):
         if not active[r]:
             np.testing.assert_allclose(got["x"][r], best_x[r], atol=1e-6)
@@ -270,19 +282,26 @@ def test_lm_step_solves_the_free_block_as_numpy_does():
             continue
         accept = cost[r] < best_cost[r]
         bx = x[r] if accept else best_x[r]
+        np.testing.assert_allclose(got["best_x"][r], bx, atol=1e-6)
+        if r in (5, 6):  # stopped at its best point
+            np.testing.assert_allclose(got["x"][r], bx, atol=1e-6)
+            continue
         Hr, gr = (H[..., r], g[:, r]) if accept else (Hb[..., r], gb[:, r])
         l = lam[r] * (0.3 if accept else 5.0)
-        A = np.triu(Hr)[np.ix_(idx, idx)]
-        A = A + np.triu(A, 1).T
+        held = ((bx <= lo + 1e-6) & (gr < 0)) | ((bx >= hi - 1e-6) & (gr > 0))
+        sub = idx[~held[idx]]
+        A = np.triu(Hr) + np.triu(Hr, 1).T
+        A = A[np.ix_(sub, sub)]
         A[np.diag_indices_from(A)] = A.diagonal() * (1 + l) + l * 1e-3 + 1e-9
-        dx = np.linalg.solve(A, gr[idx])
+        dx = np.zeros(nx)
+        dx[sub] = np.linalg.solve(A, gr[sub])
         dx *= min(1.0, max_step / np.linalg.norm(dx))
         want = bx.copy()
-        want[idx] = np.clip(bx[idx] + dx, lo[idx], hi[idx])
+        want[idx] = np.clip(bx[idx] + dx[idx], lo[idx], hi[idx])
         np.testing.assert_allclose(got["x"][r], want, atol=2e-4, err_msg=str(r))
-        np.testing.assert_allclose(got["best_x"][r], bx, atol=1e-6)
         np.testing.assert_allclose(got["lam"][r], l, rtol=1e-5)
     assert np.linalg.norm(got["x"][2] - x[2]) == pytest.approx(max_step, rel=1e-3)  # the trust region bit
+    assert got["x"][3, idx[0]] == np.float32(-0.6) and got["x"][3, idx[1]] < 0.6  # held / released
 
 
 def test_repeated_solves_reuse_the_workspace_without_carrying_state(g1_floating, ik_floating):
