@@ -185,6 +185,7 @@ class WholeBodyIK:
                             "locomotion": np.nonzero(self.var_group == "locomotion")[0]}
         self.var_lo_np = np.array(lo)
         self.var_hi_np = np.array(hi)
+        self._var_kind_np, self._var_qadr_np = np.array(kinds), np.array(qadr)
         self.var_kind = wp.array(np.array(kinds, np.int32), dtype=int, device=d)
         self.var_qadr = wp.array(np.array(qadr, np.int32), dtype=int, device=d)
         self.var_dof = wp.array(np.array(dof, np.int32), dtype=int, device=d)
@@ -236,17 +237,57 @@ class WholeBodyIK:
                   outputs=[out])
         return out.numpy()
 
-    def _base_guess(self, q0, x0, sites, tpos, tquat, wpos) -> np.ndarray:
-        """(B, 4) base x, y, z, yaw that carries the hands' current positions onto their
-        targets by one planar rigid motion plus a height change (vectorised over problems);
-        x0 = variables_of(q0)."""
+    def _reach(self, site: int, mask: np.ndarray) -> tuple[int, float] | None:
+        """How far a target site can get in a stage whose base is fixed: (the dof of the first
+        joint on the site's chain that the stage frees, the longest distance from that joint's
+        anchor the site can be at), or None when the stage moves the base. The anchors of
+        successive hinges on a chain and the site are rigidly apart, so the sum of those gaps
+        bounds the reach from above. (-1, 0) when no joint of the chain is free."""
+        key = (int(site), tuple(int(v) for v in mask))
+        cache = self.__dict__.setdefault("_reach_cache", {})
+        if key in cache:
+            return cache[key]
+        m = self.model
+        if mask[self.var_group == "locomotion"].any():
+            cache[key] = None
+            return None
+        free_q = {int(a) for a, k, f in zip(self._var_qadr_np, self._var_kind_np, mask) if f and k == 0}
+        chain, b = [], int(m.site_bodyid[site])
+        while b > 0:
+            chain[:0] = range(int(m.body_jntadr[b]), int(m.body_jntadr[b]) + int(m.body_jntnum[b]))
+            b = int(m.body_parentid[b])
+        first = next((j for j in chain if int(m.jnt_qposadr[j]) in free_q), None)
+        if first is None:
+            cache[key] = (-1, 0.0)
+            return cache[key]
+        d = mujoco.MjData(m)
+        d.qpos[:] = self.robot.stand_qpos()
+        mujoco.mj_kinematics(m, d)
+        pts = [d.xanchor[j] for j in chain[chain.index(first):]] + [d.site_xpos[site]]
+        cache[key] = (int(m.jnt_dofadr[first]), float(sum(np.linalg.norm(b_ - a_) for a_, b_ in zip(pts, pts[1:]))))
+        return cache[key]
+
+    def _unreachable(self, mask, sites, tpos, wpos, site_pos0, dof_anchor0) -> np.ndarray:
+        """(B,) problems that no configuration of this stage solves: an active target farther
+        than its site's reach (plus the position tolerance) from the anchor of the first free
+        joint on its chain, which the stage does not move (vectorised over problems)."""
+        out = np.zeros(len(tpos), bool)
+        for t, s in enumerate(sites):
+            r = self._reach(int(s), mask)
+            if r is None:
+                continue
+            dof, reach = r
+            origin = site_pos0[:, t] if dof < 0 else dof_anchor0[:, dof]
+            dist = np.linalg.norm(tpos[:, t] - origin, axis=1)
+            out |= (wpos[:, t] > 0) & (dist > reach + self.cfg.pos_tol_m)
+        return out
+
+    def _base_guess(self, x0, cur, cq, tpos, tquat, wpos) -> np.ndarray:
+        """(B, 4) base x, y, z, yaw that carries the hands' current positions ``cur`` (B, T, 3)
+        (orientations ``cq``, wxyz) onto their targets by one planar rigid motion plus a height
+        change (vectorised over problems); x0 = variables_of(q0)."""
         loco = np.nonzero(self.var_group == "locomotion")[0]
         base = x0[:, loco].astype(np.float64)  # x, y, z, yaw
-        inc = as_warp_2d(q0, "q0", self.model.nq, device=self.device)
-        out = self.kin.buffers(len(q0))
-        self.kin.launch_fk(inc.array, out)
-        cur = out.site_pos.numpy()[:, sites].astype(np.float64)  # (B, T, 3)
-        cq = out.site_quat.numpy()[:, sites].astype(np.float64)
         w = (wpos > 0) & np.isfinite(tpos).all(-1)
         wsum = np.maximum(w.sum(1), 1)
         tp = np.where(w[..., None], tpos, 0.0)
@@ -612,7 +653,12 @@ class WholeBodyIK:
             st["row_env"].assign(np.repeat(env_np, K).astype(np.int32))
         q0w = ws["q0w"]
         x0_np = self.variables_of(q0_np)
-        ws["loco_seed"].assign(self._base_guess(q0_np, x0_np, sites, tpos, tquat, wpos).astype(np.float32))
+        fk0 = self.kin.buffers(B)
+        self.kin.launch_fk(inc.array, fk0)
+        site_pos0 = fk0.site_pos.numpy()[:, sites].astype(np.float64)  # (B, T, 3)
+        site_quat0 = fk0.site_quat.numpy()[:, sites].astype(np.float64)
+        dof_anchor0 = fk0.dof_anchor.numpy().astype(np.float64)  # (B, nv, 3)
+        ws["loco_seed"].assign(self._base_guess(x0_np, site_pos0, site_quat0, tpos, tquat, wpos).astype(np.float32))
 
         solved = np.zeros(B, bool)
         stage_of = np.full(B, -1, np.int32)
@@ -627,7 +673,11 @@ class WholeBodyIK:
             todo = ~solved
             if not todo.any():
                 break
-            st["active"].assign(np.repeat(todo, K).astype(np.int32))
+            # Problems out of this stage's reach skip it (they fail it in any case), except in
+            # the last stage, where every problem left gets its evaluated best.
+            reach = (~self._unreachable(mask, sites, tpos, wpos, site_pos0, dof_anchor0) if si < len(masks) - 1
+                     else np.ones(B, bool))
+            st["active"].assign(np.repeat(todo & reach, K).astype(np.int32))
             wp.copy(st["stage_on"], st["active"])
             key, (free_w, free_idx) = self._free(ws, mask)
             loco = int(mask[self.var_group == "locomotion"].any())
@@ -640,7 +690,7 @@ class WholeBodyIK:
             c = st["cost"].numpy().reshape(B, K)
             pe = st["perr"].numpy().reshape(B, K)
             re = st["rerr"].numpy().reshape(B, K)
-            ok = np.isfinite(c) & (pe <= cfg.pos_tol_m) & (re <= cfg.rot_tol_rad)
+            ok = np.isfinite(c) & (pe <= cfg.pos_tol_m) & (re <= cfg.rot_tol_rad) & reach[:, None]
             rows = np.nonzero(todo)[0]
             if world is not None:
                 free_of_col = st["cbuf"].min_all.numpy().reshape(B, K) >= 0.0

@@ -70,6 +70,45 @@ def test_reachable_targets_are_solved(g1_legged, ik_legged):
     assert res.q_all.shape == (256, 8, g1_legged.nq)
 
 
+def test_stages_out_of_reach_are_skipped_without_changing_a_solution(g1_legged):
+    """The reach bound of a fixed-base stage (the gaps between successive joint anchors up to
+    the site) is never beaten by FK of random in-limit configurations, and problems beyond it
+    skip the stage: every solution equals the one of a solver that runs them all."""
+    import warp as wp
+
+    robot, m = g1_legged, g1_legged.model
+    ik = WholeBodyIK(robot, IKCfg(num_seeds=4, iterations=15), device=CPU)
+    q = random_qpos(robot, 512, seed=8)
+    d = mujoco.MjData(m)
+    for stage in (("arms",), ("arms", "waist")):
+        mask = ik.stage_mask(stage)
+        for site in ("left_hand", "right_hand"):
+            sid = robot.site_id(site)
+            dof, reach = ik._reach(sid, mask)
+            jnt = int(np.nonzero(m.jnt_dofadr == dof)[0][0])
+            dist = []
+            for qi in q:
+                d.qpos[:] = qi
+                mujoco.mj_kinematics(m, d)
+                dist.append(np.linalg.norm(d.site_xpos[sid] - d.xanchor[jnt]))
+            assert max(dist) <= reach + 1e-9 and max(dist) > 0.8 * reach, (stage, site, max(dist), reach)
+        assert ik._reach(robot.site_id("left_hand"), ik.stage_mask(("arms", "locomotion"))) is None
+    q0, goal = reachable_configs(robot, ik, 48, seed=9)
+    targets = hand_targets(robot, goal)
+    res = ik.solve(q0, targets)
+    plain = WholeBodyIK(robot, IKCfg(num_seeds=4, iterations=15), device=CPU)
+    plain._unreachable = lambda mask, sites, tpos, *a: np.zeros(len(tpos), bool)
+    want = plain.solve(q0, targets)
+    np.testing.assert_array_equal(res.q_all, want.q_all)
+    np.testing.assert_array_equal(res.stage, want.stage)
+    sites = [robot.site_id(s) for s in targets]
+    fk = ik.kin.buffers(len(q0))
+    ik.kin.launch_fk(wp.array(q0.astype(np.float32), dtype=float, device=CPU), fk)
+    skipped = ik._unreachable(ik.stage_mask(("arms",)), sites, np.stack([t[:, :3] for t in targets.values()], 1),
+                              np.ones((len(q0), 2)), fk.site_pos.numpy()[:, sites], fk.dof_anchor.numpy())
+    assert 0 < skipped.sum() < len(q0)
+
+
 def test_one_arm_targets_solve_at_stage_one_moving_only_that_arm(g1_floating, ik_floating):
     robot, ik = g1_floating, ik_floating
     n = 64
