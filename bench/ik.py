@@ -235,7 +235,21 @@ def main():
 
     (q_tr, _, _), t = timed(lambda: ik.track(wp.array(r_up.q.astype(np.float32), dtype=float, device=device),
                                              t_up, iterations=3))
-    res["track_3it_ms"] = t * 1e3
+    res["track_3it_host_targets_ms"] = t * 1e3
+    # As the generator calls it every control step: state and targets already on the device
+    # (torch), no host round trip; the mean of 50 calls after a warm-up.
+    import torch
+
+    tdev = wp.device_to_torch(device)
+    q_dev = torch.as_tensor(r_up.q, dtype=torch.float32, device=tdev)
+    t_dev = {k: torch.as_tensor(v, dtype=torch.float32, device=tdev) for k, v in t_up.items()}
+    ik.track(q_dev, t_dev, iterations=3)
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for _ in range(50):
+        ik.track(q_dev, t_dev, iterations=3)
+    wp.synchronize_device(device)
+    res["track_3it_ms"] = (time.perf_counter() - t0) / 50 * 1e3
 
     names = [robot.model.joint(j).name for g in ("waist", "left_arm", "right_arm") for j in robot.groups[g]]
     try:
@@ -258,14 +272,15 @@ def main():
     rows = [("hmg_warp staged, no collisions", "staged_ms", "staged_success_mujoco_fk"),
             ("hmg_warp staged, 10 boxes + floor", "collision_ms", "collision_success"),
             ("hmg_warp waist+arms only", "waist_arms_ms", "waist_arms_success"),
-            ("hmg_warp tracking, 3 iterations", "track_3it_ms", None),
+            ("hmg_warp tracking, 3 iterations (device targets)", "track_3it_ms", None),
+            ("hmg_warp tracking, 3 iterations (numpy targets)", "track_3it_host_targets_ms", None),
             ("newton.ik.IKSolver LM, waist+arms, 1 seed", "newton_ms", "newton_success"),
             ("MuJoCo DLS, 1 core (scaled), waist+arms", "mujoco_dls_ms_scaled", "mujoco_dls_success")]
-    print(f"{'solver':<44}{'time':>12}{'success':>10}")
+    print(f"{'solver':<52}{'time':>12}{'success':>10}")
     for name, tk, sk in rows:
         if tk in res:
             s = f"{res[sk]:.3f}" if sk and sk in res else "-"
-            print(f"{name:<44}{res[tk]:>9.2f} ms{s:>10}")
+            print(f"{name:<52}{res[tk]:>9.2f} ms{s:>10}")
     if "newton_error" in res:
         print("newton baseline failed:", res["newton_error"])
     save_json(res, args.out)
