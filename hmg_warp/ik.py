@@ -503,7 +503,7 @@ class WholeBodyIK:
         wp.capture_launch(graph)
 
     def _state(self, P, K, T):
-        d, R, nx, nv = self.device, P * K, self.nx, self.model.nv
+        d, R, nx = self.device, P * K, self.nx
         st = {"row_problem": wp.array(np.repeat(np.arange(P, dtype=np.int32), K), dtype=int, device=d),
               "active": wp.array(np.ones(R, np.int32), dtype=int, device=d),
               "stage_on": wp.array(np.ones(R, np.int32), dtype=int, device=d),
@@ -520,8 +520,6 @@ class WholeBodyIK:
             st[k] = wp.zeros((nx, nx, R), dtype=float, device=d)
         st["qpos"] = wp.zeros((R, self.model.nq), dtype=float, device=d)
         st["fk"] = self.kin.buffers(R)
-        st["jacp"] = wp.zeros((R, T, 3, nv), dtype=float, device=d)
-        st["jacr"] = wp.zeros((R, T, 3, nv), dtype=float, device=d)
         st["jx"] = wp.zeros((T, 6, nx, R), dtype=float, device=d)
         return st
 
@@ -547,10 +545,10 @@ class WholeBodyIK:
                           self.leg_table, self.table_z0, self.table_dz, xx, q0w, st["row_problem"], on],
                   outputs=[st["qpos"]])
         self.kin.launch_fk(st["qpos"], fk, bodies=bodies, start=start, row_on=on)
-        self.kin.launch_jacobians(fk, target_site, st["jacp"], st["jacr"], row_on=on)
+        kin = self.kin
         wp.launch(_k.ik_var_jacobian, dim=(target_site.shape[0], free_idx.shape[0], R), device=d,
-                  inputs=[self.var_kind, self.var_dof, int(self.free_base), fk.body_quat, st["jacp"], st["jacr"],
-                          free_idx, on],
+                  inputs=[self.var_kind, self.var_dof, int(self.free_base), kin._dof_rot, kin._site_dof_mask,
+                          target_site, fk.site_pos, fk.dof_axis, fk.dof_anchor, free_idx, on],
                   outputs=[st["jx"]])
         wp.launch(_k.ik_normal_equations, dim=R, device=d,
                   inputs=[st["row_problem"], fk.site_pos, fk.site_quat, target_site, st["jx"], tp, tq, wpw, wrw,

@@ -135,29 +135,41 @@ def ik_var_jacobian(
     var_kind: wp.array(dtype=int),
     var_dof: wp.array(dtype=int),  # (nx,) dof column of joint / floating-base variables
     free_base: int,
+    dof_rot: wp.array(dtype=int),  # (nv,) 1 for rotational dofs
+    site_dof_mask: wp.array2d(dtype=int),  # (nsite, nv): the dof moves the site
     # In:
-    body_quat: wp.array2d(dtype=wp.vec4),  # (R, nbody) wxyz (pelvis = body 1)
-    jacp: wp.array4d(dtype=float),  # (R, T, 3, nv)
-    jacr: wp.array4d(dtype=float),
+    target_site: wp.array(dtype=int),  # (T,)
+    site_pos: wp.array2d(dtype=wp.vec3),  # (R, nsite) from FK
+    dof_axis: wp.array2d(dtype=wp.vec3),  # (R, nv) world axis of each dof
+    dof_anchor: wp.array2d(dtype=wp.vec3),  # (R, nv) world anchor
     free_idx: wp.array(dtype=int),  # (nf,) the variables to differentiate (launch dim (T, nf, R))
     row_on: wp.array(dtype=int),  # (R,) 0 = leave this row as it is (solved or converged)
     # Out:
     jx_out: wp.array4d(dtype=float),  # (T, 6, nx, R): position rows, then rotation rows; rows last (coalesced)
 ):
-    """Jacobian of each target w.r.t. one IK variable: a dof column, or for the yaw of a
-    free base the world-z turn expressed in its body-frame angular dofs."""
+    """Jacobian of each target w.r.t. one IK variable, from the FK's dof axes and anchors: a
+    dof's column, or for the yaw of a free base a turn about world z through the pelvis."""
     t, vi, r = wp.tid()
     if row_skipped(row_on, r):
         return
     v = free_idx[vi]
-    ez = _pelvis_z_in_body(body_quat[r, 1])
-    kind = var_kind[v]
+    s = target_site[t]
     d = var_dof[v]
+    jp = wp.vec3(0.0)
+    jr = wp.vec3(0.0)
+    if var_kind[v] == VAR_BASE_YAW and free_base != 0:
+        jr = wp.vec3(0.0, 0.0, 1.0)  # every site rides on the root
+        jp = wp.cross(jr, site_pos[r, s] - dof_anchor[r, 3])
+    elif site_dof_mask[s, d] != 0:
+        axis = dof_axis[r, d]
+        if dof_rot[d] != 0:
+            jr = axis
+            jp = wp.cross(axis, site_pos[r, s] - dof_anchor[r, d])
+        else:
+            jp = axis
     for k in range(3):
-        jx_out[t, k, v, r] = _dof_to_var(kind, free_base, ez, jacp[r, t, k, 3], jacp[r, t, k, 4], jacp[r, t, k, 5],
-                                         jacp[r, t, k, d])
-        jx_out[t, 3 + k, v, r] = _dof_to_var(kind, free_base, ez, jacr[r, t, k, 3], jacr[r, t, k, 4],
-                                             jacr[r, t, k, 5], jacr[r, t, k, d])
+        jx_out[t, k, v, r] = jp[k]
+        jx_out[t, 3 + k, v, r] = jr[k]
 
 
 @wp.kernel

@@ -268,6 +268,57 @@ def _solve_twice(robot, ik, seed):
     return first, again
 
 
+@pytest.mark.parametrize("embodiment", ["legged", "floating"])
+def test_variable_jacobian_matches_finite_differences(embodiment, g1_legged, g1_floating):
+    """ik_var_jacobian (from the FK's dof axes and anchors; the free base's yaw a turn about
+    world z through the pelvis) against central differences of FK through to_qpos, in float64
+    with MuJoCo."""
+    import warp as wp
+    from scipy.spatial.transform import Rotation
+
+    from hmg_warp.kernels import ik as _k
+
+    robot = g1_legged if embodiment == "legged" else g1_floating
+    ik = WholeBodyIK(robot, IKCfg(), device=CPU)
+    m, R = robot.model, 3
+    q0 = random_qpos(robot, R, seed=2)
+    x = ik.variables_of(q0).astype(np.float64)
+    sites = np.array([robot.site_id("left_hand"), robot.site_id("right_hand")], np.int32)
+    qpos = ik.to_qpos(x, q0)
+    fk = ik.kin.buffers(R)
+    ik.kin.launch_fk(wp.array(qpos, dtype=float, device=CPU), fk)
+    nx, T = ik.nx, len(sites)
+    jx = wp.zeros((T, 6, nx, R), dtype=float, device=CPU)
+    free_idx = wp.array(np.arange(nx, dtype=np.int32), dtype=int, device=CPU)
+    wp.launch(_k.ik_var_jacobian, dim=(T, nx, R), device=CPU,
+              inputs=[ik.var_kind, ik.var_dof, int(ik.free_base), ik.kin._dof_rot, ik.kin._site_dof_mask,
+                      wp.array(sites, dtype=int, device=CPU), fk.site_pos, fk.dof_axis, fk.dof_anchor, free_idx,
+                      wp.zeros(0, dtype=int, device=CPU)],
+              outputs=[jx])
+    got = jx.numpy()
+    d = mujoco.MjData(m)
+
+    def poses(xx):
+        q = ik.to_qpos(xx[None], q0[r:r + 1]).astype(np.float64)[0]  # the legs follow the height table
+        if ik.free_base:
+            q[3:7] /= np.linalg.norm(q[3:7])
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        return d.site_xpos[sites].copy(), d.site_xmat[sites].reshape(T, 3, 3).copy()
+
+    h = 1e-3
+    for r in range(R):
+        for v in range(nx):
+            xp, xm = x[r].copy(), x[r].copy()
+            xp[v] += h
+            xm[v] -= h
+            (pp, Rp), (pm, Rm) = poses(xp), poses(xm)
+            want_p = (pp - pm) / (2 * h)
+            want_r = np.stack([Rotation.from_matrix(Rp[t] @ Rm[t].T).as_rotvec() for t in range(T)]) / (2 * h)
+            np.testing.assert_allclose(got[:, :3, v, r], want_p, atol=2e-3, err_msg=f"pos var {v} row {r}")
+            np.testing.assert_allclose(got[:, 3:, v, r], want_r, atol=2e-3, err_msg=f"rot var {v} row {r}")
+
+
 def test_lm_step_solves_the_free_block_as_numpy_does():
     """ik_lm_step against numpy: accept/reject, the damped system over the free variables
     only (a compact block) with the variables held that sit at a limit they are pushed
