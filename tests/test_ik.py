@@ -268,32 +268,33 @@ def _solve_twice(robot, ik, seed):
     return first, again
 
 
+@pytest.mark.parametrize("device", [CPU, pytest.param("cuda:0", marks=requires_cuda)])
 @pytest.mark.parametrize("embodiment", ["legged", "floating"])
-def test_variable_jacobian_matches_finite_differences(embodiment, g1_legged, g1_floating):
+def test_variable_jacobian_matches_finite_differences(embodiment, device, g1_legged, g1_floating):
     """ik_var_jacobian (from the FK's dof axes and anchors; the free base's yaw a turn about
     world z through the pelvis) against central differences of FK through to_qpos, in float64
-    with MuJoCo."""
+    with MuJoCo; on CPU and CUDA."""
     import warp as wp
     from scipy.spatial.transform import Rotation
 
     from hmg_warp.kernels import ik as _k
 
     robot = g1_legged if embodiment == "legged" else g1_floating
-    ik = WholeBodyIK(robot, IKCfg(), device=CPU)
+    ik = WholeBodyIK(robot, IKCfg(), device=device)
     m, R = robot.model, 3
     q0 = random_qpos(robot, R, seed=2)
     x = ik.variables_of(q0).astype(np.float64)
     sites = np.array([robot.site_id("left_hand"), robot.site_id("right_hand")], np.int32)
     qpos = ik.to_qpos(x, q0)
     fk = ik.kin.buffers(R)
-    ik.kin.launch_fk(wp.array(qpos, dtype=float, device=CPU), fk)
+    ik.kin.launch_fk(wp.array(qpos, dtype=float, device=device), fk)
     nx, T = ik.nx, len(sites)
-    jx = wp.zeros((T, 6, nx, R), dtype=float, device=CPU)
-    free_idx = wp.array(np.arange(nx, dtype=np.int32), dtype=int, device=CPU)
-    wp.launch(_k.ik_var_jacobian, dim=(T, nx, R), device=CPU,
+    jx = wp.zeros((T, 6, nx, R), dtype=float, device=device)
+    free_idx = wp.array(np.arange(nx, dtype=np.int32), dtype=int, device=device)
+    wp.launch(_k.ik_var_jacobian, dim=(T, nx, R), device=device,
               inputs=[ik.var_kind, ik.var_dof, int(ik.free_base), ik.kin._dof_rot, ik.kin._site_dof_mask,
-                      wp.array(sites, dtype=int, device=CPU), fk.site_pos, fk.dof_axis, fk.dof_anchor, free_idx,
-                      wp.zeros(0, dtype=int, device=CPU)],
+                      wp.array(sites, dtype=int, device=device), fk.site_pos, fk.dof_axis, fk.dof_anchor, free_idx,
+                      wp.zeros(0, dtype=int, device=device)],
               outputs=[jx])
     got = jx.numpy()
     d = mujoco.MjData(m)
