@@ -159,6 +159,22 @@ def fk_sites(
     site_xquat_out[b, s] = _quat_wxyz(_unit(wp.mul(q, site_quat[s])))
 
 
+@wp.func
+def dof_column(dof_rot: wp.array(dtype=int), site_dof_mask: wp.array2d(dtype=int), s: int, d: int,
+               site_pos: wp.vec3, axis: wp.vec3, anchor: wp.vec3):
+    """(translational, rotational) Jacobian column of site s w.r.t. dof d from the dof's world
+    axis and anchor; zero where the dof does not move the site."""
+    jp = wp.vec3(0.0)
+    jr = wp.vec3(0.0)
+    if site_dof_mask[s, d] != 0:
+        if dof_rot[d] != 0:
+            jr = axis
+            jp = wp.cross(axis, site_pos - anchor)
+        else:
+            jp = axis
+    return jp, jr
+
+
 @wp.kernel
 def site_jacobian(
     # Model:
@@ -179,15 +195,7 @@ def site_jacobian(
     if row_skipped(row_on, b):
         return
     s = site_ids[k]
-    jp = wp.vec3(0.0)
-    jr = wp.vec3(0.0)
-    if site_dof_mask[s, d] != 0:
-        axis = dof_axis[b, d]
-        if dof_rot[d] != 0:
-            jr = axis
-            jp = wp.cross(axis, site_xpos[b, s] - dof_anchor[b, d])
-        else:
-            jp = axis
+    jp, jr = dof_column(dof_rot, site_dof_mask, s, d, site_xpos[b, s], dof_axis[b, d], dof_anchor[b, d])
     for r in range(3):
         jacp_out[b, k, r, d] = jp[r]
         jacr_out[b, k, r, d] = jr[r]

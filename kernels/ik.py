@@ -7,7 +7,7 @@ yaw, pelvis height z). ``var_kind`` says how each variable enters qpos and the J
 
 import warp as wp
 
-from .fk import row_skipped
+from .fk import dof_column, row_skipped
 
 wp.set_module_options({"enable_backward": False})
 
@@ -155,18 +155,10 @@ def ik_var_jacobian(
     v = free_idx[vi]
     s = target_site[t]
     d = var_dof[v]
-    jp = wp.vec3(0.0)
-    jr = wp.vec3(0.0)
+    jp, jr = dof_column(dof_rot, site_dof_mask, s, d, site_pos[r, s], dof_axis[r, d], dof_anchor[r, d])
     if var_kind[v] == VAR_BASE_YAW and free_base != 0:
         jr = wp.vec3(0.0, 0.0, 1.0)  # every site rides on the root
         jp = wp.cross(jr, site_pos[r, s] - dof_anchor[r, 3])
-    elif site_dof_mask[s, d] != 0:
-        axis = dof_axis[r, d]
-        if dof_rot[d] != 0:
-            jr = axis
-            jp = wp.cross(axis, site_pos[r, s] - dof_anchor[r, d])
-        else:
-            jp = axis
     for k in range(3):
         jx_out[t, k, v, r] = jp[k]
         jx_out[t, 3 + k, v, r] = jr[k]
