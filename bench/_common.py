@@ -38,6 +38,40 @@ def time_graph(fn, device, reps: int) -> float:
     return (time.perf_counter() - t0) / reps
 
 
+def kernel_profile(fn, device, top: int = 15) -> dict | None:
+    """GPU time of each kernel, memcpy and memset that one call of ``fn`` launches, from Warp's
+    CUDA activity timing (events around every launch; launches inside a graph capture are not
+    seen, so profile an uncaptured call). ``None`` off CUDA. Returns the totals, the call's wall
+    time (its sum against the kernels' says whether the host or the GPU sets the pace) and the
+    ``top`` entries by time: [name, ms, count]."""
+    if not device.is_cuda:
+        return None
+    wp.synchronize_device(device)
+    try:
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+    except Exception as e:  # noqa: BLE001 - a profile is extra: the call still runs
+        fn()
+        return {"error": f"{type(e).__name__}: {e}"}
+    t0 = time.perf_counter()
+    try:
+        fn()
+    finally:
+        results = wp.timing_end()
+    wall = time.perf_counter() - t0
+    agg: dict[str, list] = {}
+    for r in results:
+        a = agg.setdefault(r.name, [0.0, 0])
+        a[0] += r.elapsed
+        a[1] += 1
+    kind = {wp.TIMING_KERNEL: "kernel_ms", wp.TIMING_MEMCPY: "memcpy_ms", wp.TIMING_MEMSET: "memset_ms"}
+    out = {"wall_ms": 1e3 * wall, "launches": len(results)}
+    for flag, key in kind.items():
+        out[key] = float(sum(r.elapsed for r in results if r.filter == flag))
+    rows = sorted(agg.items(), key=lambda kv: -kv[1][0])[:top]
+    out["top"] = [[name, round(ms, 3), n] for name, (ms, n) in rows]
+    return out
+
+
 def random_upper_body(robot, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(stand (n, nq), stand with waist and arms uniform within their limits, their qpos addresses)."""
     stand = np.tile(robot.stand_qpos(), (n, 1))

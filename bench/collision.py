@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 import warp as wp
-from _common import random_upper_body, time_graph, save_json
+from _common import kernel_profile, random_upper_body, save_json, time_graph
 
 
 @wp.kernel
@@ -82,6 +82,7 @@ def main():
     t_query = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
     t_grad = time_graph(lambda: col.launch(qw, world, env, bufg, fk), device, args.reps)
     t_fk = time_graph(lambda: col.kin.launch_fk(qw, fk), device, args.reps)
+    prof = kernel_profile(lambda: col.launch(qw, world, env, buf, fk), device)  # per kernel, CUDA only
     col.cfg.self_collision = False
     t_world = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
     col.cfg.self_collision = True
@@ -122,7 +123,7 @@ def main():
                pair_tests_per_s=pair_tests / (t_query - t_fk), naive_all_pairs_per_s=naive_rate,
                fraction_of_naive=(pair_tests / (t_query - t_fk)) / naive_rate,
                numpy_cpu_batch_s=cpu_s, speedup_vs_numpy=cpu_s / t_query, check_max_abs_err_m=err,
-               command="python bench/collision.py --batch %d" % B)
+               kernel_profile=prof, command="python bench/collision.py --batch %d" % B)
     print(f"G1 sphere model on {device.name}: {len(rs)} spheres on {len(rs.link_metrics)} links, "
           f"{len(rs.pairs)} self pairs; fit from scratch {fit_s:.2f} s "
           f"(coverage mean {cov.mean():.3f}, min {cov.min():.3f})")

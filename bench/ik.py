@@ -18,11 +18,12 @@ import argparse
 import pathlib
 import tempfile
 import time
+from dataclasses import replace
 
 import mujoco
 import numpy as np
 import warp as wp
-from _common import random_upper_body, save_json
+from _common import kernel_profile, random_upper_body, save_json
 
 
 def targets_from(robot, q):
@@ -217,6 +218,12 @@ def main():
     res["staged_success_mujoco_fk"] = float(judge(robot, r_staged.q[:J], {k: v[:J] for k, v in t_all.items()}).mean())
     res["staged_stage_counts"] = np.bincount(r_staged.stage + 1, minlength=5).tolist()
 
+    # GPU time per kernel (CUDA): the same solves uncaptured (a graph hides its kernels).
+    prof = {}
+    if device.is_cuda:
+        res["kernel_profile"] = prof
+        ik_plain = WholeBodyIK(robot, replace(ik.cfg, graph=False), device=device)
+        prof["staged"] = kernel_profile(lambda: ik_plain.solve(q0, t_all), device)
     r_up, t = timed(lambda: ik.solve(q0, t_up, free=["arms", "waist"]))
     res["waist_arms_ms"] = t * 1e3
     res["waist_arms_success"] = float(judge(robot, r_up.q[:J], {k: v[:J] for k, v in t_up.items()}).mean())
@@ -228,6 +235,9 @@ def main():
     world, goal_col, t_col = collision_problems(robot, ik, q0, up, x, rng, device)
     r_col, t = timed(lambda: ikc.solve(q0, t_col, world=world, touch_bodies=FEET))
     res["collision_ms"] = t * 1e3
+    if device.is_cuda:
+        ikc_plain = WholeBodyIK(robot, replace(ikc.cfg, graph=False), device=device, collision=col)
+        prof["collision"] = kernel_profile(lambda: ikc_plain.solve(q0, t_col, world=world, touch_bodies=FEET), device)
     with col.shrink_in_collision(q0[:1], world, FEET):
         feasible = col.query(goal_col, world).min_distance >= 0
     res["collision_feasible_problems"] = int(feasible.sum())
@@ -250,6 +260,9 @@ def main():
         ik.track(q_dev, t_dev, iterations=3)
     wp.synchronize_device(device)
     res["track_3it_ms"] = (time.perf_counter() - t0) / 50 * 1e3
+    if device.is_cuda:
+        ik_plain.track(q_dev, t_dev, iterations=3)
+        prof["track_3it"] = kernel_profile(lambda: ik_plain.track(q_dev, t_dev, iterations=3), device)
 
     names = [robot.model.joint(j).name for g in ("waist", "left_arm", "right_arm") for j in robot.groups[g]]
     try:

@@ -8,7 +8,8 @@ collision-free, in front of a table with 19 boxes on it (20 objects). Base: rand
 poses in a 6 m x 6 m room with 10 box obstacles, whole-body spheres in the standing posture.
 Rows: wall time per call (after a warm-up call of the same shape, host work included) and
 success rates of the planner and of the straight line (the DexMimicGen+ behaviour); arm_retry:
-the planner again with the rows it left without a path sampled once more.
+the planner again with the rows it left without a path sampled once more; kernel_profile (CUDA):
+the GPU time per kernel of the arm and base planners' warm-up calls.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 import warp as wp
-from _common import save_json
+from _common import kernel_profile, save_json
 
 
 def table_scene(rng):
@@ -37,8 +38,13 @@ def room_scene(rng):
     return pos, np.tile([1.0, 0, 0, 0], (10, 1)), half
 
 
-def timed(fn, device):
-    fn()  # compile + warm up
+def timed(fn, device, profile: dict | None = None, key: str = ""):
+    """(fn's result, seconds of one call after a warm-up call); on CUDA the warm-up call's kernel
+    times go to profile[key] (its wall_ms includes the first call's compiles)."""
+    if profile is not None and device.is_cuda:
+        profile[key] = kernel_profile(fn, device)
+    else:
+        fn()  # compile + warm up
     wp.synchronize_device(device)
     t0 = time.perf_counter()
     out = fn()
@@ -91,7 +97,8 @@ def main():
     qg = pool[rng.integers(0, len(pool), B)]
     cfg = PlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, substeps=1, straight_first=a.straight_first)
     line = PlanCfg(num_samples=1, num_waypoints=a.waypoints, substeps=1, refine_rounds=0)
-    res, t = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col), dev)
+    prof = rows["kernel_profile"] = {}
+    res, t = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col), dev, prof, "arm")
     res0, t0 = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, line, collision=col), dev)
     # straight_first samples only the rows whose straight line collides (reason 3)
     sampled = int((res0.reason == 3).sum()) if a.straight_first else B
@@ -125,7 +132,7 @@ def main():
     bcfg = BasePlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, straight_first=a.straight_first,
                        refine_fraction=a.base_refine_fraction, retry_samples=a.base_retry_samples)
     bline = BasePlanCfg(num_samples=1, num_waypoints=a.waypoints, refine_rounds=0)
-    r, tb = timed(lambda: plan_base_path(bs, bg, room, bcfg, collision=col, posture=post), dev)
+    r, tb = timed(lambda: plan_base_path(bs, bg, room, bcfg, collision=col, posture=post), dev, prof, "base")
     r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)
     rows["base"] = {"refine_fraction": bcfg.refine_fraction, "retry_samples": bcfg.retry_samples,
                     "planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
