@@ -183,6 +183,10 @@ class WholeBodyIK:
                             "right_arm": np.arange(sizes["waist"] + sizes["left_arm"],
                                                    sizes["waist"] + sizes["left_arm"] + sizes["right_arm"]),
                             "locomotion": np.nonzero(self.var_group == "locomotion")[0]}
+        rank_group = np.full(self.nx, -1, np.int32)
+        for gi, cols in enumerate(self._group_cols.values()):
+            rank_group[cols] = gi
+        self.var_rank_group = wp.array(rank_group, dtype=int, device=d)
         self.var_lo_np = np.array(lo)
         self.var_hi_np = np.array(hi)
         self._var_kind_np, self._var_qadr_np = np.array(kinds), np.array(qadr)
@@ -585,11 +589,24 @@ class WholeBodyIK:
               "target_site": wp.zeros(T, dtype=int, device=d),
               "tp": wp.zeros((B, T), dtype=wp.vec3, device=d), "tq": wp.zeros((B, T), dtype=wp.vec4, device=d),
               "wpw": wp.zeros((B, T), dtype=float, device=d), "wrw": wp.zeros((B, T), dtype=float, device=d),
-              "loco_seed": wp.zeros((B, 4), dtype=float, device=d)}
+              "loco_seed": wp.zeros((B, 4), dtype=float, device=d), "book": self._book(B, K)}
         if len(cache) >= 8:  # a few shapes at a time; buffers of the oldest go
             cache.pop(next(iter(cache)))
         cache[key] = ws
         return ws
+
+    def _book(self, B: int, K: int) -> dict:
+        """Device buffers of a solve's bookkeeping: every seed's recorded result (R = B K rows),
+        the problems' solved flags and stages, the ranked output."""
+        d, R, nx, nq = self.device, B * K, self.nx, self.model.nq
+        z = lambda shape, dt=float: wp.zeros(shape, dtype=dt, device=d)  # noqa: E731
+        return {"problem": wp.array(np.arange(B, dtype=np.int32), dtype=int, device=d),
+                "ones": wp.array(np.ones(B, np.int32), dtype=int, device=d), "no_free": z(nx, int),
+                "x0": z((B, nx)), "x0_scratch": z((B, nx)), "scratch": z(B), "scratch2": z(B),
+                "solved": z(B, int), "stage_of": z(B, int), "reach": z(B, int),
+                "q": z((R, nq)), "cost": z(R), "ok": z(R, int), "perr": z(R), "rerr": z(R), "free": z(R, int),
+                "moved": z(R, int), "change": z(R), "order": z((B, K), int), "q_all": z((B, K, nq)),
+                "success": z(B, int), "best_perr": z(B), "best_rerr": z(B), "best_free": z(B, int)}
 
     def _free(self, ws: dict, mask: np.ndarray):
         """(key, (mask (nx,), free variable indices (nf,))) of a stage mask, as Warp arrays
@@ -638,7 +655,7 @@ class WholeBodyIK:
         stages = [tuple(free)] if free is not None else list(STAGES)
         masks = [self.stage_mask(s) for s in stages]
 
-        d, R, nx = self.device, B * K, self.nx
+        d, R = self.device, B * K
         ws = self._workspace(B, K, len(sites), world)
         st = ws["st"]
         ws["q0w"].assign(q0_np.astype(np.float32))
@@ -650,7 +667,13 @@ class WholeBodyIK:
         if world is not None:
             st["row_env"].assign(np.repeat(env_np, K).astype(np.int32))
         q0w = ws["q0w"]
-        x0_np = self.variables_of(q0_np)
+        bk = ws["book"]
+        wp.launch(_k.ik_seed, dim=B, device=d,
+                  inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
+                          self.var_noise, bk["no_free"], 1, 0, 0.0, q0w, bk["problem"], bk["ones"],
+                          ws["loco_seed"], 0],
+                  outputs=[bk["x0"], bk["x0_scratch"], bk["scratch"], bk["scratch2"]])
+        x0_np = bk["x0"].numpy()
         fk0 = self.kin.buffers(B)
         self.kin.launch_fk(inc.array, fk0)
         site_pos0 = fk0.site_pos.numpy()[:, sites].astype(np.float64)  # (B, T, 3)
@@ -658,25 +681,19 @@ class WholeBodyIK:
         dof_anchor0 = fk0.dof_anchor.numpy().astype(np.float64)  # (B, nv, 3)
         ws["loco_seed"].assign(self._base_guess(x0_np, site_pos0, site_quat0, tpos, tquat, wpos).astype(np.float32))
 
-        solved = np.zeros(B, bool)
-        stage_of = np.full(B, -1, np.int32)
-        final_q = np.zeros((B, K, self.model.nq))
-        final_move = np.full((B, K), np.inf)
-        final_cost = np.full((B, K), np.inf)
-        final_ok = np.zeros((B, K), bool)
-        final_pe = np.full((B, K), np.inf)
-        final_re = np.full((B, K), np.inf)
-        final_cf = np.zeros((B, K), bool)
+        # The stages' outcomes stay on the device: each stage records the seeds of the problems
+        # it ran on (ik_record_stage) and marks the solved ones; one ranking at the end.
+        bk["solved"].zero_()
+        bk["stage_of"].fill_(-1)
+        col_min = st["cbuf"].min_all if world is not None else st["no_world"]
         for si, mask in enumerate(masks):
-            todo = ~solved
-            if not todo.any():
-                break
             # Problems out of this stage's reach skip it (they fail it in any case), except in
             # the last stage, where every problem left gets its evaluated best.
             reach = (~self._unreachable(mask, sites, tpos, wpos, site_pos0, dof_anchor0) if si < len(masks) - 1
                      else np.ones(B, bool))
-            st["active"].assign(np.repeat(todo & reach, K).astype(np.int32))
-            wp.copy(st["stage_on"], st["active"])
+            bk["reach"].assign(reach.astype(np.int32))
+            wp.launch(_k.ik_stage_rows, dim=R, device=d, inputs=[st["row_problem"], bk["solved"], bk["reach"]],
+                      outputs=[st["active"], st["stage_on"]])
             key, (free_w, free_idx) = self._free(ws, mask)
             loco = int(mask[self.var_group == "locomotion"].any())
             wp.launch(_k.ik_seed, dim=R, device=d,
@@ -685,34 +702,27 @@ class WholeBodyIK:
                               st["row_problem"], st["active"], ws["loco_seed"], loco],
                       outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
             self._iterate(ws, key, free_idx, loco, sites)
-            c = st["cost"].numpy().reshape(B, K)
-            pe = st["perr"].numpy().reshape(B, K)
-            re = st["rerr"].numpy().reshape(B, K)
-            ok = np.isfinite(c) & (pe <= cfg.pos_tol_m) & (re <= cfg.rot_tol_rad) & reach[:, None]
-            rows = np.nonzero(todo)[0]
-            if world is not None:
-                free_of_col = st["cbuf"].min_all.numpy().reshape(B, K) >= 0.0
-                ok &= free_of_col
-                final_cf[rows] = free_of_col[rows]
-            final_q[rows] = st["qpos"].numpy().reshape(B, K, -1)[rows]
-            final_cost[rows] = np.where(np.isfinite(c[rows]), c[rows], np.inf)
-            final_ok[rows], final_pe[rows], final_re[rows] = ok[rows], pe[rows], re[rows]
-            delta = np.abs(st["best_x"].numpy().reshape(B, K, nx) - x0_np[:, None])
-            moved = sum((delta[..., cols].max(axis=2) > 1e-3) for cols in self._group_cols.values())
-            final_move[rows] = (1e3 * moved + delta.sum(axis=2))[rows]
-            newly = todo & ok.any(axis=1)
-            stage_of[newly] = si
-            solved |= newly
+            wp.launch(_k.ik_record_stage, dim=R, device=d,
+                      inputs=[self.var_rank_group, len(self._group_cols), float(cfg.pos_tol_m), float(cfg.rot_tol_rad),
+                              1e-3, st["row_problem"], bk["solved"], bk["reach"], st["cost"], st["perr"], st["rerr"],
+                              col_min, st["qpos"], st["best_x"], bk["x0"]],
+                      outputs=[bk["q"], bk["cost"], bk["ok"], bk["perr"], bk["rerr"], bk["free"], bk["moved"],
+                               bk["change"]])
+            wp.launch(_k.ik_mark_solved, dim=B, device=d, inputs=[K, si, bk["ok"]],
+                      outputs=[bk["solved"], bk["stage_of"]])
+            if si < len(masks) - 1 and bk["solved"].numpy().all():
+                break
 
         # Seeds best first: successful ones by how many joint groups they move, then by how
         # far (the paper's preference for moving few groups), then the failed ones by cost.
-        c_clip = np.clip(np.nan_to_num(final_cost, nan=1e5, posinf=1e5), 0.0, 1e5)
-        move = np.clip(np.nan_to_num(final_move, nan=1e5, posinf=1e5), 0.0, 1e5)
-        order = np.argsort(np.where(final_ok, move, 1e6 + c_clip), axis=1, kind="stable")
-        take = lambda a: np.take_along_axis(a, order, axis=1)  # noqa: E731
-        q_all = np.take_along_axis(final_q, order[..., None], axis=1)
-        ok_s = take(final_ok)
-        cf = take(final_cf)[:, 0].copy() if world is not None else None
-        return IKResult(q=q_all[:, 0].copy(), q_all=q_all, success=ok_s[:, 0].copy(),
-                        pos_err=take(final_pe)[:, 0].copy(), rot_err=take(final_re)[:, 0].copy(),
-                        stage=stage_of, collision_free=cf)
+        wp.launch(_k.ik_rank_seeds, dim=B, device=d,
+                  inputs=[K, bk["q"], bk["cost"], bk["ok"], bk["perr"], bk["rerr"], bk["free"], bk["moved"],
+                          bk["change"]],
+                  outputs=[bk["order"], bk["q_all"], bk["success"], bk["best_perr"], bk["best_rerr"],
+                           bk["best_free"]])
+        q_all = bk["q_all"].numpy().astype(np.float64)
+        cf = bk["best_free"].numpy().astype(bool) if world is not None else None
+        return IKResult(q=q_all[:, 0].copy(), q_all=q_all, success=bk["success"].numpy().astype(bool),
+                        pos_err=bk["best_perr"].numpy().astype(np.float64),
+                        rot_err=bk["best_rerr"].numpy().astype(np.float64),
+                        stage=bk["stage_of"].numpy().copy(), collision_free=cf)

@@ -443,3 +443,176 @@ def ik_add_collision(
             gb = _dof_to_var(var_kind[b], free_base, ez, col_grad[r, 3], col_grad[r, 4], col_grad[r, 5],
                              col_grad[r, var_dof[b]])
             H[a, b, r] = H[a, b, r] + scale * weight * ga * gb
+
+
+# -- per-stage bookkeeping and the seed ranking (on the device: no host round trip per stage) --
+@wp.kernel
+def ik_stage_rows(
+    row_problem: wp.array(dtype=int),
+    solved: wp.array(dtype=int),  # (P,) 1 = solved in an earlier stage
+    reach: wp.array(dtype=int),  # (P,) 0 = out of this stage's reach (skips it)
+    active_out: wp.array(dtype=int),
+    stage_on_out: wp.array(dtype=int),
+):
+    """The rows a stage iterates: those of problems still unsolved and within its reach."""
+    r = wp.tid()
+    p = row_problem[r]
+    on = int(0)
+    if solved[p] == 0 and reach[p] != 0:
+        on = 1
+    active_out[r] = on
+    stage_on_out[r] = on
+
+
+@wp.kernel
+def ik_record_stage(
+    var_group: wp.array(dtype=int),  # (nx,) ranking group of each variable (-1: none)
+    num_groups: int,
+    pos_tol: float,
+    rot_tol: float,
+    moved_tol: float,
+    # In:
+    row_problem: wp.array(dtype=int),
+    solved: wp.array(dtype=int),  # (P,) before this stage
+    reach: wp.array(dtype=int),  # (P,)
+    cost: wp.array(dtype=float),  # (R,) the stage's final evaluation
+    perr: wp.array(dtype=float),
+    rerr: wp.array(dtype=float),
+    col_min: wp.array(dtype=float),  # (R,) robot min distance, or empty without a world
+    qpos: wp.array2d(dtype=float),  # (R, nq) at the stage's best variables
+    best_x: wp.array2d(dtype=float),  # (R, nx)
+    x0: wp.array2d(dtype=float),  # (P, nx) variables of q0
+    # Out: every seed's result of the last stage its problem took part in
+    q_out: wp.array2d(dtype=float),
+    cost_out: wp.array(dtype=float),
+    ok_out: wp.array(dtype=int),
+    perr_out: wp.array(dtype=float),
+    rerr_out: wp.array(dtype=float),
+    free_out: wp.array(dtype=int),  # collision-free (1 without a world)
+    moved_out: wp.array(dtype=int),  # joint groups the seed moves (a variable by > moved_tol)
+    change_out: wp.array(dtype=float),  # sum of |x - x0| over every variable
+):
+    """Record a stage's outcome in the rows of problems unsolved before it: success (finite
+    cost, both errors within tolerance, within reach, collision-free with a world), errors,
+    qpos, and what the seed ranking reads (groups moved, total change)."""
+    r = wp.tid()
+    p = row_problem[r]
+    if solved[p] != 0:
+        return
+    c = cost[r]
+    finite = wp.isfinite(c)
+    ok = finite and perr[r] <= pos_tol and rerr[r] <= rot_tol and reach[p] != 0
+    free = True
+    if col_min.shape[0] > 0:
+        free = col_min[r] >= 0.0
+    ok = ok and free
+    for i in range(qpos.shape[1]):
+        q_out[r, i] = qpos[r, i]
+    if finite:
+        cost_out[r] = c
+    else:
+        cost_out[r] = wp.inf
+    ok_out[r] = int(ok)
+    perr_out[r] = perr[r]
+    rerr_out[r] = rerr[r]
+    free_out[r] = int(free)
+    nx = best_x.shape[1]
+    change = float(0.0)
+    for v in range(nx):
+        change += wp.abs(best_x[r, v] - x0[p, v])
+    moved = int(0)
+    for g in range(num_groups):
+        big = int(0)
+        for v in range(nx):
+            if var_group[v] == g and wp.abs(best_x[r, v] - x0[p, v]) > moved_tol:
+                big = 1
+        moved += big
+    moved_out[r] = moved
+    change_out[r] = change
+
+
+@wp.kernel
+def ik_mark_solved(
+    num_seeds: int,
+    stage: int,
+    ok: wp.array(dtype=int),  # (R,) from ik_record_stage
+    solved: wp.array(dtype=int),  # (P,) in/out
+    stage_of: wp.array(dtype=int),  # (P,) out: the stage that solved the problem
+):
+    p = wp.tid()
+    if solved[p] != 0:
+        return
+    for k in range(num_seeds):
+        if ok[p * num_seeds + k] != 0:
+            solved[p] = 1
+            stage_of[p] = stage
+            return
+
+
+@wp.func
+def _clip_cost(c: float) -> float:
+    if wp.isnan(c) or c > 1.0e5:
+        return 1.0e5
+    return wp.max(c, 0.0)
+
+
+@wp.func
+def _ranks_before(ok_a: int, moved_a: int, change_a: float, cost_a: float,
+                  ok_b: int, moved_b: int, change_b: float, cost_b: float) -> bool:
+    """Seed a before seed b: successful ones first, by groups moved then total change (NaN
+    last); failed ones by cost."""
+    if ok_a != ok_b:
+        return ok_a > ok_b
+    if ok_a != 0:
+        if moved_a != moved_b:
+            return moved_a < moved_b
+        if wp.isnan(change_b):
+            return not wp.isnan(change_a)
+        return change_a < change_b
+    return _clip_cost(cost_a) < _clip_cost(cost_b)
+
+
+@wp.kernel
+def ik_rank_seeds(
+    num_seeds: int,
+    q: wp.array2d(dtype=float),  # (R, nq) the recorded results
+    cost: wp.array(dtype=float),
+    ok: wp.array(dtype=int),
+    perr: wp.array(dtype=float),
+    rerr: wp.array(dtype=float),
+    free: wp.array(dtype=int),
+    moved: wp.array(dtype=int),
+    change: wp.array(dtype=float),
+    # Out:
+    order: wp.array2d(dtype=int),  # (P, K) seeds best first
+    q_all: wp.array3d(dtype=float),  # (P, K, nq) in that order
+    success_out: wp.array(dtype=int),  # (P,) of the best seed
+    perr_out: wp.array(dtype=float),
+    rerr_out: wp.array(dtype=float),
+    free_out: wp.array(dtype=int),
+):
+    """Each problem's seeds best first (a stable insertion sort over its K seeds)."""
+    p = wp.tid()
+    base = p * num_seeds
+    for k in range(num_seeds):
+        order[p, k] = k
+    for i in range(1, num_seeds):
+        s = order[p, i]
+        a = base + s
+        j = i
+        while j > 0:
+            b = base + order[p, j - 1]
+            if not _ranks_before(ok[a], moved[a], change[a], cost[a], ok[b], moved[b], change[b], cost[b]):
+                break
+            order[p, j] = order[p, j - 1]
+            j -= 1
+        order[p, j] = s
+    for k in range(num_seeds):
+        src = base + order[p, k]
+        for i in range(q.shape[1]):
+            q_all[p, k, i] = q[src, i]
+    best = base + order[p, 0]
+    success_out[p] = ok[best]
+    perr_out[p] = perr[best]
+    rerr_out[p] = rerr[best]
+    free_out[p] = free[best]

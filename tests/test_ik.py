@@ -395,11 +395,103 @@ def test_lm_step_solves_the_free_block_as_numpy_does():
     assert got["x"][3, idx[0]] == np.float32(-0.6) and got["x"][3, idx[1]] < 0.6  # held / released
 
 
+def _record_and_rank_reference(solved, reach, cost, perr, rerr, col_min, qpos, best_x, x0, group, tol):
+    """numpy: one stage's record (rows of unsolved problems) and the seed ranking, as the host
+    did it before both moved to the device."""
+    P, K = len(solved), len(cost) // len(solved)
+    c, pe, re = (a.reshape(P, K) for a in (cost, perr, rerr))
+    ok = np.isfinite(c) & (pe <= tol[0]) & (re <= tol[1]) & reach[:, None].astype(bool) & (col_min.reshape(P, K) >= 0)
+    delta = np.abs(best_x.reshape(P, K, -1) - x0[:, None])
+    moved = sum((delta[..., group == g].max(axis=2) > 1e-3) for g in range(group.max() + 1))
+    change = delta.sum(axis=2)
+    key_ok = np.where(np.isnan(change), np.inf, change)
+    cost_c = np.clip(np.nan_to_num(c, nan=1e5, posinf=1e5), 0.0, 1e5)
+    order = np.stack([np.lexsort((np.where(ok[p], key_ok[p], 0), np.where(ok[p], moved[p], 0),
+                                  np.where(ok[p], 0, cost_c[p]), ~ok[p])) for p in range(P)])
+    return ok, moved, change, order
+
+
+def test_stage_record_and_seed_ranking_match_numpy():
+    """ik_record_stage, ik_mark_solved and ik_rank_seeds against numpy: only unsolved problems
+    are recorded; success needs finite cost, both tolerances, reach and no collision; seeds
+    rank successful first by groups moved then total change, failed by clipped cost (NaN and
+    inf last), ties in seed order."""
+    import warp as wp
+
+    from hmg_warp.kernels import ik as _k
+
+    rng = np.random.default_rng(3)
+    P, K, nx, nq = 7, 5, 6, 4
+    R = P * K
+    group = np.array([0, 0, 1, 1, 2, -1], np.int32)
+    solved = np.array([0, 0, 1, 0, 0, 0, 0], np.int32)
+    reach = np.array([1, 1, 1, 0, 1, 1, 1], np.int32)
+    cost = rng.uniform(0, 2, R).astype(np.float32)
+    cost[[1, 7, 30]] = [np.nan, np.inf, 1e7]
+    perr = rng.choice([1e-3, 0.1], R).astype(np.float32)
+    rerr = rng.choice([1e-3, 0.1], R, p=[0.8, 0.2]).astype(np.float32)
+    col_min = rng.choice([0.05, -0.01], R, p=[0.85, 0.15]).astype(np.float32)
+    x0 = rng.normal(size=(P, nx)).astype(np.float32)
+    best_x = np.repeat(x0, K, axis=0) + rng.choice([0.0, 0.3], (R, nx), p=[0.7, 0.3]).astype(np.float32)
+    perr[25:30] = rerr[25:30] = 1e-3  # problem 5: every seed succeeds, two tie exactly
+    col_min[25:30] = 0.05
+    best_x[27] = best_x[26]
+    qpos = rng.normal(size=(R, nq)).astype(np.float32)
+    tol = (0.01, 0.05)
+    i32 = lambda a: wp.array(np.asarray(a, np.int32), dtype=int, device=CPU)  # noqa: E731
+    f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=CPU)  # noqa: E731
+    out = {k: wp.zeros(R, dtype=dt, device=CPU) for k, dt in
+           (("cost", float), ("ok", int), ("perr", float), ("rerr", float), ("free", int), ("moved", int),
+            ("change", float))}
+    q_rec = wp.zeros((R, nq), dtype=float, device=CPU)
+    for k in out:  # recognisable values where nothing is recorded
+        out[k].fill_(-7)
+    solved_w, stage_of = i32(solved), i32(np.full(P, -1))
+    wp.launch(_k.ik_record_stage, dim=R, device=CPU,
+              inputs=[i32(group), 3, tol[0], tol[1], 1e-3, i32(np.repeat(np.arange(P), K)), solved_w, i32(reach),
+                      f32(cost), f32(perr), f32(rerr), f32(col_min), f32(qpos), f32(best_x), f32(x0)],
+              outputs=[q_rec, *(out[k] for k in ("cost", "ok", "perr", "rerr", "free", "moved", "change"))])
+    wp.launch(_k.ik_mark_solved, dim=P, device=CPU, inputs=[K, 2, out["ok"]], outputs=[solved_w, stage_of])
+    ok, moved, change, order = _record_and_rank_reference(solved, reach, cost, perr, rerr, col_min, qpos, best_x,
+                                                          x0, group, tol)
+    got = {k: v.numpy().reshape(P, K) for k, v in out.items()}
+    skip = solved.astype(bool)
+    assert (got["ok"][skip] == -7).all() and (got["moved"][skip] == -7).all()  # problem 2 was not recorded
+    np.testing.assert_array_equal(got["ok"][~skip], ok[~skip])
+    np.testing.assert_array_equal(got["moved"][~skip], moved[~skip])
+    np.testing.assert_allclose(got["change"][~skip], change[~skip], rtol=1e-6)
+    np.testing.assert_array_equal(got["free"][~skip], (col_min.reshape(P, K) >= 0)[~skip])
+    np.testing.assert_array_equal(got["cost"][~skip], np.where(np.isfinite(cost), cost, np.inf).reshape(P, K)[~skip])
+    np.testing.assert_array_equal(q_rec.numpy().reshape(P, K, nq)[~skip], qpos.reshape(P, K, nq)[~skip])
+    assert not ok[3].any()  # out of reach
+    newly = ~skip & ok.any(axis=1)
+    np.testing.assert_array_equal(solved_w.numpy(), skip | newly)
+    np.testing.assert_array_equal(stage_of.numpy(), np.where(newly, 2, -1))
+
+    keep = ~skip  # rank the recorded problems (problem 2's rows hold the fill values)
+    rank = {k: wp.zeros(P, dtype=dt, device=CPU) for k, dt in (("success", int), ("perr", float), ("rerr", float),
+                                                              ("free", int))}
+    order_w, q_all = wp.zeros((P, K), dtype=int, device=CPU), wp.zeros((P, K, nq), dtype=float, device=CPU)
+    wp.launch(_k.ik_rank_seeds, dim=P, device=CPU,
+              inputs=[K, q_rec, *(out[k] for k in ("cost", "ok", "perr", "rerr", "free", "moved", "change"))],
+              outputs=[order_w, q_all, rank["success"], rank["perr"], rank["rerr"], rank["free"]])
+    np.testing.assert_array_equal(order_w.numpy()[keep], order[keep])
+    np.testing.assert_array_equal(q_all.numpy()[keep], np.take_along_axis(qpos.reshape(P, K, nq), order[..., None],
+                                                                           axis=1)[keep])
+    best = order[:, 0]
+    np.testing.assert_array_equal(rank["success"].numpy()[keep], ok[np.arange(P), best][keep])
+    np.testing.assert_array_equal(rank["perr"].numpy()[keep], perr.reshape(P, K)[np.arange(P), best][keep])
+    assert list(order_w.numpy()[5]).index(1) < list(order_w.numpy()[5]).index(2)  # the tie keeps seed order
+
+
 def test_repeated_solves_reuse_the_workspace_without_carrying_state(g1_floating, ik_floating):
     first, again = _solve_twice(g1_floating, ik_floating, 11)
     np.testing.assert_array_equal(first.success, again.success)
     np.testing.assert_allclose(first.q_all, again.q_all, atol=1e-6)
+    kept = {f: getattr(first, f).copy() for f in ("q", "q_all", "success", "pos_err", "rot_err", "stage")}
     other, _ = _solve_twice(g1_floating, ik_floating, 12)  # same shape, new problems
+    for f, v in kept.items():  # a result owns its arrays: the next solve's buffers are not its own
+        np.testing.assert_array_equal(getattr(first, f), v, err_msg=f)
     fresh = WholeBodyIK(g1_floating, IKCfg(), device=CPU).solve(*_problems(g1_floating, ik_floating, 16, 12))
     np.testing.assert_allclose(other.q_all, fresh.q_all, atol=1e-6)
 
