@@ -353,13 +353,19 @@ class WholeBodyIK:
                 raise ValueError(f"targets[{name!r}]: expected shape ({B}, 7) = pos + quat wxyz, got "
                                  f"{tuple(pose.shape)}")
             pose = pose.float()
-            act = torch.ones(B, device=pose.device) if mask is None else torch.as_tensor(
-                mask, dtype=torch.float32, device=pose.device).reshape(-1)
+            on = torch.ones(B, device=pose.device) if mask is None else (torch.as_tensor(
+                mask, dtype=torch.float32, device=pose.device).reshape(-1) > 0).float()
+
+            def weight(w):  # a plain number scales on the device (a host tensor would sync it)
+                if isinstance(w, (int, float)):
+                    return on * float(w)
+                return on * torch.as_tensor(w, dtype=torch.float32, device=pose.device).expand(B)
+
             sites.append(sid)
             pos.append(pose[:, :3])
             quat.append(pose[:, 3:] / pose[:, 3:].norm(dim=1, keepdim=True).clamp(min=1e-12))
-            wpos.append(torch.as_tensor(pw, dtype=torch.float32, device=pose.device).expand(B) * (act > 0))
-            wrot.append(torch.as_tensor(rw, dtype=torch.float32, device=pose.device).expand(B) * (act > 0))
+            wpos.append(weight(pw))
+            wrot.append(weight(rw))
         st = lambda a: torch.stack(a, 1).contiguous()  # noqa: E731
         return np.array(sites, np.int32), st(pos), st(quat), st(wpos), st(wrot)
 
@@ -458,7 +464,7 @@ class WholeBodyIK:
         ws = self._workspace(B, 1, len(sites), None)
         st, tp, tq, wpw, wrw = ws["st"], ws["tp"], ws["tq"], ws["wpw"], ws["wrw"]
         key, (free_w, free_idx) = self._free(ws, mask)
-        ws["target_site"].assign(np.asarray(sites, np.int32))
+        self._set_sites(ws, sites)
         for dst, src in ((tp, tpos), (tq, tquat), (wpw, wpos), (wrw, wrot)):
             if on_device:  # device to device, no host round trip
                 wp.copy(dst, wp.from_torch(src.to(wp.device_to_torch(d)).contiguous(), dtype=dst.dtype))
@@ -493,6 +499,16 @@ class WholeBodyIK:
         self._replay(ws, ("track", key, tuple(int(v) for v in sites), int(iterations)), run)
         # Copies: the buffers are reused by the next call (which may get this result as its q).
         return inc.out(wp.clone(st["qpos"])), inc.out(wp.clone(st["perr"])), inc.out(wp.clone(st["rerr"]))
+
+    @staticmethod
+    def _set_sites(ws: dict, sites):
+        """The workspace's target sites, copied to the device only when they change: a copy from
+        host memory waits for the device's queued work, which would serialise every tracking
+        call with the one before."""
+        key = tuple(int(v) for v in sites)
+        if ws.get("sites") != key:
+            ws["target_site"].assign(np.asarray(key, np.int32))
+            ws["sites"] = key
 
     def _replay(self, ws: dict, key, run):
         """run() as is, or on CUDA (cfg.graph) as a graph captured on its first call per key."""
@@ -659,7 +675,7 @@ class WholeBodyIK:
         ws = self._workspace(B, K, len(sites), world)
         st = ws["st"]
         ws["q0w"].assign(q0_np.astype(np.float32))
-        ws["target_site"].assign(np.asarray(sites, np.int32))
+        self._set_sites(ws, sites)
         ws["tp"].assign(np.asarray(tpos, np.float32))
         ws["tq"].assign(np.asarray(tquat, np.float32))
         ws["wpw"].assign(np.asarray(wpos, np.float32))
