@@ -1144,8 +1144,10 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
         g = shard_i + shard_n * next_k
         sink = _Sink(gen, writer, g, cfg.flush_s, cfg.num_demos if shard_n == 1 else None,
                      on_flush=lambda n, live: bar.update(n, report(live), live=True))
-        batch = gen.run_batch(np.random.default_rng([cfg.seed, g]), on_episodes=sink)
-        sink.flush()
+        try:
+            batch = gen.run_batch(np.random.default_rng([cfg.seed, g]), on_episodes=sink)
+        finally:
+            sink.close()  # what was handed off lands even when the batch fails
         reason = batch.reason[batch.reason >= 0]  # a batch stopped at --num-demos left some unfinished
         counts = torch.bincount(reason, minlength=len(FAILURES) + 1).cpu().numpy()
         c = {"attempts": len(reason), "successes": int(counts[0]),
@@ -1173,9 +1175,15 @@ class _Sink:
     """Writes batch ``g``'s successful episodes as their envs finish (``on_episodes`` of
     :meth:`Generator.run_batch`), in finish order (``hmg/end_step``, the batch's control step
     they ended in, then episode), gathered into one write per ``flush_s``; skips those a killed
-    run already wrote; with ``num_demos`` stops the batch once the dataset has them."""
+    run already wrote; with ``num_demos`` stops the batch once the dataset has them.
+
+    The episodes are copied off the device here, and written by one writer thread, in order,
+    while the batch goes on (parquet and HDF5 writing release the GIL). A write's error is
+    raised here at the next call. :meth:`close` waits for every write."""
 
     def __init__(self, gen: Generator, writer, g: int, flush_s: float, num_demos: int | None, on_flush=None):
+        from concurrent.futures import ThreadPoolExecutor
+
         self.gen, self.writer, self.g, self.flush_s, self.num_demos = gen, writer, g, flush_s, num_demos
         self.on_flush, self.batch = on_flush, None  # on_flush(n written, the batch so far)
         self.skip = writer.episodes_of(g)
@@ -1184,34 +1192,61 @@ class _Sink:
                                                       "hmg/end_step")}
         self.since = time.perf_counter()
         self.seconds, self.written = 0.0, 0
+        # Episodes in the dataset once every handed-off write lands (the writer's own count
+        # moves inside its thread).
+        self.total = writer.num_episodes
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hmg-writer")
+        self._inflight: list = []
 
     def __call__(self, batch: Batch, eps: np.ndarray) -> bool:
         t0 = time.perf_counter()
         self.batch = batch
+        self._collect(wait=False)
         eps = np.asarray(sorted(e for e in eps.tolist() if e not in self.skip), np.int64)
         if self.num_demos is not None:
-            eps = eps[: max(0, self.num_demos - self.writer.num_episodes - len(self.pending))]
+            eps = eps[: max(0, self.num_demos - self.total - len(self.pending))]
         if eps.size:
             self.pending += self.gen.demos(batch, torch.as_tensor(eps))
             for k, v in (("hmg/batch", [self.g] * eps.size), ("hmg/episode", eps.tolist()),
                          ("hmg/env", batch.env[eps].tolist()), ("hmg/source", batch.source[eps].tolist()),
                          ("hmg/end_step", (batch.start[eps] + batch.length[eps]).tolist())):
                 self.meta[k] += v
-        full = self.num_demos is not None and self.writer.num_episodes + len(self.pending) >= self.num_demos
+        full = self.num_demos is not None and self.total + len(self.pending) >= self.num_demos
         self.seconds += time.perf_counter() - t0
         if full or time.perf_counter() - self.since >= self.flush_s:
             self.flush()
         return full
 
     def flush(self):
+        """Hand the pending episodes to the writer thread."""
         t0 = time.perf_counter()
-        n = self.writer.write(self.pending, extra=self.meta)
-        self.written += n
+        if self.pending:
+            self._inflight.append(self._pool.submit(self.writer.write, self.pending, extra=self.meta))
+            self.total += len(self.pending)
         self.pending, self.meta = [], {k: [] for k in self.meta}
         self.since = time.perf_counter()
         self.seconds += time.perf_counter() - t0
-        if n and self.on_flush is not None and self.batch is not None:
-            self.on_flush(n, self.batch)
+
+    def drain(self):
+        """Wait for every handed-off write."""
+        t0 = time.perf_counter()
+        self._collect(wait=True)
+        self.seconds += time.perf_counter() - t0
+
+    def close(self):
+        self.flush()
+        try:
+            self.drain()
+        finally:
+            self._pool.shutdown(wait=True)
+
+    def _collect(self, wait: bool):
+        """Account for the writes that landed (all of them with ``wait``), in order."""
+        while self._inflight and (wait or self._inflight[0].done()):
+            n = self._inflight.pop(0).result()  # a write's error surfaces here
+            self.written += n
+            if n and self.on_flush is not None and self.batch is not None:
+                self.on_flush(n, self.batch)
 
 
 class _GpuUtil:

@@ -385,6 +385,7 @@ def test_a_run_killed_inside_a_batch_resumes_to_the_same_dataset(tmp_path, monke
         n = len(self.pending)
         real(self)
         if n:
+            self.drain()  # killed once its first write has landed
             raise Killed
 
     monkeypatch.setattr(G._Sink, "flush", flush_then_die)
@@ -403,6 +404,53 @@ def test_a_run_killed_inside_a_batch_resumes_to_the_same_dataset(tmp_path, monke
     assert len(keys) == len(set(keys)) == 3
     ends = [(g, s) for t in eps for g, s in zip(t["hmg/batch"], t["hmg/end_step"])]
     assert ends == sorted(ends)
+
+
+def test_the_writer_thread_keeps_order_counts_and_raises_its_errors():
+    """_Sink hands each flush to one writer thread: writes land in flush order, the batch's
+    cutoff at num_demos counts what is in flight, on_flush reports each landed write, and a
+    write that fails raises in the generator's thread (at the next call or at close)."""
+    import threading
+    import types
+
+    from hmg_warp import generate as G
+
+    class Writer:
+        def __init__(self, fail_at=None):
+            self.num_episodes, self.calls, self.fail_at = 0, [], fail_at
+            self.gate = threading.Event()
+
+        def episodes_of(self, g):
+            return set()
+
+        def write(self, demos, extra=None):
+            self.gate.wait(5.0)
+            if len(self.calls) == self.fail_at:
+                raise OSError("disk full")
+            self.calls.append(list(extra["hmg/episode"]))
+            self.num_episodes += len(demos)
+            return len(demos)
+
+    gen = types.SimpleNamespace(demos=lambda batch, eps: [f"demo{e}" for e in eps.tolist()])
+    batch = types.SimpleNamespace(env=np.arange(8), source=np.zeros(8, int), start=np.zeros(8, int),
+                                  length=np.full(8, 5))
+    w, seen = Writer(), []
+    sink = G._Sink(gen, w, 0, 0.0, 5, on_flush=lambda n, b: seen.append(n))
+    assert not sink(batch, np.array([1, 0]))  # flushed at once (flush_s 0), the write held at the gate
+    assert sink(batch, np.array([2, 3, 4, 5]))  # 2 in flight + 3 more reach num_demos: the batch stops
+    assert w.num_episodes == 0 and seen == []
+    w.gate.set()
+    sink.close()
+    assert w.calls == [[0, 1], [2, 3, 4]] and seen == [2, 3] and sink.written == 5
+
+    bad = Writer(fail_at=1)
+    bad.gate.set()
+    sink = G._Sink(gen, bad, 0, 0.0, None)
+    sink(batch, np.array([0]))
+    sink(batch, np.array([1]))
+    with pytest.raises(OSError, match="disk full"):
+        sink.close()
+    assert bad.calls == [[0]]
 
 
 def _cut(d, T: int):
