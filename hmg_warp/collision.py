@@ -191,12 +191,6 @@ class _Buffers:
         self.sphere_min = wp.zeros((B, S), dtype=float, device=d)
         self.grad_q = wp.zeros((B, nv), dtype=float, device=d) if grad else None
 
-    def head(self, n: int) -> "_Buffers":
-        """Views of the first n rows."""
-        out = object.__new__(_Buffers)
-        out.__dict__.update({k: None if v is None else v[:n] for k, v in vars(self).items()})
-        return out
-
 
 def _words(bits: np.ndarray) -> np.ndarray:
     """(n, 32 w) bool -> (n, w) uint32: bit k of word w is column 32 w + k."""

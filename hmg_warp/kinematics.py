@@ -12,7 +12,7 @@ Body 0 is the world, as in MuJoCo. A NaN row gives NaN poses in that row only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Sequence
 
 import mujoco
@@ -47,10 +47,6 @@ class FKBuffers:
     @property
     def batch(self) -> int:
         return self.body_pos.shape[0]
-
-    def head(self, n: int) -> "FKBuffers":
-        """Views of the first n rows."""
-        return FKBuffers(**{f.name: getattr(self, f.name)[:n] for f in fields(self)})
 
 
 class Kinematics:

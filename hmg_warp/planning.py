@@ -172,8 +172,8 @@ def _chunks(n: int, most: int) -> tuple[int, int]:
 
 @dataclass
 class _Layout:
-    """Rows (b, k, t) of K candidates per problem: views of the first B * K * T rows of the
-    sampler's buffers, with the per-candidate arrays of that width."""
+    """Rows (b, k, t) of K candidates per problem (the sampler's buffers), with the
+    per-candidate arrays of that width."""
 
     rows: int
     env_rows: wp.array
@@ -189,7 +189,8 @@ class _Layout:
 
 class _Sampler:
     """The sampling loop shared by both planners: rounds x chunks of (B, K) candidates. Round 0
-    draws num_samples per problem, each refinement round refine_samples(cfg)."""
+    draws num_samples per problem, each refinement round refine_samples(cfg), every chunk of
+    one width K (one row layout: after the first chunk, only what moves is recomputed)."""
 
     def __init__(self, collision, B, nf, cfg, world, env_np, self_cap_m=None):
         self.col, self.B, self.nf, self.cfg, self.world = collision, B, nf, cfg, world
@@ -201,8 +202,17 @@ class _Sampler:
             raise ValueError(f"num_samples={cfg.num_samples} (must be >= 1), refine_fraction={cfg.refine_fraction} "
                              "(must lie in (0, 1])")
         most = cfg.max_rows // (B * self.T)
-        # (chunks, width) per round; every width is one row layout of the shared buffers.
-        self.plan = [_chunks(cfg.num_samples, most)] + [_chunks(refine_samples(cfg), most)] * int(cfg.refine_rounds)
+        # Chunks per round, all of one width: the refinement rounds' balanced width, round 0
+        # drawn in chunks of it (its count rounded up to a multiple). One layout of 4 chunks of
+        # 64 checked 24% faster than one chunk of 256 then chunks of 64, at the same success
+        # (CPU, 256 table problems x 3 scenes x 2 seeds).
+        n_refine, K = _chunks(refine_samples(cfg), most)
+        if cfg.refine_rounds == 0:
+            n_first, K = _chunks(cfg.num_samples, most)
+        else:
+            n_first = -(-cfg.num_samples // K)
+        self.K = K
+        self.plan = [n_first] + [n_refine] * int(cfg.refine_rounds)
         # A lone straight line is checked exactly; sampling resolves self clearances up to the cap
         # and world clearances up to what the segment test needs (segment_caps).
         self.sampling = cfg.num_samples > 1 or cfg.refine_rounds > 0
@@ -213,32 +223,21 @@ class _Sampler:
         self.M = int(cfg.num_modes)
         d = self.d
         self.mean = wp.zeros((B, self.M, nf), dtype=float, device=d)
+        self.center = wp.zeros((B, self.M, nf), dtype=float, device=d)  # the mean at a round's start
         self.best_score = wp.full(B, _BIG, dtype=float, device=d)
         self.best_ok = wp.zeros(B, dtype=int, device=d)
         self.best_min = wp.full(B, -_BIG, dtype=float, device=d)
-        self.rows = B * max(w for _, w in self.plan) * self.T  # the widest layout
-        self.violation = wp.zeros(self.rows, dtype=float, device=d)
-        self._buf = collision.buffers(self.rows, grad=False)
-        self._fk = collision.kin.buffers(self.rows)
-        self._seg_ok = wp.zeros(self.rows, dtype=int, device=d)
-        self._world_caps = wp.zeros(self.rows, dtype=float, device=d)
+        self.rows = n = B * K * self.T
+        self.violation = wp.zeros(n, dtype=float, device=d)
         self._no_caps = wp.empty(0, dtype=float, device=d)
-        self._env_np = env_np
-        self._layouts = {}
+        self.lay = _Layout(
+            rows=n, env_rows=wp.array(np.repeat(env_np, K * self.T).astype(np.int32), dtype=int, device=d),
+            buf=collision.buffers(n, grad=False), fk=collision.kin.buffers(n),
+            seg_ok=wp.zeros(n, dtype=int, device=d), world_caps=wp.zeros(n, dtype=float, device=d),
+            coeffs=wp.zeros((B, K, self.M, nf), dtype=float, device=d), traj_min=wp.zeros((B, K), dtype=float, device=d),
+            traj_score=wp.zeros((B, K), dtype=float, device=d), traj_ok=wp.zeros((B, K), dtype=int, device=d))
         self.s_grid = wp.array(np.tile(np.linspace(0.0, 1.0, self.T, dtype=np.float32), (B, 1)), dtype=float,
                                device=d)
-
-    def layout(self, K: int) -> _Layout:
-        if K not in self._layouts:
-            d, n = self.d, self.B * K * self.T
-            self._layouts[K] = _Layout(
-                rows=n, env_rows=wp.array(np.repeat(self._env_np, K * self.T).astype(np.int32), dtype=int, device=d),
-                buf=self._buf.head(n), fk=self._fk.head(n), seg_ok=self._seg_ok[:n], world_caps=self._world_caps[:n],
-                coeffs=wp.zeros((self.B, K, self.M, self.nf), dtype=float, device=d),
-                traj_min=wp.zeros((self.B, K), dtype=float, device=d),
-                traj_score=wp.zeros((self.B, K), dtype=float, device=d),
-                traj_ok=wp.zeros((self.B, K), dtype=int, device=d))
-        return self._layouts[K]
 
     def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision,
             subset=None, place=None, moved_qadr=None, moved_lever=None):
@@ -257,17 +256,21 @@ class _Sampler:
         mq = lq if moved_qadr is None else wp.array(np.asarray(moved_qadr, np.int32), dtype=int, device=d)
         ml = lev if moved_lever is None else wp.array(np.asarray(moved_lever, np.float32), dtype=float, device=d)
         cap = self.cap_m
-        # Every chunk of a layout fills the same rows with the same problems' fixed joints:
-        # after its first, only the bodies and spheres of the subset are recomputed.
-        fresh = None
-        for r, (n_chunks, K) in enumerate(self.plan):
-            lay = self.layout(K)
+        # Every chunk fills the same rows with the same problems' fixed joints: after the first,
+        # only the bodies and spheres of the subset are recomputed.
+        lay, K, fresh = self.lay, self.K, False
+        for r, n_chunks in enumerate(self.plan):
             scale = float(cfg.refine_shrink) ** r
+            # Every chunk of a round samples around the best at the round's start (the first
+            # chunk keeps it as candidate 0), so how many chunks a round takes does not change
+            # what it draws from. (Centring later chunks on the best so far lost 1% of the arm
+            # problems, CPU, 256 x 3 scenes x 2 seeds.)
+            wp.copy(self.center, self.mean)
             for c in range(n_chunks):
                 wp.launch(_k.sample_coeffs, dim=(self.B, K, self.M, self.nf), device=d,
-                          inputs=[self.mean, sig, scale, int(cfg.seed) * 100_003 + r * 1009 + c],
+                          inputs=[self.center, sig, scale, int(cfg.seed) * 100_003 + r * 1009 + c, int(c == 0)],
                           outputs=[lay.coeffs])
-                qpos = make_rows(lay.coeffs, self.s_grid)[:lay.rows]
+                qpos = make_rows(lay.coeffs, self.s_grid)
                 rigid = place(qpos, lay) if place is not None else None
                 caps = None
                 if self.sampling:
@@ -276,9 +279,9 @@ class _Sampler:
                               inputs=[length_rows(), mq, ml, self.T, float(cfg.margin_m),
                                       float(self.col.cfg.activation_m)], outputs=[caps])
                 self.col.launch(qpos, self.world, lay.env_rows, lay.buf, fk=lay.fk, self_collision=self_collision,
-                                subset=subset, self_cap_m=cap, moving_only=subset is not None and fresh == K,
+                                subset=subset, self_cap_m=cap, moving_only=subset is not None and fresh,
                                 rigid=rigid, world_cap_rows=caps)
-                fresh = K
+                fresh = True
                 wp.launch(_k.segment_clear, dim=lay.rows, device=d,
                           inputs=[lay.buf.centers, self.col.radii, lay.buf.sphere_min, lay.env_rows,
                                   length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m),

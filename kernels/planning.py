@@ -18,11 +18,12 @@ PI = wp.constant(3.14159265358979)
 
 @wp.kernel
 def sample_coeffs(mean: wp.array3d(dtype=float), sigma: wp.array(dtype=float), scale: float, seed: int,
-                  coeffs: wp.array4d(dtype=float)):
-    """coeffs[b, k] = mean[b] + N(0, (scale sigma_j / (m + 1))^2); k = 0 keeps the mean."""
+                  keep_mean: int, coeffs: wp.array4d(dtype=float)):
+    """coeffs[b, k] = mean[b] + N(0, (scale sigma_j / (m + 1))^2); with ``keep_mean``, k = 0
+    is the mean itself."""
     b, k, m, j = wp.tid()
     c = mean[b, m, j]
-    if k > 0:
+    if k > 0 or keep_mean == 0:
         state = wp.rand_init(seed, ((b * coeffs.shape[1] + k) * coeffs.shape[2] + m) * coeffs.shape[3] + j)
         c = c + wp.randn(state) * scale * sigma[j] / float(m + 1)
     coeffs[b, k, m, j] = c

@@ -441,9 +441,10 @@ def test_merge_pads_time_axes_with_the_last_row():
     np.testing.assert_array_equal(first.waypoints[:, 0, 0], [2, 1, 0, 2, 0])
 
 
-def test_chunks_and_refine_layouts_reuse_only_what_still_holds(g1_floating, col, monkeypatch):
-    """Round 0 in two chunks of 24, refinement in one of 20 (another row layout of the same
-    buffers): every launch that recomputes only the moving part equals a fresh one."""
+def test_every_chunk_after_the_first_recomputes_only_what_moves(g1_floating, col, monkeypatch):
+    """Round 0 (48 samples) in three chunks of the refinement rounds' width 20, each refinement
+    round in one: one row layout, and every launch after the first recomputes only the moving
+    part and equals a fresh one."""
     from hmg_warp.collision import _Buffers
     from hmg_warp.planning import _chunks
 
@@ -472,8 +473,8 @@ def test_chunks_and_refine_layouts_reuse_only_what_still_holds(g1_floating, col,
     cfg = PlanCfg(num_samples=48, refine_fraction=20 / 48, refine_rounds=2, straight_first=False)
     T = (cfg.num_waypoints - 1) * cfg.substeps + 1
     res = plan_joint_motion(qs, qg, "left_arm", table, replace(cfg, max_rows=2 * 24 * T), collision=col)
-    assert 2 * 24 * T in widths and 2 * 20 * T in widths
-    assert checked.count(2 * 24 * T) == 1 and checked.count(2 * 20 * T) == 1  # each layout's second launch
+    sampled = [w for w in widths if w > 2 * T]  # the exact clearance checks launch 2 or 2 T rows
+    assert sampled == [2 * 20 * T] * 5 and checked == sampled[1:]  # 3 chunks + 2 rounds
     assert res.success[0] and res.min_distance[0] >= 0.0  # a hard problem: few candidates clear it
 
 
