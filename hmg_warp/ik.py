@@ -176,16 +176,13 @@ class WholeBodyIK:
             group.append("locomotion")
         self.nx = len(kinds)
         self.var_group = np.array(group)
-        # Groups counted by the seed ranking ("how many joint groups does this solution move").
-        sizes = {g: len(robot.groups[g]) for g in ("waist", "left_arm", "right_arm")}
-        self._group_cols = {"waist": np.arange(0, sizes["waist"]),
-                            "left_arm": np.arange(sizes["waist"], sizes["waist"] + sizes["left_arm"]),
-                            "right_arm": np.arange(sizes["waist"] + sizes["left_arm"],
-                                                   sizes["waist"] + sizes["left_arm"] + sizes["right_arm"]),
-                            "locomotion": np.nonzero(self.var_group == "locomotion")[0]}
+        # Groups counted by the seed ranking ("how many joint groups does this solution move"):
+        # waist, left arm, right arm (the variables in that order first), locomotion.
+        sizes = [len(robot.groups[g]) for g in ("waist", "left_arm", "right_arm")]
         rank_group = np.full(self.nx, -1, np.int32)
-        for gi, cols in enumerate(self._group_cols.values()):
-            rank_group[cols] = gi
+        rank_group[:sum(sizes)] = np.repeat(np.arange(3), sizes)
+        rank_group[self.var_group == "locomotion"] = 3
+        self.num_rank_groups = 4
         self.var_rank_group = wp.array(rank_group, dtype=int, device=d)
         self.var_lo_np = np.array(lo)
         self.var_hi_np = np.array(hi)
@@ -210,18 +207,26 @@ class WholeBodyIK:
     def variables_of(self, q) -> np.ndarray:
         """(B, nx) IK variables of configurations q (B, nq) (host; for tests and tools)."""
         inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
-        B = inc.array.shape[0]
+        bufs = self._vars_buffers(inc.array.shape[0])
+        self._launch_vars(inc.array, bufs)
+        return bufs["x0"].numpy()
+
+    def _vars_buffers(self, B: int) -> dict:
+        """Buffers of _launch_vars for B configurations (x0 the result, the rest ik_seed's)."""
         d = self.device
-        x = wp.zeros((B, self.nx), dtype=float, device=d)
-        bx, bc, lam = wp.zeros_like(x), wp.zeros(B, dtype=float, device=d), wp.zeros(B, dtype=float, device=d)
-        ones = wp.array(np.ones(B, np.int32), dtype=int, device=d)
-        wp.launch(_k.ik_seed, dim=B, device=d,
+        z = lambda shape, dt=float: wp.zeros(shape, dtype=dt, device=d)  # noqa: E731
+        return {"problem": wp.array(np.arange(B, dtype=np.int32), dtype=int, device=d),
+                "ones": wp.array(np.ones(B, np.int32), dtype=int, device=d), "no_free": z(self.nx, int),
+                "x0": z((B, self.nx)), "x0_scratch": z((B, self.nx)), "scratch": z(B), "scratch2": z(B),
+                "no_seed": z((B, 4))}
+
+    def _launch_vars(self, q: wp.array, bufs: dict):
+        """bufs["x0"] = the IK variables of q (B, nq) on the device (ik_seed, no perturbation)."""
+        wp.launch(_k.ik_seed, dim=q.shape[0], device=self.device,
                   inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
-                          self.var_noise, wp.zeros(self.nx, dtype=int, device=d), 1, 0, 0.0, inc.array,
-                          wp.array(np.arange(B, dtype=np.int32), dtype=int, device=d), ones,
-                          wp.zeros((B, 4), dtype=float, device=d), 0],
-                  outputs=[x, bx, bc, lam])
-        return x.numpy()
+                          self.var_noise, bufs["no_free"], 1, 0, 0.0, q, bufs["problem"], bufs["ones"],
+                          bufs["no_seed"], 0],
+                  outputs=[bufs["x0"], bufs["x0_scratch"], bufs["scratch"], bufs["scratch2"]])
 
     def to_qpos(self, x, q0, locomotion: bool = True) -> np.ndarray:
         """qpos (B, nq) of IK variables x (B, nx) on top of q0 (B, nq): what the solver checks,
@@ -614,12 +619,9 @@ class WholeBodyIK:
     def _book(self, B: int, K: int) -> dict:
         """Device buffers of a solve's bookkeeping: every seed's recorded result (R = B K rows),
         the problems' solved flags and stages, the ranked output."""
-        d, R, nx, nq = self.device, B * K, self.nx, self.model.nq
+        d, R, nq = self.device, B * K, self.model.nq
         z = lambda shape, dt=float: wp.zeros(shape, dtype=dt, device=d)  # noqa: E731
-        return {"problem": wp.array(np.arange(B, dtype=np.int32), dtype=int, device=d),
-                "ones": wp.array(np.ones(B, np.int32), dtype=int, device=d), "no_free": z(nx, int),
-                "x0": z((B, nx)), "x0_scratch": z((B, nx)), "scratch": z(B), "scratch2": z(B),
-                "solved": z(B, int), "stage_of": z(B, int), "reach": z(B, int),
+        return {**self._vars_buffers(B), "solved": z(B, int), "stage_of": z(B, int), "reach": z(B, int),
                 "q": z((R, nq)), "cost": z(R), "ok": z(R, int), "perr": z(R), "rerr": z(R), "free": z(R, int),
                 "moved": z(R, int), "change": z(R), "order": z((B, K), int), "q_all": z((B, K, nq)),
                 "success": z(B, int), "best_perr": z(B), "best_rerr": z(B), "best_free": z(B, int)}
@@ -684,11 +686,7 @@ class WholeBodyIK:
             st["row_env"].assign(np.repeat(env_np, K).astype(np.int32))
         q0w = ws["q0w"]
         bk = ws["book"]
-        wp.launch(_k.ik_seed, dim=B, device=d,
-                  inputs=[self.var_kind, self.var_qadr, int(self.free_base), self.var_lo, self.var_hi,
-                          self.var_noise, bk["no_free"], 1, 0, 0.0, q0w, bk["problem"], bk["ones"],
-                          ws["loco_seed"], 0],
-                  outputs=[bk["x0"], bk["x0_scratch"], bk["scratch"], bk["scratch2"]])
+        self._launch_vars(q0w, bk)
         x0_np = bk["x0"].numpy()
         fk0 = self.kin.buffers(B)
         self.kin.launch_fk(inc.array, fk0)
@@ -719,7 +717,7 @@ class WholeBodyIK:
                       outputs=[st["x"], st["best_x"], st["best_cost"], st["lam"]])
             self._iterate(ws, key, free_idx, loco, sites)
             wp.launch(_k.ik_record_stage, dim=R, device=d,
-                      inputs=[self.var_rank_group, len(self._group_cols), float(cfg.pos_tol_m), float(cfg.rot_tol_rad),
+                      inputs=[self.var_rank_group, self.num_rank_groups, float(cfg.pos_tol_m), float(cfg.rot_tol_rad),
                               1e-3, st["row_problem"], bk["solved"], bk["reach"], st["cost"], st["perr"], st["rerr"],
                               col_min, st["qpos"], st["best_x"], bk["x0"]],
                       outputs=[bk["q"], bk["cost"], bk["ok"], bk["perr"], bk["rerr"], bk["free"], bk["moved"],
