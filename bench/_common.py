@@ -72,6 +72,21 @@ def kernel_profile(fn, device, top: int = 15) -> dict | None:
     return out
 
 
+def timed(fn, device, profile: dict | None = None, key: str = ""):
+    """(fn's result, wall seconds of one call after a warm-up call, host work included); on CUDA
+    with ``profile`` the warm-up call's kernel times go to profile[key] (kernel_profile; its
+    wall_ms includes the first call's compiles)."""
+    if profile is not None and device.is_cuda:
+        profile[key] = kernel_profile(fn, device)
+    else:
+        fn()  # compile + warm up
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    out = fn()
+    wp.synchronize_device(device)
+    return out, time.perf_counter() - t0
+
+
 def random_upper_body(robot, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(stand (n, nq), stand with waist and arms uniform within their limits, their qpos addresses)."""
     stand = np.tile(robot.stand_qpos(), (n, 1))

@@ -23,7 +23,7 @@ from dataclasses import replace
 import mujoco
 import numpy as np
 import warp as wp
-from _common import kernel_profile, random_upper_body, save_json
+from _common import kernel_profile, random_upper_body, save_json, timed
 
 
 def targets_from(robot, q):
@@ -204,15 +204,7 @@ def main():
     J = args.judge_problems
     res = {"device": str(device), "device_name": device.name, "batch": B, "seeds": args.seeds}
 
-    def timed(fn):
-        fn()
-        wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        out = fn()
-        wp.synchronize_device(device)
-        return out, time.perf_counter() - t0
-
-    r_staged, t = timed(lambda: ik.solve(q0, t_all))
+    r_staged, t = timed(lambda: ik.solve(q0, t_all), device)
     res["staged_ms"] = t * 1e3
     res["staged_success"] = float(r_staged.success.mean())
     res["staged_success_mujoco_fk"] = float(judge(robot, r_staged.q[:J], {k: v[:J] for k, v in t_all.items()}).mean())
@@ -224,7 +216,7 @@ def main():
         res["kernel_profile"] = prof
         ik_plain = WholeBodyIK(robot, replace(ik.cfg, graph=False), device=device)
         prof["staged"] = kernel_profile(lambda: ik_plain.solve(q0, t_all), device)
-    r_up, t = timed(lambda: ik.solve(q0, t_up, free=["arms", "waist"]))
+    r_up, t = timed(lambda: ik.solve(q0, t_up, free=["arms", "waist"]), device)
     res["waist_arms_ms"] = t * 1e3
     res["waist_arms_success"] = float(judge(robot, r_up.q[:J], {k: v[:J] for k, v in t_up.items()}).mean())
 
@@ -233,7 +225,7 @@ def main():
     ikc = WholeBodyIK(robot, IKCfg(num_seeds=args.seeds), device=device, collision=col)
     # Judged only where the goal configuration is itself collision-free (a free solution exists).
     world, goal_col, t_col = collision_problems(robot, ik, q0, up, x, rng, device)
-    r_col, t = timed(lambda: ikc.solve(q0, t_col, world=world, touch_bodies=FEET))
+    r_col, t = timed(lambda: ikc.solve(q0, t_col, world=world, touch_bodies=FEET), device)
     res["collision_ms"] = t * 1e3
     if device.is_cuda:
         ikc_plain = WholeBodyIK(robot, replace(ikc.cfg, graph=False), device=device, collision=col)
@@ -244,7 +236,7 @@ def main():
     res["collision_success"] = float(r_col.success[feasible].mean()) if feasible.any() else float("nan")
 
     (q_tr, _, _), t = timed(lambda: ik.track(wp.array(r_up.q.astype(np.float32), dtype=float, device=device),
-                                             t_up, iterations=3))
+                                             t_up, iterations=3), device)
     res["track_3it_host_targets_ms"] = t * 1e3
     # As the generator calls it every control step: state and targets already on the device
     # (torch), no host round trip; the mean of 50 calls after a warm-up.

@@ -15,12 +15,11 @@ the GPU time per kernel of the arm and base planners' warm-up calls.
 from __future__ import annotations
 
 import argparse
-import time
 from dataclasses import replace
 
 import numpy as np
 import warp as wp
-from _common import kernel_profile, save_json
+from _common import save_json, timed
 
 
 def table_scene(rng):
@@ -36,20 +35,6 @@ def room_scene(rng):
     pos = np.c_[rng.uniform(-2.5, 2.5, 10), rng.uniform(-2.5, 2.5, 10), np.full(10, 0.5)]
     half = np.c_[rng.uniform(0.1, 0.4, 10), rng.uniform(0.1, 0.4, 10), np.full(10, 0.5)]
     return pos, np.tile([1.0, 0, 0, 0], (10, 1)), half
-
-
-def timed(fn, device, profile: dict | None = None, key: str = ""):
-    """(fn's result, seconds of one call after a warm-up call); on CUDA the warm-up call's kernel
-    times go to profile[key] (its wall_ms includes the first call's compiles)."""
-    if profile is not None and device.is_cuda:
-        profile[key] = kernel_profile(fn, device)
-    else:
-        fn()  # compile + warm up
-    wp.synchronize_device(device)
-    t0 = time.perf_counter()
-    out = fn()
-    wp.synchronize_device(device)
-    return out, time.perf_counter() - t0
 
 
 def main():
