@@ -9,7 +9,9 @@ poses in a 6 m x 6 m room with 10 box obstacles, whole-body spheres in the stand
 Rows: wall time per call (after a warm-up call of the same shape, host work included) and
 success rates of the planner and of the straight line (the DexMimicGen+ behaviour); arm_retry:
 the planner again with the rows it left without a path sampled once more; kernel_profile (CUDA):
-the GPU time per kernel of the arm and base planners' warm-up calls.
+the GPU time per kernel of the arm and base planners' warm-up calls; arm_one_pass: the arm
+planner again with every point checked in one pass (PlanCfg.coarse_stride 0), the A/B of the
+two-pass checks.
 """
 
 from __future__ import annotations
@@ -53,6 +55,10 @@ def main():
                     help="also plan the arm with PlanCfg.retry_samples (0 = skip that row)")
     ap.add_argument("--base-refine-fraction", type=float, default=BasePlanCfg.refine_fraction)
     ap.add_argument("--base-retry-samples", type=int, default=BasePlanCfg.retry_samples)
+    ap.add_argument("--coarse-stride", type=int, default=PlanCfg.coarse_stride,
+                    help="two-pass checks of the sampled candidates, both planners (0: one pass)")
+    ap.add_argument("--one-pass-baseline", action=argparse.BooleanOptionalAction, default=True,
+                    help="also plan the arm with coarse_stride 0 (the two-pass A/B, last)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
@@ -80,7 +86,8 @@ def main():
         raise SystemExit("no collision-free arm configurations sampled")
     qs = pool[rng.integers(0, len(pool), B)]
     qg = pool[rng.integers(0, len(pool), B)]
-    cfg = PlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, substeps=1, straight_first=a.straight_first)
+    cfg = PlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, substeps=1, straight_first=a.straight_first,
+                  coarse_stride=a.coarse_stride)
     line = PlanCfg(num_samples=1, num_waypoints=a.waypoints, substeps=1, refine_rounds=0)
     prof = rows["kernel_profile"] = {}
     res, t = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col), dev, prof, "arm")
@@ -88,7 +95,8 @@ def main():
     # straight_first samples only the rows whose straight line collides (reason 3)
     sampled = int((res0.reason == 3).sum()) if a.straight_first else B
     kr = refine_samples(cfg)
-    rows["arm"] = {"planner_ms": 1e3 * t, "planner_success": float(res.success.mean()),
+    rows["arm"] = {"coarse_stride": a.coarse_stride, "planner_ms": 1e3 * t,
+                   "planner_success": float(res.success.mean()),
                    "straight_ms": 1e3 * t0, "straight_success": float(res0.success.mean()),
                    "refine_samples": kr, "rows_sampled": sampled,
                    "configs_checked": a.waypoints * (B * a.straight_first + sampled * (a.samples + cfg.refine_rounds * kr)),
@@ -115,11 +123,13 @@ def main():
     bs = pool[rng.integers(0, len(pool), B)]
     bg = pool[rng.integers(0, len(pool), B)]
     bcfg = BasePlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, straight_first=a.straight_first,
+                       coarse_stride=a.coarse_stride,
                        refine_fraction=a.base_refine_fraction, retry_samples=a.base_retry_samples)
     bline = BasePlanCfg(num_samples=1, num_waypoints=a.waypoints, refine_rounds=0)
     r, tb = timed(lambda: plan_base_path(bs, bg, room, bcfg, collision=col, posture=post), dev, prof, "base")
     r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)
-    rows["base"] = {"refine_fraction": bcfg.refine_fraction, "retry_samples": bcfg.retry_samples,
+    rows["base"] = {"coarse_stride": a.coarse_stride, "refine_fraction": bcfg.refine_fraction,
+                    "retry_samples": bcfg.retry_samples,
                     "planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
                     "straight_ms": 1e3 * tb0, "straight_success": float(r0.success.mean()), "target_ms": 20.0}
     save_json(rows, a.out)
@@ -134,6 +144,12 @@ def main():
         rows["base_fine"] = {"max_step_m": a.base_step_m, "planner_ms": 1e3 * tf,
                              "planner_success": float(rf.success.mean()), "straight_ms": 1e3 * tf0,
                              "straight_success": float(rf0.success.mean()), "target_ms": 20.0}
+        save_json(rows, a.out)
+    if a.one_pass_baseline and a.coarse_stride > 1:  # the arm's two-pass checks against one pass
+        ocfg = replace(cfg, coarse_stride=0)
+        ro, to = timed(lambda: plan_joint_motion(qs, qg, "left_arm", table, ocfg, collision=col), dev)
+        rows["arm_one_pass"] = {"coarse_stride": 0, "planner_ms": 1e3 * to, "planner_success": float(ro.success.mean()),
+                                "two_pass_speedup": to / t}
     save_json(rows, a.out, show=True)
 
 

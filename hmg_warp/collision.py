@@ -490,8 +490,12 @@ class SphereCollision:
                       inputs=[self.sphere_body, self.sphere_local, row_env, fk.body_pos, fk.body_quat,
                               part.all_idx, on], outputs=[buf.centers])
         caps = self._no_caps if world_cap_rows is None else world_cap_rows
+        # Per-sphere minima are read only without per-row caps or where held slots or meshes
+        # write them (sphere_world_minima); with caps, the groups' minima say which to read.
+        per_sphere = bool(world_cap_rows is None or self.held_active or (world is not None and world.meshes))
         if masked:
-            wp.launch(_k.reset_rows, dim=(B, max(S, self.model.nv)), device=d, inputs=[cap, wcap, caps, g, on],
+            wp.launch(_k.reset_rows, dim=(B, max(S, self.model.nv) if per_sphere or g else 1), device=d,
+                      inputs=[cap, wcap, caps, g, int(per_sphere), on],
                       outputs=[buf.min_self, buf.min_world, buf.cost, buf.grad_c, buf.sphere_min,
                                buf.grad_q if g else buf.sphere_min])
         else:
@@ -500,7 +504,7 @@ class SphereCollision:
             buf.cost.zero_()
             if g:
                 buf.grad_c.zero_()
-            if world_cap_rows is None or self.held_active or (world is not None and world.meshes):
+            if per_sphere:
                 buf.sphere_min.fill_(wcap)
         if run_self:
             wp.launch(_k.group_bounds, dim=(B, part.group_idx.shape[0]), device=d,

@@ -18,7 +18,9 @@ the loops are over sampling rounds and memory-bounded chunks of samples. With
 ``straight_first`` (the default) the straight line is checked for every problem first and only
 the problems where it collides are sampled: a clear straight line is taken as it is, so most
 easy motions cost one candidate instead of K x rounds; ``retry_samples`` then samples the rows
-still without a path once more, so only the hardest rows pay for more candidates.
+still without a path once more, so only the hardest rows pay for more candidates. With
+``coarse_stride`` (4) a chunk checks every 4th point of its candidates first and the other
+points only of those clear there.
 
 Failure is reported, not hidden: ``reason`` is 0 (solved), 1 (start in collision),
 2 (goal in collision) or 3 (no collision-free candidate found).
@@ -65,6 +67,9 @@ class PlanCfg:
     self_cap_m: float | None = 0.05
     smooth_weight: float = 0.05
     collision_weight: float = 10.0
+    # Sampled candidates are checked in two passes: every coarse_stride-th waypoint (and the
+    # last) first, the others only where those are clear (0 or 1: one pass of every point).
+    coarse_stride: int = 4
     max_rows: int = 1 << 20  # configurations per collision launch (bounds memory)
     dt_s: float = 0.02  # controller rate of the time-parametrised output
     vel_limit: float = 1.0  # rad/s, every free joint
@@ -122,6 +127,7 @@ class BasePlanCfg:
     yaw_weight_m_per_rad: float = 0.3  # turning 1 rad costs like walking this far
     smooth_weight: float = 0.05
     collision_weight: float = 10.0
+    coarse_stride: int = 4  # two-pass checks of sampled candidates, as PlanCfg
     max_rows: int = 1 << 20
     straight_first: bool = True  # sample only where the straight line collides
     seed: int = 0
@@ -230,6 +236,7 @@ class _Sampler:
         self.rows = n = B * K * self.T
         self.violation = wp.zeros(n, dtype=float, device=d)
         self._no_caps = wp.empty(0, dtype=float, device=d)
+        self._no_alive = wp.empty(0, dtype=int, device=d)
         self.lay = _Layout(
             rows=n, env_rows=wp.array(np.repeat(env_np, K * self.T).astype(np.int32), dtype=int, device=d),
             buf=collision.buffers(n, grad=False), fk=collision.kin.buffers(n),
@@ -238,6 +245,19 @@ class _Sampler:
             traj_score=wp.zeros((B, K), dtype=float, device=d), traj_ok=wp.zeros((B, K), dtype=int, device=d))
         self.s_grid = wp.array(np.tile(np.linspace(0.0, 1.0, self.T, dtype=np.float32), (B, 1)), dtype=float,
                                device=d)
+        # Two-pass checks: every coarse_stride-th point (and the last) of all candidates first,
+        # the rest only for the candidates clear there.
+        stride = int(cfg.coarse_stride)
+        if stride < 0:
+            raise ValueError(f"coarse_stride={stride}: must be >= 0 (0 or 1: one pass)")
+        self.two_pass = self.sampling and 1 < stride < self.T - 1
+        self.alive = wp.empty(0, dtype=int, device=d)
+        if self.two_pass:
+            t = np.arange(self.T)
+            marks = ((t % stride == 0) | (t == self.T - 1)).astype(np.int32)
+            self.coarse_on = wp.array(np.tile(marks, B * K), dtype=int, device=d)
+            self.fine_on = wp.zeros(n, dtype=int, device=d)
+            self.alive = wp.zeros(B * K, dtype=int, device=d)
 
     def run(self, sigma: np.ndarray, make_rows, length_rows, length_qadr, length_weight, lever, self_collision,
             subset=None, place=None, moved_qadr=None, moved_lever=None):
@@ -278,20 +298,31 @@ class _Sampler:
                     wp.launch(_k.segment_caps, dim=lay.rows, device=d,
                               inputs=[length_rows(), mq, ml, self.T, float(cfg.margin_m),
                                       float(self.col.cfg.activation_m)], outputs=[caps])
-                self.col.launch(qpos, self.world, lay.env_rows, lay.buf, fk=lay.fk, self_collision=self_collision,
-                                subset=subset, self_cap_m=cap, moving_only=subset is not None and fresh,
-                                rigid=rigid, world_cap_rows=caps)
+                query = dict(fk=lay.fk, self_collision=self_collision, subset=subset, self_cap_m=cap,
+                             moving_only=subset is not None and fresh, rigid=rigid, world_cap_rows=caps)
+                # The first chunk computes every row in one pass: later chunks' masked passes
+                # reuse what it left in the rows (the fixed joints' bodies and spheres).
+                two = self.two_pass and fresh
+                if two:
+                    self.col.launch(qpos, self.world, lay.env_rows, lay.buf, row_on=self.coarse_on, **query)
+                    wp.launch(_k.coarse_survivors, dim=self.B * K, device=d,
+                              inputs=[lay.buf.min_all, self.violation, self.coarse_on, self.T, float(cfg.margin_m)],
+                              outputs=[self.alive, self.fine_on])
+                    self.col.launch(qpos, self.world, lay.env_rows, lay.buf, row_on=self.fine_on, **query)
+                else:
+                    self.col.launch(qpos, self.world, lay.env_rows, lay.buf, **query)
+                alive = self.alive if two else self._no_alive
                 fresh = True
                 wp.launch(_k.segment_clear, dim=lay.rows, device=d,
                           inputs=[lay.buf.centers, self.col.radii, lay.buf.sphere_min, lay.env_rows,
                                   length_rows(), lq, lev, self.T, float(cfg.margin_m), float(cfg.resolution_m),
                                   self._no_caps if caps is None else caps, lay.buf.group_min, self.col.group_start,
-                                  *self.col.sweep_inputs(rigid, lay.fk)],
+                                  *self.col.sweep_inputs(rigid, lay.fk), alive],
                           outputs=[lay.seg_ok])
                 wp.launch(_k.score_paths, dim=(self.B, K), device=d,
                           inputs=[lay.buf.min_all, lay.buf.cost, self.violation, length_rows(), lq, lw,
                                   lay.seg_ok, lay.coeffs, self.T, float(cfg.margin_m), float(cfg.smooth_weight),
-                                  float(cfg.collision_weight)],
+                                  float(cfg.collision_weight), alive, self.coarse_on if two else self._no_alive],
                           outputs=[lay.traj_min, lay.traj_score, lay.traj_ok])
                 wp.launch(_k.select_best, dim=self.B, device=d,
                           inputs=[lay.traj_min, lay.traj_score, lay.traj_ok, lay.coeffs],

@@ -742,6 +742,7 @@ def reset_rows(
     wcap: float,
     wcap_rows: wp.array(dtype=float),  # (B,) per-row world cap instead of wcap; empty = wcap
     want_grad: int,
+    per_sphere: int,  # 1: reset the per-sphere minima too
     row_on: wp.array(dtype=int),  # (B,) the rows to reset (the others keep their results); empty = all
     # Out:
     min_self: wp.array(dtype=float),
@@ -752,7 +753,8 @@ def reset_rows(
     grad_q: wp.array2d(dtype=float),  # (B, nv) (unread without want_grad)
 ):
     """The per-row accumulators of a query, reset in the rows it computes (a masked launch;
-    launch dim (B, max(S, nv)))."""
+    launch dim (B, max(S, nv)), or (B, 1) where neither the per-sphere minima nor gradients
+    are reset)."""
     b, s = wp.tid()
     if row_skipped(row_on, b):
         return
@@ -764,7 +766,8 @@ def reset_rows(
         min_world[b] = w
         cost[b] = 0.0
     if s < sphere_min.shape[1]:
-        sphere_min[b, s] = w
+        if per_sphere != 0:
+            sphere_min[b, s] = w
         if want_grad != 0:
             grad_c[b, s] = wp.vec3(0.0)
     if want_grad != 0 and s < grad_q.shape[1]:

@@ -164,7 +164,7 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
                   resolution: float, caps: wp.array(dtype=float), group_min: wp.array2d(dtype=float),
                   group_start: wp.array(dtype=int), local: wp.array2d(dtype=wp.vec3),
                   body_pos: wp.array2d(dtype=wp.vec3), body_quat: wp.array2d(dtype=wp.vec4), root: int, per: int,
-                  seg_ok: wp.array(dtype=int)):
+                  alive: wp.array(dtype=int), seg_ok: wp.array(dtype=int)):
     """seg_ok[r]: the segment from checked point r - 1 to r cannot hide a world collision.
 
     Per sphere: it moved at most ``resolution`` (consecutive spheres overlap, nothing passes
@@ -181,11 +181,16 @@ def segment_clear(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=fl
     construction, so neither its spheres' minima nor their centres are read; held-object
     slots (past the groups) are read one by one. ``local``, ``body_pos``, ``body_quat``,
     ``root``, ``per``: a rigid sweep's centres (collision.placed); an empty ``local`` reads
-    ``centers``."""
+    ``centers``. ``alive`` (candidates,): 0 marks a candidate the coarse pass rejected (its
+    other points were not computed), whose segments fail unread; empty: every candidate."""
     r = wp.tid()
     if r % T == 0:
         seg_ok[r] = 1
         return
+    if alive.shape[0] > 0:
+        if alive[r / T] == 0:
+            seg_ok[r] = 0
+            return
     turn = float(0.0)
     lev = float(0.0)
     for j in range(free_qadr.shape[0]):
@@ -265,17 +270,30 @@ def segment_caps(qpos: wp.array2d(dtype=float), qadr: wp.array(dtype=int), lever
 def score_paths(min_dist: wp.array(dtype=float), cost: wp.array(dtype=float), violation: wp.array(dtype=float),
                 qpos: wp.array2d(dtype=float), free_qadr: wp.array(dtype=int), weight: wp.array(dtype=float),
                 seg_ok: wp.array(dtype=int), coeffs: wp.array4d(dtype=float), T: int, margin: float, smooth_weight: float,
-                collision_weight: float,
+                collision_weight: float, alive: wp.array(dtype=int), coarse: wp.array(dtype=int),
                 traj_min: wp.array2d(dtype=float), traj_score: wp.array2d(dtype=float),
                 traj_ok: wp.array2d(dtype=int)):
     """Per candidate (b, k): minimum distance along it, feasibility and a score = weighted path
     length + smoothness + collision cost.
 
     Feasible: within limits, clear by ``margin`` at every checked point, and every segment
-    between checked points swept clear of the world (``seg_ok``, see segment_clear)."""
+    between checked points swept clear of the world (``seg_ok``, see segment_clear). A
+    candidate the coarse pass rejected (``alive`` 0; empty: none was) is infeasible, its
+    minimum taken over its ``coarse`` points, the only ones computed (the score of an
+    infeasible candidate is never compared)."""
     b, k = wp.tid()
     K = coeffs.shape[1]
     base = (b * K + k) * T
+    if alive.shape[0] > 0:
+        if alive[b * K + k] == 0:
+            low = float(1.0e9)
+            for t in range(T):
+                if coarse[base + t] != 0:
+                    low = wp.min(low, min_dist[base + t])
+            traj_min[b, k] = low
+            traj_score[b, k] = 1.0e9
+            traj_ok[b, k] = 0
+            return
     dmin = float(1.0e9)
     length = float(0.0)
     col = float(0.0)
@@ -305,6 +323,27 @@ def score_paths(min_dist: wp.array(dtype=float), cost: wp.array(dtype=float), vi
     if dmin >= margin and viol <= 0.0 and swept == 1:
         ok = 1
     traj_ok[b, k] = ok
+
+
+@wp.kernel
+def coarse_survivors(min_dist: wp.array(dtype=float), violation: wp.array(dtype=float), coarse: wp.array(dtype=int),
+                     T: int, margin: float, alive: wp.array(dtype=int), fine_on: wp.array(dtype=int)):
+    """The first pass of a two-pass check, per candidate c (rows c * T .. c * T + T - 1):
+    alive[c] = 1 where every point marked in ``coarse`` (computed) clears ``margin`` and no
+    point leaves the limits (``violation``, computed for all); fine_on marks the other points
+    of the candidates alive, the second pass's rows (a candidate colliding at a coarse point
+    costs no more)."""
+    c = wp.tid()
+    base = c * T
+    ok = int(1)
+    for t in range(T):
+        r = base + t
+        if violation[r] > 0.0 or (coarse[r] != 0 and min_dist[r] < margin):
+            ok = 0
+    alive[c] = ok
+    for t in range(T):
+        r = base + t
+        fine_on[r] = ok * int(coarse[r] == 0)
 
 
 @wp.kernel

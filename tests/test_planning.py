@@ -237,7 +237,8 @@ def test_rigid_sweep_equals_the_stored_centres(g1_floating, col):
                 sweep_in = col.sweep_inputs(rigid, fk)
                 wp.launch(_k.segment_clear, dim=P * T, device=CPU,
                           inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, 0.02, 0.03, caps,
-                                  buf.group_min, col.group_start, *sweep_in], outputs=[ok])
+                                  buf.group_min, col.group_start, *sweep_in, wp.empty(0, dtype=int, device=CPU)],
+                          outputs=[ok])
                 out.append((buf.min_world.numpy().copy(), col.sphere_world_minima(buf, caps), ok.numpy()))
         finally:
             if held:
@@ -288,7 +289,7 @@ def test_world_caps_leave_every_segment_decision_as_exact_clearances_do(g1_float
         wp.launch(_k.segment_clear, dim=P * T, device=CPU,
                   inputs=[buf.centers, col.radii, buf.sphere_min, env, qw, qadr, lever, T, margin, 0.01, seg_caps,
                           buf.group_min, col.group_start,
-                          *col.sweep_inputs(None)], outputs=[ok])
+                          *col.sweep_inputs(None), wp.empty(0, dtype=int, device=CPU)], outputs=[ok])
         out[name] = (ok.numpy(), buf.min_all.numpy().copy(), col.sphere_world_minima(buf, row_caps)[:, :col.num_robot])
     ok_e, min_e, sph_e = out["exact"]
     ok_c, _, sph_c = out["capped"]
@@ -443,8 +444,9 @@ def test_merge_pads_time_axes_with_the_last_row():
 
 def test_every_chunk_after_the_first_recomputes_only_what_moves(g1_floating, col, monkeypatch):
     """Round 0 (48 samples) in three chunks of the refinement rounds' width 20, each refinement
-    round in one: one row layout, and every launch after the first recomputes only the moving
-    part and equals a fresh one."""
+    round in one: one row layout, and every launch after the first (each later chunk's coarse
+    and fine pass) recomputes only the moving part and equals a fresh one in the rows it
+    computes."""
     from hmg_warp.collision import _Buffers
     from hmg_warp.planning import _chunks
 
@@ -460,11 +462,13 @@ def test_every_chunk_after_the_first_recomputes_only_what_moves(g1_floating, col
         widths.append(qpos.shape[0])
         if moving_only:
             ref = _Buffers(qpos.shape[0], col.S, col.num_groups, col.model.nv, CPU, False)
-            orig(qpos, world, row_env, ref, **kw)
+            orig(qpos, world, row_env, ref, **{k: v for k, v in kw.items() if k != "row_on"})
+            on = np.ones(qpos.shape[0], bool) if kw.get("row_on") is None else kw["row_on"].numpy() != 0
+            assert on.any()
             for name in ("min_all", "centers"):
-                np.testing.assert_allclose(getattr(buf, name).numpy(), getattr(ref, name).numpy(), atol=1e-6)
+                np.testing.assert_allclose(getattr(buf, name).numpy()[on], getattr(ref, name).numpy()[on], atol=1e-6)
             caps = kw.get("world_cap_rows")
-            np.testing.assert_allclose(col.sphere_world_minima(buf, caps), col.sphere_world_minima(ref, caps),
+            np.testing.assert_allclose(col.sphere_world_minima(buf, caps)[on], col.sphere_world_minima(ref, caps)[on],
                                        atol=1e-6)
             checked.append(qpos.shape[0])
         return out
@@ -474,8 +478,92 @@ def test_every_chunk_after_the_first_recomputes_only_what_moves(g1_floating, col
     T = (cfg.num_waypoints - 1) * cfg.substeps + 1
     res = plan_joint_motion(qs, qg, "left_arm", table, replace(cfg, max_rows=2 * 24 * T), collision=col)
     sampled = [w for w in widths if w > 2 * T]  # the exact clearance checks launch 2 or 2 T rows
-    assert sampled == [2 * 20 * T] * 5 and checked == sampled[1:]  # 3 chunks + 2 rounds
+    assert sampled == [2 * 20 * T] * 9 and checked == sampled[1:]  # 3 chunks + 2 rounds, later ones in 2 passes
     assert res.success[0] and res.min_distance[0] >= 0.0  # a hard problem: few candidates clear it
+
+
+def test_coarse_pass_and_dead_candidates_match_numpy():
+    """coarse_survivors: a candidate lives where its coarse points clear the margin and no point
+    leaves the limits, and the fine pass marks the other points of the living; score_paths
+    makes a dead candidate infeasible with its minimum over the coarse points, and scores a
+    living one as without the two passes."""
+    import warp as wp
+
+    from hmg_warp.planning import _k
+
+    rng = np.random.default_rng(5)
+    B, K, T, nq, margin = 3, 5, 9, 4, 0.01
+    n = B * K * T
+    dist = rng.uniform(-0.05, 0.4, n).astype(np.float32)
+    dist[rng.random(n) < 0.5] = 0.3  # about half the candidates clear
+    viol = np.where(rng.random(n) < 0.02, 0.1, 0.0).astype(np.float32)
+    t = np.tile(np.arange(T), B * K)
+    coarse = ((t % 3 == 0) | (t == T - 1)).astype(np.int32)
+    w = lambda a, dt=float: wp.array(a, dtype=dt, device=CPU)  # noqa: E731
+    alive, fine_on = wp.zeros(B * K, dtype=int, device=CPU), wp.zeros(n, dtype=int, device=CPU)
+    wp.launch(_k.coarse_survivors, dim=B * K, device=CPU, inputs=[w(dist), w(viol), w(coarse, int), T, margin],
+              outputs=[alive, fine_on])
+    d, v, c = dist.reshape(-1, T), viol.reshape(-1, T), coarse.reshape(-1, T).astype(bool)
+    ref = ~((v > 0) | (c & (d < margin))).any(axis=1)
+    assert 0 < ref.sum() < B * K
+    np.testing.assert_array_equal(alive.numpy(), ref.astype(np.int32))
+    np.testing.assert_array_equal(fine_on.numpy(), (ref[:, None] & ~c).reshape(-1).astype(np.int32))
+
+    cost = rng.uniform(0, 1, n).astype(np.float32)
+    qpos = rng.normal(size=(n, nq)).astype(np.float32)
+    seg = (rng.random(n) < 0.9).astype(np.int32)
+    coeffs = rng.normal(size=(B, K, 2, 2)).astype(np.float32)
+    common = [w(dist), w(cost), w(viol), wp.array(qpos, dtype=float, device=CPU), w(np.array([0, 2]), int),
+              w(np.array([1.0, 0.5])), w(seg, int), wp.array(coeffs, dtype=float, device=CPU), T, margin, 0.05, 10.0]
+    out = []
+    for extra in ([wp.empty(0, dtype=int, device=CPU)] * 2, [alive, w(coarse, int)]):
+        o = [wp.zeros((B, K), dtype=float, device=CPU), wp.zeros((B, K), dtype=float, device=CPU),
+             wp.zeros((B, K), dtype=int, device=CPU)]
+        wp.launch(_k.score_paths, dim=(B, K), device=CPU, inputs=common + extra, outputs=o)
+        out.append([a.numpy().reshape(-1) for a in o])
+    (m1, s1, ok1), (m2, s2, ok2) = out
+    np.testing.assert_array_equal(ok2, np.where(ref, ok1, 0))
+    np.testing.assert_array_equal(m2[ref], m1[ref])
+    np.testing.assert_array_equal(s2[ref], s1[ref])
+    np.testing.assert_allclose(m2[~ref], np.where(c, d, np.inf).min(axis=1)[~ref])
+    assert (ok1[~ref] == 0).all()  # the one pass rejects them too
+
+
+def test_two_pass_checks_choose_as_one_pass_does(g1_floating, col, monkeypatch):
+    """Where the straight line is clear (candidate 0 feasible from the first chunk on), the
+    two-pass planner makes the same choice as one pass over every point, though its fine pass
+    skipped the candidates hit at a coarse point."""
+    table, _, _ = _arm_problem(g1_floating, col)
+    rng = np.random.default_rng(2)
+    la = g1_floating.group_qpos["left_arm"]
+    lo, hi = g1_floating.joint_limits()
+    cand = np.tile(g1_floating.stand_qpos(), (256, 1))
+    cand[:, la] = rng.uniform(lo[la], hi[la], (256, la.size))
+    pool = cand[col.query(cand.astype(np.float32), table).min_distance >= 0.0]
+    qs, qg = pool[:24], pool[24:48]
+    line = plan_joint_motion(qs, qg, "left_arm", table, PlanCfg(num_samples=1, refine_rounds=0), collision=col)
+    keep = np.nonzero(line.success)[0][:6]
+    assert keep.size >= 3
+    qs, qg = qs[keep], qg[keep]
+    cfg = PlanCfg(num_samples=32, refine_fraction=0.5, refine_rounds=2, substeps=1, straight_first=False,
+                  max_rows=keep.size * 16 * 32)
+    orig, fine = col.launch, []
+
+    def launch(*a, row_on=None, **kw):
+        if row_on is not None:
+            fine.append(int(row_on.numpy().sum()))
+        return orig(*a, row_on=row_on, **kw)
+
+    monkeypatch.setattr(col, "launch", launch)
+    two = plan_joint_motion(qs, qg, "left_arm", table, cfg, collision=col)
+    one = plan_joint_motion(qs, qg, "left_arm", table, replace(cfg, coarse_stride=0), collision=col)
+    assert len(fine) == 2 * 3  # chunks 2 of round 0, the two rounds: coarse and fine pass each
+    coarse_rows = keep.size * 16 * 9  # points 0, 4, .., 28 and 31
+    assert fine[0::2] == [coarse_rows] * 3
+    assert 0 < min(fine[1::2]) < keep.size * 16 * 32 - coarse_rows  # some died at a coarse point, some went on
+    assert two.success.all()
+    for name in ("waypoints", "cost", "min_distance", "traj"):
+        np.testing.assert_array_equal(getattr(two, name), getattr(one, name))
 
 
 def test_arm_start_in_collision_fails_with_that_reason(g1_floating, col):
