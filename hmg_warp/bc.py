@@ -151,19 +151,19 @@ class FlowPolicy(nn.Module):
 @dataclass
 class PolicyCfg:
     data: str = "data/generated"  # a LeRobot dataset folder written by hmg_warp.generate
-    out: str = "runs/policy"
+    out: str = "runs/policy"  # checkpoints (policy.pt) and tensorboard logs
     arch: str = "flow"  # flow | mlp
     horizon: int = 16  # action chunk length
-    width: int = 512
-    depth: int = 3
-    steps: int = 2000
-    batch_size: int = 1024
+    width: int = 512  # hidden units per layer
+    depth: int = 3  # hidden layers (residual blocks)
+    steps: int = 2000  # optimiser steps
+    batch_size: int = 1024  # frames per step
     lr: float = 3e-4
     weight_decay: float = 1e-4
     seed: int = 0
-    device: str | None = None
-    save_every: int = 500
-    log_every: int = 50
+    device: str | None = None  # torch device; default: cuda if present, else cpu
+    save_every: int = 500  # steps between checkpoints
+    log_every: int = 50  # steps between log lines
 
 
 def make_policy(arch: str, obs_dim: int, horizon: int, width: int, depth: int) -> nn.Module:

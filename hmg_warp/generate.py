@@ -71,34 +71,36 @@ _REASON = {n: i + 1 for i, n in enumerate(FAILURES)}
 class GenerateCfg:
     task: str = "push_button"  # a task of hmg_warp.tasks.names(), or "all"
     demo: str | None = None  # source demo file or shipped name (default: the shipped one of task + embodiment)
-    num_envs: int = 8
+    num_envs: int = 8  # parallel environments (thousands on a GPU)
     # Episodes each env runs per batch, one after another: an env whose episode ends (a success,
     # or its first failed plan or check) resets to a fresh layout and starts the next while the
     # others go on, so a batch waits for its slowest episode once, not once per round.
     episodes_per_env: int = 2
     num_demos: int = 8  # successful demos to write per task
     out: str = "data/generated"  # output folder (one sub-folder per task with --task all)
-    format: Literal["lerobot", "hdf5"] = "lerobot"
-    device: str | None = None
-    seed: int = 0
+    format: Literal["lerobot", "hdf5"] = "lerobot"  # LeRobot v3 or robomimic HDF5
+    device: str | None = None  # a Warp device ("cuda:0", "cpu"); default: Warp's (the GPU where there is one)
+    seed: int = 0  # the episodes' layouts, noise and planner draws; one seed, one dataset
     embodiment: Literal["floating", "legged"] = "floating"  # legged: the legs walk by the RL leg policy
     leg_policy: str | None = None  # legged: an exported leg policy (default: the shipped one)
+    # dexmimicgen_plus: the baseline, straight-line moves without planning or collision-aware IK
     method: Literal["hmg", "dexmimicgen_plus"] = "hmg"
     # rad, sigma of the noise on executed upper-body targets (stored noise-free); 0 = off. Default:
     # the task's, 0.01 (0.005 on box_lift_floor: at 0.01 the jitter shook the 1.5 kg crate down
     # the palms' grip below the target height, CPU 2 envs x 2 batches: 1/4, 0.005: 4/4, 0: 4/4).
     motion_noise: float | None = None
     init_noise: bool = True  # sample the robot's start pose around the nominal one (off: the nominal pose)
-    max_attempts: int | None = None  # stop after this many attempts (default: 20 x num-demos, at least one batch;
-    # a batch is num-envs x episodes-per-env attempts)
+    # Stop after this many attempts (default: 20 x num-demos, at least one batch; a batch is
+    # num-envs x episodes-per-env attempts).
+    max_attempts: int | None = None
     resume: bool = False  # continue the dataset in --out up to --num-demos
     # Successful episodes are written as their envs finish, gathered into one file every this
     # many seconds (and when --num-demos is reached or a batch ends); 0 = one write per control
     # step in which some finished. A kill loses at most the episodes of the last flush_s.
     flush_s: float = 10.0
     shard: str | None = None  # "I/N": run batches I, I+N, ... (merge shards with python -m hmg_warp.datasets merge)
-    progress: bool = True
-    base_samples: int = 64
+    progress: bool = True  # a tqdm bar (successes, DGSR, demos/h)
+    base_samples: int = 64  # candidate base paths per env (BasePlanCfg.num_samples)
     # Base paths are checked every base_step_m or closer along the batch's longest straight move
     # (BasePlanCfg.max_step_m). drill_lift_obstacle (a 2 m move around a shelf, 48 waypoints),
     # CPU, 2 envs x rng 0, 1, with the segment test that sums both ends' clearances: 4/4 at
@@ -110,9 +112,9 @@ class GenerateCfg:
     # with 64 samples, 0/2 with 256 from the start, 1/2 with 64 and this retry (sampling luck:
     # two envs are a sign, not a rate).
     base_retry_samples: int = 256
-    arm_samples: int = 64
+    arm_samples: int = 64  # candidate arm motions per env (PlanCfg.num_samples)
     ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
-    settle_s: float = 0.5
+    settle_s: float = 0.5  # standing still after a walk, and before the final check
     # An env due for a base or arm plan stands up to this long for others to share the planner
     # call (0: each plans the step it arrives).
     plan_wait_s: float = 0.2
@@ -121,7 +123,7 @@ class GenerateCfg:
     # alone and 2/2 with the waist; the waist holds the whole torso and saturates its motors when
     # it leans without need, so it is not on everywhere).
     track_groups: tuple[str, ...] | None = None
-    max_walk_s: float = 15.0
+    max_walk_s: float = 15.0  # a walk not at its base goal after this long fails (base_not_reached)
     # Ray (hmg_warp.distributed): shards over a cluster's GPUs, merged into --out at the end.
     ray: bool = False  # run --num-shards shards as Ray tasks (pip install hmg_warp[ray])
     ray_address: str | None = None  # an existing cluster ("auto", "ray://host:10001"); default: start a local one

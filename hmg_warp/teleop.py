@@ -626,10 +626,10 @@ def record(task: str, embodiment: str = "floating", seed: int = 0) -> Demo:
 
 @dataclass
 class Args:
-    task: str = "push_button"
-    embodiment: str = "floating"
-    seed: int = 0
-    out: str = "demos"
+    task: str = "push_button"  # a task of hmg_warp.tasks.names()
+    embodiment: str = "floating"  # floating | legged
+    seed: int = 0  # the scene's layout
+    out: str = "demos"  # folder for <task>_<embodiment>.hdf5
 
 
 def main(argv=None):

@@ -139,14 +139,14 @@ class _Runner:
 class Train:
     """Train the leg policy with PPO."""
 
-    num_envs: int = 4096
+    num_envs: int = 4096  # parallel G1 worlds (per rank under torchrun)
     max_iterations: int = 1500  # total, counted from iteration 0 (a resumed run does the rest)
     max_minutes: float | None = None  # stop (with a checkpoint) after this much wall time
     device: str | None = None  # default: cuda:0 if present, else cpu
     resume: str | None = None  # checkpoint (model_<it>.pt) to continue from
     log_dir: str | None = None  # default: logs/locomotion/<date_time>, or the resumed run's folder
     seed: int = 0
-    save_interval: int = 50
+    save_interval: int = 50  # iterations between checkpoints
     chunk: int = 25  # iterations per rsl-rl learn() call (the time budget is checked between)
     export: bool = True  # export TorchScript + JSON spec to <log-dir>/exported at the end
 
