@@ -155,7 +155,7 @@ class PolicyCfg:
     arch: str = "flow"  # flow | mlp
     horizon: int = 16  # action chunk length
     width: int = 512  # hidden units per layer
-    depth: int = 3  # hidden layers (residual blocks)
+    depth: int = 3  # residual blocks (two layers each)
     steps: int = 2000  # optimiser steps
     batch_size: int = 1024  # frames per step
     lr: float = 3e-4
