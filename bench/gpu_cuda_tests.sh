@@ -16,6 +16,7 @@ if [ -n "${W// /}" ]; then python -m pip install -q --no-index --no-deps --targe
 HMG_CACHE_DIR=${HMG_SPHERES_CACHE:-/tmp/hmg-cache} timeout "${TEST_S:-200}" python -m pytest -q -x -p no:cacheprovider \
   tests/test_collision.py::test_cuda_matches_cpu tests/test_kinematics.py::test_cuda_matches_cpu \
   tests/test_planning.py::test_cuda_plans_match_cpu tests/test_ik.py::test_cuda_graph_solve_matches_uncaptured \
-  tests/test_ik.py::test_cuda_graph_tracking_matches_uncaptured "tests/test_ik.py::test_variable_jacobian_matches_finite_differences" 2>&1 \
+  tests/test_ik.py::test_cuda_graph_tracking_matches_uncaptured "tests/test_ik.py::test_variable_jacobian_matches_finite_differences" \
+  tests/test_ik.py::test_cuda_solves_and_tracking_match_cpu 2>&1 \
   | tail -15 | tee "$OUT/cuda_tests.log"
 STEPS=${STEPS:-"collision planning"} bash bench/gpu_next.sh

@@ -497,6 +497,41 @@ def test_repeated_solves_reuse_the_workspace_without_carrying_state(g1_floating,
 
 
 @requires_cuda
+def test_cuda_solves_and_tracking_match_cpu(g1_floating):
+    """The same problems on CUDA (graphs on) and on the CPU: staged solves and the generator's
+    collision-free ones (arms and waist, no world: the DexMimicGen+ baseline's), then a few
+    tracking calls. Float rounding may send a seed elsewhere, so success and errors agree per
+    problem set, not bit for bit."""
+    import torch
+
+    robot = g1_floating
+    q0, staged = _problems(robot, WholeBodyIK(robot, device=CPU), 64, 7)
+    # Upper bodies in the middle of their ranges on the standing base: reachable by arms and waist.
+    rng = np.random.default_rng(7)
+    lo, hi = robot.joint_limits()
+    up = np.concatenate([robot.group_qpos[g] for g in ("left_arm", "right_arm", "waist")])
+    q = np.tile(robot.stand_qpos(), (64, 1))
+    q[:, up] = lo[up] + (hi[up] - lo[up]) * rng.uniform(0.3, 0.7, (64, up.size))
+    upper = hand_targets(robot, q)
+    cuda, cpu = WholeBodyIK(robot, IKCfg(), device="cuda:0"), WholeBodyIK(robot, IKCfg(), device=CPU)
+    for free, targets in ((None, staged), (("arms", "waist"), upper)):
+        a, b = cuda.solve(q0, targets, free=free), cpu.solve(q0, targets, free=free)
+        assert abs(int(a.success.sum()) - int(b.success.sum())) <= 3, free
+        both = a.success & b.success
+        assert both.mean() > 0.6, free
+        assert a.pos_err[both].max() <= IKCfg().pos_tol_m and b.pos_err[both].max() <= IKCfg().pos_tol_m
+    qa = torch.as_tensor(a.q, dtype=torch.float32, device="cuda:0")
+    qb = torch.as_tensor(a.q, dtype=torch.float32)
+    for k in range(3):
+        t = {s: v.copy() for s, v in upper.items()}
+        t["right_hand"][:, 2] += 0.01 * (k + 1)
+        qa, pa, _ = cuda.track(qa, t)
+        qb, pb, _ = cpu.track(qb, t)
+        np.testing.assert_allclose(qa.cpu().numpy(), qb.numpy(), atol=2e-3)
+        np.testing.assert_allclose(pa.cpu().numpy(), pb.numpy(), atol=1e-3)
+
+
+@requires_cuda
 def test_cuda_graph_solve_matches_uncaptured(g1_floating):
     q0, targets = _problems(g1_floating, WholeBodyIK(g1_floating, device=CPU), 64, 5)
     graphed = WholeBodyIK(g1_floating, IKCfg(graph=True), device="cuda:0")
