@@ -251,7 +251,6 @@ class _Sampler:
         if stride < 0:
             raise ValueError(f"coarse_stride={stride}: must be >= 0 (0 or 1: one pass)")
         self.two_pass = self.sampling and 1 < stride < self.T - 1
-        self.alive = wp.empty(0, dtype=int, device=d)
         if self.two_pass:
             t = np.arange(self.T)
             marks = ((t % stride == 0) | (t == self.T - 1)).astype(np.int32)
@@ -311,7 +310,7 @@ class _Sampler:
                     self.col.launch(qpos, self.world, lay.env_rows, lay.buf, row_on=self.fine_on, **query)
                 else:
                     self.col.launch(qpos, self.world, lay.env_rows, lay.buf, **query)
-                alive = self.alive if two else self._no_alive
+                alive, coarse = (self.alive, self.coarse_on) if two else (self._no_alive, self._no_alive)
                 fresh = True
                 wp.launch(_k.segment_clear, dim=lay.rows, device=d,
                           inputs=[lay.buf.centers, self.col.radii, lay.buf.sphere_min, lay.env_rows,
@@ -322,7 +321,7 @@ class _Sampler:
                 wp.launch(_k.score_paths, dim=(self.B, K), device=d,
                           inputs=[lay.buf.min_all, lay.buf.cost, self.violation, length_rows(), lq, lw,
                                   lay.seg_ok, lay.coeffs, self.T, float(cfg.margin_m), float(cfg.smooth_weight),
-                                  float(cfg.collision_weight), alive, self.coarse_on if two else self._no_alive],
+                                  float(cfg.collision_weight), alive, coarse],
                           outputs=[lay.traj_min, lay.traj_score, lay.traj_ok])
                 wp.launch(_k.select_best, dim=self.B, device=d,
                           inputs=[lay.traj_min, lay.traj_score, lay.traj_ok, lay.coeffs],
