@@ -1,9 +1,9 @@
-# On the device, from the project root, after the three parts of bench/gpu_min_bundle.sh lie in
-# /tmp/mp: checks and unpacks them (once per machine) and sets the environment of the benches.
+# On the device, from the project root, after every part of bench/gpu_min_bundle.sh lies in
+# /tmp/mp (the last call brings sum): checks and unpacks them (once per machine) and sets the environment of the benches.
 #   . bench/gpu_min_env.sh && STEPS="ik collision planning" bash bench/gpu_next.sh
 if [ ! -d /tmp/mp/site ]; then
   [ "$(cat /tmp/mp/all.part0* | sha256sum | cut -d' ' -f1)" = "$(cat /tmp/mp/sum)" ] \
-    || { echo "gpu_min_env: the parts in /tmp/mp do not match .gpu/m3/sum: make the three calls again" >&2; return 1; }
+    || { echo "gpu_min_env: the parts in /tmp/mp do not match sum: make every call again" >&2; return 1; }
   (cd /tmp/mp && cat all.part0* | xz -dc -T0 | tar -x)
   rm -rf /tmp/hmg-cache && cp -r /tmp/mp/hmg-cache /tmp/hmg-cache
 fi

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Everything that waits for the GPU, ordered by value, for one warm machine (after the
-# gpu-bundle install). Each step has its own timeout and writes under $OUT as it finishes, so
-# a call stopped early still brings back what ran.
+# gpu-bundle install, or in fewer calls bench/gpu_min_bundle.sh's: . bench/gpu_min_env.sh).
+# Each step has its own timeout and writes under $OUT as it finishes, so a call stopped early
+# still brings back what ran.
 #   STEPS="ik loco" MINUTES=5 bash bench/gpu_next.sh
 #   RESUME=/tmp/loco/model_<it>.pt STEPS=loco MINUTES=8 bash bench/gpu_next.sh   # same machine
 # loco resumes the committed checkpoint (train/checkpoints/) unless RESUME is set ('' = fresh).
