@@ -7,6 +7,7 @@ collision problems, and one generator task. Used for this project's CPU figures.
     python bench/cpu_ab.py base_set [--batch 64] [--samples 64] [--set coarse_stride=0]  # 2 rooms
     python bench/cpu_ab.py ik [--batch 128] [--save q.npy]       # compare --save files across checkouts
     python bench/cpu_ab.py generate [--task drill_lift_obstacle]  # 2 envs x 2 batches, floating
+    python bench/cpu_ab.py track_host [--batch 4]  # host work per ik.track call on the CUDA graph path
 """
 
 from __future__ import annotations
@@ -168,6 +169,32 @@ def ik(a, dev):
         np.save(a.save, r.q)
 
 
+def track_host(a, dev):
+    """Host time per ``ik.track`` call with the launches left out, as a CUDA graph replay leaves
+    it: the generator's kind of call (torch q and targets, a bool mask and a rot weight per hand)."""
+    import torch
+
+    from hmg_warp.ik import WholeBodyIK
+    from hmg_warp.robot import G1
+
+    robot, B = G1("floating"), a.batch
+    ik = WholeBodyIK(robot, device=dev)
+    q = torch.as_tensor(np.tile(robot.stand_qpos(), (B, 1)), dtype=torch.float32)
+    pose = torch.tensor([0.3, 0.0, 0.9, 1.0, 0.0, 0.0, 0.0]).repeat(B, 1)
+    tg = {h: {"pose": pose.clone(), "rot_weight": 0.5, "mask": torch.ones(B, dtype=torch.bool)}
+          for h in ("left_hand", "right_hand")}
+    for _ in range(5):
+        ik.track(q, tg)
+    ik._replay = lambda ws, key, run: None  # the graph's replay, launched asynchronously on CUDA
+    n, best = 2000, float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        for _ in range(n):
+            ik.track(q, tg)
+        best = min(best, (time.perf_counter() - t) / n)
+    print(f"ik.track host work per call, {B} envs x 2 hands, launches left out: {best * 1e3:.3f} ms (min of 3 x {n})")
+
+
 def generate(a, dev):
     from hmg_warp.generate import GenerateCfg, Generator
 
@@ -183,7 +210,7 @@ def generate(a, dev):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=("arm", "arm_set", "base_set", "ik", "generate"))
+    ap.add_argument("what", choices=("arm", "arm_set", "base_set", "ik", "generate", "track_host"))
     ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
                     help="arm_set / base_set: PlanCfg / BasePlanCfg fields (coarse_stride=0)")
     ap.add_argument("--batch", type=int, default=None)
@@ -195,9 +222,10 @@ def main():
     ap.add_argument("--save", default=None)
     ap.add_argument("--device", default="cpu")
     a = ap.parse_args()
-    a.batch = a.batch or {"arm": 64, "arm_set": 256, "base_set": 64, "ik": 128}.get(a.what, 0)
+    a.batch = a.batch or {"arm": 64, "arm_set": 256, "base_set": 64, "ik": 128, "track_host": 4}.get(a.what, 0)
     wp.config.log_level = wp.LOG_WARNING
-    {"arm": arm, "arm_set": arm_set, "base_set": base_set, "ik": ik, "generate": generate}[a.what](
+    {"arm": arm, "arm_set": arm_set, "base_set": base_set, "ik": ik, "generate": generate,
+     "track_host": track_host}[a.what](
         a, wp.get_device(a.device))
 
 

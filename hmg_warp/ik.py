@@ -199,10 +199,17 @@ class WholeBodyIK:
         self.table_dz = float(zs[1] - zs[0])
 
     def stage_mask(self, groups) -> np.ndarray:
-        unknown = set(groups) - {"arms", "waist", "locomotion"}
-        if unknown:
-            raise ValueError(f"free: unknown joint groups {sorted(unknown)}; use 'arms', 'waist', 'locomotion'")
-        return np.isin(self.var_group, list(groups)).astype(np.int32)
+        """(nx,) int32: 1 on the variables of the joint groups ``groups`` (cached per groups)."""
+        key = tuple(groups)
+        masks = self.__dict__.setdefault("_stage_masks", {})
+        m = masks.get(key)
+        if m is None:
+            unknown = set(key) - {"arms", "waist", "locomotion"}
+            if unknown:
+                raise ValueError(f"free: unknown joint groups {sorted(unknown)}; use 'arms', 'waist', 'locomotion'")
+            m = masks[key] = np.isin(self.var_group, list(key)).astype(np.int32)
+            m.flags.writeable = False
+        return m
 
     def variables_of(self, q) -> np.ndarray:
         """(B, nx) IK variables of configurations q (B, nq) (host; for tests and tools)."""
@@ -347,32 +354,43 @@ class WholeBodyIK:
             out.append((sid, name, pose, mask, pw, rw))
         return out
 
-    def _targets_torch(self, specs, B):
-        """Torch targets stay on their device (the tracking fast path, every control step):
-        quaternions are normalised there, without the host-side checks of :meth:`_targets`."""
+    def _write_targets_torch(self, ws: dict, specs, B: int) -> np.ndarray:
+        """Torch targets written straight into the workspace's target buffers on the IK's device
+        (the tracking fast path, every control step): quaternions are normalised there, without
+        the host-side checks of :meth:`_targets`. Returns the site ids."""
         import torch
 
-        sites, pos, quat, wpos, wrot = [], [], [], [], []
-        for sid, name, pose, mask, pw, rw in specs:
+        v = self._torch_views(ws)
+        dev = v["tp"].device
+        sites = np.empty(len(specs), np.int32)
+        for i, (sid, name, pose, mask, pw, rw) in enumerate(specs):
             if tuple(pose.shape) != (B, 7):
                 raise ValueError(f"targets[{name!r}]: expected shape ({B}, 7) = pos + quat wxyz, got "
                                  f"{tuple(pose.shape)}")
-            pose = pose.float()
-            on = torch.ones(B, device=pose.device) if mask is None else (torch.as_tensor(
-                mask, dtype=torch.float32, device=pose.device).reshape(-1) > 0).float()
+            pose = pose.to(device=dev, dtype=torch.float32)
+            sites[i] = sid
+            v["tp"][:, i] = pose[:, :3]
+            v["tq"][:, i] = pose[:, 3:] / pose[:, 3:].norm(dim=1, keepdim=True).clamp(min=1e-12)
+            on = None if mask is None else (torch.as_tensor(mask, dtype=torch.float32, device=dev).reshape(-1) > 0).float()
+            for dst, w in ((v["wpw"], pw), (v["wrw"], rw)):
+                if not isinstance(w, (int, float)):  # a per-row weight (a host tensor would sync here)
+                    w = torch.as_tensor(w, dtype=torch.float32, device=dev).expand(B)
+                    dst[:, i] = w if on is None else on * w
+                elif on is None:
+                    dst[:, i] = float(w)
+                else:
+                    dst[:, i] = on * float(w)
+        return sites
 
-            def weight(w):  # a plain number scales on the device (a host tensor would sync it)
-                if isinstance(w, (int, float)):
-                    return on * float(w)
-                return on * torch.as_tensor(w, dtype=torch.float32, device=pose.device).expand(B)
-
-            sites.append(sid)
-            pos.append(pose[:, :3])
-            quat.append(pose[:, 3:] / pose[:, 3:].norm(dim=1, keepdim=True).clamp(min=1e-12))
-            wpos.append(weight(pw))
-            wrot.append(weight(rw))
-        st = lambda a: torch.stack(a, 1).contiguous()  # noqa: E731
-        return np.array(sites, np.int32), st(pos), st(quat), st(wpos), st(wrot)
+    @staticmethod
+    def _torch_views(ws: dict) -> dict:
+        """Torch views of a workspace's target and result buffers (made once per workspace)."""
+        v = ws.get("torch_views")
+        if v is None:
+            st = ws["st"]
+            v = ws["torch_views"] = {**{k: wp.to_torch(ws[k]) for k in ("tp", "tq", "wpw", "wrw")},
+                                     **{k: wp.to_torch(st[k]) for k in ("qpos", "perr", "rerr")}}
+        return v
 
     def _targets(self, targets, B, specs=None):
         sites, pos, quat, wpos, wrot = [], [], [], [], []
@@ -459,22 +477,20 @@ class WholeBodyIK:
         inc = as_warp_2d(q, "q", self.model.nq, device=self.device)
         B = inc.array.shape[0]
         specs = self._target_specs(targets)
-        on_device = all(_is_torch(sp[2]) for sp in specs)
-        sites, tpos, tquat, wpos, wrot = (self._targets_torch(specs, B) if on_device
-                                          else self._targets(targets, B, specs))
         mask = self.stage_mask(free)
         d = self.device
         # The solve's workspace of this shape (one seed): buffers live across calls (the
         # generator calls this every control step).
-        ws = self._workspace(B, 1, len(sites), None)
+        ws = self._workspace(B, 1, len(specs), None)
         st, tp, tq, wpw, wrw = ws["st"], ws["tp"], ws["tq"], ws["wpw"], ws["wrw"]
+        if all(_is_torch(sp[2]) for sp in specs):  # device to device, no host round trip
+            sites = self._write_targets_torch(ws, specs, B)
+        else:
+            sites, tpos, tquat, wpos, wrot = self._targets(targets, B, specs)
+            for dst, src in ((tp, tpos), (tq, tquat), (wpw, wpos), (wrw, wrot)):
+                dst.assign(src)
         key, (free_w, free_idx) = self._free(ws, mask)
         self._set_sites(ws, sites)
-        for dst, src in ((tp, tpos), (tq, tquat), (wpw, wpos), (wrw, wrot)):
-            if on_device:  # device to device, no host round trip
-                wp.copy(dst, wp.from_torch(src.to(wp.device_to_torch(d)).contiguous(), dtype=dst.dtype))
-            else:
-                dst.assign(src)
         q0w = ws["q0w"]
         wp.copy(q0w, inc.array)
         # Each row's damping carries over from its previous call: a few iterations from a fresh
@@ -503,6 +519,9 @@ class WholeBodyIK:
 
         self._replay(ws, ("track", key, tuple(int(v) for v in sites), int(iterations)), run)
         # Copies: the buffers are reused by the next call (which may get this result as its q).
+        if inc.kind == "torch":
+            v = self._torch_views(ws)
+            return v["qpos"].clone(), v["perr"].clone(), v["rerr"].clone()
         return inc.out(wp.clone(st["qpos"])), inc.out(wp.clone(st["perr"])), inc.out(wp.clone(st["rerr"]))
 
     @staticmethod

@@ -252,6 +252,21 @@ def test_tracking_reuses_buffers_without_aliasing_results(g1_floating, ik_floati
     ik_floating.reset_tracking()
     c, _, _ = ik_floating.track(q, {k: torch.as_tensor(v, dtype=torch.float32) for k, v in t1.items()})
     torch.testing.assert_close(c, a_copy, atol=1e-5, rtol=0)
+    # Masks and weights in dict specs (the generator's: a bool mask per site, a per-row weight)
+    # write the same targets on the device path as on the host path.
+    mask, pw = np.arange(8) % 2 == 0, np.linspace(0.5, 1.5, 8)
+    host = {"left_hand": {"pose": t1["left_hand"], "mask": mask, "rot_weight": 0.0},
+            "right_hand": {"pose": t1["right_hand"], "pos_weight": pw, "rot_weight": 0.3}}
+    dev = {"left_hand": {"pose": torch.as_tensor(t1["left_hand"], dtype=torch.float32),
+                         "mask": torch.as_tensor(mask), "rot_weight": 0.0},
+           "right_hand": {"pose": torch.as_tensor(t1["right_hand"], dtype=torch.float32),
+                          "pos_weight": torch.as_tensor(pw, dtype=torch.float32), "rot_weight": 0.3}}
+    ik_floating.reset_tracking()
+    h, hpe, _ = ik_floating.track(q, host)
+    ik_floating.reset_tracking()
+    d, dpe, _ = ik_floating.track(q, dev)
+    torch.testing.assert_close(d, h, atol=1e-5, rtol=0)
+    torch.testing.assert_close(dpe, hpe, atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match="right_hand.*shape"):
         ik_floating.track(q, {"right_hand": torch.zeros(3, 7)})
 
