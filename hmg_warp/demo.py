@@ -107,7 +107,8 @@ def run(cfg: DemoCfg) -> dict:
             _line("distance travelled (mean)", f"{np.linalg.norm(pose[:, :2], axis=1).mean():.2f} m")
             report[emb] = dict(rate=rate, finite=int(finite.sum()), fk_err=fk_err,
                                track_pos_m=float(dpos), track_yaw_rad=float(dyaw))
-    print("\nnext: the generator (python -m hmg_warp.generate) once its issue lands")
+    print("\nnext: generate demonstrations, e.g. python -m hmg_warp.generate --task push_button --num-envs 8 "
+          "--num-demos 8 --out data/push_button (see the README)")
     return report
 
 
