@@ -210,7 +210,9 @@ def generate(a, dev):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=("arm", "arm_set", "base_set", "ik", "generate", "track_host"))
+    what = {"arm": arm, "arm_set": arm_set, "base_set": base_set, "ik": ik, "generate": generate,
+            "track_host": track_host}
+    ap.add_argument("what", choices=list(what))
     ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
                     help="arm_set / base_set: PlanCfg / BasePlanCfg fields (coarse_stride=0)")
     ap.add_argument("--batch", type=int, default=None)
@@ -224,9 +226,7 @@ def main():
     a = ap.parse_args()
     a.batch = a.batch or {"arm": 64, "arm_set": 256, "base_set": 64, "ik": 128, "track_host": 4}.get(a.what, 0)
     wp.config.log_level = wp.LOG_WARNING
-    {"arm": arm, "arm_set": arm_set, "base_set": base_set, "ik": ik, "generate": generate,
-     "track_host": track_host}[a.what](
-        a, wp.get_device(a.device))
+    what[a.what](a, wp.get_device(a.device))
 
 
 if __name__ == "__main__":

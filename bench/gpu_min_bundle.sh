@@ -16,8 +16,12 @@ SPHERES=${HMG_CACHE_DIR:-$HOME/.cache/hmg_warp}/spheres
 work=$(mktemp -d); trap 'rm -rf "$work"' EXIT
 mkdir -p "$work/whl" "$work/pack/site" "$work/pack/hmg-cache"
 cp .gpu/[0-9]*/*.whl .gpu/pyt/*.whl "$work/whl/"
-ls .gpu/[0-9]*/warp_lang-*.whl.part* >/dev/null 2>&1 && cat .gpu/[0-9]*/warp_lang-*.whl.part* \
-  > "$work/whl/$(basename "$(ls .gpu/[0-9]*/warp_lang-*.whl.part000)" .part000)"
+for first in .gpu/[0-9]*/*.whl.part000; do  # the wheels gpu-bundle split over its folders
+  [ -e "$first" ] || continue
+  name=$(basename "$first" .part000)
+  printf '%s\n' .gpu/[0-9]*/"$name".part* | sed 's/.*\.part\([0-9]*\)$/\1 &/' | sort -n | cut -d' ' -f2 \
+    | while read -r part; do cat "$part"; done > "$work/whl/$name"
+done
 for w in "$work"/whl/*.whl; do
   case $(basename "$w") in mujoco_studio-*) continue ;; esac
   unzip -q -o "$w" -d "$work/pack/site"

@@ -2,9 +2,9 @@
 # /tmp/mp (the last call brings sum): checks and unpacks them (once per machine) and sets the environment of the benches.
 #   . bench/gpu_min_env.sh && STEPS="ik collision planning" bash bench/gpu_next.sh
 if [ ! -d /tmp/mp/site ]; then
-  [ "$(cat /tmp/mp/all.part0* | sha256sum | cut -d' ' -f1)" = "$(cat /tmp/mp/sum)" ] \
+  [ "$(cat /tmp/mp/all.part* | sha256sum | cut -d' ' -f1)" = "$(cat /tmp/mp/sum)" ] \
     || { echo "gpu_min_env: the parts in /tmp/mp do not match sum: make every call again" >&2; return 1; }
-  (cd /tmp/mp && cat all.part0* | xz -dc -T0 | tar -x)
+  (cd /tmp/mp && cat all.part* | xz -dc -T0 | tar -x)
   rm -rf /tmp/hmg-cache && cp -r /tmp/mp/hmg-cache /tmp/hmg-cache
 fi
 export PYTHONPATH=/tmp/mp/site:$PWD HMG_G1_DIR=/tmp/mp/g1 HMG_SPHERES_CACHE=/tmp/hmg-cache \

@@ -373,13 +373,9 @@ class WholeBodyIK:
             v["tq"][:, i] = pose[:, 3:] / pose[:, 3:].norm(dim=1, keepdim=True).clamp(min=1e-12)
             on = None if mask is None else (torch.as_tensor(mask, dtype=torch.float32, device=dev).reshape(-1) > 0).float()
             for dst, w in ((v["wpw"], pw), (v["wrw"], rw)):
-                if not isinstance(w, (int, float)):  # a per-row weight (a host tensor would sync here)
+                if not isinstance(w, (int, float)):  # a plain number stays one (a host tensor would sync)
                     w = torch.as_tensor(w, dtype=torch.float32, device=dev).expand(B)
-                    dst[:, i] = w if on is None else on * w
-                elif on is None:
-                    dst[:, i] = float(w)
-                else:
-                    dst[:, i] = on * float(w)
+                dst[:, i] = w if on is None else on * w
         return sites
 
     @staticmethod
