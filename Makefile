@@ -14,6 +14,8 @@ STAMP  := $(VENV)/.hmg-installed
 
 DEMO_ARGS ?=
 TEST_ARGS ?=
+# pytest-xdist workers (Warp's CPU kernels run on one core each; 0 = one process)
+TEST_JOBS ?= 2
 
 .PHONY: demo test install assets clean-venv bench
 
@@ -35,7 +37,7 @@ demo: assets
 	$(PY) -m hmg_warp.demo $(DEMO_ARGS)
 
 test: assets
-	$(PY) -m pytest -q $(TEST_ARGS)
+	$(PY) -m pytest -q -n $(TEST_JOBS) $(TEST_ARGS)
 
 bench: assets
 	$(PY) bench/fk.py && $(PY) bench/sim_step.py

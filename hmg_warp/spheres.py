@@ -10,6 +10,7 @@ coverage stops improving.
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -343,7 +344,7 @@ def fit_cached(mesh: trimesh.Trimesh, max_spheres: int, inflate: float = 0.01, n
         return SphereSet(z["centers"], z["radii"], met)
     s = fit_spheres(mesh, max_spheres, inflate=inflate, n_samples=n_samples, seed=seed, device=device)
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # one per process: parallel fits of one mesh
     mt = s.metrics
     np.savez(tmp, centers=s.centers, radii=s.radii, repair=np.array(mt.repair),
              metrics=np.array([mt.coverage, mt.protrusion_max_m, mt.protrusion_p95_m, mt.count, mt.time_s]))
