@@ -81,16 +81,19 @@ def test_robomimic_import(tmp_path):
 SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[1] / "demos"
 
 
-def test_shipped_source_demos_replay_to_success():
-    """Every shipped demo loads, starts unsolved and succeeds when replayed open-loop."""
+def test_demos_are_shipped():
+    assert sorted(SHIPPED.glob("*.hdf5")), "no shipped demos"
+
+
+@pytest.mark.parametrize("f", sorted(SHIPPED.glob("*.hdf5")), ids=lambda f: f.stem)
+def test_shipped_source_demos_replay_to_success(f):
+    """Every shipped demo loads, starts unsolved and succeeds when replayed open-loop (one test
+    per file, so that test workers share them)."""
     from hmg_warp.teleop import replay
 
-    files = sorted(SHIPPED.glob("*.hdf5"))
-    assert files, "no shipped demos"
-    for f in files:
-        for d in load(f):
-            assert d.skills, f"{f.name}: no skill segmentation"
-            assert replay(d), f"{f.name}: replay does not succeed"
+    for d in load(f):
+        assert d.skills, f"{f.name}: no skill segmentation"
+        assert replay(d), f"{f.name}: replay does not succeed"
 
 
 def test_shipped_names_resolve():
