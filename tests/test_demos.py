@@ -79,13 +79,14 @@ def test_robomimic_import(tmp_path):
 
 
 SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[1] / "demos"
+SHIPPED_FILES = sorted(SHIPPED.glob("*.hdf5"))
 
 
 def test_demos_are_shipped():
-    assert sorted(SHIPPED.glob("*.hdf5")), "no shipped demos"
+    assert SHIPPED_FILES, "no shipped demos"
 
 
-@pytest.mark.parametrize("f", sorted(SHIPPED.glob("*.hdf5")), ids=lambda f: f.stem)
+@pytest.mark.parametrize("f", SHIPPED_FILES, ids=lambda f: f.stem)
 def test_shipped_source_demos_replay_to_success(f):
     """Every shipped demo loads, starts unsolved and succeeds when replayed open-loop (one test
     per file, so that test workers share them)."""
@@ -112,7 +113,7 @@ def test_render_writes_an_mp4(tmp_path):
     os.environ.setdefault("MUJOCO_GL", "egl")
     from hmg_warp.render import render_demo
 
-    f = sorted(SHIPPED.glob("*.hdf5"))[0]
+    f = SHIPPED_FILES[0]
     T = load(f)[0].num_samples
     n = render_demo(f, tmp_path / "x.mp4", width=160, height=96, every=200)
     assert n == -(-T // 200) and (tmp_path / "x.mp4").stat().st_size > 1000
