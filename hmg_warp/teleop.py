@@ -9,8 +9,10 @@ records joint state, end-effector and object poses and the actions; the skill se
 comes from the script's phases. :func:`replay` runs recorded actions open-loop from the
 recorded initial state and returns the task's success (the check every shipped demo passes).
 
-Scripts exist for the floating embodiment of every task (see :data:`SCRIPTS`); the legged
-embodiment (through the leg policy) is still to come.
+Scripts exist for both embodiments of every task (see :data:`SCRIPTS`): the same script drives
+the floating G1 (its base servoed to the command) and the legged one, whose legs walk by the
+shipped RL leg policy (:class:`hmg_warp.locomotion.LocomotionPolicy`); the path follower closes
+the loop on the measured pelvis pose either way, within looser tolerances when legged.
 """
 
 from __future__ import annotations
@@ -38,20 +40,19 @@ _HAND_REST_M = 0.02  # the opening of a hand that is not grasping
 class Recorder:
     """One env of a task on the CPU device, driven by hybrid actions and recorded."""
 
-    def __init__(self, task: str, embodiment: str = "floating", seed: int = 0):
+    def __init__(self, task: str, embodiment: str = "floating", seed: int = 0, leg_policy: str | None = None):
         from hmg_warp.observe import HybridActuator, StateReader
 
-        if embodiment != "floating":
-            raise NotImplementedError("embodiment='legged' needs the shipped leg policy (issue 3)")
         self.env = tasks.make(task, 1, "cpu", embodiment, seed=seed,
                               sim_cfg=SimCfg(nworld=1, device="cpu", substeps=SUBSTEPS, nconmax=128, njmax=512))
         self.env.reset()
         env, m, r = self.env, self.env.mjm, self.env.robot
-        obs = StateReader(env)
-        self.act = HybridActuator(env)  # the generator's and the evaluation's action path
+        self.obs = obs = StateReader(env)
+        self.act = HybridActuator(env, leg_policy)  # the generator's and the evaluation's action path
         self.act.reset()
-        self.base = self.act.base
-        self.upper_qadr, self.upper_dof = obs.upper_qadr, obs.upper_dof
+        self.legged = self.act.legged
+        self.upper_qadr = obs.upper_qadr
+        self.joint_qadr, self.joint_dof = obs.joint_qadr_t.numpy(), obs.joint_dof_t.numpy()  # the demo's joints
         self.sites = [r.site_id(s) for s in ("left_hand", "right_hand")]
         self.init_qpos = env.sim.d.qpos.numpy()[0].astype(np.float64).copy()
         self.init_mocap = (env.sim.d.mocap_pos.numpy()[0].copy(), env.sim.d.mocap_quat.numpy()[0].copy()) \
@@ -59,6 +60,7 @@ class Recorder:
         self.upper = self.init_qpos[self.upper_qadr].copy()
         self.hands = np.full(2, _HAND_REST_M)
         self.command = np.array([0.0, 0.0, 0.0, STAND_HEIGHT_M])
+        self.hold = None  # legged: the follower that keeps the base at its last goal between walks
         self.rows: dict[str, list] = {k: [] for k in ("time", "joint_pos", "joint_vel", "base_pose", "left_hand",
                                                      "right_hand", "upper_body", "base_command", "hands")}
         self.objects = {p.name: [] for p in env.task.placements}
@@ -69,8 +71,8 @@ class Recorder:
         return self.env.sim.d.qpos.numpy()[0]
 
     def base_pose(self) -> np.ndarray:
-        x, y, z, yaw = self.base.base_pose()[0]
-        return np.array([x, y, yaw, z])
+        """x, y, yaw, z of the base (the pelvis on the legged G1)."""
+        return self.obs.base_pose()[0].numpy().astype(np.float64)
 
     def site_pos(self, name: str) -> np.ndarray:
         return self.env.sim.d.site_xpos.numpy()[0, self.env.robot.site_id(name)].astype(np.float64)
@@ -81,13 +83,16 @@ class Recorder:
             self.upper = np.asarray(upper, np.float64)
         if command is not None:
             self.command = np.asarray(command, np.float64)
+        elif self.hold is not None:  # the operator steps back onto the spot the robot drifted from
+            cmd, _ = self.hold.command(self.base_pose()[None].astype(np.float32))
+            self.command = np.r_[np.asarray(cmd, np.float64)[0, :3], self.command[3]]
         if hands is not None:
             self.hands = np.asarray(hands, np.float64)
         env, d = self.env, self.env.sim.d
         d_np = {"qpos": d.qpos.numpy()[0], "qvel": d.qvel.numpy()[0]}
         self.rows["time"].append(self.t / CONTROL_HZ)
-        self.rows["joint_pos"].append(d_np["qpos"][self.upper_qadr].copy())
-        self.rows["joint_vel"].append(d_np["qvel"][self.upper_dof].copy())
+        self.rows["joint_pos"].append(d_np["qpos"][self.joint_qadr].copy())
+        self.rows["joint_vel"].append(d_np["qvel"][self.joint_dof].copy())
         self.rows["base_pose"].append(self.base_pose())
         xpos, xmat = d.site_xpos.numpy()[0], d.site_xmat.numpy()[0]
         quats = mats_to_quat(xmat[self.sites])
@@ -121,9 +126,15 @@ def apply_actions(rec, upper, command, hands):
     rec.act.apply(t(upper), t(hands), t(command))
 
 
-def replay(demo: Demo, seed: int = 0) -> bool:
+def replay(demo: Demo, seed: int = 0, leg_policy: str | None = None) -> bool:
     """Open-loop replay of ``demo``'s actions from its initial state; True if the task succeeds."""
-    rec = Recorder(demo.task, demo.embodiment, seed=seed)
+    return bool(replayed(demo, seed, leg_policy).env.success()[0])
+
+
+def replayed(demo: Demo, seed: int = 0, leg_policy: str | None = None) -> Recorder:
+    """A fresh recorder's env after ``demo``'s actions, replayed open-loop from its initial state
+    (legged: through ``leg_policy``, the one it was recorded with, from a fresh history)."""
+    rec = Recorder(demo.task, demo.embodiment, seed=seed, leg_policy=leg_policy)
     env = rec.env
     env.sim.d.qpos.assign(demo.init_qpos[None].astype(np.float32))
     env.sim.d.qvel.zero_()
@@ -135,7 +146,7 @@ def replay(demo: Demo, seed: int = 0) -> bool:
     for t in range(demo.num_samples):
         apply_actions(rec, demo.upper_body[t], demo.base_command[t], demo.hands[t])
     env.sim.kinematics()
-    return bool(env.success()[0])
+    return rec
 
 
 # -- scripts --------------------------------------------------------------------------------------
@@ -148,14 +159,19 @@ def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0, height: float = ST
     goal = np.r_[goal_xy_yaw, height]
     goal[2] = start[2] + np.arctan2(np.sin(goal[2] - start[2]), np.cos(goal[2] - start[2]))
     path = np.linspace(start, goal, 40)[None].astype(np.float32)
-    f = BasePathFollower(path, FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03), device="cpu")
+    # (the generator's tolerances: the leg policy steps about its goal, the servoed base does not)
+    tol = FollowerCfg() if rec.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
+    f = BasePathFollower(path, tol, device="cpu")
+    rec.hold = None
     for _ in range(int(max_s * CONTROL_HZ)):
         cmd, done = f.command(rec.base_pose()[None].astype(np.float32))
         if done[0]:
             break
         rec.step(command=cmd[0])
+    rec.hold = f if rec.legged else None
+    rec.command = np.array([0.0, 0.0, 0.0, height])
     for _ in range(int(0.5 * CONTROL_HZ)):  # settle
-        rec.step(command=np.array([0, 0, 0, height]))
+        rec.step()
 
 
 def _site_quat(rec: Recorder, site: str) -> np.ndarray:
@@ -602,22 +618,21 @@ def script_box_table_to_shelf(rec: Recorder) -> Demo:
                     concurrency=[("pick_left", "pick_right"), ("place_left", "place_right")])
 
 
-SCRIPTS = {("push_button", "floating"): script_push_button,
-           ("push_shelf_forward", "floating"): script_push_shelf_forward,
-           ("drill_lift", "floating"): script_drill_lift,
-           ("drill_pnp", "floating"): script_drill_pnp,
-           ("drill_lift_obstacle", "floating"): script_drill_lift_obstacle,
-           ("pick_drill_from_holder", "floating"): script_pick_drill_from_holder,
-           ("box_lift", "floating"): script_box_lift,
-           ("box_lift_floor", "floating"): script_box_lift_floor,
-           ("box_table_to_shelf", "floating"): script_box_table_to_shelf}
+SCRIPTS = {(task, emb): script
+           for task, script in (("push_button", script_push_button), ("push_shelf_forward", script_push_shelf_forward),
+                                ("drill_lift", script_drill_lift), ("drill_pnp", script_drill_pnp),
+                                ("drill_lift_obstacle", script_drill_lift_obstacle),
+                                ("pick_drill_from_holder", script_pick_drill_from_holder),
+                                ("box_lift", script_box_lift), ("box_lift_floor", script_box_lift_floor),
+                                ("box_table_to_shelf", script_box_table_to_shelf))
+           for emb in ("floating", "legged")}
 
 
-def record(task: str, embodiment: str = "floating", seed: int = 0) -> Demo:
+def record(task: str, embodiment: str = "floating", seed: int = 0, leg_policy: str | None = None) -> Demo:
     key = (task, embodiment)
     if key not in SCRIPTS:
         raise NotImplementedError(f"no scripted teleoperator for {task}/{embodiment} yet; scripted: {list(SCRIPTS)}")
-    rec = Recorder(task, embodiment, seed)
+    rec = Recorder(task, embodiment, seed, leg_policy)
     demo = SCRIPTS[key](rec)
     rec.env.sim.kinematics()
     demo.meta_success = bool(rec.env.success()[0])
@@ -630,6 +645,7 @@ class Args:
     embodiment: str = "floating"  # floating | legged
     seed: int = 0  # the scene's layout
     out: str = "demos"  # folder for <task>_<embodiment>.hdf5
+    leg_policy: str | None = None  # legged: an exported leg policy (default: the shipped one)
 
 
 def main(argv=None):
@@ -637,14 +653,14 @@ def main(argv=None):
 
     wp.config.log_level = wp.LOG_WARNING
     a = tyro.cli(Args, args=argv)
-    demo = record(a.task, a.embodiment, a.seed)
+    demo = record(a.task, a.embodiment, a.seed, a.leg_policy)
     if not demo.meta_success:
         raise SystemExit(f"{a.task}: the scripted demo did not succeed; not saved")
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{a.task}_{a.embodiment}.hdf5"
     save(path, [demo])
-    print(f"{path}: {demo.num_samples} steps, success on record; replay success: {replay(demo, a.seed)}")
+    print(f"{path}: {demo.num_samples} steps, success on record; replay success: {replay(demo, a.seed, a.leg_policy)}")
 
 
 if __name__ == "__main__":

@@ -117,3 +117,29 @@ def test_render_writes_an_mp4(tmp_path):
     T = load(f)[0].num_samples
     n = render_demo(f, tmp_path / "x.mp4", width=160, height=96, every=200)
     assert n == -(-T // 200) and (tmp_path / "x.mp4").stat().st_size > 1000
+
+
+def test_legged_recorder_holds_its_spot_and_replays():
+    """The scripted teleoperator on the legged G1: the shipped leg policy walks it through the
+    path follower; between walks every step without a base command takes the hold follower's
+    command back to the last goal (at the commanded height); the recorded actions replay
+    open-loop to the same state (the policy is deterministic). How well the policy tracks is
+    issue 3's evaluation, not this test's."""
+    from hmg_warp.teleop import Recorder, _walk_to, replayed
+
+    rec = Recorder("push_button", "legged")
+    start = rec.base_pose()
+    c, s = np.cos(start[2]), np.sin(start[2])
+    goal = np.r_[start[:2] + 0.6 * np.array([c, s]), start[2]]
+    _walk_to(rec, goal, max_s=3.0)
+    assert rec.hold is not None and rec.base_pose()[0] != start[0]
+    for _ in range(25):
+        pose = rec.base_pose()
+        want = np.asarray(rec.hold.command(pose[None].astype(np.float32))[0], np.float64)[0]
+        rec.step()
+        np.testing.assert_allclose(rec.rows["base_command"][-1], np.r_[want[:3], rec.command[3]], atol=1e-6)
+    assert rec.base_pose()[3] > 0.6  # on its feet
+    demo = rec.demo([{"name": "walk", "eef": "right_hand", "frame": "button_panel", "start": 0, "end": rec.t}])
+    assert demo.joint_pos.shape == (rec.t, 29)
+    again = replayed(demo)
+    np.testing.assert_allclose(again.base_pose(), rec.base_pose(), atol=1e-4)
