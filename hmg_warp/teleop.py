@@ -50,7 +50,6 @@ class Recorder:
         self.obs = obs = StateReader(env)
         self.act = HybridActuator(env, leg_policy)  # the generator's and the evaluation's action path
         self.act.reset()
-        self.legged = self.act.legged
         self.upper_qadr = obs.upper_qadr
         self.joint_qadr, self.joint_dof = obs.joint_qadr_t.numpy(), obs.joint_dof_t.numpy()  # the demo's joints
         self.sites = [r.site_id(s) for s in ("left_hand", "right_hand")]
@@ -160,15 +159,14 @@ def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0, height: float = ST
     goal[2] = start[2] + np.arctan2(np.sin(goal[2] - start[2]), np.cos(goal[2] - start[2]))
     path = np.linspace(start, goal, 40)[None].astype(np.float32)
     # (the generator's tolerances: the leg policy steps about its goal, the servoed base does not)
-    tol = FollowerCfg() if rec.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
+    tol = FollowerCfg() if rec.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
     f = BasePathFollower(path, tol, device="cpu")
-    rec.hold = None
     for _ in range(int(max_s * CONTROL_HZ)):
         cmd, done = f.command(rec.base_pose()[None].astype(np.float32))
         if done[0]:
             break
         rec.step(command=cmd[0])
-    rec.hold = f if rec.legged else None
+    rec.hold = f if rec.act.legged else None
     rec.command = np.array([0.0, 0.0, 0.0, height])
     for _ in range(int(0.5 * CONTROL_HZ)):  # settle
         rec.step()
