@@ -19,8 +19,10 @@ batch's next episode on a fresh layout while the others go on):
    best first) are checked and planned to by :func:`~hmg_warp.planning.plan_joint_motion` in
    one batched call, and each env executes the collision-free motion to its first feasible one;
 4. skill adaptation: for every step t of the segment, T_t[e] = s[f] inv(s0[f]) a_t[e] is tracked
-   by the IK fast path (torso + arms, warm-started), hands and base commands replayed as
-   recorded (optionally with motion noise: a + eps executed, a stored);
+   by the IK fast path (torso + arms, warm-started, from the measured base), hands and base
+   commands replayed as recorded (optionally with motion noise: a + eps executed, a stored);
+   legged, the base tracks the source's motion within the skill from where this robot stood at
+   its start (:func:`track_base`), and between a walk and its skill the follower holds the goal;
 5. the task's success predicate decides; a successful episode is written as its env finishes
    (gathered into one file per ``flush_s``; :mod:`hmg_warp.datasets`: LeRobot v3 or robomimic
    HDF5), a failed one is counted by reason, and the env starts the batch's next episode.
@@ -29,9 +31,9 @@ batch's next episode on a fresh layout while the others go on):
 arms free, a straight line to the base goal, linear joint interpolation to the IK solution, no
 planning. a_t[e] are the source's commanded hand poses (the forward kinematics of its upper-body
 joint targets, MimicGen's actions: a squeezing palm was commanded inside the box); joint targets
-go through the gravity-compensating :class:`~hmg_warp.control.UpperBodyController`. This
-version drives the floating
-embodiment (the legged one needs the trained leg policy of issue 3). Nothing loops over
+go through the gravity-compensating :class:`~hmg_warp.control.UpperBodyController`. The default
+embodiment is the floating one: the legged one runs the shipped leg policy, which is still too
+weak to hold its place under a raised arm (issue 3). Nothing loops over
 environments in Python; every env's streams are recorded on the device, and an episode is
 copied to the host once, when it ends successfully.
 """
@@ -193,6 +195,40 @@ def source_demo(task: str, embodiment: str, demo: str | None = None) -> pathlib.
     return ship[name]
 
 
+def _heading_velocity(base_pose: np.ndarray, hz: float, window_s: float = 1.0) -> np.ndarray:
+    """(T, 3) [vx, vy (heading frame), yaw rate] of a base path (T, 4) [x, y, yaw, z], each a
+    centred mean over ``window_s`` (a legged pelvis sways and twists within every step)."""
+    p = np.asarray(base_pose, np.float64)
+    d = np.diff(p[:, :3], axis=0, prepend=p[:1, :3])
+    d[:, 2] = np.angle(np.exp(1j * d[:, 2]))
+    k = max(1, int(round(window_s * hz)))
+    m = np.stack([np.convolve(np.pad(d[:, i], (k // 2, k - 1 - k // 2), mode="edge"), np.ones(k) / k, "valid")
+                  for i in range(3)], 1) * hz
+    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    return np.stack([c * m[:, 0] + s * m[:, 1], -s * m[:, 0] + c * m[:, 1], m[:, 2]], 1)
+
+
+def track_base(rel, vel, origin, pose, fc) -> torch.Tensor:
+    """(N, 3) [vx, vy (heading frame), yaw rate] commands that move each base along a source's
+    motion, moved to ``origin`` (N, 3) [x, y, yaw], where this robot stood at the skill's start:
+    ``rel`` (N, 3) is the source's pose of this frame relative to its own at the skill's start
+    ([x, y] in that heading frame, yaw), ``vel`` (N, 3) its smoothed velocity (the feed-forward);
+    outside the FollowerCfg ``fc``'s tolerances of that pose, a proportional correction towards
+    it from the measured ``pose`` (N, >= 3) is added (inside them the legs' sway is left alone,
+    as the follower leaves it at a goal). Clamped to the follower's command box."""
+    co, so = torch.cos(origin[:, 2]), torch.sin(origin[:, 2])
+    ex_w = origin[:, 0] + co * rel[:, 0] - so * rel[:, 1] - pose[:, 0]
+    ey_w = origin[:, 1] + so * rel[:, 0] + co * rel[:, 1] - pose[:, 1]
+    c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
+    ex, ey = c * ex_w + s * ey_w, -s * ex_w + c * ey_w
+    eyaw = origin[:, 2] + rel[:, 2] - pose[:, 2]
+    eyaw = torch.atan2(torch.sin(eyaw), torch.cos(eyaw))
+    out = (torch.hypot(ex, ey) > fc.tol_pos_m) | (eyaw.abs() > fc.tol_yaw_rad)
+    v = vel + torch.stack([fc.kp_pos * ex, fc.kp_pos * ey, fc.kp_yaw * eyaw], 1) * out[:, None]
+    return torch.stack([v[:, 0].clamp(*fc.vx), v[:, 1].clamp(-fc.vy_max, fc.vy_max),
+                        v[:, 2].clamp(-fc.yaw_rate_max, fc.yaw_rate_max)], 1)
+
+
 def source_demos(task: str, embodiment: str, demo: str | None = None) -> list[pathlib.Path]:
     """The source demo files: ``demo`` as a comma-separated list of files or shipped names (each
     file may hold several demos), else the shipped ``<task>_<embodiment>`` demo."""
@@ -229,8 +265,10 @@ class _Sources:
         self.upper_body = stack(lambda d: d.upper_body)
         self.hands = stack(lambda d: d.hands)
         self.base_command = stack(lambda d: d.base_command)
+        self.base_vel = stack(lambda d: _heading_velocity(d.base_pose, d.control_hz))
         self.eef = {e: stack(lambda d, e=e: d.eef[e]) for e in first.eef}
-        self.joint_pos = stack(lambda d: d.joint_pos)
+        # The measured waist and arm joints (a legged demo's joint columns start with the legs).
+        self.upper_pos = stack(lambda d: d.joint_pos[:, -d.upper_body.shape[1]:])
         self.objects = {f: stack(lambda d, f=f: d.objects[f]) for f in first.objects}
         self.span = {s["name"]: np.array([[int(x["start"]), int(x["end"])] for _, d in demos
                                           for x in d.skills if x["name"] == s["name"]]) for s in first.skills}
@@ -245,7 +283,7 @@ class _Sources:
 
         D, T = self.upper_body.shape[:2]
         q = np.tile(robot.stand_qpos(), (2, D * T, 1))
-        q[0][:, upper_qadr] = self.joint_pos.reshape(D * T, -1)
+        q[0][:, upper_qadr] = self.upper_pos.reshape(D * T, -1)
         q[1][:, upper_qadr] = self.upper_body.reshape(D * T, -1)
         pos, quat = fk_sites(robot, q.reshape(2 * D * T, -1), device=device)
         f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
@@ -631,6 +669,11 @@ class _Episodes:
         self.seg_hands = f(N, self.Lbuf, 2, device=dev)
         self.seg_cmd = f(N, self.Lbuf, 4, device=dev)
         self.seg_hold = f(N, 4, device=dev)
+        # Legged: the source's base motion within the skill, relative to its pose at the skill's
+        # start ([x, y] in that heading frame, yaw), its smoothed velocity, and this env's origin.
+        self.seg_rel = f(N, self.Lbuf, 3, device=dev)
+        self.seg_vel = f(N, self.Lbuf, 3, device=dev)
+        self.track_origin = f(N, 3, device=dev)
         self.traj = f(N, 1, len(gen.upper_qadr), device=dev)  # CARRY's or ARM's joint path
         self.traj_len = torch.ones(N, dtype=torch.long, device=dev)
         frames = {sk["frame"] for layer in self.layers for sk in layer}
@@ -644,6 +687,7 @@ class _Episodes:
         # The floating base tracks its command exactly; the legs (the RL policy) to a few cm and
         # degrees, and the arm IK starts from wherever the base arrived.
         tol = FollowerCfg() if gen.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
+        self.follow_cfg = tol
         self.follower = BasePathFollower(np.zeros((N, 2, 4), np.float32), tol, device=gen.wdev,
                                          num_waypoints=np.zeros(N, np.int32))
         self.waiting: list[np.ndarray] = []  # envs whose episode ended this step
@@ -840,6 +884,14 @@ class _Episodes:
             L = end - start
             self.seg_hands[rt] = self.f32(S.segment(S.hands, pick, start, end, self.Lbuf))
             self.seg_cmd[rt] = cmd = self.f32(S.segment(S.base_command, pick, start, end, self.Lbuf))
+            if g.act.legged:
+                bp = S.segment(S.base_pose, pick, start, end, self.Lbuf).astype(np.float64)
+                d, y0 = bp[..., :2] - bp[:, :1, :2], bp[:, :1, 2]
+                c0, s0 = np.cos(y0), np.sin(y0)
+                rel = np.stack([c0 * d[..., 0] + s0 * d[..., 1], -s0 * d[..., 0] + c0 * d[..., 1],
+                                np.angle(np.exp(1j * (bp[..., 2] - y0)))], -1)
+                self.seg_rel[rt] = self.f32(rel)
+                self.seg_vel[rt] = self.f32(S.segment(S.base_vel, pick, start, end, self.Lbuf))
             self.seg_hold[rt] = torch.cat([torch.zeros(len(r), 3, device=g.dev),
                                            cmd[torch.arange(len(r), device=g.dev), self.t(L - 1), 3:4]], 1)
             ik_ok, plan_ok = np.asarray(ik_ok, bool), np.asarray(plan_ok, bool)
@@ -854,6 +906,7 @@ class _Episodes:
         rt = self.t(rows)
         self.q_track[rt] = self.q_now(rows)
         g.ik.reset_tracking(rt)
+        self.track_origin[rt] = g._base_pose()[rt, :3]
         for l, r in self.by_layer(rows):
             L = self.spans[l][1][r] - self.spans[l][0][r]
             for sk in self.layers[l]:
@@ -890,7 +943,11 @@ class _Episodes:
             walking = self.phase == _WALK
             due = (self.phase == _LAYER) | ((self.k >= self.limit) & (self.phase != _DONE) & ~walking)
             arrived = torch.zeros_like(walking)
-            if bool(walking.any()):
+            # Legged, standing at a walk's goal (settling, the arm moving to the skill's start):
+            # the follower keeps stepping the robot back onto the goal when it drifts out of the
+            # tolerances, as the teleoperator's hold does (the leg policy sways and turns there).
+            standing = ((self.phase == _SETTLE) | (self.phase == _ARM)) if g.act.legged else None
+            if bool(walking.any()) or (standing is not None and bool(standing.any())):
                 with g.clock("planning"):
                     cmd, done = self.follower.command(g._base_pose().contiguous())
                     walk_cmd, arrived = cmd.clone(), walking & done.bool()
@@ -942,6 +999,9 @@ class _Episodes:
         hands, cmd = self.hands, self.hold
         if walk_cmd is not None:
             cmd = torch.where((ph == _WALK)[:, None], walk_cmd, cmd)
+            if g.act.legged:  # the hold (see advance): the follower's velocities, the hold's height
+                standing = ((ph == _SETTLE) | (ph == _ARM))[:, None]
+                cmd = torch.where(standing, torch.cat([walk_cmd[:, :3], cmd[:, 3:]], 1), cmd)
         executed = upper
         tracking = ph == _TRACK
         if bool(tracking.any()):
@@ -963,12 +1023,20 @@ class _Episodes:
             tr = tracking[:, None]
             upper = torch.where(tr, self.q_track[:, g.upper_qadr_t], upper)
             hands = torch.where(tr, self.seg_hands[rows, t], hands)
-            cmd = torch.where(tr, self.seg_cmd[rows, t], cmd)
+            cmd = torch.where(tr, self._skill_command(rows, t) if g.act.legged else self.seg_cmd[rows, t], cmd)
             executed = upper
             if g.motion_noise:
                 noise = torch.randn(upper.shape, generator=self.noise_gen, device=dev)
                 executed = torch.where(tr, upper + g.motion_noise * noise, upper)
         return upper, executed, hands, cmd
+
+    def _skill_command(self, rows, t):
+        """Legged, inside a skill: a legged source's base commands are its operator's corrections
+        of that robot's own sway, so they are not replayed; the base tracks the source's motion
+        within the skill instead (:func:`track_base`), the height is the source's command."""
+        v = track_base(self.seg_rel[rows, t], self.seg_vel[rows, t], self.track_origin, self.g._base_pose(),
+                       self.follow_cfg)
+        return torch.cat([v, self.seg_cmd[rows, t, 3:]], 1)
 
     def run(self) -> Batch:
         for eps in self.finished():

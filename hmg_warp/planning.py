@@ -469,8 +469,13 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
     if out_lim.any():
         raise ValueError(f"q_start/q_goal: rows {np.nonzero(out_lim)[0][:5].tolist()} are outside the joint limits")
 
-    start_clear = _clearance(collision, qs, world, env_np)
-    goal_clear = _clearance(collision, qg, world, env_np)
+    # Only the spheres below the free joints move: the rest, and its pairs, is as at the start,
+    # so the candidates test the moving part alone, and so do the start and goal checks: a
+    # collision elsewhere is none of this motion's doing (a legged G1 mid-step: the legs' spheres,
+    # conservative, 4 mm into each other, failed every arm plan with "start in collision").
+    moving = collision.moving(qadr)
+    start_clear = _clearance(collision, qs, world, env_np, subset=moving)
+    goal_clear = _clearance(collision, qg, world, env_np, subset=moving)
 
     smp = _Sampler(collision, B, nf, cfg, world, env_np, cfg.self_cap_m)
     qadr_w = wp.array(qadr, dtype=int, device=d)
@@ -483,9 +488,6 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
                   inputs=[qs, qg, coeffs, qadr_w, lo_w, hi_w, s_of], outputs=[qrows, smp.violation])
         return qrows
 
-    # Only the spheres below the free joints move: the rest, and its pairs, is as at the start
-    # (start_clear covers it), so the candidates test the moving part alone.
-    moving = collision.moving(qadr)
     mean, ok, dmin, score = smp.run(np.full(nf, cfg.noise_rad), make_rows, lambda: qrows, qadr,
                                     np.ones(nf), _levers(collision, qadr), None, moving)
     best = wp.array(mean[:, None].astype(np.float32), dtype=float, device=d)

@@ -12,7 +12,8 @@ recorded initial state and returns the task's success (the check every shipped d
 Scripts exist for both embodiments of every task (see :data:`SCRIPTS`): the same script drives
 the floating G1 (its base servoed to the command) and the legged one, whose legs walk by the
 shipped RL leg policy (:class:`hmg_warp.locomotion.LocomotionPolicy`); the path follower closes
-the loop on the measured pelvis pose either way, within looser tolerances when legged.
+the loop on the measured pelvis pose either way, within looser tolerances when legged, and the
+legged robot's reaches stream the hand targets through the IK every step.
 """
 
 from __future__ import annotations
@@ -177,16 +178,18 @@ def _site_quat(rec: Recorder, site: str) -> np.ndarray:
 
 
 def _reach_all(rec: Recorder, ik, targets: dict, seconds: float, corrections: int = 6, along=None, aims=None,
-               quats=None, rot_weight: float = 0.0, fix_rot: bool = False, hold: float = 0.5):
+               quats=None, rot_weight: float = 0.0, fix_rot: bool = False, hold: float = 0.5, until=None):
     """Move every site of ``targets`` ({site: position}) there at once: the IK solution's joint
-    targets, interpolated over ``seconds``, then up to ``corrections`` corrections of the
+    targets, interpolated over ``seconds`` (legged: the hand targets streamed, :func:`_stream`), then up to ``corrections`` corrections of the
     commanded hand targets by the remaining error (as an operator closes the loop by eye: the
     arms' PD joints sag under gravity and give under contact). ``quats`` ({site: wxyz}, default
     identity) are the hand orientations, weighted by ``rot_weight`` in the IK; with ``fix_rot``
     the commanded orientation is corrected too, until every hand is within 1.5 degrees.
     ``along`` ({site: unit vector}): a direction in which the error is not corrected (pushing
     into a contact); ``aims`` ({site: position}, {site: wxyz}): the first commanded targets
-    (default: the targets). Returns the last commanded (positions, orientations)."""
+    (default: the targets); ``until`` (legged only): a predicate of the recorder that ends the
+    reach as soon as it holds (the operator sees the button light up). Returns the last commanded
+    (positions, orientations)."""
     sites = list(targets)
     goal_q = {k: np.asarray(quats[k] if quats and quats.get(k) is not None else (1.0, 0.0, 0.0, 0.0), np.float64)
               for k in sites}
@@ -195,18 +198,22 @@ def _reach_all(rec: Recorder, ik, targets: dict, seconds: float, corrections: in
     aim_q = {k: (goal_q[k] if aims is None or aims[1] is None else np.asarray(aims[1][k], np.float64)).copy()
              for k in sites}
     for k in range(corrections + 1):
-        q = rec.qpos()[None, : rec.env.robot.nq].astype(np.float64)
-        q[0, rec.upper_qadr] = rec.upper  # solve from the commanded posture
-        sol = ik.solve(q, {s: {"pose": np.r_[aim_p[s], aim_q[s]][None], "rot_weight": rot_weight} for s in sites},
-                       free=("arms", "waist"))
-        goal = sol.q[0, rec.upper_qadr]
-        start = rec.upper.copy()
         n = max(1, int((seconds if k == 0 else 0.5) * CONTROL_HZ))
-        for i in range(1, n + 1):
-            a = 0.5 - 0.5 * np.cos(np.pi * i / n)
-            rec.step(upper=start + a * (goal - start))
-        for _ in range(int(hold * CONTROL_HZ)):  # let the arms settle before judging the error
-            rec.step()
+        if rec.act.legged:
+            if _stream(rec, ik, aim_p, aim_q, n, int(hold * CONTROL_HZ), rot_weight, until):
+                break
+        else:
+            q = rec.qpos()[None, : rec.env.robot.nq].astype(np.float64)
+            q[0, rec.upper_qadr] = rec.upper  # solve from the commanded posture
+            sol = ik.solve(q, {s: {"pose": np.r_[aim_p[s], aim_q[s]][None], "rot_weight": rot_weight} for s in sites},
+                           free=("arms", "waist"))
+            goal = sol.q[0, rec.upper_qadr]
+            start = rec.upper.copy()
+            for i in range(1, n + 1):
+                a = 0.5 - 0.5 * np.cos(np.pi * i / n)
+                rec.step(upper=start + a * (goal - start))
+            for _ in range(int(hold * CONTROL_HZ)):  # let the arms settle before judging the error
+                rec.step()
         err, fix = {}, {}
         for s in sites:
             err[s] = pos[s] - rec.site_pos(s)
@@ -225,12 +232,40 @@ def _reach_all(rec: Recorder, ik, targets: dict, seconds: float, corrections: in
     return aim_p, aim_q
 
 
+def _stream(rec: Recorder, ik, aim_p: dict, aim_q: dict, n: int, hold: int, rot_weight: float,
+            until=None) -> bool:
+    """The legged operator's reach: the hands' world targets move from where the hands are to
+    the aims over ``n`` steps (then stay ``hold`` more), and every step the IK's tracking path
+    maps them through the measured pelvis pose to torso and arm targets, as a VR rig streams the
+    operator's hands. The leg policy lets the pelvis sway and turn under a raised arm; a posture
+    solved once would carry the hand along with it. True if ``until(rec)`` ended it early."""
+    nq = rec.env.robot.nq
+    p0 = {s: rec.site_pos(s) for s in aim_p}
+    q0 = {s: _site_quat(rec, s) for s in aim_p}
+    ik.reset_tracking()
+    for i in range(1, n + hold + 1):
+        a = 0.5 - 0.5 * np.cos(np.pi * min(i, n) / n)
+        targets = {}
+        for s in aim_p:
+            qa, qb = q0[s], aim_q[s] * np.sign(np.dot(q0[s], aim_q[s]) or 1.0)
+            quat = (1.0 - a) * qa + a * qb  # (normalised lerp: the hand turns little within a reach)
+            targets[s] = {"pose": np.r_[p0[s] + a * (aim_p[s] - p0[s]), quat / np.linalg.norm(quat)][None],
+                          "rot_weight": rot_weight}
+        q = rec.qpos()[None, :nq].astype(np.float64)
+        q[0, rec.upper_qadr] = rec.upper  # the measured base and legs, the commanded upper body
+        sol, _, _ = ik.track(q, targets)
+        rec.step(upper=np.asarray(sol)[0, rec.upper_qadr])
+        if until is not None and until(rec):
+            return True
+    return False
+
+
 def _reach(rec: Recorder, ik, site: str, target_pos, seconds: float, corrections: int = 6, along=None,
-           aim=None, quat=None, rot_weight: float = 0.0):
+           aim=None, quat=None, rot_weight: float = 0.0, until=None):
     """:func:`_reach_all` for one hand, position corrected only. Returns the last aim."""
     aims = None if aim is None else ({site: aim}, None)
     p, _ = _reach_all(rec, ik, {site: target_pos}, seconds, corrections, None if along is None else {site: along},
-                      aims, {site: quat}, rot_weight)
+                      aims, {site: quat}, rot_weight, until=until)
     return p[site]
 
 
@@ -255,10 +290,18 @@ def script_push_button(rec: Recorder) -> Demo:
     rec.hands = np.zeros(2)  # close the hands: press with the fingertips
     pre = 0.12
     aim = _reach(rec, ik, "right_hand", front - pre * normal, 1.5)
-    _reach(rec, ik, "right_hand", front + 0.03 * normal, 1.0, corrections=2, along=normal,
-           aim=aim + (pre + 0.03) * normal)
-    for _ in range(int(0.4 * CONTROL_HZ)):
-        rec.step()
+    if rec.act.legged:
+        # The streamed hand holds its target, and the leg policy gives way to the push: pressing
+        # on past the button's stop walks the robot backwards (the arm reaching after the target)
+        # until it falls, so the operator stops once the button is 90% in (success is 60%).
+        pressed = lambda r: float(r.env.joint_q("button_panel_Button_joint")[0]) >= 0.9 * d["travel"]  # noqa: E731
+        _reach(rec, ik, "right_hand", front + d["travel"] * normal, 1.0, corrections=2, along=normal,
+               aim=aim + (pre + d["travel"]) * normal, until=pressed)
+    else:
+        _reach(rec, ik, "right_hand", front + 0.03 * normal, 1.0, corrections=2, along=normal,
+               aim=aim + (pre + 0.03) * normal)
+        for _ in range(int(0.4 * CONTROL_HZ)):
+            rec.step()
     return rec.demo([{"name": "press", "eef": "right_hand", "frame": "button_panel", "start": t0, "end": rec.t}])
 
 

@@ -2,7 +2,8 @@
 
 The legs learn to track a base command [vx, vy, yaw_rate, z] at 50 Hz (physics dt 5 ms,
 4 substeps in one CUDA graph) while the waist and arms follow random targets from a
-disturbance generator, the hands carry random payloads and the base is pushed now and
+disturbance generator, the hands carry random payloads, are pushed and pulled by sustained
+forces (the reaction of a pressed button or a pushed shelf), and the base is pushed now and
 then. Everything per environment is a batched torch op on mujoco-warp's arrays (zero-copy
 views on the same device and stream); resets are masked writes, so a step never waits for
 the host.
@@ -95,6 +96,12 @@ class LocomotionCfg:
     payload_kg: tuple[float, float] = (0.0, 3.0)  # at each hand, per episode
     push_s: tuple[float, float] = (5.0, 10.0)
     push_mps: float = 0.5
+    # Sustained hand forces: with hand_force_prob per upper-body segment (1-2 s), each wrist gets a
+    # constant world-frame force, uniform in direction, up to hand_force_n times the curriculum
+    # level. (The it-849 policy, never trained with one, walked backwards when the legged G1
+    # pressed a button or pushed a shelf, until it fell.)
+    hand_force_prob: float = 0.3
+    hand_force_n: float = 40.0
     # Domain randomisation, per episode.
     friction: tuple[float, float] = (0.4, 1.2)
     mass_scale: tuple[float, float] = (0.9, 1.1)
@@ -166,6 +173,7 @@ class LocomotionEnv(_VecEnv):
         self.qpos, self.qvel, self.ctrl = t(d.qpos), t(d.qvel), t(d.ctrl)
         self.qacc, self.qacc_warmstart, self.act_force = t(d.qacc), t(d.qacc_warmstart), t(d.actuator_force)
         self.site_xpos = t(d.site_xpos)
+        self.xfrc = t(d.xfrc_applied)  # (N, nbody, 6): force, torque (world frame, at the body's CoM)
         self.con_geom, self.con_world, self.con_dist = t(d.contact.geom), t(d.contact.worldid), t(d.contact.dist)
         self.nacon = t(d.nacon)
         self.body_mass, self.geom_friction = t(m.body_mass), t(m.geom_friction)
@@ -268,6 +276,18 @@ class LocomotionEnv(_VecEnv):
         self.ub_to = torch.where(mask[:, None], target, self.ub_to)
         self.ub_t = torch.where(mask, 0.0, self.ub_t)
         self.ub_T = torch.where(mask, self._rand(lo_hi=self.cfg.upper_body_s), self.ub_T)
+        self._sample_hand_forces(mask)
+
+    def _sample_hand_forces(self, mask: torch.Tensor):
+        """New sustained wrist forces for ``mask`` (cfg.hand_force_*): each wrist's is off with
+        probability 1 - hand_force_prob."""
+        c = self.cfg
+        direction = torch.randn(self.num_envs, 2, 3, generator=self.gen, device=self.device)
+        direction = direction / direction.norm(dim=2, keepdim=True).clamp(min=1e-6)
+        on = (self._rand(2) < c.hand_force_prob).float()
+        force = direction * (self._rand(2) * on * c.hand_force_n * self.level)[:, :, None]
+        now = self.xfrc[:, self.hand_body, :3]
+        self.xfrc[:, self.hand_body, :3] = torch.where(mask[:, None, None], force, now)
 
     def _upper_body_target(self) -> torch.Tensor:
         s = (self.ub_t / self.ub_T).clamp(0.0, 1.0)[:, None]

@@ -259,10 +259,11 @@ def test_dexmimicgen_plus_baseline_runs(tmp_path):
 
 def test_legged_runs_use_the_floating_source_demo():
     """A demo gives the generator hand, object and base paths, which fit both embodiments: a
-    legged run without a legged demo takes the floating one."""
+    legged run without a legged demo takes the floating one, and its own where one is shipped."""
     from hmg_warp.generate import source_demo
 
-    assert source_demo("push_button", "legged").name == "push_button_floating.hdf5"
+    assert source_demo("box_lift", "legged").name == "box_lift_floating.hdf5"
+    assert source_demo("push_button", "legged").name == "push_button_legged.hdf5"
 
 
 @pytest.mark.parametrize("args, match", [
@@ -577,3 +578,42 @@ def test_legged_generator_walks_with_the_leg_policy():
     assert walk[..., 3].min() > 0.6  # upright while walking
     assert batch.data["joint_pos"].shape[2] == 29 and "policy" in batch.timing
     assert ((batch.reason >= 0) & (batch.reason <= len(FAILURES))).all()
+
+
+def test_heading_velocity_of_a_base_path():
+    """A base path's smoothed velocity in its heading frame: a robot walking a circle at
+    constant speed (forward 0.4, sideways 0.1 m/s, turning 0.3 rad/s) reads those values at
+    every frame away from the ends, however the path is placed."""
+    from hmg_warp.generate import _heading_velocity
+
+    hz, T = 50.0, 400
+    t = np.arange(T) / hz
+    yaw = 0.7 + 0.3 * t
+    # World velocity of (0.4, 0.1) in the heading frame, integrated exactly.
+    vx_w = 0.4 * np.cos(yaw) - 0.1 * np.sin(yaw)
+    vy_w = 0.4 * np.sin(yaw) + 0.1 * np.cos(yaw)
+    x = np.concatenate([[0.0], np.cumsum((vx_w[1:] + vx_w[:-1]) / 2 / hz)]) + 2.0
+    y = np.concatenate([[0.0], np.cumsum((vy_w[1:] + vy_w[:-1]) / 2 / hz)]) - 1.0
+    v = _heading_velocity(np.stack([x, y, np.angle(np.exp(1j * yaw)), np.full(T, 0.76)], 1), hz)
+    inner = slice(50, T - 50)
+    np.testing.assert_allclose(v[inner], np.tile([0.4, 0.1, 0.3], (T - 100, 1)), atol=5e-3)
+
+
+def test_track_base_follows_the_source_motion_from_the_robot_origin():
+    """track_base against a reference: the target is the source's relative pose placed at the
+    origin; inside the tolerances only the feed-forward is commanded, outside it a P correction
+    (heading frame of the measured pose) is added; the result stays in the command box."""
+    from hmg_warp.generate import track_base
+    from hmg_warp.planning import FollowerCfg
+
+    fc = FollowerCfg()
+    origin = torch.tensor([[1.0, 2.0, np.pi / 2], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    rel = torch.tensor([[0.4, 0.0, 0.2], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    vel = torch.tensor([[0.3, 0.0, 0.1], [0.2, -0.1, 0.05], [0.0, 0.0, 0.0]])
+    # Env 0: 0.4 m along the origin's heading (+y), turned 0.2 more; the robot stands at
+    # the origin facing +y. Env 1: on its target (feed-forward only). Env 2: far: clamped.
+    pose = torch.tensor([[1.0, 2.0, np.pi / 2, 0.76], [0.02, 0.01, 0.05, 0.76], [0.0, 0.0, 0.0, 0.76]])
+    v = track_base(rel, vel, origin, pose, fc).numpy()
+    np.testing.assert_allclose(v[0], [0.3 + fc.kp_pos * 0.4, 0.0, 0.1 + fc.kp_yaw * 0.2], atol=1e-5)
+    np.testing.assert_allclose(v[1], vel[1].numpy(), atol=1e-6)
+    np.testing.assert_allclose(v[2], [fc.vx[1], 0.0, 0.0], atol=1e-6)

@@ -81,6 +81,36 @@ def test_yaw_reward_scores_the_low_passed_yaw_rate(env):
     assert torch.allclose(env.errors_signed[:, 2], rate - env.command[:, 2])  # reported errors stay raw
 
 
+def test_hand_forces_are_bounded_and_push_the_robot(g1_legged):
+    """Sustained wrist forces: drawn only on the two wrist bodies, at most hand_force_n times the
+    curriculum level, none with probability 1 - hand_force_prob; and MuJoCo's convention (force
+    first, world frame): a forward pull at both wrists moves the pelvis forward, a backward one
+    backward, against the same robot without one."""
+    env = LocomotionEnv(LocomotionCfg(num_envs=3, device=CPU, seed=5, hand_force_prob=1.0, noise=False,
+                                      push_s=(1e9, 1e9), upper_body_s=(1e9, 1e9), delay_prob=0.0),
+                        robot=g1_legged)
+    everyone = torch.ones(3, dtype=torch.bool)
+    env.level.fill_(0.5)
+    env._sample_hand_forces(everyone)
+    f = env.xfrc[:, env.hand_body, :3].norm(dim=2)
+    assert (f > 0).all() and (f <= 0.5 * env.cfg.hand_force_n + 1e-4).all()
+    others = torch.ones(env.xfrc.shape[1], dtype=torch.bool)
+    others[env.hand_body] = False
+    assert (env.xfrc[:, others] == 0).all() and (env.xfrc[:, env.hand_body, 3:] == 0).all()
+    env.cfg.hand_force_prob = 0.0
+    env._sample_hand_forces(torch.tensor([True, False, False]))
+    assert (env.xfrc[0] == 0).all() and (env.xfrc[1, env.hand_body, :3].norm(dim=1) > 0).all()
+    # Pull both wrists 60 N along the pelvis' heading (env 1), against it (env 2), none (env 0).
+    yaw = torch.atan2(2 * env.qpos[:, 3] * env.qpos[:, 6], 1 - 2 * env.qpos[:, 6] ** 2)
+    head = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros(3)], 1)
+    start = env.qpos[:, :2].clone()
+    env.xfrc[:, env.hand_body, :3] = (60.0 * torch.tensor([0.0, 1.0, -1.0])[:, None] * head)[:, None]
+    for _ in range(10):
+        env.step(torch.zeros(3, 12))
+    moved = ((env.qpos[:, :2] - start) * head[:, :2]).sum(1)
+    assert moved[1] > moved[0] + 0.02 and moved[2] < moved[0] - 0.02, moved
+
+
 def test_curriculum_widens_on_tracked_episodes_and_narrows_on_falls(env):
     """Episodes that time out with a mean velocity error under the threshold raise the level
     by curriculum_step per num_envs episodes; falls lower it; poorly tracked ones leave it."""

@@ -571,6 +571,16 @@ def test_arm_start_in_collision_fails_with_that_reason(g1_floating, col):
     inside = _boxes([[0.42, 0.22, 0.85]], [[0.05, 0.05, 0.05]])  # around the start hand
     res = plan_joint_motion(qs, qg, "left_arm", inside, PlanCfg(num_samples=4, refine_rounds=0), collision=col)
     assert res.reason[0] == 1 and not res.success[0]
+    # A collision of a part that the motion does not move is none of its doing: the right hand
+    # inside a box while the left arm plans (a legged G1's legs mid-step, 4 mm into each other,
+    # failed every arm plan with "start in collision").
+    from hmg_warp.kinematics import fk_sites
+
+    right = fk_sites(g1_floating, qs, device=CPU)[0][0, g1_floating.site_id("right_hand")]
+    both = _boxes([[0.6, 0.1, 0.35], right], [[0.3, 0.5, 0.35], [0.05, 0.05, 0.05]])
+    assert col.query(qs, both).min_world[0] < 0
+    res = plan_joint_motion(qs, qg, "left_arm", both, PlanCfg(num_samples=64, refine_rounds=2), collision=col)
+    assert res.reason[0] == 0 and res.success[0]
     with pytest.raises(ValueError, match="outside free_joints"):
         q = qg.copy()
         q[0, g1_floating.group_qpos["right_arm"][0]] += 0.3

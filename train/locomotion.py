@@ -225,6 +225,7 @@ class Play:
     seconds: float = 20.0
     settle_s: float = 2.0  # after each command change, not scored
     payload_kg: float = 2.0
+    hand_force_n: float = 0.0  # sustained wrist forces up to this (times the level), as in training; 0 = none
     upper_body_level: float | None = None  # default: the level the policy's training curriculum reached
     window_s: float = 1.0  # velocity and yaw-rate errors also reported on means over this window (a gait cycle:
     # the pelvis sways and twists within a step, so its instantaneous velocities oscillate around the mean)
@@ -256,7 +257,7 @@ def play(args: Play) -> dict:
         level = json.loads(spec.read_text()).get("curriculum_level", 1.0) if spec.is_file() else 1.0
     cfg = LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed, curriculum=False,
                         curriculum_start=level, payload_kg=(args.payload_kg, args.payload_kg),
-                        command_s=(1e9, 1e9), episode_s=args.seconds + 1.0)
+                        hand_force_n=args.hand_force_n, command_s=(1e9, 1e9), episode_s=args.seconds + 1.0)
     env = LocomotionEnv(cfg)
     policy = LocomotionPolicy(env.robot, env.num_envs, env.device, path)
     grid = command_grid().to(env.device)
@@ -296,6 +297,7 @@ def play(args: Play) -> dict:
     alive = ~fallen
     report = {"device": torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu",
               "num_envs": env.num_envs, "seconds": args.seconds, "payload_kg_each_hand": args.payload_kg,
+              "hand_force_n": args.hand_force_n,
               "upper_body_level": level, "fall_rate": float(fallen.float().mean()),
               "mean_abs_err": dict(zip(("vx", "vy", "yaw_rate", "z"), per_env[alive].mean(0).tolist())),
               "mean_abs_err_window": dict(zip(("vx", "vy", "yaw_rate"), (win_err[alive] / max(n_win, 1)).mean(0).tolist())),
