@@ -946,8 +946,8 @@ class _Episodes:
             # Legged, standing at a walk's goal (settling, the arm moving to the skill's start):
             # the follower keeps stepping the robot back onto the goal when it drifts out of the
             # tolerances, as the teleoperator's hold does (the leg policy sways and turns there).
-            standing = ((self.phase == _SETTLE) | (self.phase == _ARM)) if g.act.legged else None
-            if bool(walking.any()) or (standing is not None and bool(standing.any())):
+            standing = ((self.phase == _SETTLE) | (self.phase == _ARM)) & g.act.legged
+            if bool((walking | standing).any()):
                 with g.clock("planning"):
                     cmd, done = self.follower.command(g._base_pose().contiguous())
                     walk_cmd, arrived = cmd.clone(), walking & done.bool()

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from hmg_warp.locomotion import FRAME_DIM, SHIPPED_POLICY, LocomotionPolicy
+from hmg_warp.poses import yaw_of
 from hmg_warp.tasks.locomotion import LocomotionCfg, LocomotionEnv
 
 CPU = "cpu"
@@ -101,7 +102,7 @@ def test_hand_forces_are_bounded_and_push_the_robot(g1_legged):
     env._sample_hand_forces(torch.tensor([True, False, False]))
     assert (env.xfrc[0] == 0).all() and (env.xfrc[1, env.hand_body, :3].norm(dim=1) > 0).all()
     # Pull both wrists 60 N along the pelvis' heading (env 1), against it (env 2), none (env 0).
-    yaw = torch.atan2(2 * env.qpos[:, 3] * env.qpos[:, 6], 1 - 2 * env.qpos[:, 6] ** 2)
+    yaw = yaw_of(env.qpos[:, 3:7])
     head = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.zeros(3)], 1)
     start = env.qpos[:, :2].clone()
     env.xfrc[:, env.hand_body, :3] = (60.0 * torch.tensor([0.0, 1.0, -1.0])[:, None] * head)[:, None]
