@@ -150,6 +150,12 @@ def replayed(demo: Demo, seed: int = 0, leg_policy: str | None = None) -> Record
 
 
 # -- scripts --------------------------------------------------------------------------------------
+def _legged_walk():
+    from hmg_warp.planning import FollowerCfg
+
+    return FollowerCfg(vx=(-0.3, 0.5), vy_max=0.25, yaw_rate_max=0.5)
+
+
 def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0, height: float = STAND_HEIGHT_M):
     """Base command from a straight-line path and the follower until the goal pose is reached
     (the pelvis at ``height``)."""
@@ -160,7 +166,8 @@ def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0, height: float = ST
     goal[2] = start[2] + np.arctan2(np.sin(goal[2] - start[2]), np.cos(goal[2] - start[2]))
     path = np.linspace(start, goal, 40)[None].astype(np.float32)
     # (the generator's tolerances: the leg policy steps about its goal, the servoed base does not)
-    tol = FollowerCfg() if rec.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
+    # (legged: an operator walks the robot gently, well inside the policy's command box)
+    tol = _legged_walk() if rec.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
     f = BasePathFollower(path, tol, device="cpu")
     for _ in range(int(max_s * CONTROL_HZ)):
         cmd, done = f.command(rec.base_pose()[None].astype(np.float32))
@@ -348,8 +355,9 @@ def _to_world(base, local):
 
 def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, side: float = 0.18, via=()):
     """Raise the open right hand above table height (so the arm never sweeps under the table
-    edge), walk up to the drill, bring the hand in level with the heading from 12 cm behind the
-    handle, close on its middle. Returns (grip point, last aim, hand quaternion, segment start)."""
+    edge), walk up to the drill (legged: the walks, ``via`` included, with the arm down to 0.3 m
+    short, the hand raised there), bring the hand in level with the heading from 12 cm behind
+    the handle, close on its middle. Returns (grip point, last aim, hand quaternion, segment start)."""
     from hmg_warp.props import DIMS
 
     d = DIMS["drill"]
@@ -360,13 +368,19 @@ def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, si
     base = rec.base_pose()
     open_right = np.array([_HAND_REST_M, FINGER_OPEN_M])
     rec.hands = open_right
+    stand = np.r_[(handle - stand_back * fwd + side * left)[:2], heading]
+    walks = [np.asarray(w, np.float64) for w in via]  # detour waypoints (x, y, yaw)
+    if rec.act.legged:  # (walk and turn with the arm down, raise it 0.3 m short, step in)
+        for w in walks + [stand - np.r_[0.3 * fwd[:2], 0.0]]:
+            _walk_to(rec, w, max_s=15.0)
+        base, walks = rec.base_pose(), []
     # (0.3 m ahead, 0.3 m right: the sphere model keeps 12 mm between arm and torso there, so the
     # generator's planners start clear)
     _reach(rec, ik, "right_hand", _to_world(base, (0.3, -0.3, 0.9)), 1.0, quat=yaw_quat(base[2]),
            rot_weight=1.0, corrections=1)
-    for wp_xy_yaw in via:  # detour waypoints (x, y, yaw)
-        _walk_to(rec, np.asarray(wp_xy_yaw, np.float64), max_s=15.0)
-    _walk_to(rec, np.r_[(handle - stand_back * fwd + side * left)[:2], heading], max_s=15.0)
+    for w in walks:
+        _walk_to(rec, w, max_s=15.0)
+    _walk_to(rec, stand, max_s=15.0)
     t0 = rec.t
     quat = yaw_quat(heading)
     aim = _reach(rec, ik, "right_hand", handle - 0.12 * fwd, 1.5, quat=quat, rot_weight=1.0)
@@ -510,14 +524,17 @@ def _yaw_of(q) -> float:
 def _grasp_box(rec: Recorder, ik, height: float = STAND_HEIGHT_M, stand_back: float = 0.35, pitch: float = 0.0,
                grip_below_top: float | None = None):
     """Both hands closed, raised to table height and wide; walk up to the box (``stand_back`` behind its
-    centre, facing its heading); lower the pelvis to ``height``; bring the palms flat against
+    centre, facing its heading; legged: to 0.3 m short with the arms down, raised there); lower the pelvis to ``height``; bring the palms flat against
     its side faces from 5 cm outside, the hands pitched ``pitch`` down (fingers forward and down,
     the palms still parallel to the sides), the palm centres over the box's centre of mass (so
     the squeeze does not pivot it) at mid height or ``grip_below_top`` below its top; squeeze
     3 cm in, the operator correcting the hands' orientation as they give. Returns (site
     targets, last commands, hand orientations, segment start)."""
-    base = rec.base_pose()
     rec.hands = np.zeros(2)  # closed: the palms press, the fingers stay inside their width
+    if rec.act.legged:  # (the legs carry the arms' swing: walk and turn with them down, then step in)
+        size, mid, yaw, fwd, left = _box_sides(rec)
+        _walk_to(rec, np.r_[(mid - (stand_back + 0.3) * fwd)[:2], yaw], max_s=15.0)
+    base = rec.base_pose()
     level = {"left_hand": yaw_quat(base[2]), "right_hand": yaw_quat(base[2])}
     # (at table height, wide of the box and behind its near face, so the robot walks up clear)
     _reach_all(rec, ik, {"left_hand": _to_world(base, (0.12, 0.33, 0.9)),
