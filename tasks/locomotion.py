@@ -28,6 +28,8 @@ from hmg_warp.sim import Sim, SimCfg
 
 __all__ = ["LocomotionCfg", "RewardCfg", "LocomotionEnv"]
 
+_UNIFORM_COLS = 1024  # uniform draws per env in one block (a step takes about 150 of them)
+
 try:  # rsl-rl is an optional dependency of the library (needed for training only)
     from rsl_rl.env import VecEnv as _VecEnv
 except ImportError:  # pragma: no cover
@@ -125,11 +127,6 @@ class LocomotionCfg:
     njmax: int = 320
 
 
-def _uniform(shape, lo_hi, generator, device):
-    lo, hi = lo_hi
-    return lo + (hi - lo) * torch.rand(shape, generator=generator, device=device)
-
-
 class LocomotionEnv(_VecEnv):
     """rsl-rl VecEnv: ``obs["policy"]`` (noisy history), ``obs["critic"]`` (clean + privileged)."""
 
@@ -161,6 +158,7 @@ class LocomotionEnv(_VecEnv):
             torch.cuda.set_stream(wp.stream_to_torch(wp_device.stream))
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(cfg.seed)
+        self._u, self._u_at = torch.empty(cfg.num_envs, 0, device=self.device), 0
         self._views()
         self._tables()
         self._buffers()
@@ -226,6 +224,22 @@ class LocomotionEnv(_VecEnv):
         self.nom_bias = self.biasprm[0].clone()
         self.nom_force = self.forcerange[0].clone()
         self.body_act = torch.cat([self.leg_act, self.upper_act])
+        # The per-step draws' constants (each op on (num_envs, ...) is a kernel launch).
+        a = self.body_act.tolist()
+        self.act_index = slice(a[0], a[-1] + 1) if a == list(range(a[0], a[-1] + 1)) else self.body_act
+        self.nom_gain_a = self.nom_gain[self.act_index, 0].clone()
+        self.nom_bias_a = self.nom_bias[self.act_index, 1:3].clone()
+        self.nom_force_a = self.nom_force[self.act_index].clone()
+        self.hand_onehot = torch.zeros(2, self.nom_mass.shape[0], device=dev)
+        self.hand_onehot[[0, 1], self.hand_body] = 1.0
+        c = self.cfg
+        self.cmd_lo = torch.tensor([c.vx[0], c.vy[0], c.yaw_rate[0], c.z[0]], device=dev)
+        self.cmd_span = torch.tensor([c.vx[1], c.vy[1], c.yaw_rate[1], c.z[1]], device=dev) - self.cmd_lo
+        self.cmd_probs = torch.tensor([c.still_prob, c.nominal_z_prob], device=dev)
+        self.cmd_alt = torch.tensor([0.0, 0.0, 0.0, STAND_HEIGHT_M], device=dev)  # still: v = 0; nominal: z
+        self.cmd_flag = torch.tensor([0, 0, 0, 1], device=dev)
+        self.ub_span_lo = self.upper_lo - self.upper_default
+        self.ub_span = self.upper_hi - self.upper_lo
 
     def _buffers(self):
         n, dev, f = self.num_envs, self.device, torch.float32
@@ -252,25 +266,32 @@ class LocomotionEnv(_VecEnv):
 
     # -- randomisation and resets (masked, no host sync) -----------------------------------
     def _rand(self, *shape, lo_hi=(0.0, 1.0)):
-        return _uniform((self.num_envs, *shape), lo_hi, self.gen, self.device)
+        """Uniform draws (num_envs, *shape) in lo_hi, sliced from a block of _UNIFORM_COLS columns
+        per env (one kernel for several steps' draws, not one per call: the step is bound by
+        kernel launches at 4096 envs)."""
+        k = math.prod(shape)
+        if self._u_at + k > self._u.shape[1]:
+            self._u = torch.rand(self.num_envs, max(k, _UNIFORM_COLS), generator=self.gen, device=self.device)
+            self._u_at = 0
+        u = self._u[:, self._u_at:self._u_at + k].reshape(self.num_envs, *shape)
+        self._u_at += k
+        lo, hi = lo_hi
+        return u if (lo, hi) == (0.0, 1.0) else lo + (hi - lo) * u
 
     def _sample_commands(self, mask: torch.Tensor):
+        """Commands uniform in the box; still_prob of them standing still, nominal_z_prob at the
+        standing height."""
         c = self.cfg
-        cmd = torch.stack([self._rand(lo_hi=c.vx), self._rand(lo_hi=c.vy), self._rand(lo_hi=c.yaw_rate),
-                           self._rand(lo_hi=c.z)], dim=1)
-        still = self._rand() < c.still_prob
-        cmd[:, :3] = torch.where(still[:, None], 0.0, cmd[:, :3])
-        nominal = self._rand() < c.nominal_z_prob
-        cmd[:, 3] = torch.where(nominal, STAND_HEIGHT_M, cmd[:, 3])
+        cmd = self.cmd_lo + self.cmd_span * self._rand(4)
+        flags = (self._rand(2) < self.cmd_probs)[:, self.cmd_flag]  # (still, still, still, nominal)
+        cmd = torch.where(flags, self.cmd_alt, cmd)
         self.command = torch.where(mask[:, None], cmd, self.command)
         self.command_timer = torch.where(mask, self._rand(lo_hi=c.command_s), self.command_timer)
 
     def _sample_upper_body(self, mask: torch.Tensor):
         """New upper-body targets for ``mask``: interpolate from the current one over 1-2 s."""
-        u = self._rand(17)
-        lo = self.upper_default + self.level * (self.upper_lo - self.upper_default)
-        hi = self.upper_default + self.level * (self.upper_hi - self.upper_default)
-        target = lo + (hi - lo) * u
+        # uniform in [default + level (lo - default), default + level (hi - default)]
+        target = self.upper_default + self.level * (self.ub_span_lo + self.ub_span * self._rand(17))
         now = self._upper_body_target()
         self.ub_from = torch.where(mask[:, None], now, self.ub_from)
         self.ub_to = torch.where(mask[:, None], target, self.ub_to)
@@ -284,8 +305,8 @@ class LocomotionEnv(_VecEnv):
         c = self.cfg
         direction = torch.randn(self.num_envs, 2, 3, generator=self.gen, device=self.device)
         direction = direction / direction.norm(dim=2, keepdim=True).clamp(min=1e-6)
-        on = (self._rand(2) < c.hand_force_prob).float()
-        force = direction * (self._rand(2) * on * c.hand_force_n * self.level)[:, :, None]
+        size = torch.where(self._rand(2) < c.hand_force_prob, self._rand(2), 0.0) * (c.hand_force_n * self.level)
+        force = direction * size[:, :, None]
         now = self.xfrc[:, self.hand_body, :3]
         self.xfrc[:, self.hand_body, :3] = torch.where(mask[:, None, None], force, now)
 
@@ -294,36 +315,28 @@ class LocomotionEnv(_VecEnv):
         return self.ub_from + (self.ub_to - self.ub_from) * s
 
     def _randomise_model(self, mask: torch.Tensor):
-        c, m1 = self.cfg, mask[:, None]
-        mass = self.nom_mass * self._rand(self.nom_mass.shape[0], lo_hi=c.mass_scale)
+        c, m1, m3 = self.cfg, mask[:, None], mask[:, None, None]
         payload = self._rand(2, lo_hi=c.payload_kg)
-        mass[:, self.hand_body] += payload
-        mass[:, 0] = 0.0
+        mass = self.nom_mass * self._rand(self.nom_mass.shape[0], lo_hi=c.mass_scale) + payload @ self.hand_onehot
         self.body_mass.copy_(torch.where(m1, mass, self.body_mass))
         self.payload = torch.where(m1, payload, self.payload)
-        fr = self._rand(lo_hi=c.friction)
-        friction = self.nom_friction.expand_as(self.geom_friction).clone()
-        friction[:, :, 0] = fr[:, None]
-        self.geom_friction.copy_(torch.where(mask[:, None, None], friction, self.geom_friction))
+        fr = self._rand(lo_hi=c.friction)  # sliding friction, every geom
+        self.geom_friction[:, :, 0] = torch.where(m1, fr[:, None], self.geom_friction[:, :, 0])
         self.friction = torch.where(mask, fr, self.friction)
-        na = self.body_act.shape[0]
+        a, na = self.act_index, self.nom_gain_a.shape[0]
         s = self._rand(na, lo_hi=c.strength)
         kp = self._rand(na, lo_hi=c.kp_scale) * s
         kd = self._rand(na, lo_hi=c.kd_scale) * s
-        gain, bias, force = (self.nom_gain.expand_as(self.gainprm).clone(), self.nom_bias.expand_as(self.biasprm).clone(),
-                             self.nom_force.expand_as(self.forcerange).clone())
-        a = self.body_act
-        gain[:, a, 0] = self.nom_gain[a, 0] * kp
-        bias[:, a, 1] = self.nom_bias[a, 1] * kp
-        bias[:, a, 2] = self.nom_bias[a, 2] * kd
-        force[:, a] = self.nom_force[a] * s[:, :, None]
-        m3 = mask[:, None, None]
-        self.gainprm.copy_(torch.where(m3, gain, self.gainprm))
-        self.biasprm.copy_(torch.where(m3, bias, self.biasprm))
-        self.forcerange.copy_(torch.where(m3, force, self.forcerange))
+        self.gainprm[:, a, 0] = torch.where(m1, self.nom_gain_a * kp, self.gainprm[:, a, 0])
+        bias = self.nom_bias_a * torch.stack([kp, kd], dim=2)
+        self.biasprm[:, a, 1:3] = torch.where(m3, bias, self.biasprm[:, a, 1:3])
+        self.forcerange[:, a] = torch.where(m3, self.nom_force_a * s[:, :, None], self.forcerange[:, a])
         self.delay = torch.where(mask, self._rand() < c.delay_prob, self.delay)
 
-    def _reset(self, mask: torch.Tensor):
+    def _reset(self, mask: torch.Tensor, command_due: torch.Tensor | None = None,
+               upper_due: torch.Tensor | None = None):
+        """Start new episodes in ``mask``'s envs; new commands also for ``command_due``'s, new
+        upper-body targets also for ``upper_due``'s (one draw each per step)."""
         c, m1 = self.cfg, mask[:, None]
         q = self.stand_qpos.expand(self.num_envs, -1).clone()
         yaw = self._rand(lo_hi=(-math.pi, math.pi))
@@ -336,10 +349,10 @@ class LocomotionEnv(_VecEnv):
         self.qacc_warmstart.copy_(torch.where(m1, 0.0, self.qacc_warmstart))
         self.ctrl.copy_(torch.where(m1, self.stand_ctrl, self.ctrl))
         self._randomise_model(mask)
-        self._sample_commands(mask)
+        self._sample_commands(mask if command_due is None else mask | command_due)
         self.ub_from = torch.where(m1, self.upper_default, self.ub_from)
         self.ub_to = torch.where(m1, self.upper_default, self.ub_to)
-        self._sample_upper_body(mask)
+        self._sample_upper_body(mask if upper_due is None else mask | upper_due)
         self.push_timer = torch.where(mask, self._rand(lo_hi=c.push_s), self.push_timer)
         for buf in ("actions", "last_actions", "applied", "air_time", "ep_vel_err", "yaw_rate_filt"):
             setattr(self, buf, torch.where(mask.view(-1, *[1] * (getattr(self, buf).dim() - 1)), 0.0,
@@ -398,17 +411,14 @@ class LocomotionEnv(_VecEnv):
         if c.curriculum:
             self._update_curriculum(time_out, fell)
 
-        # Timers: commands, upper-body targets, pushes.
-        self.command_timer = self.command_timer - dt
-        self._sample_commands(self.command_timer <= 0)
-        self._sample_upper_body(self.ub_t >= self.ub_T)
+        # Timers: pushes, then commands and upper-body targets (drawn with the resets).
         self.push_timer = self.push_timer - dt
         push = self.push_timer <= 0
-        kick = (2 * self._rand(2) - 1) * c.push_mps
+        kick = self._rand(2, lo_hi=(-c.push_mps, c.push_mps))
         self.qvel[:, 0:2] += torch.where(push[:, None], kick, 0.0)
         self.push_timer = torch.where(push, self._rand(lo_hi=c.push_s), self.push_timer)
-
-        self._reset(done)
+        self.command_timer = self.command_timer - dt
+        self._reset(done, self.command_timer <= 0, self.ub_t >= self.ub_T)
         self._observe(done)
         self.extras = {"time_outs": time_out & ~fell, "log": self._log(fell, done)}
         return self.get_observations(), rew, done, self.extras
@@ -483,13 +493,10 @@ class LocomotionEnv(_VecEnv):
             "floor_contact": w.floor_contact * floor_col,
             "alive": torch.full_like(e_v, w.alive),
         }
-        total = torch.zeros_like(e_v)
-        for k, r in terms.items():
-            r = torch.nan_to_num(r, nan=0.0, posinf=0.0, neginf=0.0)
-            total += r
-            self._reward_sums[k] = r.mean()
-        total = total * dt + w.termination * fell.float()
-        return total, fell
+        r = torch.nan_to_num(torch.stack(list(terms.values()), dim=1), nan=0.0, posinf=0.0, neginf=0.0)
+        means = r.mean(0)  # (views of one tensor: no kernel per term)
+        self._reward_sums = {k: means[i] for i, k in enumerate(terms)}
+        return r.sum(1) * dt + w.termination * fell.float(), fell
 
     def _observe(self, fresh: torch.Tensor):
         c = self.cfg

@@ -9,6 +9,7 @@ import torch
 
 from hmg_warp.locomotion import FRAME_DIM, SHIPPED_POLICY, LocomotionPolicy
 from hmg_warp.poses import yaw_of
+from hmg_warp.robot import STAND_HEIGHT_M
 from hmg_warp.tasks.locomotion import LocomotionCfg, LocomotionEnv
 
 CPU = "cpu"
@@ -57,6 +58,38 @@ def test_commands_and_randomisation_stay_in_range(env):
     assert (hand <= c.payload_kg[1] + 1e-5).all()
     with pytest.raises(ValueError, match="LocomotionCfg.z"):
         LocomotionEnv(LocomotionCfg(num_envs=1, device=CPU, z=(0.5, 0.9)), robot=env.robot)
+
+
+def test_drawn_commands_and_gains_follow_their_rules(env):
+    """Commands: still ones have zero velocity, nominal ones the standing height, the rest fill
+    the box. Gains: each body actuator's kp and kd are its nominal ones times strength times
+    their scale (a position actuator's bias stays -kp), force limits times strength, the hand
+    actuators keep theirs."""
+    c = env.cfg
+    rows = []
+    for _ in range(100):
+        env._sample_commands(torch.ones(4, dtype=torch.bool))
+        rows.append(env.command.clone())
+    cmd = torch.cat(rows)
+    still = (cmd[:, :3] == 0).all(1)
+    assert 0.05 < float(still.float().mean()) < 0.3
+    z_nom = cmd[:, 3] == STAND_HEIGHT_M
+    assert 0.15 < float(z_nom.float().mean()) < 0.45
+    for i, (lo, hi) in enumerate((c.vx, c.vy, c.yaw_rate, c.z)):
+        v = cmd[~still if i < 3 else ~z_nom, i]
+        assert float(v.min()) >= lo - 1e-6 and float(v.max()) <= hi + 1e-6 and float(v.max() - v.min()) > 0.5 * (hi - lo)
+    env._randomise_model(torch.ones(4, dtype=torch.bool))
+    a = env.body_act
+    kp = env.gainprm[:, a, 0] / env.nom_gain[a, 0]
+    kd = env.biasprm[:, a, 2] / env.nom_bias[a, 2]
+    s = env.forcerange[:, a, 1] / env.nom_force[a, 1]
+    assert ((s >= c.strength[0] - 1e-6) & (s <= c.strength[1] + 1e-6)).all() and s.std() > 0
+    for ratio, (lo, hi) in ((kp / s, c.kp_scale), (kd / s, c.kd_scale)):
+        assert ((ratio >= lo - 1e-5) & (ratio <= hi + 1e-5)).all() and ratio.std() > 0
+    assert torch.allclose(env.biasprm[:, a, 1], -env.gainprm[:, a, 0])
+    hands = torch.ones(env.gainprm.shape[1], dtype=torch.bool)
+    hands[a] = False
+    assert hands.any() and torch.equal(env.gainprm[:, hands], env.nom_gain[hands].expand(4, -1, -1))
 
 
 def test_yaw_reward_scores_the_low_passed_yaw_rate(env):
