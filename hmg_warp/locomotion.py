@@ -42,9 +42,10 @@ FALL_TILT_COS = 0.5  # ... or one whose z axis is tipped past 60 degrees from ve
 
 def has_fallen(qpos: torch.Tensor, height_m: float = FALL_HEIGHT_M, tilt_cos: float = FALL_TILT_COS) -> torch.Tensor:
     """(N,) bool: the legged G1 of each world has fallen (pelvis height and tilt from ``qpos``)."""
-    quat = qpos[:, 3:7]
-    down = torch.tensor([0.0, 0.0, -1.0], device=qpos.device).expand(quat.shape[0], 3)
-    return (qpos[:, 2] < height_m) | (-quat_rotate_inv(quat, down)[:, 2] < tilt_cos)
+    # The cosine between the pelvis' z axis and the vertical, 2 (qw^2 + qz^2) - 1 (a constant
+    # vector made on the host here would be a host-to-device copy, which waits for the device).
+    tilt = 2.0 * qpos[:, 3:7:3].square().sum(1) - 1.0
+    return (qpos[:, 2] < height_m) | (tilt < tilt_cos)
 
 
 class ObsLayout:

@@ -178,6 +178,58 @@ def test_policy_frame_matches_env(env, tmp_path):
     assert torch.allclose(frame, env.clean_frame)
 
 
+def test_has_fallen_matches_the_rotated_vertical():
+    from hmg_warp.locomotion import has_fallen
+    from hmg_warp.poses import quat_rotate_inv
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(2000, 7, generator=g)
+    q[:, 3:7] /= q[:, 3:7].norm(dim=1, keepdim=True)
+    q[:, 2] = torch.rand(2000, generator=g)
+    tilt = -quat_rotate_inv(q[:, 3:7], torch.tensor([0.0, 0.0, -1.0]).expand(2000, 3))[:, 2]
+    ref = (q[:, 2] < 0.3) | (tilt < 0.5)
+    assert 0 < int(ref.sum()) < 2000
+    assert torch.equal(has_fallen(q, 0.3, 0.5), ref)
+
+
+def test_episode_stats_on_device_match_rsl_rl():
+    """The training script's sync-free replacement of rsl-rl's Logger.process_env_step fills the
+    same return and length buffers, in the same order, as rsl-rl's own (run on a twin)."""
+    from collections import deque
+    from types import SimpleNamespace
+
+    from rsl_rl.utils.logger import Logger
+
+    script = _script()
+    n = 5
+
+    def twin():
+        return SimpleNamespace(writer=object(), ep_extras=[], rewbuffer=deque(maxlen=100), lenbuffer=deque(maxlen=100),
+                               cur_reward_sum=torch.zeros(n), cur_episode_length=torch.zeros(n))
+
+    ours, ref = twin(), twin()
+    ours.process_env_step = lambda *a: pytest.fail("rsl-rl's own was called")
+    flush = script._episode_stats_on_device(ours)
+    g = torch.Generator().manual_seed(1)
+    for t in range(30):
+        rew, dones = torch.randn(n, generator=g), (torch.rand(n, generator=g) < 0.2).float()
+        extras = {"log": {"x": torch.tensor(float(t))}}
+        ours.process_env_step(rew, dones, extras)
+        Logger.process_env_step(ref, rew, dones, extras)
+    flush()
+    assert len(ref.rewbuffer) > 3
+    assert list(ours.lenbuffer) == list(ref.lenbuffer)
+    np.testing.assert_allclose(list(ours.rewbuffer), list(ref.rewbuffer), rtol=1e-6)
+    assert torch.allclose(ours.cur_reward_sum, ref.cur_reward_sum) and len(ours.ep_extras) == 30
+
+
+def _script():
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "train"))
+    import locomotion as script
+
+    return script
+
+
 def _train(args):
     sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "train"))
     import locomotion as script

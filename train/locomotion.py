@@ -68,6 +68,40 @@ def _default_device() -> str:
     return "cuda:0" if torch.cuda.is_available() else "cpu"
 
 
+def _episode_stats_on_device(logger):
+    """rsl-rl's logger reads the finished episodes' returns and lengths to the host every step
+    (``nonzero`` and ``.cpu()``: the host waits for the device's queue, physics included, so it
+    cannot queue the next step's launches meanwhile). This replaces its ``process_env_step``
+    with one that keeps them on the device; the returned flush() moves them into its buffers
+    in the same order, once per iteration (before ``log``)."""
+    original = logger.process_env_step
+    pending: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+
+    def process_env_step(rewards, dones, extras, intrinsic_rewards=None):
+        if intrinsic_rewards is not None or logger.writer is None:
+            return original(rewards, dones, extras, intrinsic_rewards)
+        if "episode" in extras:
+            logger.ep_extras.append(extras["episode"])
+        elif "log" in extras:
+            logger.ep_extras.append(extras["log"])
+        logger.cur_reward_sum += rewards
+        logger.cur_episode_length += 1
+        done = dones > 0
+        pending.append((done, logger.cur_reward_sum.clone(), logger.cur_episode_length.clone()))
+        logger.cur_reward_sum.masked_fill_(done, 0.0)
+        logger.cur_episode_length.masked_fill_(done, 0.0)
+
+    def flush():
+        if pending:
+            done, ret, length = (torch.stack(x) for x in zip(*pending))
+            logger.rewbuffer.extend(ret[done].tolist())
+            logger.lenbuffer.extend(length[done].tolist())
+            pending.clear()
+
+    logger.process_env_step = process_env_step
+    return flush
+
+
 class _Runner:
     """OnPolicyRunner with the env's curriculum in checkpoints and a one-line live log (rank 0)."""
 
@@ -94,8 +128,10 @@ class _Runner:
         logger = self.runner.logger
         original = logger.log
         self.t0 = time.time()
+        flush = _episode_stats_on_device(logger)
 
         def log(**kw):
+            flush()
             if self.runner.logger.disable_logs:
                 return original(**kw)
             means = {}
