@@ -28,6 +28,12 @@ from hmg_warp.sim import Sim, SimCfg
 
 __all__ = ["LocomotionCfg", "RewardCfg", "LocomotionEnv"]
 
+# The reward terms, in RewardCfg's names: error kernels exp(-e^2 / sigma^2) of the velocity,
+# yaw-rate and height errors, then the terms linear in their quantity (LocomotionEnv._rewards).
+_GAUSSIAN = ("lin_vel", "lin_vel_fine", "yaw_rate", "yaw_rate_fine", "height", "height_fine")
+_SIGMA2 = (0.25, 0.02, 0.25, 0.04, 0.04, 0.0025)
+_LINEAR = ("lin_vel_z", "ang_vel_xy", "upright", "torques", "dof_acc", "action_rate", "joint_limits", "air_time",
+           "slip", "stand_still", "hip_pos", "self_collision", "floor_contact", "alive")
 _UNIFORM_COLS = 1024  # uniform draws per env in one block (a step takes about 150 of them)
 
 try:  # rsl-rl is an optional dependency of the library (needed for training only)
@@ -127,6 +133,12 @@ class LocomotionCfg:
     njmax: int = 320
 
 
+def _as_slice(index: torch.Tensor):
+    """A contiguous ascending index as a slice (indexing with it is a view, not a gather)."""
+    a = index.tolist()
+    return slice(a[0], a[-1] + 1) if a and a == list(range(a[0], a[-1] + 1)) else index
+
+
 class LocomotionEnv(_VecEnv):
     """rsl-rl VecEnv: ``obs["policy"]`` (noisy history), ``obs["critic"]`` (clean + privileged)."""
 
@@ -186,7 +198,7 @@ class LocomotionEnv(_VecEnv):
         self.stand_ctrl = torch.as_tensor(key.ctrl, dtype=torch.float32, device=dev)
         upper = np.concatenate([r.group_actuator[g] for g in ("waist", "left_arm", "right_arm")])
         self.upper_act = torch.as_tensor(upper, dtype=torch.long, device=dev)
-        self.leg_act = self.layout.leg_actuator
+        self.leg_act = _as_slice(self.layout.leg_actuator)
         uq = np.concatenate([r.group_qpos[g] for g in ("waist", "left_arm", "right_arm")])
         lo, hi = r.joint_limits()
         self.upper_default = self.stand_qpos[torch.as_tensor(uq, device=dev)]
@@ -196,8 +208,8 @@ class LocomotionEnv(_VecEnv):
         mid, half = (lo[lq] + hi[lq]) / 2, (hi[lq] - lo[lq]) / 2
         self.leg_soft_lo = torch.as_tensor(mid - 0.95 * half, dtype=torch.float32, device=dev)
         self.leg_soft_hi = torch.as_tensor(mid + 0.95 * half, dtype=torch.float32, device=dev)
-        self.leg_dof = self.layout.joint_dof[:12]
-        self.leg_qpos = self.layout.joint_qpos[:12]
+        self.leg_dof = _as_slice(self.layout.joint_dof[:12])
+        self.leg_qpos = _as_slice(self.layout.joint_qpos[:12])
         names = [mjm.joint(int(j)).name for j in r.groups["legs"]]
         self.hip_idx = torch.tensor([i for i, nm in enumerate(names) if "hip_roll" in nm or "hip_yaw" in nm],
                                     device=dev)
@@ -223,10 +235,9 @@ class LocomotionEnv(_VecEnv):
         self.nom_gain = self.gainprm[0].clone()
         self.nom_bias = self.biasprm[0].clone()
         self.nom_force = self.forcerange[0].clone()
-        self.body_act = torch.cat([self.leg_act, self.upper_act])
+        self.body_act = torch.cat([self.layout.leg_actuator, self.upper_act])
         # The per-step draws' constants (each op on (num_envs, ...) is a kernel launch).
-        a = self.body_act.tolist()
-        self.act_index = slice(a[0], a[-1] + 1) if a == list(range(a[0], a[-1] + 1)) else self.body_act
+        self.act_index = _as_slice(self.body_act)
         self.nom_gain_a = self.nom_gain[self.act_index, 0].clone()
         self.nom_bias_a = self.nom_bias[self.act_index, 1:3].clone()
         self.nom_force_a = self.nom_force[self.act_index].clone()
@@ -240,6 +251,10 @@ class LocomotionEnv(_VecEnv):
         self.cmd_flag = torch.tensor([0, 0, 0, 1], device=dev)
         self.ub_span_lo = self.upper_lo - self.upper_default
         self.ub_span = self.upper_hi - self.upper_lo
+        # (the reward weights are read here, once)
+        self.gauss_scale = torch.tensor([-1.0 / s2 for s2 in _SIGMA2], device=dev)
+        self.reward_weights = torch.tensor([getattr(c.rewards, k) for k in _GAUSSIAN + _LINEAR], device=dev)
+        self.ones = torch.ones(self.num_envs, device=dev)
 
     def _buffers(self):
         n, dev, f = self.num_envs, self.device, torch.float32
@@ -469,33 +484,30 @@ class LocomotionEnv(_VecEnv):
         limits = ((lq - self.leg_soft_hi).clamp(min=0) + (self.leg_soft_lo - lq).clamp(min=0)).sum(1)
         hip = ((lq - self.layout.leg_default)[:, self.hip_idx] ** 2).sum(1)
 
-        fell = has_fallen(q, c.fall_height_m, c.fall_tilt_cos)
-        fell |= ~torch.isfinite(q).all(1) | ~torch.isfinite(v).all(1)
-        terms = {
-            "lin_vel": w.lin_vel * torch.exp(-e_v / 0.25),
-            "lin_vel_fine": w.lin_vel_fine * torch.exp(-e_v / 0.02),
-            "yaw_rate": w.yaw_rate * torch.exp(-e_w / 0.25),
-            "yaw_rate_fine": w.yaw_rate_fine * torch.exp(-e_w / 0.04),
-            "height": w.height * torch.exp(-e_z / 0.04),
-            "height_fine": w.height_fine * torch.exp(-e_z / 0.0025),
-            "lin_vel_z": w.lin_vel_z * v[:, 2] ** 2,
-            "ang_vel_xy": w.ang_vel_xy * (v[:, 3:5] ** 2).sum(1),
-            "upright": w.upright * (grav[:, :2] ** 2).sum(1),
-            "torques": w.torques * (tau ** 2).sum(1),
-            "dof_acc": w.dof_acc * (self.qacc[:, self.leg_dof] ** 2).sum(1),
-            "action_rate": w.action_rate * ((self.actions - self.last_actions) ** 2).sum(1),
-            "joint_limits": w.joint_limits * limits,
-            "air_time": w.air_time * air_rew / dt,
-            "slip": w.slip * ((foot_vel[:, :, :2] ** 2).sum(2) * contact).sum(1) * (self.episode_length_buf > 1),
-            "stand_still": w.stand_still * still * (~contact).float().sum(1),
-            "hip_pos": w.hip_pos * hip,
-            "self_collision": w.self_collision * self_col,
-            "floor_contact": w.floor_contact * floor_col,
-            "alive": torch.full_like(e_v, w.alive),
-        }
-        r = torch.nan_to_num(torch.stack(list(terms.values()), dim=1), nan=0.0, posinf=0.0, neginf=0.0)
+        fell = has_fallen(q, c.fall_height_m, c.fall_tilt_cos) | ~torch.isfinite(q.sum(1) + v.sum(1))
+        # Every term is its RewardCfg weight times a kernel of an error (the first six, _GAUSSIAN)
+        # or a penalty quantity (_LINEAR); one stack of each and one multiply by the weights.
+        vv = v[:, 2:5].square()
+        gauss = torch.exp(torch.stack([e_v, e_v, e_w, e_w, e_z, e_z], dim=1) * self.gauss_scale)
+        linear = torch.stack([
+            vv[:, 0],  # lin_vel_z
+            vv[:, 1:].sum(1),  # ang_vel_xy
+            grav[:, :2].square().sum(1),  # upright
+            tau.square().sum(1),  # torques
+            self.qacc[:, self.leg_dof].square().sum(1),  # dof_acc
+            (self.actions - self.last_actions).square().sum(1),  # action_rate
+            limits,  # joint_limits
+            air_rew / dt,  # air_time
+            (foot_vel[:, :, :2].square().sum(2) * contact).sum(1) * (self.episode_length_buf > 1),  # slip
+            still * (~contact).sum(1),  # stand_still
+            hip,  # hip_pos
+            self_col,  # self_collision
+            floor_col,  # floor_contact
+            self.ones,  # alive
+        ], dim=1)
+        r = torch.nan_to_num(torch.cat([gauss, linear], dim=1) * self.reward_weights, nan=0.0, posinf=0.0, neginf=0.0)
         means = r.mean(0)  # (views of one tensor: no kernel per term)
-        self._reward_sums = {k: means[i] for i, k in enumerate(terms)}
+        self._reward_sums = {k: means[i] for i, k in enumerate(_GAUSSIAN + _LINEAR)}
         return r.sum(1) * dt + w.termination * fell.float(), fell
 
     def _observe(self, fresh: torch.Tensor):
