@@ -255,6 +255,12 @@ class LocomotionEnv(_VecEnv):
         self.gauss_scale = torch.tensor([-1.0 / s2 for s2 in _SIGMA2], device=dev)
         self.reward_weights = torch.tensor([getattr(c.rewards, k) for k in _GAUSSIAN + _LINEAR], device=dev)
         self.ones = torch.ones(self.num_envs, device=dev)
+        self.contact_slot = torch.arange(self.con_geom.shape[0], device=dev)
+        # Observation noise half-widths per frame entry, made once: a host tensor moved to the
+        # device every step was a host-to-device copy, which waits for the device's queue.
+        self.noise_scale = torch.cat([torch.full((3,), c.noise_ang_vel), torch.full((3,), c.noise_gravity),
+                                      torch.full((29,), c.noise_joint_pos), torch.full((29,), c.noise_joint_vel),
+                                      torch.zeros(FRAME_DIM - 64)]).to(dev)
 
     def _buffers(self):
         n, dev, f = self.num_envs, self.device, torch.float32
@@ -391,8 +397,7 @@ class LocomotionEnv(_VecEnv):
 
     def _contacts(self):
         """Per world: foot-floor contact (N, 2), leg self-contacts (N,), non-foot floor contacts (N,)."""
-        n_all = self.con_geom.shape[0]
-        valid = (torch.arange(n_all, device=self.device) < self.nacon[0]) & (self.con_dist < 0.0)
+        valid = (self.contact_slot < self.nacon[0]) & (self.con_dist < 0.0)
         g0, g1 = self.con_geom[:, 0].clamp(min=0), self.con_geom[:, 1].clamp(min=0)
         w = torch.where(valid, self.con_world, 0).long()
         fl0, fl1 = self.g_floor[g0], self.g_floor[g1]
@@ -515,10 +520,7 @@ class LocomotionEnv(_VecEnv):
         frame = self.layout.frame(self.qpos, self.qvel, self.actions, self.command)
         self.clean_frame = frame
         if c.noise:
-            scale = torch.cat([torch.full((3,), c.noise_ang_vel), torch.full((3,), c.noise_gravity),
-                               torch.full((29,), c.noise_joint_pos), torch.full((29,), c.noise_joint_vel),
-                               torch.zeros(16)]).to(self.device)
-            frame = frame + scale * (2 * self._rand(FRAME_DIM) - 1)
+            frame = frame + self.noise_scale * self._rand(FRAME_DIM, lo_hi=(-1.0, 1.0))
         rolled = torch.cat([self.hist[:, 1:], frame[:, None]], dim=1)
         self.hist = torch.where(fresh[:, None, None], frame[:, None].expand_as(self.hist), rolled)
 

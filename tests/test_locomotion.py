@@ -178,6 +178,21 @@ def test_policy_frame_matches_env(env, tmp_path):
     assert torch.allclose(frame, env.clean_frame)
 
 
+def test_observation_noise_has_its_widths(env):
+    """The policy's newest frame is the clean one plus uniform noise of each entry's half width
+    (angular velocity, gravity, joint positions, joint velocities; none on actions and command)."""
+    c = env.cfg
+    env._observe(torch.zeros(4, dtype=torch.bool))
+    noise = env.hist[:, -1] - env.clean_frame
+    widths = [(3, c.noise_ang_vel), (3, c.noise_gravity), (29, c.noise_joint_pos), (29, c.noise_joint_vel),
+              (FRAME_DIM - 64, 0.0)]
+    at = 0
+    for n, half in widths:
+        part = noise[:, at:at + n].abs()
+        assert float(part.max()) <= half * (1 + 1e-5) + 1e-6 and (half == 0 or float(part.max()) > 0.3 * half)
+        at += n
+
+
 def test_has_fallen_matches_the_rotated_vertical():
     from hmg_warp.locomotion import has_fallen
     from hmg_warp.poses import quat_rotate_inv
