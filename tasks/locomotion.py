@@ -34,7 +34,7 @@ _GAUSSIAN = ("lin_vel", "lin_vel_fine", "yaw_rate", "yaw_rate_fine", "height", "
 _SIGMA2 = (0.25, 0.02, 0.25, 0.04, 0.04, 0.0025)
 _LINEAR = ("lin_vel_z", "ang_vel_xy", "upright", "torques", "dof_acc", "action_rate", "joint_limits", "air_time",
            "slip", "stand_still", "hip_pos", "self_collision", "floor_contact", "alive")
-_UNIFORM_COLS = 1024  # uniform draws per env in one block (a step takes about 150 of them)
+_UNIFORM_COLS = 1024  # uniform draws per env in one block (a step takes about 270 of them)
 
 try:  # rsl-rl is an optional dependency of the library (needed for training only)
     from rsl_rl.env import VecEnv as _VecEnv
