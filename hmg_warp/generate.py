@@ -195,6 +195,12 @@ def source_demo(task: str, embodiment: str, demo: str | None = None) -> pathlib.
     return ship[name]
 
 
+def _in_heading(dx, dy, yaw) -> np.ndarray:
+    """(..., 2): world displacements (dx, dy) in the frame of heading ``yaw``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], -1)
+
+
 def _heading_velocity(base_pose: np.ndarray, hz: float, window_s: float = 1.0) -> np.ndarray:
     """(T, 3) [vx, vy (heading frame), yaw rate] of a base path (T, 4) [x, y, yaw, z], each a
     centred mean over ``window_s`` (a legged pelvis sways and twists within every step)."""
@@ -204,8 +210,7 @@ def _heading_velocity(base_pose: np.ndarray, hz: float, window_s: float = 1.0) -
     k = max(1, int(round(window_s * hz)))
     m = np.stack([np.convolve(np.pad(d[:, i], (k // 2, k - 1 - k // 2), mode="edge"), np.ones(k) / k, "valid")
                   for i in range(3)], 1) * hz
-    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-    return np.stack([c * m[:, 0] + s * m[:, 1], -s * m[:, 0] + c * m[:, 1], m[:, 2]], 1)
+    return np.concatenate([_in_heading(m[:, 0], m[:, 1], p[:, 2]), m[:, 2:]], 1)
 
 
 def track_base(rel, vel, origin, pose, fc) -> torch.Tensor:
@@ -887,9 +892,8 @@ class _Episodes:
             if g.act.legged:
                 bp = S.segment(S.base_pose, pick, start, end, self.Lbuf).astype(np.float64)
                 d, y0 = bp[..., :2] - bp[:, :1, :2], bp[:, :1, 2]
-                c0, s0 = np.cos(y0), np.sin(y0)
-                rel = np.stack([c0 * d[..., 0] + s0 * d[..., 1], -s0 * d[..., 0] + c0 * d[..., 1],
-                                np.angle(np.exp(1j * (bp[..., 2] - y0)))], -1)
+                rel = np.concatenate([_in_heading(d[..., 0], d[..., 1], y0),
+                                      np.angle(np.exp(1j * (bp[..., 2] - y0)))[..., None]], -1)
                 self.seg_rel[rt] = self.f32(rel)
                 self.seg_vel[rt] = self.f32(S.segment(S.base_vel, pick, start, end, self.Lbuf))
             self.seg_hold[rt] = torch.cat([torch.zeros(len(r), 3, device=g.dev),

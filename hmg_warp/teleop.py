@@ -150,12 +150,6 @@ def replayed(demo: Demo, seed: int = 0, leg_policy: str | None = None) -> Record
 
 
 # -- scripts --------------------------------------------------------------------------------------
-def _legged_walk():
-    from hmg_warp.planning import FollowerCfg
-
-    return FollowerCfg(vx=(-0.3, 0.5), vy_max=0.25, yaw_rate_max=0.5)
-
-
 def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0, height: float = STAND_HEIGHT_M):
     """Base command from a straight-line path and the follower until the goal pose is reached
     (the pelvis at ``height``)."""
@@ -167,7 +161,8 @@ def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0, height: float = ST
     path = np.linspace(start, goal, 40)[None].astype(np.float32)
     # (the generator's tolerances: the leg policy steps about its goal, the servoed base does not)
     # (legged: an operator walks the robot gently, well inside the policy's command box)
-    tol = _legged_walk() if rec.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
+    tol = (FollowerCfg(vx=(-0.3, 0.5), vy_max=0.25, yaw_rate_max=0.5) if rec.act.legged
+           else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03))
     f = BasePathFollower(path, tol, device="cpu")
     for _ in range(int(max_s * CONTROL_HZ)):
         cmd, done = f.command(rec.base_pose()[None].astype(np.float32))
