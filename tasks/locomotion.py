@@ -465,12 +465,12 @@ class LocomotionEnv(_VecEnv):
         w_world = quat_rotate(quat, v[:, 3:6])
         self.yaw_rate_filt += dt / (w.yaw_filter_s + dt) * (w_world[:, 2] - self.yaw_rate_filt)
         cmd = self.command
-        e_v = ((v_head - cmd[:, :2]) ** 2).sum(1)
-        e_w = (self.yaw_rate_filt - cmd[:, 2]) ** 2
-        e_z = (q[:, 2] - cmd[:, 3]) ** 2
-        self.errors_signed = torch.cat([v_head - cmd[:, :2], (w_world[:, 2] - cmd[:, 2])[:, None],
-                                        (q[:, 2] - cmd[:, 3])[:, None]], dim=1)
+        # (the reported yaw-rate error is the raw one; the reward scores the filtered rate)
+        self.errors_signed = torch.cat([v_head, w_world[:, 2:3], q[:, 2:3]], dim=1) - cmd
         self.errors = self.errors_signed.abs()
+        e_v = self.errors_signed[:, :2].square().sum(1)
+        e_w = (self.yaw_rate_filt - cmd[:, 2]) ** 2
+        e_z = self.errors_signed[:, 3].square()
         self.ep_vel_err += e_v.sqrt()
 
         contact, self_col, floor_col = self._contacts()
