@@ -246,9 +246,7 @@ def _script():
 
 
 def _train(args):
-    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "train"))
-    import locomotion as script
-
+    script = _script()
     return script, script.train(script.Train(**args))
 
 
