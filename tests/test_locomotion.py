@@ -265,6 +265,14 @@ def test_ppo_iteration_and_exact_resume(tmp_path):
     assert runner.iteration == 0 and float(env.level) == pytest.approx(level)
     for k, v in state["actor_state_dict"].items():
         assert torch.equal(runner.runner.alg.actor.state_dict()[k].cpu(), v.cpu()), k
+    # The action std: training holds it at or below max_std (0.5 by default; rsl-rl starts it at
+    # 1.0), and a resumed policy's is cut to a lower cap on loading, the joints below it kept.
+    saved_std = state["actor_state_dict"]["distribution.std_param"]
+    assert float(saved_std.max()) <= 0.5
+    capped = script._Runner(env, script.ppo_cfg(), tmp_path / "capped", CPU, max_std=0.49)
+    capped.load(str(ckpt))
+    std = capped.runner.alg.actor.distribution.std_param.detach()
+    assert torch.equal(std, saved_std.clamp(max=0.49))
     _, ckpt2 = _train(dict(num_envs=4, max_iterations=2, device=CPU, resume=str(ckpt), seed=1, chunk=1,
                            export=False))
     assert torch.load(ckpt2, weights_only=False)["iter"] == 1

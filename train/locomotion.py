@@ -21,6 +21,7 @@ import contextlib
 import datetime
 import io
 import json
+import math
 import os
 import pathlib
 import statistics
@@ -102,10 +103,39 @@ def _episode_stats_on_device(logger):
     return flush
 
 
-class _Runner:
-    """OnPolicyRunner with the env's curriculum in checkpoints and a one-line live log (rank 0)."""
+def _cap_std(alg, max_std: float | None):
+    """Holds the actor's action std at or below ``max_std`` (a projection after every PPO
+    update, so the std can still fall below the cap: rsl-rl's own ``std_range`` clamps inside
+    the forward pass, where a std above the cap gets no gradient and stays there). The entropy
+    bonus grew it849's ankle stds to 1.7-2.3 (0.7-1.0 rad of noise on joints whose range is
+    +-0.26 to 0.9 rad), which doubled the pelvis' yaw-rate spread during training (0.75 ->
+    1.4 rad/s on a CPU rollout of the same policy). Returns the std as a tensor view."""
+    dist = alg.actor.distribution
+    param = dist.std_param if dist.std_type == "scalar" else dist.log_std_param
 
-    def __init__(self, env: LocomotionEnv, cfg: dict, log_dir: pathlib.Path, device: str):
+    def project():
+        if max_std is not None:
+            with torch.no_grad():
+                param.clamp_(max=max_std if dist.std_type == "scalar" else math.log(max_std))
+
+    update = alg.update
+
+    def update_then_project(*a, **kw):
+        out = update(*a, **kw)
+        project()
+        return out
+
+    alg.update = update_then_project
+    project()
+    return project, (lambda: param.detach() if dist.std_type == "scalar" else param.detach().exp())
+
+
+class _Runner:
+    """OnPolicyRunner with the env's curriculum in checkpoints, the action std held at or below
+    ``max_std`` and a one-line live log (rank 0)."""
+
+    def __init__(self, env: LocomotionEnv, cfg: dict, log_dir: pathlib.Path, device: str,
+                 max_std: float | None = None):
         from rsl_rl.runners import OnPolicyRunner
 
         from hmg_warp.distributed import torchrun_rank
@@ -125,6 +155,7 @@ class _Runner:
         self.env = env
         self.log_dir = log_dir
         self.runner = Runner(env, cfg, str(log_dir), device)
+        self._project_std, std = _cap_std(self.runner.alg, max_std)
         logger = self.runner.logger
         original = logger.log
         self.t0 = time.time()
@@ -152,6 +183,7 @@ class _Runner:
                   f"err vx {means['/track/vx_err']:.3f} vy {means['/track/vy_err']:.3f} "
                   f"yaw {means['/track/yaw_rate_err']:.3f} z {means['/track/z_err']:.3f} | "
                   f"falls/step {means['/fall_rate_per_step']:.4f} | ub level {means['/curriculum/upper_body_level']:.2f} | "
+                  f"std {float(std().mean()):.2f} max {float(std().max()):.2f} | "
                   f"{fps:,.0f} env-steps/s (collect {kw['collect_time']:.2f}s, learn {kw['learn_time']:.2f}s) | "
                   f"{time.time() - self.t0:6.0f}s", flush=True)
 
@@ -163,6 +195,7 @@ class _Runner:
 
     def load(self, path: str):
         infos = self.runner.load(path, map_location=str(self.env.device))
+        self._project_std()
         if infos and "env" in infos:
             self.env.load_state_dict(infos["env"])
 
@@ -185,6 +218,7 @@ class Train:
     save_interval: int = 50  # iterations between checkpoints
     chunk: int = 25  # iterations per rsl-rl learn() call (the time budget is checked between)
     export: bool = True  # export TorchScript + JSON spec to <log-dir>/exported at the end
+    max_std: float | None = 0.5  # the action std's cap (per joint, in action units); a resumed policy's is cut to it
 
 
 def train(args: Train) -> pathlib.Path:
@@ -204,7 +238,7 @@ def train(args: Train) -> pathlib.Path:
     log_dir.mkdir(parents=True, exist_ok=True)
     env = LocomotionEnv(LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed + rank))
     cfg = ppo_cfg(args.save_interval)
-    runner = _Runner(env, cfg, log_dir, device)
+    runner = _Runner(env, cfg, log_dir, device, args.max_std)
     fresh = True
     if args.resume:
         runner.load(args.resume)
