@@ -21,7 +21,6 @@ import contextlib
 import datetime
 import io
 import json
-import math
 import os
 import pathlib
 import statistics
@@ -103,31 +102,31 @@ def _episode_stats_on_device(logger):
     return flush
 
 
-def _cap_std(alg, max_std: float | None):
-    """Holds the actor's action std at or below ``max_std`` (a projection after every PPO
-    update, so the std can still fall below the cap: rsl-rl's own ``std_range`` clamps inside
-    the forward pass, where a std above the cap gets no gradient and stays there). The entropy
-    bonus grew it849's ankle stds to 1.7-2.3 (0.7-1.0 rad of noise on joints whose range is
-    +-0.26 to 0.9 rad), which doubled the pelvis' yaw-rate spread during training (0.75 ->
-    1.4 rad/s on a CPU rollout of the same policy). Returns the std as a tensor view."""
-    dist = alg.actor.distribution
-    param = dist.std_param if dist.std_type == "scalar" else dist.log_std_param
-
-    def project():
-        if max_std is not None:
-            with torch.no_grad():
-                param.clamp_(max=max_std if dist.std_type == "scalar" else math.log(max_std))
-
+def _cap_std(alg, max_std: float | None) -> torch.Tensor:
+    """Holds the actor's action std (ppo_cfg's GaussianDistribution keeps it in scalar space) at
+    or below ``max_std``: a projection after every PPO update, so the std can still fall below
+    the cap (rsl-rl's own ``std_range`` clamps inside the forward pass, where a std above the cap
+    gets no gradient and stays there). The entropy bonus grew it849's ankle stds to 1.7-2.3
+    (0.7-1.0 rad of noise on joints whose range is +-0.26 to 0.9 rad), which doubled the pelvis'
+    yaw-rate spread (0.6-1.0 -> 1.3-1.7 rad/s, bench/loco_action_noise.py on the CPU). Returns
+    the std parameter (``_project`` it again after loading weights)."""
+    std = alg.actor.distribution.std_param
     update = alg.update
 
     def update_then_project(*a, **kw):
         out = update(*a, **kw)
-        project()
+        _project(std, max_std)
         return out
 
     alg.update = update_then_project
-    project()
-    return project, (lambda: param.detach() if dist.std_type == "scalar" else param.detach().exp())
+    _project(std, max_std)
+    return std
+
+
+def _project(std: torch.Tensor, max_std: float | None):
+    if max_std is not None:
+        with torch.no_grad():
+            std.clamp_(max=max_std)
 
 
 class _Runner:
@@ -155,7 +154,8 @@ class _Runner:
         self.env = env
         self.log_dir = log_dir
         self.runner = Runner(env, cfg, str(log_dir), device)
-        self._project_std, std = _cap_std(self.runner.alg, max_std)
+        self.max_std = max_std
+        self.std = std = _cap_std(self.runner.alg, max_std)
         logger = self.runner.logger
         original = logger.log
         self.t0 = time.time()
@@ -183,7 +183,7 @@ class _Runner:
                   f"err vx {means['/track/vx_err']:.3f} vy {means['/track/vy_err']:.3f} "
                   f"yaw {means['/track/yaw_rate_err']:.3f} z {means['/track/z_err']:.3f} | "
                   f"falls/step {means['/fall_rate_per_step']:.4f} | ub level {means['/curriculum/upper_body_level']:.2f} | "
-                  f"std {float(std().mean()):.2f} max {float(std().max()):.2f} | "
+                  f"std {float(std.mean()):.2f} max {float(std.max()):.2f} | "
                   f"{fps:,.0f} env-steps/s (collect {kw['collect_time']:.2f}s, learn {kw['learn_time']:.2f}s) | "
                   f"{time.time() - self.t0:6.0f}s", flush=True)
 
@@ -195,7 +195,7 @@ class _Runner:
 
     def load(self, path: str):
         infos = self.runner.load(path, map_location=str(self.env.device))
-        self._project_std()
+        _project(self.std, self.max_std)
         if infos and "env" in infos:
             self.env.load_state_dict(infos["env"])
 
