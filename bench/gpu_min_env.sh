@@ -7,5 +7,6 @@ if [ ! -d /tmp/mp/site ]; then
   (cd /tmp/mp && cat all.part* | xz -dc -T0 | tar -x)
   rm -rf /tmp/hmg-cache && cp -r /tmp/mp/hmg-cache /tmp/hmg-cache
 fi
-export PYTHONPATH=/tmp/mp/site:$PWD HMG_G1_DIR=/tmp/mp/g1 HMG_SPHERES_CACHE=/tmp/hmg-cache \
+RAYSITE=""; [ -d /tmp/mpray/site ] && RAYSITE=/tmp/mpray/site  # bench/gpu_ray_bundle.sh's part
+export PYTHONPATH=/tmp/mp/site${RAYSITE:+:$RAYSITE}:$PWD HMG_G1_DIR=/tmp/mp/g1 HMG_SPHERES_CACHE=/tmp/hmg-cache \
   WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1

@@ -12,7 +12,8 @@
 # generator with the policy loco just trained, else the shipped one), planning (issue 6),
 # planning_small (the same at PLAN_SAMPLES=64 candidates: the base's 20 ms target against success),
 # losplit (issue 3: physics / torch env / policy / update time of a training iteration),
-# collision (issue 4), tasks (issue 7), ray (issue 10: needs Ray in the bundle; build it from
+# collision (issue 4), tasks (issue 7), ray (issue 10: needs Ray: bench/gpu_ray_bundle.sh packs it for one
+# extra call, or build the whole bundle from
 # a pyproject whose dependencies include ray):
 #   mkdir /tmp/proj && cd /tmp/proj && git init -q && sed -e '/imageio-ffmpeg/d' \
 #     -e 's/^    "tqdm>=4.60",/    "tqdm>=4.60", "ray>=2.40",/' /work/main/pyproject.toml > pyproject.toml \
