@@ -22,7 +22,8 @@ left and right hand poses (pos + quat wxyz)]; ``observation.environment_state`` 
 pose. ``info.json`` names every entry. One data file per flush: a flush is one batch of
 finished episodes, so files stay large and few; a chunk holds up to 1000 files.
 
-The HDF5 writer keeps the demo format of :mod:`hmg_warp.demos` (robomimic's ``/data/demo_k``):
+The HDF5 writer keeps the demo format of :mod:`hmg_warp.demos`, robomimic's layout (``/data/demo_k``
+with obs, next_obs, actions, rewards, dones; robomimic's ``train.py`` reads it with rollouts off):
 every flush is one durable part file under ``DIR/hdf5_parts/``, merged into ``DIR/demos.hdf5``
 when the writer closes.
 """
@@ -36,7 +37,7 @@ import pathlib
 
 import numpy as np
 
-from hmg_warp.demos import Demo, load, save
+from hmg_warp.demos import Demo, action_names, load, save
 from hmg_warp.robot import ARM_JOINTS, LEG_JOINTS, WAIST_JOINTS
 
 __all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "read_episode", "merge", "OutputError",
@@ -60,14 +61,12 @@ def feature_names(embodiment: str, props: list[str]) -> dict[str, list[str]]:
     """The names of every entry of the vector features, in order."""
     joints = [j.removesuffix("_joint") for j in _joint_names(embodiment)]
     pose = ("x", "y", "z", "qw", "qx", "qy", "qz")
-    upper = [j.removesuffix("_joint") for j in _joint_names("floating")]
     return {
         "observation.state": [f"{j}.pos" for j in joints] + [f"{j}.vel" for j in joints]
         + ["base.x", "base.y", "base.yaw", "base.z"]
         + [f"{h}.{c}" for h in ("left_hand", "right_hand") for c in pose],
         "observation.environment_state": [f"{p}.{c}" for p in props for c in pose],
-        "action": [f"upper_body.{j}" for j in upper] + [f"base_command.{c}" for c in ("vx", "vy", "yaw_rate", "z")]
-        + ["hands.left", "hands.right"],
+        "action": action_names(),
     }
 
 
@@ -84,6 +83,21 @@ def _write_atomic(path: pathlib.Path, write):
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)
     os.replace(tmp, path)
+
+
+def _tasks_table(tasks: list[str]):
+    """meta/tasks.parquet: the task strings as the pandas index (LeRobotDataset reads an item's task
+    string as ``tasks.iloc[task_index].name``), task_index the one column. The pandas metadata is
+    written here, so no pandas is needed; pyarrow readers see the columns task_index and task."""
+    import pyarrow as pa
+
+    cols = [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+             "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None}]
+    meta = {"index_columns": ["task"], "column_indexes": [], "columns": cols, "attributes": {},
+            "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.0"}
+    return pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())},
+                    metadata={"pandas": json.dumps(meta)})
 
 
 def _check_writable(root: pathlib.Path):
@@ -281,7 +295,6 @@ class LeRobotWriter(_Resumable):
         return self.task.replace("_", " ")
 
     def _write_meta(self):
-        import pyarrow as pa
         import pyarrow.parquet as pq
 
         feats = {k: {"dtype": "float32", "shape": [len(v)], "names": v} for k, v in self.names.items()}
@@ -298,8 +311,7 @@ class LeRobotWriter(_Resumable):
         meta = self.root / "meta"
         _write_atomic(meta / "info.json", lambda p: p.write_text(json.dumps(info, indent=2)))
         _write_atomic(meta / "stats.json", lambda p: p.write_text(json.dumps(self.stats.as_json(), indent=2)))
-        tasks = pa.table({"task_index": pa.array([0], pa.int64()), "task": [self._task_string()]})
-        _write_atomic(meta / "tasks.parquet", lambda p: pq.write_table(tasks, p))
+        _write_atomic(meta / "tasks.parquet", lambda p: pq.write_table(_tasks_table([self._task_string()]), p))
 
     def close(self):
         if self.num_episodes:

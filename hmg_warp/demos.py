@@ -1,24 +1,30 @@
 """Source demonstrations: the HDF5 format, a validating loader, a writer and a robomimic importer.
 
-A demo file (robomimic's layout, so its tools open it) holds ``/data/demo_<k>`` groups::
+A demo file is laid out as robomimic's datasets are, so robomimic's ``SequenceDataset`` and
+``train.py`` read it as it is (obs keys below, ``actions``, ``rewards``, ``dones``, ``next_obs``)::
 
-    /data                          attrs: format="hmg_warp.demo", version=1, task, embodiment,
-                                          control_hz (50)
-    /data/demo_0                   attrs: num_samples=T, skills (JSON), precedence (JSON),
-                                          concurrency (JSON)
+    /data                          attrs: format="hmg_warp.demo", version=2, task, embodiment,
+                                          control_hz (50), total (frames), env_args (JSON)
+    /data/demo_0                   attrs: num_samples=T, objects (JSON prop names), skills (JSON),
+                                          precedence (JSON), concurrency (JSON)
         time                       (T,)        seconds
         init/qpos                  (nq,)       full scene qpos at t = 0 (robot + props)
         init/mocap_pos, mocap_quat (nmocap, 3), (nmocap, 4)   static prop poses (optional)
         obs/joint_pos, joint_vel   (T, 29|17)  legs (legged only), waist, left arm, right arm
         obs/base_pose              (T, 4)      x, y, yaw, z of the pelvis
-        obs/eef/<site>             (T, 7)      left_hand, right_hand: pos + quat wxyz (world)
-        obs/object/<name>          (T, 7)      every prop of the task (world)
-        actions/upper_body         (T, 17)     waist + arm joint targets [rad]
-        actions/base_command       (T, 4)      vx, vy, yaw_rate, z
-        actions/hands              (T, 2)      left, right finger opening [m]
+        obs/left_hand_pose, right_hand_pose   (T, 7)   pos + quat wxyz (world)
+        obs/<prop>_pose            (T, 7)      every prop of the task (world)
+        next_obs/<key>             the obs one step later (the last step repeated)
+        actions                    (T, 23)     upper-body joint targets [rad] (17: waist, left arm,
+                                               right arm), base command vx, vy, yaw_rate, z (4),
+                                               left and right finger opening [m] (2); attrs names
+        rewards, dones             (T,)        1 at the last step (a demo ends in success), else 0
 
 ``skills`` is a list of {"name", "eef", "frame", "start", "end"} (steps, end exclusive), the
 segmentation of the demo into the task's skills; precedence/concurrency are lists of name pairs.
+``env_args`` has no robomimic environment type: train robomimic with rollouts off and evaluate
+with ``train/policy.py eval``. Version 1 files (actions and the hand and prop poses as groups of
+named datasets) still load.
 """
 
 from __future__ import annotations
@@ -29,13 +35,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Demo", "DemoFormatError", "load", "save", "import_robomimic", "shipped", "resolve", "FORMAT", "VERSION"]
+__all__ = ["Demo", "DemoFormatError", "load", "save", "import_robomimic", "shipped", "resolve", "action_names", "FORMAT",
+           "VERSION"]
 
 FORMAT = "hmg_warp.demo"
-VERSION = 1
+VERSION = 2
+READS = (1, 2)  # versions load() reads
 EEFS = ("left_hand", "right_hand")
 EMBODIMENTS = ("legged", "floating")
 UPPER, LEGS = 17, 12
+ACTION_PARTS = (("upper_body", UPPER), ("base_command", 4), ("hands", 2))  # the columns of actions
+_OBS_FIXED = ("joint_pos", "joint_vel", "base_pose", "left_hand_pose", "right_hand_pose")
+
+
+def action_names() -> list[str]:
+    """The names of the columns of ``actions`` (and of the LeRobot ``action`` feature)."""
+    from hmg_warp.robot import ARM_JOINTS, WAIST_JOINTS
+
+    upper = [j.removesuffix("_joint") for j in (*WAIST_JOINTS, *ARM_JOINTS["left"], *ARM_JOINTS["right"])]
+    return ([f"upper_body.{j}" for j in upper] + [f"base_command.{c}" for c in ("vx", "vy", "yaw_rate", "z")]
+            + ["hands.left", "hands.right"])
 
 
 class DemoFormatError(ValueError):
@@ -92,6 +111,9 @@ class Demo:
                 bad(f"obs/eef/{e}", "missing")
             shapes[f"obs/eef/{e}"] = (self.eef[e], (T, 7))
         task = TASKS[self.task]
+        for n in self.objects:
+            if f"{n}_pose" in _OBS_FIXED:
+                bad(f"obs/object/{n}", f"the prop name {n!r} would be stored as obs/{n}_pose, a robot key; rename it")
         for p in task.placements:
             if p.name not in self.objects:
                 bad(f"obs/object/{p.name}", f"missing (task {self.task} places {[q.name for q in task.placements]})")
@@ -167,23 +189,35 @@ def load(path: str | pathlib.Path) -> list[Demo]:
         if data.attrs.get("format") != FORMAT:
             raise DemoFormatError(f"{path}: /data.attrs['format']: expected {FORMAT!r}, got "
                                   f"{data.attrs.get('format')!r}; robomimic files go through import_robomimic")
-        if int(data.attrs.get("version", -1)) != VERSION:
-            raise DemoFormatError(f"{path}: /data.attrs['version']: expected {VERSION}, got {data.attrs.get('version')}")
+        version = int(data.attrs.get("version", -1))
+        if version not in READS:
+            raise DemoFormatError(f"{path}: /data.attrs['version']: expected one of {READS}, got "
+                                  f"{data.attrs.get('version')} (a newer hmg_warp wrote it?)")
         out = []
         keys = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
         if not keys:
             raise DemoFormatError(f"{path}: /data: no demo_<k> groups")
         for k in keys:
             g, where = data[k], f"{path}:/data/{k}"
-            eef = {e: _get(g, f"obs/eef/{e}", where) for e in EEFS if f"obs/eef/{e}" in g}
-            objs = {n: np.asarray(g["obs/object"][n][()]) for n in g["obs/object"]} if "obs/object" in g else {}
+            if version == 1:
+                eef = {e: _get(g, f"obs/eef/{e}", where) for e in EEFS if f"obs/eef/{e}" in g}
+                objs = {n: np.asarray(g["obs/object"][n][()]) for n in g["obs/object"]} if "obs/object" in g else {}
+                acts = {name: _get(g, f"actions/{name}", where) for name, _ in ACTION_PARTS}
+            else:
+                eef = {e: _get(g, f"obs/{e}_pose", where) for e in EEFS if f"obs/{e}_pose" in g}
+                objs = {n: _get(g, f"obs/{n}_pose", where) for n in json.loads(g.attrs.get("objects", "[]"))}
+                a = _get(g, "actions", where)
+                width = sum(n for _, n in ACTION_PARTS)
+                if a.ndim != 2 or a.shape[1] != width:
+                    raise DemoFormatError(f"{where}: actions: expected shape (T, {width}) "
+                                          f"({', '.join(f'{p} {n}' for p, n in ACTION_PARTS)}), got {a.shape}")
+                cut = np.cumsum([0] + [n for _, n in ACTION_PARTS])
+                acts = {name: a[:, cut[i]:cut[i + 1]] for i, (name, _) in enumerate(ACTION_PARTS)}
             js = lambda a: json.loads(g.attrs.get(a, "[]"))  # noqa: E731
             d = Demo(task=str(data.attrs.get("task", "")), embodiment=str(data.attrs.get("embodiment", "")),
                      time=_get(g, "time", where), init_qpos=_get(g, "init/qpos", where),
                      joint_pos=_get(g, "obs/joint_pos", where), joint_vel=_get(g, "obs/joint_vel", where),
-                     base_pose=_get(g, "obs/base_pose", where), eef=eef, objects=objs,
-                     upper_body=_get(g, "actions/upper_body", where),
-                     base_command=_get(g, "actions/base_command", where), hands=_get(g, "actions/hands", where),
+                     base_pose=_get(g, "obs/base_pose", where), eef=eef, objects=objs, **acts,
                      skills=js("skills"), precedence=[tuple(p) for p in js("precedence")],
                      concurrency=[tuple(p) for p in js("concurrency")],
                      init_mocap_pos=np.asarray(g["init/mocap_pos"][()]) if "init/mocap_pos" in g else None,
@@ -213,11 +247,18 @@ def save(path: str | pathlib.Path, demos: list[Demo], attrs: dict[str, str] | No
 
     with h5py.File(tmp, "w") as f:
         data = f.create_group("data")
+        env_args = {"env_name": demos[0].task, "type": None,
+                    "env_kwargs": {"embodiment": demos[0].embodiment, "control_hz": demos[0].control_hz,
+                                   "simulator": "hmg_warp (mujoco-warp); no robomimic env: rollouts off"}}
         data.attrs.update({"format": FORMAT, "version": VERSION, "task": demos[0].task,
-                           "embodiment": demos[0].embodiment, "control_hz": demos[0].control_hz, **(attrs or {})})
+                           "embodiment": demos[0].embodiment, "control_hz": demos[0].control_hz,
+                           "total": sum(d.num_samples for d in demos), "env_args": json.dumps(env_args),
+                           **(attrs or {})})
+        names = action_names()
         for k, d in enumerate(demos):
             g = data.create_group(f"demo_{k}")
             g.attrs["num_samples"] = d.num_samples
+            g.attrs["objects"] = json.dumps(list(d.objects))
             g.attrs["skills"] = json.dumps(d.skills)
             g.attrs["precedence"] = json.dumps([list(p) for p in d.precedence])
             g.attrs["concurrency"] = json.dumps([list(p) for p in d.concurrency])
@@ -226,15 +267,18 @@ def save(path: str | pathlib.Path, demos: list[Demo], attrs: dict[str, str] | No
             if d.init_mocap_pos is not None:
                 put(g, "init/mocap_pos", d.init_mocap_pos)
                 put(g, "init/mocap_quat", d.init_mocap_quat)
-            for name, a in (("joint_pos", d.joint_pos), ("joint_vel", d.joint_vel), ("base_pose", d.base_pose)):
-                put(g, f"obs/{name}", a)
-            for e, a in d.eef.items():
-                put(g, f"obs/eef/{e}", a)
-            for n, a in d.objects.items():
-                put(g, f"obs/object/{n}", a)
-            put(g, "actions/upper_body", d.upper_body)
-            put(g, "actions/base_command", d.base_command)
-            put(g, "actions/hands", d.hands)
+            obs = {"joint_pos": d.joint_pos, "joint_vel": d.joint_vel, "base_pose": d.base_pose,
+                   **{f"{e}_pose": a for e, a in d.eef.items()}, **{f"{n}_pose": a for n, a in d.objects.items()}}
+            for key, a in obs.items():
+                a = np.asarray(a)
+                put(g, f"obs/{key}", a)
+                put(g, f"next_obs/{key}", np.concatenate([a[1:], a[-1:]]))
+            put(g, "actions", np.concatenate([np.asarray(getattr(d, p)) for p, _ in ACTION_PARTS], 1))
+            g["actions"].attrs["names"] = names
+            end = np.zeros(d.num_samples)
+            end[-1] = 1.0
+            put(g, "rewards", end)
+            put(g, "dones", end.astype(np.int64))
     tmp.replace(path)
 
 

@@ -61,7 +61,10 @@ def test_lerobot_layout_round_trip(tmp_path, demo):
     np.testing.assert_allclose(stats["action"]["mean"], want.mean(0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(stats["action"]["std"], want.std(0), rtol=1e-4, atol=1e-6)
     assert stats["action"]["count"] == [75]
-    assert pq.read_table(tmp_path / "meta/tasks.parquet").to_pydict()["task"] == ["push button"]
+    tasks = pq.read_table(tmp_path / "meta/tasks.parquet")
+    assert tasks.to_pydict() == {"task_index": [0], "task": ["push button"]}
+    # LeRobotDataset reads an item's task string from the pandas index of this table.
+    assert tasks.schema.pandas_metadata["index_columns"] == ["task"]
 
 
 def test_lerobot_resume_continues_without_duplicates(tmp_path, demo):

@@ -1,5 +1,7 @@
 """The demo format: round trip, validation errors that name the field, robomimic import."""
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -59,6 +61,43 @@ def test_errors_name_the_field(tmp_path):
     (tmp_path / "t.hdf5").write_bytes(raw[: len(raw) // 3])
     with pytest.raises(DemoFormatError, match="not a readable HDF5 file"):
         load(tmp_path / "t.hdf5")
+
+
+def test_robomimic_layout(tmp_path):
+    """Saved files are laid out as robomimic's datasets (what its SequenceDataset and train.py
+    read); version 1 files (the shipped ones) still load, the same as after a re-save."""
+    from hmg_warp.demos import action_names, shipped
+
+    d = _demo()
+    save(tmp_path / "d.hdf5", [d, _demo(T=30)])
+    with h5py.File(tmp_path / "d.hdf5", "r") as f:
+        data, g = f["data"], f["data/demo_0"]
+        assert data.attrs["version"] == 2 and data.attrs["total"] == 50
+        assert json.loads(data.attrs["env_args"])["env_name"] == "box_lift"
+        assert list(g["actions"].attrs["names"]) == action_names()
+        np.testing.assert_array_equal(g["actions"][()], np.c_[d.upper_body, d.base_command, d.hands])
+        keys = {"joint_pos", "joint_vel", "base_pose", "left_hand_pose", "right_hand_pose", "table_pose", "box_pose"}
+        assert set(g["obs"]) == set(g["next_obs"]) == keys
+        np.testing.assert_array_equal(g["obs/box_pose"][()], d.objects["box"])
+        for k in keys:
+            np.testing.assert_array_equal(g["next_obs"][k][:-1], g["obs"][k][1:])
+            np.testing.assert_array_equal(g["next_obs"][k][-1], g["obs"][k][-1])
+        assert g["rewards"][-1] == 1 and g["rewards"][()].sum() == 1 and g["dones"][()].tolist() == [0] * 19 + [1]
+    with h5py.File(tmp_path / "d.hdf5", "a") as f:
+        del f["data/demo_1/actions"]
+        f["data/demo_1/actions"] = np.zeros((30, 22))
+    with pytest.raises(DemoFormatError, match=r"demo_1: actions: expected shape \(T, 23\)"):
+        load(tmp_path / "d.hdf5")
+    src = shipped()["box_lift_floating"]
+    with h5py.File(src, "r") as f:
+        assert f["data"].attrs["version"] == 1
+    (a,) = load(src)
+    save(tmp_path / "v2.hdf5", [a])
+    (b,) = load(tmp_path / "v2.hdf5")
+    for name in ("joint_pos", "base_pose", "upper_body", "base_command", "hands", "init_qpos"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
+    assert b.objects.keys() == a.objects.keys() and b.skills == a.skills
+    np.testing.assert_array_equal(b.eef["right_hand"], a.eef["right_hand"])
 
 
 def test_robomimic_import(tmp_path):
