@@ -24,6 +24,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_SPEC)" || $(PY) -m pip install -q "$(TORCH_SPEC)" --index-url $(TORCH_INDEX)
 	$(PY) -m pip install -q -e ".[dev,ray]"
+	# robomimic's SequenceDataset reads the HDF5 output in a test; that module needs none of
+	# robomimic's declared dependencies but termcolor (egl_probe among them builds with cmake)
+	$(PY) -m pip install -q --no-deps "robomimic==0.3.0" termcolor
 	@touch $@
 
 install: $(STAMP)

@@ -146,3 +146,31 @@ def test_read_episode_gives_back_the_demo_and_renders(tmp_path, demo):
     render_demo(tmp_path / "src.hdf5", tmp_path / "src.mp4", width=160, height=96, every=20)
     a, b = (np.stack([x for x in imageio.get_reader(str(tmp_path / f))]).astype(float) for f in ("ep1.mp4", "src.mp4"))
     assert a.shape == b.shape and np.abs(a - b).mean() < 1.0
+
+
+def test_robomimic_reads_the_hdf5_output(tmp_path, demo):
+    """robomimic's own SequenceDataset (what its train.py builds) on the HDF5 writer's file:
+    actions, obs, next_obs and dones where robomimic looks for them."""
+    pytest.importorskip("robomimic", reason="the Makefile installs robomimic (no deps) for this test")
+    import robomimic.utils.obs_utils as ObsUtils
+    from robomimic.utils.dataset import SequenceDataset
+
+    eps = [_short(demo, 30, 0.0), _short(demo, 20, 1.0)]
+    w = HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0)
+    w.write(eps)
+    w.close()
+    path = str(tmp_path / "demos.hdf5")
+    keys = ["joint_pos", "base_pose", "left_hand_pose", "button_panel_pose"]
+    ObsUtils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": keys, "rgb": []}})
+    ds = SequenceDataset(hdf5_path=path, obs_keys=keys, dataset_keys=("actions", "rewards", "dones"),
+                         load_next_obs=True, frame_stack=1, seq_length=10, pad_frame_stack=True,
+                         pad_seq_length=True, get_pad_mask=False, goal_mode=None, hdf5_cache_mode="all",
+                         hdf5_use_swmr=True, hdf5_normalize_obs=False, filter_by_attribute=None)
+    assert len(ds) == 50
+    x = ds[45]  # episode 1, frames 15..19, then padded with the last
+    e = eps[1]
+    want = np.c_[e.upper_body, e.base_command, e.hands][[15, 16, 17, 18, 19, 19, 19, 19, 19, 19]]
+    np.testing.assert_allclose(x["actions"], want, rtol=1e-6)
+    np.testing.assert_allclose(x["obs"]["button_panel_pose"][0], e.objects["button_panel"][15], rtol=1e-6)
+    np.testing.assert_allclose(x["next_obs"]["joint_pos"][0], e.joint_pos[16], rtol=1e-6)
+    assert x["dones"][:4].tolist() == [0, 0, 0, 0] and x["dones"][4] == 1
