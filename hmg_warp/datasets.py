@@ -7,11 +7,11 @@ killed run loses at most the episodes still in flight, and both reopen an existi
 LeRobot v3 layout (readable by pyarrow/pandas alone, and by ``lerobot.LeRobotDataset``)::
 
     DIR/meta/info.json                      codebase_version v3.0, fps, features (dtype, shape, names)
-    DIR/meta/stats.json                     per feature min / max / mean / std / count
+    DIR/meta/stats.json                     per feature min / max / mean / std / count / q01..q99
     DIR/meta/tasks.parquet                  task, task_index
     DIR/meta/episodes/chunk-000/file-K.parquet   episode_index, tasks, length, dataset_from_index,
                                             dataset_to_index, data/chunk_index, data/file_index,
-                                            stats/<feature>/{min,max,mean,std,count}
+                                            stats/<feature>/{min,max,mean,std,count,q01,..,q99}
     DIR/data/chunk-000/file-K.parquet       one row per control step: observation.state,
                                             observation.environment_state, action, timestamp,
                                             frame_index, episode_index, index, task_index
@@ -110,16 +110,24 @@ def _check_writable(root: pathlib.Path):
         raise OutputError(f"--out {root}: not writable ({e.strerror or e}); choose a folder you can write") from e
 
 
+# LeRobot's quantiles (stats q01 ... q99; pi0.5 normalises state and action with q01 / q99).
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+_QKEYS = tuple(f"q{round(100 * q):02d}" for q in QUANTILES)
+
+
 class _Stats:
-    """Running min / max / mean / std / count of vector features (Chan's parallel update)."""
+    """Running min / max / mean / std / count of vector features (Chan's parallel update) and their
+    quantiles: exact per added block (an episode), aggregated as the count-weighted mean of the
+    blocks' quantiles, as LeRobot aggregates its episode stats."""
 
     def __init__(self):
         self.s: dict[str, dict] = {}
 
-    def add(self, name: str, n: int, mean, m2, lo, hi):
+    def add(self, name: str, n: int, mean, m2, lo, hi, q=None):
         mean, m2, lo, hi = (np.asarray(a, dtype=np.float64) for a in (mean, m2, lo, hi))
+        qn = None if q is None else np.asarray(q, dtype=np.float64) * n
         if name not in self.s:
-            self.s[name] = {"n": n, "mean": mean, "m2": m2, "min": lo, "max": hi}
+            self.s[name] = {"n": n, "mean": mean, "m2": m2, "min": lo, "max": hi, "qn": qn}
             return
         a = self.s[name]
         tot = a["n"] + n
@@ -127,16 +135,22 @@ class _Stats:
         a["mean"] = a["mean"] + delta * n / tot
         a["m2"] = a["m2"] + m2 + delta ** 2 * a["n"] * n / tot
         a["n"], a["min"], a["max"] = tot, np.minimum(a["min"], lo), np.maximum(a["max"], hi)
+        a["qn"] = None if a["qn"] is None or qn is None else a["qn"] + qn  # a block without: none
 
     def add_array(self, name: str, x: np.ndarray):
         x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
         mean = x.mean(0)
-        self.add(name, len(x), mean, ((x - mean) ** 2).sum(0), x.min(0), x.max(0))
+        self.add(name, len(x), mean, ((x - mean) ** 2).sum(0), x.min(0), x.max(0), np.quantile(x, QUANTILES, axis=0))
 
     def as_json(self) -> dict:
-        return {k: {"min": a["min"].tolist(), "max": a["max"].tolist(), "mean": a["mean"].tolist(),
-                    "std": np.sqrt(a["m2"] / max(a["n"], 1)).tolist(), "count": [int(a["n"])]}
-                for k, a in self.s.items()}
+        out = {}
+        for k, a in self.s.items():
+            n = max(a["n"], 1)
+            out[k] = {"min": a["min"].tolist(), "max": a["max"].tolist(), "mean": a["mean"].tolist(),
+                      "std": np.sqrt(a["m2"] / n).tolist(), "count": [int(a["n"])]}
+            if a["qn"] is not None:
+                out[k].update({qk: (a["qn"][i] / n).tolist() for i, qk in enumerate(_QKEYS)})
+        return out
 
 
 class _Resumable:
@@ -203,8 +217,9 @@ class LeRobotWriter(_Resumable):
                 for i in range(len(t["episode_index"])):
                     n = int(t[f"stats/{k}/count"][i][0])
                     std = np.asarray(t[f"stats/{k}/std"][i])
+                    q = [t[f"stats/{k}/{qk}"][i] for qk in _QKEYS] if f"stats/{k}/q99" in t else None
                     self.stats.add(k, n, t[f"stats/{k}/mean"][i], std ** 2 * n, t[f"stats/{k}/min"][i],
-                                   t[f"stats/{k}/max"][i])
+                                   t[f"stats/{k}/max"][i], q)
             self.next_file = max(self.next_file, self._file_index(f) + 1)
         # A data file whose episodes file never landed (killed between the two) holds no counted
         # episode: remove it so the next flush can take its place.

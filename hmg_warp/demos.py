@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Demo", "DemoFormatError", "load", "save", "import_robomimic", "shipped", "resolve", "action_names", "FORMAT",
-           "VERSION"]
+__all__ = ["Demo", "DemoFormatError", "load", "save", "import_robomimic", "shipped", "resolve", "action_names",
+           "FORMAT", "VERSION"]
 
 FORMAT = "hmg_warp.demo"
 VERSION = 2

@@ -61,6 +61,13 @@ def test_lerobot_layout_round_trip(tmp_path, demo):
     np.testing.assert_allclose(stats["action"]["mean"], want.mean(0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(stats["action"]["std"], want.std(0), rtol=1e-4, atol=1e-6)
     assert stats["action"]["count"] == [75]
+    # Quantiles as LeRobot keeps them: exact per episode, the dataset's their count-weighted mean.
+    per_ep = [np.quantile(want[a:b].astype(np.float64), 0.99, axis=0) for a, b in ((0, 30), (30, 50), (50, 75))]
+    np.testing.assert_allclose(stats["action"]["q99"], (30 * per_ep[0] + 20 * per_ep[1] + 25 * per_ep[2]) / 75,
+                               rtol=1e-5, atol=1e-6)
+    assert set(stats["observation.state"]) == {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+    np.testing.assert_allclose(ep["stats/action/q01"][0], np.quantile(want[50:75].astype(np.float64), 0.01, axis=0),
+                               rtol=1e-6, atol=1e-6)
     tasks = pq.read_table(tmp_path / "meta/tasks.parquet")
     assert tasks.to_pydict() == {"task_index": [0], "task": ["push button"]}
     # LeRobotDataset reads an item's task string from the pandas index of this table.
