@@ -103,21 +103,25 @@ class Demo:
         if not np.all(np.diff(self.time) > 0):
             bad("time", "must increase strictly")
         nj = UPPER + (LEGS if self.embodiment == "legged" else 0)
+        # the fields named where the file keeps them (the action parts as their columns of actions)
         shapes = {"obs/joint_pos": (self.joint_pos, (T, nj)), "obs/joint_vel": (self.joint_vel, (T, nj)),
-                  "obs/base_pose": (self.base_pose, (T, 4)), "actions/upper_body": (self.upper_body, (T, UPPER)),
-                  "actions/base_command": (self.base_command, (T, 4)), "actions/hands": (self.hands, (T, 2))}
+                  "obs/base_pose": (self.base_pose, (T, 4))}
+        lo = 0
+        for name, width in ACTION_PARTS:
+            shapes[f"{name} (actions[:, {lo}:{lo + width}])"] = (getattr(self, name), (T, width))
+            lo += width
         for e in EEFS:
             if e not in self.eef:
-                bad(f"obs/eef/{e}", "missing")
-            shapes[f"obs/eef/{e}"] = (self.eef[e], (T, 7))
+                bad(f"obs/{e}_pose", "missing")
+            shapes[f"obs/{e}_pose"] = (self.eef[e], (T, 7))
         task = TASKS[self.task]
         for n in self.objects:
             if f"{n}_pose" in _OBS_FIXED:
-                bad(f"obs/object/{n}", f"the prop name {n!r} would be stored as obs/{n}_pose, a robot key; rename it")
+                bad(f"objects[{n!r}]", f"would be stored as obs/{n}_pose, a robot key; rename the prop")
         for p in task.placements:
             if p.name not in self.objects:
-                bad(f"obs/object/{p.name}", f"missing (task {self.task} places {[q.name for q in task.placements]})")
-            shapes[f"obs/object/{p.name}"] = (self.objects[p.name], (T, 7))
+                bad(f"obs/{p.name}_pose", f"missing (task {self.task} places {[q.name for q in task.placements]})")
+            shapes[f"obs/{p.name}_pose"] = (self.objects[p.name], (T, 7))
         for name, (a, shape) in shapes.items():
             if a is None or tuple(np.shape(a)) != shape:
                 bad(name, f"expected shape {shape}, got {None if a is None else tuple(np.shape(a))}")

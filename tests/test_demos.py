@@ -37,11 +37,11 @@ def test_round_trip(tmp_path):
 def test_errors_name_the_field(tmp_path):
     d = _demo()
     d.hands = d.hands[:, :1]
-    with pytest.raises(DemoFormatError, match="actions/hands: expected shape"):
+    with pytest.raises(DemoFormatError, match=r"hands \(actions\[:, 21:23\]\): expected shape"):
         d.validate()
     d = _demo()
     del d.objects["box"]
-    with pytest.raises(DemoFormatError, match="obs/object/box: missing"):
+    with pytest.raises(DemoFormatError, match="obs/box_pose: missing"):
         d.validate()
     d = _demo(task="fly")
     with pytest.raises(DemoFormatError, match="task: unknown task 'fly'"):
@@ -113,7 +113,7 @@ def test_robomimic_import(tmp_path):
     (a,) = import_robomimic(p, "box_lift", "floating", objects={"box": "obs/box_pose", "table": "obs/table_pose"})
     np.testing.assert_array_equal(a.joint_pos, d.joint_pos)
     np.testing.assert_array_equal(a.init_qpos, d.init_qpos)
-    with pytest.raises(DemoFormatError, match="obs/object/table: missing"):
+    with pytest.raises(DemoFormatError, match="obs/table_pose: missing"):
         import_robomimic(p, "box_lift", "floating")
 
 
