@@ -216,7 +216,7 @@ def load(path: str | pathlib.Path) -> list[Demo]:
                     raise DemoFormatError(f"{where}: actions: expected shape (T, {width}) "
                                           f"({', '.join(f'{p} {n}' for p, n in ACTION_PARTS)}), got {a.shape}")
                 cut = np.cumsum([0] + [n for _, n in ACTION_PARTS])
-                acts = {name: a[:, cut[i]:cut[i + 1]] for i, (name, _) in enumerate(ACTION_PARTS)}
+                acts = {name: np.ascontiguousarray(a[:, cut[i]:cut[i + 1]]) for i, (name, _) in enumerate(ACTION_PARTS)}
             js = lambda a: json.loads(g.attrs.get(a, "[]"))  # noqa: E731
             d = Demo(task=str(data.attrs.get("task", "")), embodiment=str(data.attrs.get("embodiment", "")),
                      time=_get(g, "time", where), init_qpos=_get(g, "init/qpos", where),

@@ -94,6 +94,7 @@ def test_robomimic_layout(tmp_path):
     (a,) = load(src)
     save(tmp_path / "v2.hdf5", [a])
     (b,) = load(tmp_path / "v2.hdf5")
+    assert b.upper_body.flags.c_contiguous and b.hands.flags.c_contiguous  # own arrays, not views of actions
     for name in ("joint_pos", "base_pose", "upper_body", "base_command", "hands", "init_qpos"):
         np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
     assert b.objects.keys() == a.objects.keys() and b.skills == a.skills
