@@ -28,12 +28,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from hmg_warp.demos import ACTION_DIM
 from hmg_warp.poses import quat_conj, quat_mul, quat_rotate_inv
 
 __all__ = ["PolicyCfg", "policy_obs", "load_dataset", "make_policy", "train", "load_policy", "evaluate",
            "wilson_interval"]
 
-ACTION_DIM = 23
 EVAL_SEED_TAG = 0xE7A1  # evaluation layouts: default_rng([seed, EVAL_SEED_TAG]), never the generator's streams
 
 

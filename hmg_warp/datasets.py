@@ -37,8 +37,7 @@ import pathlib
 
 import numpy as np
 
-from hmg_warp.demos import Demo, action_names, load, save
-from hmg_warp.robot import ARM_JOINTS, LEG_JOINTS, WAIST_JOINTS
+from hmg_warp.demos import Demo, action_names, joint_names, load, save
 
 __all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "read_episode", "merge", "OutputError",
            "FORMATS", "CHUNK_SIZE", "MERGE_IGNORED"]
@@ -52,14 +51,9 @@ class OutputError(ValueError):
     """An output folder that cannot be written or resumed; the message says what to change."""
 
 
-def _joint_names(embodiment: str) -> list[str]:
-    upper = list(WAIST_JOINTS) + list(ARM_JOINTS["left"]) + list(ARM_JOINTS["right"])
-    return (list(LEG_JOINTS) if embodiment == "legged" else []) + upper
-
-
 def feature_names(embodiment: str, props: list[str]) -> dict[str, list[str]]:
     """The names of every entry of the vector features, in order."""
-    joints = [j.removesuffix("_joint") for j in _joint_names(embodiment)]
+    joints = [j.removesuffix("_joint") for j in joint_names(embodiment)]
     pose = ("x", "y", "z", "qw", "qx", "qy", "qz")
     return {
         "observation.state": [f"{j}.pos" for j in joints] + [f"{j}.vel" for j in joints]
@@ -136,6 +130,11 @@ class _Stats:
         a["m2"] = a["m2"] + m2 + delta ** 2 * a["n"] * n / tot
         a["n"], a["min"], a["max"] = tot, np.minimum(a["min"], lo), np.maximum(a["max"], hi)
         a["qn"] = None if a["qn"] is None or qn is None else a["qn"] + qn  # a block without: none
+
+    def merge(self, other: "_Stats"):
+        for name, e in other.s.items():
+            q = None if e["qn"] is None else e["qn"] / e["n"]
+            self.add(name, e["n"], e["mean"], e["m2"], e["min"], e["max"], q)
 
     def add_array(self, name: str, x: np.ndarray):
         x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
@@ -275,7 +274,7 @@ class LeRobotWriter(_Resumable):
                 s.add_array(name, a)
                 for stat, v in s.as_json()[name].items():
                     ep_stats.setdefault(f"stats/{name}/{stat}", []).append(v)
-                self.stats.add_array(name, a)
+                self.stats.merge(s)
             cols["frame_index"].append(np.arange(T, dtype=np.int64))
             cols["episode_index"].append(np.full(T, ep, dtype=np.int64))
             cols["index"].append(start + np.arange(T, dtype=np.int64))
@@ -443,7 +442,7 @@ def read_episode(root, episode: int) -> Demo:
     names = info["features"]["observation.environment_state"]["names"]
     props = [n.rsplit(".", 1)[0] for n in names[::7]]
     st, act = col["observation.state"], col["action"]
-    nj = len(_joint_names(h.get("embodiment", "floating")))
+    nj = len(joint_names(h.get("embodiment", "floating")))
     return Demo(task=h["task"], embodiment=h.get("embodiment", "floating"), time=col["timestamp"].reshape(-1),
                 init_qpos=np.zeros(0), joint_pos=st[:, :nj], joint_vel=st[:, nj:2 * nj],
                 base_pose=st[:, 2 * nj:2 * nj + 4],

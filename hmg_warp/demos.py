@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["Demo", "DemoFormatError", "load", "save", "import_robomimic", "shipped", "resolve", "action_names",
-           "FORMAT", "VERSION"]
+           "joint_names", "FORMAT", "VERSION", "ACTION_DIM"]
 
 FORMAT = "hmg_warp.demo"
 VERSION = 2
@@ -45,16 +45,24 @@ EEFS = ("left_hand", "right_hand")
 EMBODIMENTS = ("legged", "floating")
 UPPER, LEGS = 17, 12
 ACTION_PARTS = (("upper_body", UPPER), ("base_command", 4), ("hands", 2))  # the columns of actions
+_cuts = np.cumsum([0] + [n for _, n in ACTION_PARTS]).tolist()
+ACTION_SLICES = {name: slice(a, b) for (name, _), a, b in zip(ACTION_PARTS, _cuts[:-1], _cuts[1:])}
+ACTION_DIM = _cuts[-1]
 _OBS_FIXED = ("joint_pos", "joint_vel", "base_pose", "left_hand_pose", "right_hand_pose")
+
+
+def joint_names(embodiment: str) -> list[str]:
+    """The joints of obs/joint_pos and joint_vel, in order: legs (legged only), waist, arms."""
+    from hmg_warp.robot import ARM_JOINTS, LEG_JOINTS, WAIST_JOINTS
+
+    upper = [*WAIST_JOINTS, *ARM_JOINTS["left"], *ARM_JOINTS["right"]]
+    return ([*LEG_JOINTS] if embodiment == "legged" else []) + upper
 
 
 def action_names() -> list[str]:
     """The names of the columns of ``actions`` (and of the LeRobot ``action`` feature)."""
-    from hmg_warp.robot import ARM_JOINTS, WAIST_JOINTS
-
-    upper = [j.removesuffix("_joint") for j in (*WAIST_JOINTS, *ARM_JOINTS["left"], *ARM_JOINTS["right"])]
-    return ([f"upper_body.{j}" for j in upper] + [f"base_command.{c}" for c in ("vx", "vy", "yaw_rate", "z")]
-            + ["hands.left", "hands.right"])
+    return ([f"upper_body.{j.removesuffix('_joint')}" for j in joint_names("floating")]
+            + [f"base_command.{c}" for c in ("vx", "vy", "yaw_rate", "z")] + ["hands.left", "hands.right"])
 
 
 class DemoFormatError(ValueError):
@@ -106,10 +114,8 @@ class Demo:
         # the fields named where the file keeps them (the action parts as their columns of actions)
         shapes = {"obs/joint_pos": (self.joint_pos, (T, nj)), "obs/joint_vel": (self.joint_vel, (T, nj)),
                   "obs/base_pose": (self.base_pose, (T, 4))}
-        lo = 0
-        for name, width in ACTION_PARTS:
-            shapes[f"{name} (actions[:, {lo}:{lo + width}])"] = (getattr(self, name), (T, width))
-            lo += width
+        for name, sl in ACTION_SLICES.items():
+            shapes[f"{name} (actions[:, {sl.start}:{sl.stop}])"] = (getattr(self, name), (T, sl.stop - sl.start))
         for e in EEFS:
             if e not in self.eef:
                 bad(f"obs/{e}_pose", "missing")
@@ -211,12 +217,10 @@ def load(path: str | pathlib.Path) -> list[Demo]:
                 eef = {e: _get(g, f"obs/{e}_pose", where) for e in EEFS if f"obs/{e}_pose" in g}
                 objs = {n: _get(g, f"obs/{n}_pose", where) for n in json.loads(g.attrs.get("objects", "[]"))}
                 a = _get(g, "actions", where)
-                width = sum(n for _, n in ACTION_PARTS)
-                if a.ndim != 2 or a.shape[1] != width:
-                    raise DemoFormatError(f"{where}: actions: expected shape (T, {width}) "
+                if a.ndim != 2 or a.shape[1] != ACTION_DIM:
+                    raise DemoFormatError(f"{where}: actions: expected shape (T, {ACTION_DIM}) "
                                           f"({', '.join(f'{p} {n}' for p, n in ACTION_PARTS)}), got {a.shape}")
-                cut = np.cumsum([0] + [n for _, n in ACTION_PARTS])
-                acts = {name: np.ascontiguousarray(a[:, cut[i]:cut[i + 1]]) for i, (name, _) in enumerate(ACTION_PARTS)}
+                acts = {name: np.ascontiguousarray(a[:, sl]) for name, sl in ACTION_SLICES.items()}
             js = lambda a: json.loads(g.attrs.get(a, "[]"))  # noqa: E731
             d = Demo(task=str(data.attrs.get("task", "")), embodiment=str(data.attrs.get("embodiment", "")),
                      time=_get(g, "time", where), init_qpos=_get(g, "init/qpos", where),

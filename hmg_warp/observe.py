@@ -17,12 +17,12 @@ import numpy as np
 import torch
 import warp as wp
 
+from hmg_warp.demos import ACTION_DIM
 from hmg_warp.poses import mats_to_quat, yaw_of
 
 __all__ = ["StateReader", "HybridActuator", "UPPER_GROUPS", "ACTION_DIM"]
 
 UPPER_GROUPS = ("waist", "left_arm", "right_arm")
-ACTION_DIM = 17 + 4 + 2
 
 
 def _long(a, device):
