@@ -6,7 +6,7 @@ import mujoco
 
 from hmg_warp.robot import G1
 
-__all__ = ["g1_scene_spec", "g1_scene"]
+__all__ = ["g1_scene_spec", "g1_scene", "strip_visual_meshes"]
 
 
 def g1_scene_spec(robot: G1) -> mujoco.MjSpec:
@@ -32,3 +32,17 @@ def g1_scene_spec(robot: G1) -> mujoco.MjSpec:
 def g1_scene(robot: G1) -> mujoco.MjModel:
     """The compiled G1-on-a-floor scene."""
     return g1_scene_spec(robot).compile()
+
+
+def strip_visual_meshes(spec: mujoco.MjSpec) -> mujoco.MjSpec:
+    """Delete, in place, the mesh geoms that collide with nothing and every mesh: what is left
+    simulates the same (the G1's links carry explicit inertials) in 0.4 MB instead of 71 MB, so
+    thousands of per-world MuJoCo models fit in memory. Returns ``spec``."""
+    for g in list(spec.geoms):
+        if g.type == mujoco.mjtGeom.mjGEOM_MESH and g.contype == 0 and g.conaffinity == 0:
+            spec.delete(g)
+    if any(g.type == mujoco.mjtGeom.mjGEOM_MESH for g in spec.geoms):
+        raise ValueError("spec: a colliding geom uses a mesh; its meshes cannot be stripped")
+    for mesh in list(spec.meshes):
+        spec.delete(mesh)
+    return spec

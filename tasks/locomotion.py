@@ -7,6 +7,10 @@ forces (the reaction of a pressed button or a pushed shelf), and the base is pus
 then. Everything per environment is a batched torch op on mujoco-warp's arrays (zero-copy
 views on the same device and stream); resets are masked writes, so a step never waits for
 the host.
+
+``LocomotionCfg(backend="rollout", device="cpu")`` steps the same model with MuJoCo C on the
+CPU's cores instead (:class:`hmg_warp.sim.RolloutSim`), for training where there is no GPU;
+the env's torch code is the same, the contact features come from contact sensors.
 """
 
 from __future__ import annotations
@@ -23,8 +27,8 @@ from tensordict import TensorDict
 from hmg_warp.locomotion import FALL_HEIGHT_M, FALL_TILT_COS, FRAME_DIM, ObsLayout, has_fallen
 from hmg_warp.poses import quat_rotate, quat_rotate_inv, yaw_of
 from hmg_warp.robot import G1, STAND_HEIGHT_M
-from hmg_warp.scene import g1_scene
-from hmg_warp.sim import Sim, SimCfg
+from hmg_warp.scene import g1_scene, g1_scene_spec, strip_visual_meshes
+from hmg_warp.sim import RolloutSim, Sim, SimCfg
 
 __all__ = ["LocomotionCfg", "RewardCfg", "LocomotionEnv"]
 
@@ -128,7 +132,11 @@ class LocomotionCfg:
     fall_height_m: float = FALL_HEIGHT_M
     fall_tilt_cos: float = FALL_TILT_COS  # pelvis z axis below this cosine to vertical
     rewards: RewardCfg = field(default_factory=RewardCfg)
-    # Physics sizes per world.
+    # Physics: "warp" (mujoco-warp, any Warp device) or "rollout" (MuJoCo C on the CPU's cores
+    # through mujoco.rollout, 25x mujoco-warp's CPU speed: for training without a GPU).
+    backend: str = "warp"
+    threads: int | None = None  # rollout's threads (default: every core)
+    # mujoco-warp's sizes per world.
     nconmax: int = 96
     njmax: int = 320
 
@@ -159,13 +167,31 @@ class LocomotionEnv(_VecEnv):
         self.num_actions = 12
         self.dt = cfg.decimation * 0.005
         self.max_episode_length = int(round(cfg.episode_s / self.dt))
-        self.mjm = mjm = g1_scene(self.robot)
-        mjm.opt.timestep = 0.005
-        self.sim = Sim(mjm, SimCfg(nworld=n, nconmax=cfg.nconmax, njmax=cfg.njmax, device=str(wp_device),
-                                   substeps=cfg.decimation,
-                                   per_world_fields=("body_mass", "geom_friction", "actuator_gainprm",
-                                                     "actuator_biasprm", "actuator_forcerange")))
-        self.sim.reset()
+        per_world = ("body_mass", "geom_friction", "actuator_gainprm", "actuator_biasprm", "actuator_forcerange")
+        if cfg.backend == "rollout":
+            if wp_device.is_cuda:
+                raise ValueError("LocomotionCfg.backend='rollout' runs MuJoCo C on the CPU: set device='cpu', "
+                                 "or backend='warp' on a GPU")
+            spec = strip_visual_meshes(g1_scene_spec(self.robot))
+            spec.option.timestep = 0.005
+            legs = ("subtree", "left_hip_pitch_link"), ("subtree", "right_hip_pitch_link")
+            self.sim = RolloutSim(spec, n, substeps=cfg.decimation, nthread=cfg.threads, per_world_fields=per_world,
+                                  contact_counts={
+                                      "left_foot_floor": (("body", "left_ankle_roll_link"), ("geom", "floor")),
+                                      "right_foot_floor": (("body", "right_ankle_roll_link"), ("geom", "floor")),
+                                      "robot_floor": (("subtree", "pelvis"), ("geom", "floor")),
+                                      "legs_left_right": legs, "legs_left": (legs[0], legs[0]),
+                                      "legs_right": (legs[1], legs[1])})
+            self.mjm = mjm = self.sim.mjm
+        elif cfg.backend == "warp":
+            self.mjm = mjm = g1_scene(self.robot)
+            mjm.opt.timestep = 0.005
+            self.sim = Sim(mjm, SimCfg(nworld=n, nconmax=cfg.nconmax, njmax=cfg.njmax, device=str(wp_device),
+                                       substeps=cfg.decimation, per_world_fields=per_world))
+            self.sim.reset()
+        else:
+            raise ValueError(f"LocomotionCfg.backend={cfg.backend!r}: expected 'warp' (mujoco-warp) or 'rollout' "
+                             "(MuJoCo C on the CPU)")
         if wp_device.is_cuda:  # torch and Warp on one stream: no races, no syncs
             torch.cuda.set_stream(wp.stream_to_torch(wp_device.stream))
         self.gen = torch.Generator(device=self.device)
@@ -178,6 +204,16 @@ class LocomotionEnv(_VecEnv):
 
     # -- setup -----------------------------------------------------------------------------
     def _views(self):
+        if isinstance(self.sim, RolloutSim):
+            s = self.sim
+            self.qpos, self.qvel, self.ctrl, self.qacc, self.act_force = s.qpos, s.qvel, s.ctrl, s.qacc, s.actuator_force
+            self.qacc_warmstart = None  # (MuJoCo's rollout starts every step's solver cold)
+            self.site_xpos, self.xfrc = s.site_xpos, s.xfrc_applied
+            f = s.fields
+            self.body_mass, self.geom_friction = f["body_mass"], f["geom_friction"]
+            self.gainprm, self.biasprm, self.forcerange = (f["actuator_gainprm"], f["actuator_biasprm"],
+                                                           f["actuator_forcerange"])
+            return
         d, m = self.sim.d, self.sim.m
         t = wp.to_torch
         self.qpos, self.qvel, self.ctrl = t(d.qpos), t(d.qvel), t(d.ctrl)
@@ -255,7 +291,8 @@ class LocomotionEnv(_VecEnv):
         self.gauss_scale = torch.tensor([-1.0 / s2 for s2 in _SIGMA2], device=dev)
         self.reward_weights = torch.tensor([getattr(c.rewards, k) for k in _GAUSSIAN + _LINEAR], device=dev)
         self.ones = torch.ones(self.num_envs, device=dev)
-        self.contact_slot = torch.arange(self.con_geom.shape[0], device=dev)
+        if not isinstance(self.sim, RolloutSim):
+            self.contact_slot = torch.arange(self.con_geom.shape[0], device=dev)
         # Observation noise half-widths per frame entry, made once: a host tensor moved to the
         # device every step was a host-to-device copy, which waits for the device's queue.
         self.noise_scale = torch.cat([torch.full((3,), c.noise_ang_vel), torch.full((3,), c.noise_gravity),
@@ -367,7 +404,8 @@ class LocomotionEnv(_VecEnv):
         q[:, self.layout.joint_qpos] += c.init_joint_noise * (2 * self._rand(29) - 1)
         self.qpos.copy_(torch.where(m1, q, self.qpos))
         self.qvel.copy_(torch.where(m1, 0.0, self.qvel))
-        self.qacc_warmstart.copy_(torch.where(m1, 0.0, self.qacc_warmstart))
+        if self.qacc_warmstart is not None:
+            self.qacc_warmstart.copy_(torch.where(m1, 0.0, self.qacc_warmstart))
         self.ctrl.copy_(torch.where(m1, self.stand_ctrl, self.ctrl))
         self._randomise_model(mask)
         self._sample_commands(mask if command_due is None else mask | command_due)
@@ -397,6 +435,9 @@ class LocomotionEnv(_VecEnv):
 
     def _contacts(self):
         """Per world: foot-floor contact (N, 2), leg self-contacts (N,), non-foot floor contacts (N,)."""
+        if isinstance(self.sim, RolloutSim):  # its contact sensors, in the order of __init__'s pairs
+            c = self.sim.contact_count
+            return c[:, :2] > 0, c[:, 3:6].sum(1), c[:, 2] - c[:, :2].sum(1)
         valid = (self.contact_slot < self.nacon[0]) & (self.con_dist < 0.0)
         g0, g1 = self.con_geom[:, 0].clamp(min=0), self.con_geom[:, 1].clamp(min=0)
         w = torch.where(valid, self.con_world, 0).long()

@@ -45,6 +45,32 @@ def test_step_shapes_and_auto_reset(env):
     assert bool(done[1]) and bool(extras["time_outs"][1])
 
 
+def test_rollout_backend_steps_as_mujoco_warp(env, g1_legged):
+    """backend='rollout' (MuJoCo C on the CPU's threads): from the warp env's state, model draws
+    and commands, five policy steps give the same state, rewards and contact features."""
+    other = LocomotionEnv(LocomotionCfg(num_envs=4, device=CPU, seed=3, backend="rollout", threads=2),
+                          robot=g1_legged)
+    assert other.mjm.ngeom < env.mjm.ngeom  # its model has no visual meshes
+    env.reset_all()
+    for name in ("qpos", "qvel", "ctrl", "body_mass", "gainprm", "biasprm", "forcerange", "xfrc", "command",
+                 "ub_from", "ub_to", "ub_t", "ub_T", "delay", "friction", "foot_pos_prev"):
+        getattr(other, name).copy_(getattr(env, name))
+    other.geom_friction[:, :, 0] = env.friction[:, None]
+    other.hist.copy_(env.hist)
+    action = 0.3 * torch.sin(torch.arange(48.0)).view(4, 12)
+    for _ in range(5):
+        obs_w, rew_w, done_w, _ = env.step(action)
+        obs_r, rew_r, done_r, _ = other.step(action)
+        assert torch.equal(done_w, done_r)
+        assert (env.qpos - other.qpos).abs().max() < 1e-3
+        assert (rew_w - rew_r).abs().max() < 1e-2 * rew_w.abs().max() + 1e-3
+    for a, b in zip(env._contacts(), other._contacts()):
+        assert torch.equal(a.float(), b.float())
+    assert (env.act_force - other.act_force).abs().max() < 0.5  # N m, of effort limits 25-139
+    with pytest.raises(ValueError, match="LocomotionCfg.backend='physx'"):
+        LocomotionEnv(LocomotionCfg(num_envs=1, device=CPU, backend="physx"), robot=g1_legged)
+
+
 def test_commands_and_randomisation_stay_in_range(env):
     c = env.cfg
     env._sample_commands(torch.ones(4, dtype=torch.bool))

@@ -30,6 +30,9 @@ from dataclasses import dataclass
 
 if "--video" in sys.argv:
     os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering; must be set before mujoco loads
+# torch's OpenMP threads spin after each op and took the cores from the rollout backend's physics
+# threads: PASSIVE made a 512-env CPU step 2.5x faster (651 -> 262 ms). Set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 import tyro  # noqa: E402
@@ -219,6 +222,8 @@ class Train:
     chunk: int = 25  # iterations per rsl-rl learn() call (the time budget is checked between)
     export: bool = True  # export TorchScript + JSON spec to <log-dir>/exported at the end
     max_std: float | None = 0.5  # the action std's cap (per joint, in action units); a resumed policy's is cut to it
+    backend: str = "warp"  # physics: "warp" (mujoco-warp) or "rollout" (MuJoCo C on the CPU's cores, no GPU needed)
+    threads: int | None = None  # the rollout backend's threads (default: every core)
 
 
 def train(args: Train) -> pathlib.Path:
@@ -236,7 +241,8 @@ def train(args: Train) -> pathlib.Path:
     else:
         log_dir = ROOT / "logs" / "locomotion" / datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     log_dir.mkdir(parents=True, exist_ok=True)
-    env = LocomotionEnv(LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed + rank))
+    env = LocomotionEnv(LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed + rank,
+                                      backend=args.backend, threads=args.threads))
     cfg = ppo_cfg(args.save_interval)
     runner = _Runner(env, cfg, log_dir, device, args.max_std)
     fresh = True
@@ -302,6 +308,7 @@ class Play:
     video: str | None = None  # render env 0 to this mp4
     json_out: str | None = None
     seed: int = 1
+    backend: str = "warp"  # physics: "warp" (mujoco-warp) or "rollout" (MuJoCo C on the CPU's cores)
 
 
 def command_grid() -> torch.Tensor:
@@ -327,7 +334,8 @@ def play(args: Play) -> dict:
         level = json.loads(spec.read_text()).get("curriculum_level", 1.0) if spec.is_file() else 1.0
     cfg = LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed, curriculum=False,
                         curriculum_start=level, payload_kg=(args.payload_kg, args.payload_kg),
-                        hand_force_n=args.hand_force_n, command_s=(1e9, 1e9), episode_s=args.seconds + 1.0)
+                        hand_force_n=args.hand_force_n, command_s=(1e9, 1e9), episode_s=args.seconds + 1.0,
+                        backend=args.backend)
     env = LocomotionEnv(cfg)
     policy = LocomotionPolicy(env.robot, env.num_envs, env.device, path)
     grid = command_grid().to(env.device)
@@ -399,9 +407,12 @@ class _Video:
         import imageio.v2 as imageio
         import mujoco
 
+        from hmg_warp.scene import g1_scene
+
         self.env, self.mj = env, mujoco
-        self.data = mujoco.MjData(env.mjm)
-        self.renderer = mujoco.Renderer(env.mjm, height=height, width=width)
+        self.model = g1_scene(env.robot)  # (with its visual meshes, which the rollout backend strips)
+        self.data = mujoco.MjData(self.model)
+        self.renderer = mujoco.Renderer(self.model, height=height, width=width)
         self.cam = mujoco.MjvCamera()
         self.cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
         self.cam.trackbodyid = 1
@@ -410,7 +421,7 @@ class _Video:
 
     def frame(self):
         self.data.qpos[:] = self.env.qpos[0].double().cpu().numpy()
-        self.mj.mj_forward(self.env.mjm, self.data)
+        self.mj.mj_forward(self.model, self.data)
         self.renderer.update_scene(self.data, self.cam)
         self.writer.append_data(self.renderer.render())
 
