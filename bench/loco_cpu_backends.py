@@ -9,15 +9,12 @@ A CPU benchmark by nature: it says what training without a GPU gets, not what a 
 
 from __future__ import annotations
 
+import argparse
 import os
+import time
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as train/locomotion.py sets it; before torch loads
-
-import argparse  # noqa: E402
-import time  # noqa: E402
-
-import torch  # noqa: E402
-from _common import save_json  # noqa: E402
+import torch
+from _common import save_json
 
 
 def _step(env, policy):
@@ -34,11 +31,13 @@ def main():
     ap.add_argument("--num-envs", type=int, default=512)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warp-envs", type=int, default=None, help="the warp backend's env count (default: the same)")
+    ap.add_argument("--backends", default="warp,rollout", help="which, in this order")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     res = {"command": f"python bench/loco_cpu_backends.py --num-envs {a.num_envs} --steps {a.steps}",
            "cpu_cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "backends": {}}
-    for backend, n in (("warp", a.warp_envs or a.num_envs), ("rollout", a.num_envs)):
+    for backend in a.backends.split(","):
+        n = a.warp_envs or a.num_envs if backend == "warp" else a.num_envs
         env = LocomotionEnv(LocomotionCfg(num_envs=n, device="cpu", backend=backend))
         policy = LocomotionPolicy(env.robot, n, "cpu")
 
@@ -52,8 +51,9 @@ def main():
         print(f"{backend:8s} {n:5d} envs: {dt * 1e3:8.1f} ms per policy step, {n / dt:8.0f} env-steps/s", flush=True)
         del env, policy
     b = res["backends"]
-    res["speedup"] = b["rollout"]["env_steps_per_s"] / b["warp"]["env_steps_per_s"]
-    print(f"rollout / warp: x{res['speedup']:.1f}")
+    if len(b) == 2:
+        res["speedup"] = b["rollout"]["env_steps_per_s"] / b["warp"]["env_steps_per_s"]
+        print(f"rollout / warp: x{res['speedup']:.1f}")
     if a.out:
         save_json(res, a.out)
 

@@ -133,7 +133,7 @@ class LocomotionCfg:
     fall_tilt_cos: float = FALL_TILT_COS  # pelvis z axis below this cosine to vertical
     rewards: RewardCfg = field(default_factory=RewardCfg)
     # Physics: "warp" (mujoco-warp, any Warp device) or "rollout" (MuJoCo C on the CPU's cores
-    # through mujoco.rollout, 25x mujoco-warp's CPU speed: for training without a GPU).
+    # through mujoco.rollout, for training without a GPU: 5.8-7.0x mujoco-warp on a 2-core CPU).
     backend: str = "warp"
     threads: int | None = None  # rollout's threads (default: every core)
     # mujoco-warp's sizes per world.
@@ -207,7 +207,7 @@ class LocomotionEnv(_VecEnv):
         if isinstance(self.sim, RolloutSim):
             s = self.sim
             self.qpos, self.qvel, self.ctrl, self.qacc, self.act_force = s.qpos, s.qvel, s.ctrl, s.qacc, s.actuator_force
-            self.qacc_warmstart = None  # (MuJoCo's rollout starts every step's solver cold)
+            self.qacc_warmstart = s.qacc_warmstart
             self.site_xpos, self.xfrc = s.site_xpos, s.xfrc_applied
             f = s.fields
             self.body_mass, self.geom_friction = f["body_mass"], f["geom_friction"]
@@ -404,8 +404,7 @@ class LocomotionEnv(_VecEnv):
         q[:, self.layout.joint_qpos] += c.init_joint_noise * (2 * self._rand(29) - 1)
         self.qpos.copy_(torch.where(m1, q, self.qpos))
         self.qvel.copy_(torch.where(m1, 0.0, self.qvel))
-        if self.qacc_warmstart is not None:
-            self.qacc_warmstart.copy_(torch.where(m1, 0.0, self.qacc_warmstart))
+        self.qacc_warmstart.copy_(torch.where(m1, 0.0, self.qacc_warmstart))
         self.ctrl.copy_(torch.where(m1, self.stand_ctrl, self.ctrl))
         self._randomise_model(mask)
         self._sample_commands(mask if command_due is None else mask | command_due)

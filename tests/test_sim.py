@@ -71,13 +71,14 @@ def test_rollout_sim_matches_mujoco_per_world(g1_legged):
         d.xfrc_applied[:] = sim.xfrc_applied[w].double().numpy()
         refs.append(d), models.append(mw)
     for _ in range(10):
+        warm = sim.qacc_warmstart.double().numpy().copy()
         sim.step()
         qvel3 = []  # each world's velocity before its last substep
-        for mw, d in zip(models, refs):
+        for w, (mw, d) in enumerate(zip(models, refs)):
             d.ctrl[:] = sim.ctrl[0].double().numpy()
             d.qpos[:] = d.qpos.astype(np.float32)  # the sim keeps float32 state between steps
             d.qvel[:] = d.qvel.astype(np.float32)
-            d.qacc_warmstart[:] = 0.0  # (rollout starts each call cold)
+            d.qacc_warmstart[:] = warm[w]  # the sim's warm start: its last qacc
             for k in range(4):
                 if k == 3:
                     qvel3.append(d.qvel.copy())

@@ -30,9 +30,6 @@ from dataclasses import dataclass
 
 if "--video" in sys.argv:
     os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering; must be set before mujoco loads
-# torch's OpenMP threads spin after each op and took the cores from the rollout backend's physics
-# threads: PASSIVE made a 512-env CPU step 2.5x faster (651 -> 262 ms). Set before torch loads.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 import tyro  # noqa: E402
