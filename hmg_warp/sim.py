@@ -204,6 +204,10 @@ class RolloutSim:
             spec.add_sensor(name=f"_rs_con{i}", type=sens.mjSENS_CONTACT, objtype=_CONTACT_OBJ[k1], objname=n1,
                             reftype=_CONTACT_OBJ[k2], refname=n2, intprm=[found, 0, 1])
         self.mjm = m = spec.compile()
+        for f in per_world_fields:
+            if not isinstance(getattr(m, f, None), np.ndarray):
+                raise ValueError(f"RolloutSim per_world_fields: {f!r} is not an MjModel array field "
+                                 "(e.g. 'body_mass', 'geom_friction')")
         self.nworld, self.substeps = nworld, substeps
         self.nstate_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         nstate = mujoco.mj_stateSize(m, self.nstate_spec)

@@ -95,5 +95,7 @@ def test_rollout_sim_matches_mujoco_per_world(g1_legged):
     # A changed row is copied into its world's model only.
     assert models[1].body_mass[pelvis] == pytest.approx(float(sim.models[1].body_mass[pelvis]))
     assert sim.models[0].body_mass[pelvis] != sim.models[1].body_mass[pelvis]
+    with pytest.raises(ValueError, match="per_world_fields: 'body_mas' is not"):
+        RolloutSim(spec, nworld=1, per_world_fields=("body_mas",))
     with pytest.raises(ValueError, match="contact_counts.*kind 'site'"):
         RolloutSim(spec, nworld=1, contact_counts={"x": (("site", "left_foot"), floor)})
