@@ -209,8 +209,7 @@ class RolloutSim:
                 raise ValueError(f"RolloutSim per_world_fields: {f!r} is not an MjModel array field "
                                  "(e.g. 'body_mass', 'geom_friction')")
         self.nworld, self.substeps = nworld, substeps
-        self.nstate_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        nstate = mujoco.mj_stateSize(m, self.nstate_spec)
+        nstate = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)
         if nstate != 1 + m.nq + m.nv + m.na:
             raise ValueError("RolloutSim: models with plugin or history state are not supported")
         self._qpos = slice(1, 1 + m.nq)

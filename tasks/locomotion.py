@@ -291,7 +291,12 @@ class LocomotionEnv(_VecEnv):
         self.gauss_scale = torch.tensor([-1.0 / s2 for s2 in _SIGMA2], device=dev)
         self.reward_weights = torch.tensor([getattr(c.rewards, k) for k in _GAUSSIAN + _LINEAR], device=dev)
         self.ones = torch.ones(self.num_envs, device=dev)
-        if not isinstance(self.sim, RolloutSim):
+        if isinstance(self.sim, RolloutSim):  # columns of its contact counts, by the names of __init__'s pairs
+            col = self.sim.contact_names.index
+            self.con_feet = [col("left_foot_floor"), col("right_foot_floor")]
+            self.con_legs = [col("legs_left_right"), col("legs_left"), col("legs_right")]
+            self.con_robot_floor = col("robot_floor")
+        else:
             self.contact_slot = torch.arange(self.con_geom.shape[0], device=dev)
         # Observation noise half-widths per frame entry, made once: a host tensor moved to the
         # device every step was a host-to-device copy, which waits for the device's queue.
@@ -434,9 +439,10 @@ class LocomotionEnv(_VecEnv):
 
     def _contacts(self):
         """Per world: foot-floor contact (N, 2), leg self-contacts (N,), non-foot floor contacts (N,)."""
-        if isinstance(self.sim, RolloutSim):  # its contact sensors, in the order of __init__'s pairs
+        if isinstance(self.sim, RolloutSim):  # its contact sensors
             c = self.sim.contact_count
-            return c[:, :2] > 0, c[:, 3:6].sum(1), c[:, 2] - c[:, :2].sum(1)
+            feet = c[:, self.con_feet]
+            return feet > 0, c[:, self.con_legs].sum(1), c[:, self.con_robot_floor] - feet.sum(1)
         valid = (self.contact_slot < self.nacon[0]) & (self.con_dist < 0.0)
         g0, g1 = self.con_geom[:, 0].clamp(min=0), self.con_geom[:, 1].clamp(min=0)
         w = torch.where(valid, self.con_world, 0).long()
