@@ -278,7 +278,9 @@ def _train(args):
 
 def test_ppo_iteration_and_exact_resume(tmp_path):
     script, ckpt = _train(dict(num_envs=4, max_iterations=1, device=CPU, log_dir=str(tmp_path / "run"),
-                               seed=1, chunk=1, export=True))
+                               seed=1, chunk=1, export=True, steps_per_env=8))
+    with pytest.raises(ValueError, match="--steps-per-env"):
+        script.train(script.Train(num_envs=4, device=CPU, log_dir=str(tmp_path / "bad"), steps_per_env=0))
     state = torch.load(ckpt, weights_only=False)
     level = state["infos"]["env"]["curriculum_level"]
     assert state["iter"] == 0 and 0.0 <= level <= 1.0

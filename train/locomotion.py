@@ -45,12 +45,12 @@ wp.config.log_level = wp.LOG_WARNING
 from hmg_warp.tasks.locomotion import LocomotionCfg, LocomotionEnv  # noqa: E402
 
 
-def ppo_cfg(save_interval: int = 50) -> dict:
+def ppo_cfg(save_interval: int = 50, steps_per_env: int = 24) -> dict:
     """rsl-rl 5.x runner configuration of the leg policy."""
     mlp = {"class_name": "MLPModel", "hidden_dims": [512, 256, 128], "activation": "elu",
            "obs_normalization": True}
     return {
-        "num_steps_per_env": 24,
+        "num_steps_per_env": steps_per_env,
         "save_interval": save_interval,
         "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
         "actor": {**mlp, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": 1.0}},
@@ -183,7 +183,7 @@ class _Runner:
                   f"err vx {means['/track/vx_err']:.3f} vy {means['/track/vy_err']:.3f} "
                   f"yaw {means['/track/yaw_rate_err']:.3f} z {means['/track/z_err']:.3f} | "
                   f"falls/step {means['/fall_rate_per_step']:.4f} | ub level {means['/curriculum/upper_body_level']:.2f} | "
-                  f"std {float(std.mean()):.2f} max {float(std.max()):.2f} | "
+                  f"std {float(std.detach().mean()):.2f} max {float(std.detach().max()):.2f} | "
                   f"{fps:,.0f} env-steps/s (collect {kw['collect_time']:.2f}s, learn {kw['learn_time']:.2f}s) | "
                   f"{time.time() - self.t0:6.0f}s", flush=True)
 
@@ -221,11 +221,16 @@ class Train:
     max_std: float | None = 0.5  # the action std's cap (per joint, in action units); a resumed policy's is cut to it
     backend: str = "warp"  # physics: "warp" (mujoco-warp) or "rollout" (MuJoCo C on the CPU's cores, no GPU needed)
     threads: int | None = None  # the rollout backend's threads (default: every core)
+    # policy steps per env per PPO iteration; with few envs (a CPU run) raise it, or a minibatch is
+    # small (the GPU run's: 4096 x 24 / 4 = 24,576 samples) and PPO's adaptive lr drops
+    steps_per_env: int = 24
 
 
 def train(args: Train) -> pathlib.Path:
     from hmg_warp.distributed import all_ranks_agree, torchrun_rank
 
+    if args.steps_per_env < 1:
+        raise ValueError(f"--steps-per-env must be >= 1, got {args.steps_per_env}")
     rank, world, dev = torchrun_rank(args.device or _default_device())
     device = str(dev)
     torch.manual_seed(args.seed + rank)
@@ -240,7 +245,7 @@ def train(args: Train) -> pathlib.Path:
     log_dir.mkdir(parents=True, exist_ok=True)
     env = LocomotionEnv(LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed + rank,
                                       backend=args.backend, threads=args.threads))
-    cfg = ppo_cfg(args.save_interval)
+    cfg = ppo_cfg(args.save_interval, args.steps_per_env)
     runner = _Runner(env, cfg, log_dir, device, args.max_std)
     fresh = True
     if args.resume:
