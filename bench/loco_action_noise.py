@@ -2,7 +2,8 @@
 
     python bench/loco_action_noise.py [--reps 3] [--steps 600] [--device cpu] [--out noise.json]
 
-The shipped policy (it849) and its checkpoint's per-joint action std: envs in four groups act
+The shipped policy and its checkpoint's per-joint action std (the committed result is it849's,
+from git history at 7585082; it974's std is capped at 0.5 in training): envs in four groups act
 with the mean actions (the baseline of the same run), the std capped at 0.5 and at 0.3, and the
 checkpoint's std, under six fixed commands (vx 0 / 0.5, yaw rate 0 / +-0.5 / +-1). After a 2 s
 settle, each command reports the mean measured yaw rate, its instantaneous spread and the mean
@@ -30,7 +31,7 @@ def main():
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--checkpoint", default=str(ROOT / "train/checkpoints/g1_locomotion_it849.pt"))
+    ap.add_argument("--checkpoint", default=str(ROOT / "train/checkpoints/g1_locomotion_it974.pt"))
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     from hmg_warp.locomotion import SHIPPED_POLICY, LocomotionPolicy
