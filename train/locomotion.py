@@ -179,11 +179,12 @@ class _Runner:
             fps = steps / max(kw["collect_time"] + kw["learn_time"], 1e-9)
             rew = statistics.mean(logger.rewbuffer) if logger.rewbuffer else float("nan")
             eplen = statistics.mean(logger.lenbuffer) if logger.lenbuffer else float("nan")
+            sd = std.detach()
             print(f"it {kw['it']:5d} | reward {rew:8.2f} | ep_len {eplen:6.0f} | "
                   f"err vx {means['/track/vx_err']:.3f} vy {means['/track/vy_err']:.3f} "
                   f"yaw {means['/track/yaw_rate_err']:.3f} z {means['/track/z_err']:.3f} | "
                   f"falls/step {means['/fall_rate_per_step']:.4f} | ub level {means['/curriculum/upper_body_level']:.2f} | "
-                  f"std {float(std.detach().mean()):.2f} max {float(std.detach().max()):.2f} | "
+                  f"std {float(sd.mean()):.2f} max {float(sd.max()):.2f} | "
                   f"{fps:,.0f} env-steps/s (collect {kw['collect_time']:.2f}s, learn {kw['learn_time']:.2f}s) | "
                   f"{time.time() - self.t0:6.0f}s", flush=True)
 
@@ -221,8 +222,8 @@ class Train:
     max_std: float | None = 0.5  # the action std's cap (per joint, in action units); a resumed policy's is cut to it
     backend: str = "warp"  # physics: "warp" (mujoco-warp) or "rollout" (MuJoCo C on the CPU's cores, no GPU needed)
     threads: int | None = None  # the rollout backend's threads (default: every core)
-    # policy steps per env per PPO iteration; with few envs (a CPU run) raise it, or a minibatch is
-    # small (the GPU run's: 4096 x 24 / 4 = 24,576 samples) and PPO's adaptive lr drops
+    # policy steps per env per PPO iteration; with few envs (a CPU run) raise it for larger
+    # minibatches (the GPU run's: 4096 x 24 / 4 = 24,576 samples)
     steps_per_env: int = 24
 
 
