@@ -44,8 +44,8 @@ def as_warp_2d(x, name: str, ncols: int, device=None) -> Incoming:
         if dtype not in (wp.float32, wp.float64):
             raise ValueError(f"{name}: expected float32 values, got Warp dtype {dtype.__name__}")
         if want is not None and x.device != want:
-            raise ValueError(f"{name}: is on {x.device} but device={want} was asked; move it "
-                             f"(wp.clone(x, device='{want}')) or drop the device argument")
+            raise ValueError(f"{name}: is on {x.device} but {want} is needed here; move it "
+                             f"(wp.clone(x, device='{want}'))")
         arr = x if dtype == wp.float32 else wp.array(x.numpy().astype(np.float32), device=x.device)
         if not arr.is_contiguous:
             arr = wp.clone(arr)
@@ -60,8 +60,8 @@ def as_warp_2d(x, name: str, ncols: int, device=None) -> Incoming:
             raise ValueError(f"{name}: expected a float32 tensor, got {x.dtype}")
         dev = wp.device_from_torch(x.device)
         if want is not None and dev != want:
-            raise ValueError(f"{name}: tensor is on {x.device} but device={want} was asked; "
-                             "move it with .to(...) or drop the device argument")
+            raise ValueError(f"{name}: tensor is on {x.device} but {want} is needed here; "
+                             f"move it with .to('{wp.device_to_torch(want)}')")
         t = x.detach().to(torch.float32).contiguous()
         return Incoming(wp.from_torch(t, dtype=wp.float32), "torch", dev)
     a = np.asarray(x)

@@ -585,9 +585,7 @@ class SphereCollision:
         ``world_cap_m``: distances resolved only below them (larger ones read as the cap; see
         :meth:`launch`)."""
         self._check_world(world)
-        inc = as_warp_2d(qpos, "qpos", self.model.nq, device=None)
-        if inc.device != self.device:
-            raise ValueError(f"qpos: on {inc.device}, but this SphereCollision lives on {self.device}")
+        inc = as_warp_2d(qpos, "qpos", self.model.nq, device=self.device)
         B = inc.array.shape[0]
         buf = _Buffers(B, self.S, self.num_groups, self.model.nv, self.device, grad)
         self.launch(inc.array, world, self._row_env(row_env, B), buf, subset=subset, self_cap_m=self_cap_m,

@@ -205,10 +205,8 @@ class Kinematics:
 
     # -- checked interface -----------------------------------------------------------------
     def _incoming(self, qpos):
-        inc = as_warp_2d(qpos, "qpos", self.nq, device=None)
-        if inc.device != self.device:
-            raise ValueError(f"qpos: on {inc.device}, but this Kinematics lives on {self.device}")
-        return inc
+        # Numpy goes to this model's device; Warp and torch arrays must already be there.
+        return as_warp_2d(qpos, "qpos", self.nq, device=self.device)
 
     def forward(self, qpos):
         """FK of (B, nq) ``qpos`` -> FKBuffers of Warp arrays."""

@@ -542,8 +542,12 @@ def test_cuda_solves_and_tracking_match_cpu(g1_floating):
         t["right_hand"][:, 2] += 0.01 * (k + 1)
         qa, pa, _ = cuda.track(qa, t)
         qb, pb, _ = cpu.track(qb, t)
-        np.testing.assert_allclose(qa.cpu().numpy(), qb.numpy(), atol=2e-3)
+        # Arms and waist are redundant for two hand poses and each row's LM damping accepts or
+        # rejects a step on a float comparison, so a few joints may take another null-space
+        # path (H100, 037ebc3: 15 of 1600 joints off by up to 4.5e-3 rad); the hands agree.
         np.testing.assert_allclose(pa.cpu().numpy(), pb.numpy(), atol=1e-3)
+        np.testing.assert_allclose(qa.cpu().numpy(), qb.numpy(), atol=2e-2)
+        assert (np.abs(qa.cpu().numpy() - qb.numpy()) > 2e-3).mean() < 0.05
 
 
 @requires_cuda

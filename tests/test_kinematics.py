@@ -118,6 +118,12 @@ def test_bad_input_names_the_argument(g1_legged):
     if wp.get_cuda_device_count() > 0:
         with pytest.raises(ValueError, match="qpos: .*cpu"):
             fk(g1_legged, wp.zeros((2, nq), dtype=float, device=CPU), device="cuda:0")
+        # A model on the CPU takes numpy qpos there, not to Warp's default device (cuda:0 here;
+        # this used to be refused, which broke the sphere fit on GPU machines).
+        inc, out = Kinematics(g1_legged, device=CPU).forward(np.zeros((2, nq)))
+        assert inc.device == wp.get_device(CPU) and out.body_pos.device == wp.get_device(CPU)
+        with pytest.raises(ValueError, match="qpos: is on cuda:0 but cpu is needed here"):
+            Kinematics(g1_legged, device=CPU).forward(wp.zeros((2, nq), dtype=float, device="cuda:0"))
 
 
 def test_nan_row_only_poisons_its_row(g1_legged):
