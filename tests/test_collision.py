@@ -136,12 +136,13 @@ def sphere_world_minima(robot, col, world_np, q, env):
 
 
 def test_per_sphere_world_minima_are_exact_below_their_cap(g1_floating, g1f_spheres):
-    """buf.sphere_min: exact below the activation distance in a plain launch (a sphere group
-    skips obstacles farther than its nearest one), below each row's cap with world_cap_rows (the
-    planners' segment test), reading that cap beyond; min_world and the cost exact either way."""
+    """buf.sphere_min: exact everywhere in a plain launch (one thread per sphere); below the
+    activation distance under a world_cap_m (a sphere group skips obstacles farther than its
+    nearest one), below each row's cap with world_cap_rows (the planners' segment test), reading
+    that cap beyond; min_world (up to its cap) and the cost exact in all three."""
     import warp as wp
 
-    E, B, eta = 2, 10, 0.05
+    E, B, eta, wcap = 2, 10, 0.05, 0.8
     col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(activation_m=eta), device=CPU, num_envs=E)
     world, world_np = make_world(E, seed=5)
     q = random_qpos(g1_floating, B, seed=21)
@@ -152,22 +153,26 @@ def test_per_sphere_world_minima_are_exact_below_their_cap(g1_floating, g1f_sphe
     full = brute_force(g1_floating, col, world_np, q, env, eta)
     caps = np.linspace(0.06, 0.6, B)
     rows = wp.array(env.astype(np.int32), dtype=int, device=CPU)
-    for row_caps in (None, caps):
+    for mode in ("plain", "world_cap_m", "row caps"):
+        row_caps = wp.array(caps, dtype=float, device=CPU) if mode == "row caps" else None
         buf = col.buffers(B, grad=False)
         col.launch(wp.array(q.astype(np.float32), dtype=float, device=CPU), world, rows, buf,
-                   world_cap_rows=None if row_caps is None else wp.array(row_caps, dtype=float, device=CPU))
-        got = col.sphere_world_minima(buf, None if row_caps is None else wp.array(row_caps, dtype=float, device=CPU))
-        got = got[:, :col.num_robot]
-        lim = np.full((B, 1), eta) if row_caps is None else row_caps[:, None]
-        below = ref < lim
-        assert below.sum() > 20 and (~below).sum() > 20
-        assert np.abs(got[below] - ref[below]).max() < 1e-5
-        if row_caps is None:
-            assert (got[~below] >= eta - 1e-6).all()
+                   world_cap_m=wcap if mode == "world_cap_m" else None, world_cap_rows=row_caps)
+        got = col.sphere_world_minima(buf, row_caps)[:, :col.num_robot]
+        if mode == "plain":
+            np.testing.assert_allclose(got, ref, atol=1e-5)
             np.testing.assert_allclose(buf.min_world.numpy(), full[:, 1], atol=1e-5)
         else:
-            np.testing.assert_allclose(got[~below], np.broadcast_to(lim, got.shape)[~below], rtol=1e-6)
-            np.testing.assert_allclose(buf.min_world.numpy(), np.minimum(full[:, 1], caps), atol=1e-5)
+            lim = np.full((B, 1), eta) if mode == "world_cap_m" else caps[:, None]
+            below = ref < lim
+            assert below.sum() > 20 and (~below).sum() > 20, mode
+            assert np.abs(got[below] - ref[below]).max() < 1e-5
+            if mode == "world_cap_m":
+                assert (got[~below] >= eta - 1e-6).all()
+                np.testing.assert_allclose(buf.min_world.numpy(), np.minimum(full[:, 1], wcap), atol=1e-5)
+            else:
+                np.testing.assert_allclose(got[~below], np.broadcast_to(lim, got.shape)[~below], rtol=1e-6)
+                np.testing.assert_allclose(buf.min_world.numpy(), np.minimum(full[:, 1], caps), atol=1e-5)
         np.testing.assert_allclose(buf.cost.numpy(), full[:, 2], rtol=1e-4, atol=1e-6)
 
 
