@@ -456,9 +456,10 @@ class SphereCollision:
         under which every sphere's world minimum is resolved, as the planners' segment test
         needs. Without caps every sphere's minimum is exact; under ``world_cap_m`` it is exact
         only below the activation distance (``min_world`` and the cost always are), which lets a
-        sphere group skip every obstacle farther than the group's nearest. With it, ``buf.group_min`` holds each robot group's
-        world minimum (at most the cap) and a sphere's is min(``buf.sphere_min``, cap) where its
-        group's is below the cap, the cap elsewhere (:meth:`sphere_world_minima`): a group that
+        sphere group skip every obstacle farther than the group's nearest. With
+        ``world_cap_rows``, ``buf.group_min`` holds each robot group's world minimum (at most
+        the cap) and a sphere's is min(``buf.sphere_min``, cap) where its group's is below the
+        cap, the cap elsewhere (:meth:`sphere_world_minima`): a group that
         never comes within the cap writes no sphere minimum (nothing is filled unless held slots
         or meshes take part)."""
         d, B, S = self.device, qpos.shape[0], self.S
@@ -530,15 +531,15 @@ class SphereCollision:
             scene = [world.sphere_centers, world.sphere_radii, world.box_pos, world.box_quat, world.box_half,
                      world.plane_normal, world.plane_offset, eta, wcap]
             idx = sub.all_idx if self.held_active else sub.robot_idx
-            held = self.held_active and sub.held_idx.shape[0] > 0
-            if rigid is None and world_cap_rows is None and wcap >= _BIG:
-                # Every distance wanted (no cap to prune against): one thread per sphere fills
-                # the GPU, where one per group left it 8x fewer threads, each walking its group
-                # (H100, bench/collision.py's world part with FK: 0.47 ms per sphere before cb08b4f,
-                # 0.91 ms by group at 037ebc3).
+            # Every distance wanted (no cap to prune against): one thread per sphere, held slots
+            # included, fills the GPU, where one per group left it 8x fewer threads, each walking
+            # its group (H100, bench/collision.py's world part with FK: 0.47 ms per sphere before
+            # cb08b4f, 0.91 ms by group at 037ebc3).
+            per_sphere_world = rigid is None and world_cap_rows is None and wcap >= _BIG
+            held = not per_sphere_world and self.held_active and sub.held_idx.shape[0] > 0
+            if per_sphere_world:
                 wp.launch(_k.spheres_vs_world, dim=(B, idx.shape[0]), device=d,
                           inputs=[buf.centers, self.radii, row_env, *scene, g, idx, on], outputs=outs)
-                held = False
             else:
                 local, *pose = self.sweep_inputs(rigid, fk)
                 groups = self._no_groups if rigid is None else rigid.groups
