@@ -66,7 +66,7 @@ def main():
                   f"{rep['demos_per_hour']:10.0f} demos/h  GPU {rep.get('gpu_util_mean')}  "
                   f"split {({k: round(v, 1) for k, v in rep['time_split_s'].items()})}  "
                   f"failures {({k: v for k, v in rep['failures'].items() if v})}", flush=True)
-    save_json(res, a.out)
+            save_json(res, a.out)  # after every run: a call cut short keeps the runs it finished
 
 
 if __name__ == "__main__":
