@@ -175,6 +175,9 @@ class TrajectoryResult:
     in_collision: object  # (B,)
 
 
+_CACHED_SHAPES = 4  # buffer sets SphereCollision.buffers keeps
+
+
 class _Buffers:
     def __init__(self, B, S, G, nv, device, grad):
         d = device
@@ -423,10 +426,18 @@ class SphereCollision:
             raise ValueError(f"world: built for num_envs={world.num_envs}, this checker has {self.num_envs}")
 
     def buffers(self, B: int, grad: bool) -> _Buffers:
+        # The last few shapes stay cached, the least recently used goes: callers that keep a
+        # buffer (the IK's workspaces, a planner's layout) hold their own reference. Unbounded,
+        # the planners' varying row counts (up to 8 KB a row, a million rows) kept every size
+        # they ever used: drill_lift_obstacle at 4096 envs ran an H200 out of its 139 GiB.
         key = (B, grad)
-        if key not in self._bufs:
-            self._bufs[key] = _Buffers(B, self.S, self.num_groups, self.model.nv, self.device, grad)
-        return self._bufs[key]
+        buf = self._bufs.pop(key, None)
+        if buf is None:
+            buf = _Buffers(B, self.S, self.num_groups, self.model.nv, self.device, grad)
+        self._bufs[key] = buf  # (re)inserted last: the dict's order is the recency
+        while len(self._bufs) > _CACHED_SHAPES:
+            self._bufs.pop(next(iter(self._bufs)))
+        return buf
 
     # -- the hot path (Warp arrays in, Warp arrays out; graph-capturable) ---------------------
     def launch(self, qpos: wp.array, world: World | None, row_env: wp.array, buf: _Buffers, fk=None,

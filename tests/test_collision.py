@@ -281,6 +281,21 @@ def test_gradient_matches_finite_differences(g1_floating, g1f_spheres):
     assert checked >= 5  # the test exercised real gradients
 
 
+def test_buffer_cache_keeps_the_recent_shapes_only(g1_floating, g1f_spheres):
+    """buffers() returns the same set for a shape asked again, and keeps only the few most
+    recently used shapes (the planners ask for a new row count at nearly every call)."""
+    from hmg_warp.collision import _CACHED_SHAPES
+
+    col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(), device=CPU, num_envs=1)
+    kept = col.buffers(3, grad=True)
+    for n in range(10, 10 + 3 * _CACHED_SHAPES):
+        col.buffers(n, grad=False)
+        assert col.buffers(3, grad=True) is kept  # used again each time: never the oldest
+        assert len(col._bufs) <= _CACHED_SHAPES
+    assert (10, False) not in col._bufs and (9 + 3 * _CACHED_SHAPES, False) in col._bufs
+    assert kept.centers.shape == (3, col.S) and kept.grad_q.shape == (3, g1_floating.model.nv)
+
+
 def test_masked_launch_computes_only_the_marked_rows(g1_floating, g1f_spheres):
     """row_on (the IK's solved rows): the marked rows equal a fresh launch at the new
     configurations, every output of the others stays what the earlier launch left, FK included."""
