@@ -16,6 +16,8 @@ import shutil
 import tempfile
 import time
 
+import numpy as np
+
 from _common import save_json
 
 
@@ -30,7 +32,13 @@ def main():
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     d = load(resolve(a.demo))[0]
+    # Distinct episodes, as the generator writes: every copy's recorded signals offset by a
+    # little noise (identical copies flatter the parquet writer's dictionary pages).
+    rng = np.random.default_rng(0)
     eps = [copy.deepcopy(d) for _ in range(a.episodes)]
+    for e in eps:
+        for name in ("joint_pos", "joint_vel", "base_pose", "upper_body"):
+            setattr(e, name, getattr(e, name) + rng.normal(0.0, 1e-3, getattr(e, name).shape))
     per = -(-a.episodes // a.flushes)
     res = {"command": f"python bench/dataset_write.py --demo {a.demo} --episodes {a.episodes} --flushes {a.flushes}",
            "steps_per_episode": d.num_samples}

@@ -293,7 +293,10 @@ class LeRobotWriter(_Resumable):
                 arrays[name] = pa.array(a)
         arrays["task_index"] = pa.array(np.zeros(len(arrays["index"]), dtype=np.int64))
         table = pa.table(arrays)
-        _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p))
+        # No dictionary pages: generated episodes never repeat a float, so pyarrow's attempt at one
+        # per column only costs (256 distinct push_button episodes on 2 CPU cores: 2.1 vs 2.6-3.6
+        # ms an episode, 44 vs 48 MB; bench/dataset_write.py).
+        _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p, use_dictionary=False))
         for key, v in (extra or {}).items():
             if len(v) != len(episodes):
                 raise ValueError(f"extra[{key!r}]: {len(v)} values for {len(episodes)} episodes")
