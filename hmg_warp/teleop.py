@@ -366,12 +366,14 @@ def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, si
     stand = np.r_[(handle - stand_back * fwd + side * left)[:2], heading]
     walks = [np.asarray(w, np.float64) for w in via]  # detour waypoints (x, y, yaw)
     if rec.act.legged:  # (walk and turn with the arm down, raise it 0.3 m short, step in)
-        # Short along the way it comes: after a detour, 0.3 m back along the heading can lie in
-        # the obstacle it went round (drill_lift_obstacle: the legged robot walked into the shelf).
-        way = fwd[:2] if not walks else stand[:2] - walks[-1][:2]
-        way = way / max(float(np.linalg.norm(way)), 1e-9)
-        for w in walks + [stand - np.r_[0.3 * way, 0.0]]:
+        # After a detour the robot comes in from the side, as far from the table's edge as it will
+        # stand: it walks on to the stand point with the arm down. (0.3 m back along the heading
+        # lay in drill_lift_obstacle's shelf, and a 0.28 m sidestep with the arm raised ended 8 cm
+        # short after 15 s.)
+        for w in walks + ([] if walks else [stand - np.r_[0.3 * fwd[:2], 0.0]]):
             _walk_to(rec, w, max_s=15.0)
+        if walks:
+            _walk_to(rec, stand, max_s=15.0)
         base, walks = rec.base_pose(), []
     # (0.3 m ahead, 0.3 m right: the sphere model keeps 12 mm between arm and torso there, so the
     # generator's planners start clear)
