@@ -690,8 +690,12 @@ class _Episodes:
         self.ep_skill_start = {n: np.zeros(E, np.int64) for n in self.skill_start}
         self.ep_skill_end = {n: np.zeros(E, np.int64) for n in self.skill_start}
         # The floating base tracks its command exactly; the legs (the RL policy) to a few cm and
-        # degrees, and the arm IK starts from wherever the base arrived.
-        tol = FollowerCfg() if gen.act.legged else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03)
+        # degrees, and the arm IK starts from wherever the base arrived. Legged walks arrive
+        # within 8 cm / 0.15 rad: at 5 cm / 0.1 the policy's sway about the goal failed most walks
+        # (CPU, 4 envs, 8 attempts, seed 0: push_shelf_forward 2/8 with 5 base_not_reached, now
+        # 4/7 with none; pick_drill_from_holder 7 base_not_reached of 8, now 8 task_failed).
+        tol = (FollowerCfg(tol_pos_m=0.08, tol_yaw_rad=0.15) if gen.act.legged
+               else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03))
         self.follow_cfg = tol
         self.follower = BasePathFollower(np.zeros((N, 2, 4), np.float32), tol, device=gen.wdev,
                                          num_waypoints=np.zeros(N, np.int32))
