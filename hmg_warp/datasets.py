@@ -294,8 +294,9 @@ class LeRobotWriter(_Resumable):
         arrays["task_index"] = pa.array(np.zeros(len(arrays["index"]), dtype=np.int64))
         table = pa.table(arrays)
         # No dictionary pages: generated episodes never repeat a float, so pyarrow's attempt at one
-        # per column only costs (256 distinct push_button episodes on 2 CPU cores: 2.1 vs 2.6-3.6
-        # ms an episode, 44 vs 48 MB; bench/dataset_write.py).
+        # per column only costs (256 distinct push_button episodes on 2 CPU cores, alternated
+        # against the writer with them: 2.4-3.4 vs 4.3-4.7 ms an episode, 44 vs 49 MB;
+        # bench/dataset_write.py).
         _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p, use_dictionary=False))
         for key, v in (extra or {}).items():
             if len(v) != len(episodes):

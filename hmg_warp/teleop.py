@@ -370,10 +370,8 @@ def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, si
         # stand: it walks on to the stand point with the arm down. (0.3 m back along the heading
         # lay in drill_lift_obstacle's shelf, and a 0.28 m sidestep with the arm raised ended 8 cm
         # short after 15 s.)
-        for w in walks + ([] if walks else [stand - np.r_[0.3 * fwd[:2], 0.0]]):
+        for w in walks + [stand] if walks else [stand - np.r_[0.3 * fwd[:2], 0.0]]:
             _walk_to(rec, w, max_s=15.0)
-        if walks:
-            _walk_to(rec, stand, max_s=15.0)
         base, walks = rec.base_pose(), []
     # (0.3 m ahead, 0.3 m right: the sphere model keeps 12 mm between arm and torso there, so the
     # generator's planners start clear)
