@@ -148,7 +148,8 @@ def self_collision(
 
     Exact pruning: the group's bounding sphere gives a lower bound on the distance to each of
     its spheres, so a group that can neither lower this sphere's minimum (which starts at
-    ``cap``) nor add cost (bound >= both) is skipped whole; with a small cap (a planner needs
+    ``cap``) or the row's minimum found so far, nor add cost (bound >= those and eta), is
+    skipped whole; with a small cap (a planner needs
     self clearances only up to a few cm) nearly every far group is, and ``near`` (the group
     pairs within max(cap, eta)) skips most of them before any sphere-level test.
     """
@@ -169,12 +170,16 @@ def self_collision(
         gbits = group_bits[i, w]
         if use_near != 0:
             gbits = gbits & near[b, own, w]
+        # The row's minimum so far (every sphere of the row publishes its own after each word):
+        # a distance some pair of this row already has, so a group bounded at or beyond it (and
+        # beyond eta) can lower neither the row's minimum nor its cost.
+        row_min = min_out[b]
         if gbits != wp.uint32(0):
             for k in range(32):
                 if (gbits >> wp.uint32(k)) & wp.uint32(1) != wp.uint32(0):
                     g = w * 32 + k
                     lb = wp.length(ci - group_centers[b, g]) - ri - group_radius[g]
-                    if lb < dmin or lb < eta:
+                    if lb < wp.min(dmin, row_min) or lb < eta:
                         for j in range(group_start[g], group_start[g + 1]):
                             if (pair_bits[i, j // 32] >> wp.uint32(j % 32)) & wp.uint32(1) != wp.uint32(0):
                                 rj = radii[e, j]
@@ -189,8 +194,8 @@ def self_collision(
                                             gr = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
                                             gi += gr
                                             wp.atomic_sub(grad_c_out, b, j, gr)
-    if dmin < cap:
-        wp.atomic_min(min_out, b, dmin)
+        if dmin < row_min:  # (the last word's publishes this sphere's minimum for good)
+            wp.atomic_min(min_out, b, dmin)
     if cost > 0.0:
         wp.atomic_add(cost_out, b, cost)
         if want_grad != 0:
