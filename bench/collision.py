@@ -83,6 +83,17 @@ def main():
     t_grad = time_graph(lambda: col.launch(qw, world, env, bufg, fk), device, args.reps)
     t_fk = time_graph(lambda: col.kin.launch_fk(qw, fk), device, args.reps)
     prof = kernel_profile(lambda: col.launch(qw, world, env, buf, fk), device)  # per kernel, CUDA only
+    # The self-collision kernels side by side (the default, "auto", takes "pairs" uncapped and
+    # "groups" under a cap), uncapped and under a planner's 5 cm self cap.
+    variants = {}
+    for kind, n in (("groups", 32), ("pairs", 16), ("pairs", 32), ("pairs", 64), ("pairs", 128)):
+        col._self_kernel, col.cfg.pairs_per_thread = kind, n
+        name = kind if kind == "groups" else f"pairs_{n}"
+        variants[name] = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps) * 1e3
+        variants[name + "_cap5cm"] = time_graph(lambda: col.launch(qw, world, env, buf, fk, self_cap_m=0.05),
+                                                device, args.reps) * 1e3
+    col._self_kernel, col.cfg.pairs_per_thread = col.cfg.self_kernel, 32
+    res["self_kernel_query_with_fk_ms"] = variants
     col.cfg.self_collision = False
     t_world = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
     col.cfg.self_collision = True
@@ -132,6 +143,8 @@ def main():
     print(f"{'  same, with the dof gradient':<52}{t_grad * 1e3:>8.3f} ms")
     print(f"{'  of which FK':<52}{t_fk * 1e3:>8.3f} ms")
     print(f"{'  without self-collision (FK + world only)':<52}{t_world * 1e3:>8.3f} ms")
+    for name, ms in variants.items():
+        print(f"{'  self kernel ' + name:<52}{ms:>8.3f} ms")
     print(f"{'pair tests/s (query without FK)':<52}{pair_tests / (t_query - t_fk):>10.3g}")
     print(f"{'naive all-pairs Warp kernel, pairs/s':<52}{naive_rate:>10.3g}")
     print(f"{'numpy brute force, 1 core (scaled to B)':<52}{cpu_s * 1e3:>8.1f} ms  (x{cpu_s / t_query:.0f})")

@@ -37,6 +37,11 @@ class CollisionCfg:
     self_collision: bool = True
     mesh_max_dist_m: float = 1.0  # mesh queries farther than this report nothing
     held_slots: int = 32  # sphere slots per hand for held objects
+    # Self-collision kernel: "groups" prunes sphere groups by their bounds (best under a small
+    # self cap), "pairs" tests a flat pair list at a plain distance kernel's rate (best when
+    # every distance is wanted), "auto" takes "pairs" without a cap and "groups" under one.
+    self_kernel: str = "auto"
+    pairs_per_thread: int = 32  # the "pairs" kernel's pairs per thread
 
 
 def _f32(a, shape_tail, name, E):
@@ -144,6 +149,7 @@ class SphereSubset:
     group_idx: wp.array  # the sphere groups on them
     thread_idx: wp.array  # the spheres whose pair_bits rows are not empty (a moving end of each pair)
     thread_groups: wp.array  # their groups
+    pairs: wp.array  # (P, 2) the same pairs as a flat list (moving end first), for _k.self_pairs
     num_pairs: int
     num_spheres: int
 
@@ -238,6 +244,10 @@ class SphereCollision:
     def __init__(self, robot, spheres: RobotSpheres, cfg: CollisionCfg | None = None, device=None,
                  num_envs: int = 1):
         self.cfg = cfg or CollisionCfg()
+        if self.cfg.self_kernel not in ("auto", "groups", "pairs") or int(self.cfg.pairs_per_thread) < 1:
+            raise ValueError(f"CollisionCfg: self_kernel={self.cfg.self_kernel!r} must be 'auto', 'groups' or "
+                             f"'pairs' and pairs_per_thread={self.cfg.pairs_per_thread} at least 1")
+        self._self_kernel = self.cfg.self_kernel
         self.robot = robot
         self.model = robot.model if hasattr(robot, "model") else robot
         self.device = wp.get_device(device)
@@ -336,6 +346,8 @@ class SphereCollision:
         groups = np.zeros((S0, -(-self.num_groups // 32) * 32), dtype=bool)
         groups[a, self.group_of[z]] = True
         threads = np.unique(a).astype(np.int32)
+        flat = np.stack([a, z], axis=1).astype(np.int32)
+        flat = flat[np.lexsort((flat[:, 1], flat[:, 0]))] if len(flat) else np.zeros((1, 2), np.int32)
         body_idx, body_start = self.kin.partial(bodies)
         idx = np.nonzero(moves)[0].astype(np.int32)
         return SphereSubset(pair_bits=wp.array(_words(check), dtype=wp.uint32, device=d),
@@ -348,7 +360,8 @@ class SphereCollision:
                                                dtype=int, device=d),
                             thread_idx=wp.array(threads, dtype=int, device=d),
                             thread_groups=wp.array(np.unique(self.group_of[threads]).astype(np.int32), dtype=int,
-                                                   device=d), num_pairs=int(keep.sum()),
+                                                   device=d), pairs=wp.array(flat, dtype=int, device=d),
+                            num_pairs=int(keep.sum()),
                             num_spheres=int(moves[:S0].sum()))
 
     def rigid_sweep(self, qpos: wp.array, row_env: wp.array) -> RigidSweep:
@@ -523,15 +536,22 @@ class SphereCollision:
                       inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx, on],
                       outputs=[buf.group_centers])
             near = int(cap < _BIG)  # group pairs farther than the cap (and eta) are skipped whole
-            if near:
-                wp.launch(_k.group_near, dim=(B, sub.thread_groups.shape[0]), device=d,
-                          inputs=[sub.thread_groups, self.group_radius, max(cap, eta), buf.group_centers, on],
-                          outputs=[buf.group_near])
-            wp.launch(_k.self_collision, dim=(B, sub.thread_idx.shape[0]), device=d,
-                      inputs=[sub.pair_bits, sub.group_bits, self.group_start, self.group_radius, self.group_of_w,
-                              sub.thread_idx, near, eta, cap, g, buf.centers, buf.group_centers, buf.group_near,
-                              self.radii, row_env, on],
-                      outputs=[buf.min_self, buf.cost, buf.grad_c])
+            if self._self_kernel == "pairs" or (self._self_kernel == "auto" and not near):
+                if sub.num_pairs:
+                    n = self.cfg.pairs_per_thread
+                    wp.launch(_k.self_pairs, dim=(B, -(-sub.num_pairs // n)), device=d,
+                              inputs=[sub.pairs, n, eta, g, buf.centers, self.radii, row_env, on],
+                              outputs=[buf.min_self, buf.cost, buf.grad_c])
+            else:
+                if near:
+                    wp.launch(_k.group_near, dim=(B, sub.thread_groups.shape[0]), device=d,
+                              inputs=[sub.thread_groups, self.group_radius, max(cap, eta), buf.group_centers, on],
+                              outputs=[buf.group_near])
+                wp.launch(_k.self_collision, dim=(B, sub.thread_idx.shape[0]), device=d,
+                          inputs=[sub.pair_bits, sub.group_bits, self.group_start, self.group_radius,
+                                  self.group_of_w, sub.thread_idx, near, eta, cap, g, buf.centers, buf.group_centers,
+                                  buf.group_near, self.radii, row_env, on],
+                          outputs=[buf.min_self, buf.cost, buf.grad_c])
             if self.held_active:
                 wp.launch(_k.held_self_collision, dim=(B, S - self.num_robot), device=d,
                           inputs=[self.slot_side, self.side_exclude, self.both_hands, self.group_start,

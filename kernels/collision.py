@@ -203,6 +203,57 @@ def self_collision(
 
 
 @wp.kernel
+def self_pairs(
+    pairs: wp.array2d(dtype=int),  # (P, 2) the checked robot sphere pairs, sorted by the first
+    chunk: int,  # pairs per thread (launch dim (B, ceil(P / chunk)))
+    eta: float,
+    want_grad: int,  # 0: distances and cost only (no gradient atomics)
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),  # (B, S)
+    radii: wp.array2d(dtype=float),  # (E, S)
+    row_env: wp.array(dtype=int),  # (B,)
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
+    # Out:
+    min_out: wp.array(dtype=float),  # (B,)
+    cost_out: wp.array(dtype=float),  # (B,)
+    grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
+):
+    """Robot self-collision over a flat list of sphere pairs, ``chunk`` consecutive pairs per
+    thread: no bounds to test and no pruning, every pair at the rate of a plain distance
+    kernel (the query that wants every distance, uncapped, where self_collision's bounds
+    prune little)."""
+    b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
+    e = row_env[b]
+    P = pairs.shape[0]
+    lo = t * chunk
+    hi = wp.min(lo + chunk, P)
+    dmin = float(1.0e30)
+    cost = float(0.0)
+    for p in range(lo, hi):
+        i = pairs[p, 0]
+        j = pairs[p, 1]
+        ri = radii[e, i]
+        rj = radii[e, j]
+        if ri > 0.0 and rj > 0.0:
+            v = centers[b, i] - centers[b, j]
+            dist = wp.length(v)
+            d = dist - ri - rj
+            dmin = wp.min(dmin, d)
+            if d < eta:
+                cost += hinge_cost(d, eta)
+                if want_grad != 0:
+                    gr = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+                    wp.atomic_add(grad_c_out, b, i, gr)
+                    wp.atomic_sub(grad_c_out, b, j, gr)
+    if dmin < min_out[b]:
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+
+
+@wp.kernel
 def held_self_collision(
     # Model:
     slot_side: wp.array(dtype=int),  # (S,) 0 left slot, 1 right slot, -1 robot sphere

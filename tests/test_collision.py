@@ -118,6 +118,39 @@ def test_queries_match_brute_force(g1_floating, g1f_spheres):
     assert len(set(np.round(res.min_distance, 6))) > 3  # the rows differ
 
 
+def test_self_kernels_agree_with_brute_force(g1_floating, g1f_spheres):
+    """Both self-collision kernels (bounds-pruned groups, the flat pair list) give the brute
+    force's distances, costs and the same gradients: uncapped, capped and on a moving subset."""
+    E, B, eta = 2, 8, 0.005
+    world, world_np = make_world(E, seed=4)
+    q = random_qpos(g1_floating, B, seed=12)
+    env = np.arange(B) % E
+    la = g1_floating.group_qpos["left_arm"]
+    out = {}
+    for kind in ("groups", "pairs"):
+        col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(activation_m=eta, self_kernel=kind,
+                                                                     pairs_per_thread=7), device=CPU, num_envs=E)
+        full = col.query(q, world, row_env=env, grad=True)
+        capped = col.query(q, world, row_env=env, self_cap_m=0.005, grad=True)
+        sub = col.query(q, world, row_env=env, subset=col.moving(la))
+        out[kind] = (full, capped, sub)
+    ref = brute_force(g1_floating, col, world_np, q, env, eta)
+    moves = np.zeros(col.S, bool)
+    moves[col.moving(la).all_idx.numpy()] = True
+    ref_sub = brute_force(g1_floating, col, world_np, q, env, eta, moves=moves)
+    assert (ref[:, 0] < 0.005).any() and (ref[:, 0] > 0.005).any()  # the cap clips some rows
+    for kind, (full, capped, sub) in out.items():
+        assert np.abs(full.min_self - ref[:, 0]).max() < 1e-5, kind
+        assert np.abs(capped.min_self - np.minimum(ref[:, 0], 0.005)).max() < 1e-5, kind
+        assert np.abs(sub.min_self - ref_sub[:, 0]).max() < 1e-5, kind
+        for r in (full, capped):
+            assert np.abs(r.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max()), kind
+    g, p = out["groups"][0].grad, out["pairs"][0].grad
+    assert np.abs(g).max() > 1e-3 and np.abs(g - p).max() < 1e-4 * max(1.0, np.abs(g).max())
+    with pytest.raises(ValueError, match="self_kernel='bvh' must be"):
+        SphereCollision(g1_floating, g1f_spheres, CollisionCfg(self_kernel="bvh"), device=CPU)
+
+
 def sphere_world_minima(robot, col, world_np, q, env):
     """(B, num_robot) every robot sphere's world minimum by brute force (no meshes)."""
     c = world_centers(robot, col, q, env)[:, :col.num_robot]
