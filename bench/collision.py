@@ -92,7 +92,7 @@ def main():
         variants[name] = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps) * 1e3
         variants[name + "_cap5cm"] = time_graph(lambda: col.launch(qw, world, env, buf, fk, self_cap_m=0.05),
                                                 device, args.reps) * 1e3
-    col._self_kernel, col.cfg.pairs_per_thread = col.cfg.self_kernel, 32
+    col._self_kernel, col.cfg.pairs_per_thread = getattr(col.cfg, "self_kernel", "auto"), 32
     res["self_kernel_query_with_fk_ms"] = variants
     col.cfg.self_collision = False
     t_world = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
