@@ -205,7 +205,7 @@ def self_collision(
 @wp.kernel
 def self_pairs(
     pairs: wp.array2d(dtype=int),  # (P, 2) the checked robot sphere pairs, sorted by the first
-    chunk: int,  # pairs per thread (launch dim (B, ceil(P / chunk)))
+    chunk: int,  # pairs per thread (launch dim (B, T), T = ceil(P / chunk)): t, t + T, t + 2T, ...
     eta: float,
     want_grad: int,  # 0: distances and cost only (no gradient atomics)
     # In:
@@ -218,8 +218,8 @@ def self_pairs(
     cost_out: wp.array(dtype=float),  # (B,)
     grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
 ):
-    """Robot self-collision over a flat list of sphere pairs, ``chunk`` consecutive pairs per
-    thread: no bounds to test and no pruning, every pair at the rate of a plain distance
+    """Robot self-collision over a flat list of sphere pairs, ``chunk`` pairs per thread: no
+    bounds to test and no pruning, every pair at the rate of a plain distance
     kernel (the query that wants every distance, uncapped, where self_collision's bounds
     prune little)."""
     b, t = wp.tid()
@@ -227,11 +227,13 @@ def self_pairs(
         return
     e = row_env[b]
     P = pairs.shape[0]
-    lo = t * chunk
-    hi = wp.min(lo + chunk, P)
+    T = (P + chunk - 1) // chunk
     dmin = float(1.0e30)
     cost = float(0.0)
-    for p in range(lo, hi):
+    for k in range(chunk):  # (strided: neighbouring threads read neighbouring pairs)
+        p = t + k * T
+        if p >= P:
+            break
         i = pairs[p, 0]
         j = pairs[p, 1]
         ri = radii[e, i]
