@@ -37,10 +37,12 @@ class CollisionCfg:
     self_collision: bool = True
     mesh_max_dist_m: float = 1.0  # mesh queries farther than this report nothing
     held_slots: int = 32  # sphere slots per hand for held objects
-    # Self-collision kernel: "groups" prunes sphere groups by their bounds (best under a small
-    # self cap), "pairs" tests a flat pair list at a plain distance kernel's rate (best when
-    # every distance is wanted), "auto" takes "pairs" without a cap and "groups" under one.
-    self_kernel: str = "auto"
+    # Self-collision kernel: "groups" prunes sphere groups by their bounds (made for a small
+    # self cap), "pairs" tests a flat pair list at a plain distance kernel's rate (made for
+    # queries that want every distance), "auto" takes "pairs" without a cap and "groups" under
+    # one. "groups", the kernel every GPU figure so far measured, stays the default until
+    # bench/collision.py has timed both on a GPU.
+    self_kernel: str = "groups"
     pairs_per_thread: int = 32  # the "pairs" kernel's pairs per thread
 
 

@@ -516,8 +516,8 @@ def test_cuda_matches_cpu(g1_floating, g1f_spheres):
     assert np.abs(a.min_distance - b.min_distance.numpy()).max() < 1e-5
     assert np.abs(a.cost - b.cost.numpy()).max() < 1e-4 * max(1.0, np.abs(a.cost).max())
     assert np.abs(a.grad - b.grad.numpy()).max() < 1e-3 * max(1.0, np.abs(a.grad).max())
-    # The group kernel uncapped too (the default takes the flat pairs there).
-    c = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(self_kernel="groups"), device="cuda:0",
+    # The flat-pair kernel too (the default is the group kernel).
+    c = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(self_kernel="pairs"), device="cuda:0",
                         num_envs=2).query(qg, world_g, env, grad=True)
     assert np.abs(a.min_distance - c.min_distance.numpy()).max() < 1e-5
     assert np.abs(a.grad - c.grad.numpy()).max() < 1e-3 * max(1.0, np.abs(a.grad).max())
