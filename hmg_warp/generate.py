@@ -22,7 +22,8 @@ batch's next episode on a fresh layout while the others go on):
    by the IK fast path (torso + arms, warm-started, from the measured base), hands and base
    commands replayed as recorded (optionally with motion noise: a + eps executed, a stored);
    legged, the base tracks the source's motion within the skill from where this robot stood at
-   its start (:func:`track_base`), and between a walk and its skill the follower holds the goal;
+   its start (:func:`track_base`, an integral term meeting steady pushes) and holds the
+   skill's last pose until the check, and between a walk and its skill the follower holds the goal;
 5. the task's success predicate decides; a successful episode is written as its env finishes
    (gathered into one file per ``flush_s``; :mod:`hmg_warp.datasets`: LeRobot v3 or robomimic
    HDF5), a failed one is counted by reason, and the env starts the batch's next episode.
@@ -46,7 +47,7 @@ import os
 import pathlib
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Iterator, Literal
 
 import numpy as np
@@ -123,7 +124,7 @@ class GenerateCfg:
     # Joint groups the IK moves for a skill. Default: the task's ("arms"; "arms", "waist" for the
     # drill grasps, which lean to reach: drill_lift on the CPU, 2 envs, gave 0/2 with the arms
     # alone and 2/2 with the waist; the waist holds the whole torso and saturates its motors when
-    # it leans without need, so it is not on everywhere).
+    # it leans without need, so it is not on everywhere). Legged, the default adds the waist.
     track_groups: tuple[str, ...] | None = None
     max_walk_s: float = 15.0  # a walk not at its base goal after this long fails (base_not_reached)
     # Ray (hmg_warp.distributed): shards over a cluster's GPUs, merged into --out at the end.
@@ -213,14 +214,18 @@ def _heading_velocity(base_pose: np.ndarray, hz: float, window_s: float = 1.0) -
     return np.concatenate([_in_heading(m[:, 0], m[:, 1], p[:, 2]), m[:, 2:]], 1)
 
 
-def track_base(rel, vel, origin, pose, fc) -> torch.Tensor:
+def track_base(rel, vel, origin, pose, fc, integral=None, ki: float = 0.0, dt: float = 1.0 / CONTROL_HZ,
+               i_max: float = 0.3) -> torch.Tensor:
     """(N, 3) [vx, vy (heading frame), yaw rate] commands that move each base along a source's
     motion, moved to ``origin`` (N, 3) [x, y, yaw], where this robot stood at the skill's start:
     ``rel`` (N, 3) is the source's pose of this frame relative to its own at the skill's start
     ([x, y] in that heading frame, yaw), ``vel`` (N, 3) its smoothed velocity (the feed-forward);
     outside the FollowerCfg ``fc``'s tolerances of that pose, a proportional correction towards
     it from the measured ``pose`` (N, >= 3) is added (inside them the legs' sway is left alone,
-    as the follower leaves it at a goal). Clamped to the follower's command box."""
+    as the follower leaves it at a goal). ``integral`` (N, 3), updated in place: the error's
+    integral (heading frame, every step), added with gain ``ki`` (1/s^2) and held within
+    ``i_max`` of command: a steady push (the press's reaction) is met without a standing
+    error. Clamped to the follower's command box."""
     co, so = torch.cos(origin[:, 2]), torch.sin(origin[:, 2])
     ex_w = origin[:, 0] + co * rel[:, 0] - so * rel[:, 1] - pose[:, 0]
     ey_w = origin[:, 1] + so * rel[:, 0] + co * rel[:, 1] - pose[:, 1]
@@ -230,6 +235,10 @@ def track_base(rel, vel, origin, pose, fc) -> torch.Tensor:
     eyaw = torch.atan2(torch.sin(eyaw), torch.cos(eyaw))
     out = (torch.hypot(ex, ey) > fc.tol_pos_m) | (eyaw.abs() > fc.tol_yaw_rad)
     v = vel + torch.stack([fc.kp_pos * ex, fc.kp_pos * ey, fc.kp_yaw * eyaw], 1) * out[:, None]
+    if integral is not None and ki > 0.0:
+        lim = i_max / ki
+        integral.add_(torch.stack([ex, ey, eyaw], 1) * dt).clamp_(-lim, lim)
+        v = v + ki * integral
     return torch.stack([v[:, 0].clamp(*fc.vx), v[:, 1].clamp(-fc.vy_max, fc.vy_max),
                         v[:, 2].clamp(-fc.yaw_rate_max, fc.yaw_rate_max)], 1)
 
@@ -691,12 +700,18 @@ class _Episodes:
         self.ep_skill_end = {n: np.zeros(E, np.int64) for n in self.skill_start}
         # The floating base tracks its command exactly; the legs (the RL policy) to a few cm and
         # degrees, and the arm IK starts from wherever the base arrived. Legged walks arrive
-        # within 8 cm / 0.15 rad: at 5 cm / 0.1 the policy's sway about the goal failed most walks
-        # (CPU, 4 envs, 8 attempts, seed 0: push_shelf_forward 2/8 with 5 base_not_reached, now
-        # 4/7 with none; pick_drill_from_holder 7 base_not_reached of 8, now 8 task_failed).
-        tol = (FollowerCfg(tol_pos_m=0.08, tol_yaw_rad=0.15) if gen.act.legged
+        # within 4 cm / 0.1 rad, stepping at least 0.2 m/s and turning 0.2 rad/s until they do:
+        # kp alone slows to a crawl the policy barely steps for (at 5 cm / 0.1, most walks never
+        # arrived; at 8 cm / 0.15 they stopped ~8 cm short and the arm could not reach).
+        tol = (FollowerCfg(tol_pos_m=0.04, tol_yaw_rad=0.1, min_speed_mps=0.2, min_yaw_rate=0.2) if gen.act.legged
                else FollowerCfg(tol_pos_m=0.02, tol_yaw_rad=0.03))
         self.follow_cfg = tol
+        # Legged, inside a skill and until the check: the base holds the source's motion within
+        # 2 cm / 0.05 rad, with an integral term that meets a steady push (a press's reaction
+        # walked the robot 5-14 cm back off the button with the walk's tolerances alone).
+        self.skill_cfg = replace(tol, tol_pos_m=0.02, tol_yaw_rad=0.05)
+        self.skill_ki = 1.0
+        self.skill_i = f(N, 3, device=dev)
         self.follower = BasePathFollower(np.zeros((N, 2, 4), np.float32), tol, device=gen.wdev,
                                          num_waypoints=np.zeros(N, np.int32))
         self.waiting: list[np.ndarray] = []  # envs whose episode ended this step
@@ -704,6 +719,10 @@ class _Episodes:
         self.settle_steps = int(cfg.settle_s * CONTROL_HZ)
         self.plan_wait = int(round(cfg.plan_wait_s * CONTROL_HZ))
         self.free = gen.track_groups if self.hmg else ("arms", "waist")
+        if gen.act.legged and gen.cfg.track_groups is None:
+            # The legged base stops within centimetres of its goal, not on it: the skill IK may
+            # lean (push_button's arms alone ended 3-6 cm short of the press).
+            self.free = tuple(dict.fromkeys(self.free + ("waist",)))
 
     # -- helpers ----------------------------------------------------------------------------
     def f32(self, a):
@@ -915,6 +934,7 @@ class _Episodes:
         self.q_track[rt] = self.q_now(rows)
         g.ik.reset_tracking(rt)
         self.track_origin[rt] = g._base_pose()[rt, :3]
+        self.skill_i[rt] = 0.0
         for l, r in self.by_layer(rows):
             L = self.spans[l][1][r] - self.spans[l][0][r]
             for sk in self.layers[l]:
@@ -1031,19 +1051,32 @@ class _Episodes:
             tr = tracking[:, None]
             upper = torch.where(tr, self.q_track[:, g.upper_qadr_t], upper)
             hands = torch.where(tr, self.seg_hands[rows, t], hands)
-            cmd = torch.where(tr, self._skill_command(rows, t) if g.act.legged else self.seg_cmd[rows, t], cmd)
+            if not g.act.legged:
+                cmd = torch.where(tr, self.seg_cmd[rows, t], cmd)
             executed = upper
             if g.motion_noise:
                 noise = torch.randn(upper.shape, generator=self.noise_gen, device=dev)
                 executed = torch.where(tr, upper + g.motion_noise * noise, upper)
+        if g.act.legged:
+            # Legged, in a skill and after the last one until the check: the base holds the
+            # source's motion (a press pushes the robot back; standing on the hold alone it
+            # drifts off the button before the check).
+            final = ph == _FINAL
+            held = tracking | final
+            if bool(held.any()):
+                t = torch.where(final, self.Lbuf - 1, k.clamp(max=self.Lbuf - 1))
+                cmd = torch.where(held[:, None], self._skill_command(rows, t, still=final), cmd)
         return upper, executed, hands, cmd
 
-    def _skill_command(self, rows, t):
+    def _skill_command(self, rows, t, still=None):
         """Legged, inside a skill: a legged source's base commands are its operator's corrections
         of that robot's own sway, so they are not replayed; the base tracks the source's motion
         within the skill instead (:func:`track_base`), the height is the source's command."""
-        v = track_base(self.seg_rel[rows, t], self.seg_vel[rows, t], self.track_origin, self.g._base_pose(),
-                       self.follow_cfg)
+        vel = self.seg_vel[rows, t]
+        if still is not None:  # (rows standing at the skill's last pose: no feed-forward)
+            vel = vel * ~still[:, None]
+        v = track_base(self.seg_rel[rows, t], vel, self.track_origin, self.g._base_pose(),
+                       self.skill_cfg, integral=self.skill_i, ki=self.skill_ki)
         return torch.cat([v, self.seg_cmd[rows, t, 3:]], 1)
 
     def run(self) -> Batch:

@@ -713,6 +713,10 @@ class FollowerCfg:
     kp_yaw: float = 2.0
     tol_pos_m: float = 0.05
     tol_yaw_rad: float = 0.1
+    # Outside the tolerances, at least this speed / turn rate toward the end (0: kp alone, which
+    # slows to a crawl near the goal that a leg policy may not step for).
+    min_speed_mps: float = 0.0
+    min_yaw_rate: float = 0.0
 
 
 class BasePathFollower:
@@ -772,7 +776,7 @@ class BasePathFollower:
         wp.launch(_k.follow_paths, dim=self.num_envs, device=self.device,
                   inputs=[self.path, self.n_wp, inc.array, float(c.lookahead_m), float(c.vx[0]), float(c.vx[1]),
                           float(c.vy_max), float(c.yaw_rate_max), float(c.kp_pos), float(c.kp_yaw),
-                          float(c.tol_pos_m), float(c.tol_yaw_rad)],
+                          float(c.tol_pos_m), float(c.tol_yaw_rad), float(c.min_speed_mps), float(c.min_yaw_rate)],
                   outputs=[self.progress, self._cmd, self._done])
         done = inc.out(self._done)
         done = done.astype(bool) if isinstance(done, np.ndarray) else done

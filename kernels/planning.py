@@ -392,8 +392,8 @@ def wrap_angle(a: float) -> float:
 @wp.kernel
 def follow_paths(path: wp.array3d(dtype=float), n_wp: wp.array(dtype=int), pose: wp.array2d(dtype=float),
                  lookahead: float, vx_min: float, vx_max: float, vy_max: float, yaw_rate_max: float,
-                 kp_pos: float, kp_yaw: float, tol_pos: float, tol_yaw: float,
-                 progress: wp.array(dtype=int), command: wp.array2d(dtype=float), done: wp.array(dtype=int)):
+                 kp_pos: float, kp_yaw: float, tol_pos: float, tol_yaw: float, min_speed: float,
+                 min_yaw_rate: float, progress: wp.array(dtype=int), command: wp.array2d(dtype=float), done: wp.array(dtype=int)):
     """Pure pursuit on waypoints [x, y, yaw, z] from the measured base pose [x, y, yaw, z]:
     command [vx, vy (heading frame), yaw_rate, z] within the policy's ranges, done on arrival."""
     e = wp.tid()
@@ -447,6 +447,8 @@ def follow_paths(path: wp.array3d(dtype=float), n_wp: wp.array(dtype=int), pose:
     ty = path[e, ti, 1] - py
     dt = wp.sqrt(tx * tx + ty * ty)
     speed = wp.min(kp_pos * dist_end, vx_max)
+    if dist_end > tol_pos:  # (a leg policy barely steps for a small command: at least min_speed)
+        speed = wp.max(speed, wp.min(min_speed, vx_max))
     vwx = float(0.0)
     vwy = float(0.0)
     if dt > 1.0e-6:
@@ -467,7 +469,10 @@ def follow_paths(path: wp.array3d(dtype=float), n_wp: wp.array(dtype=int), pose:
     yaw_t = path[e, ti, 2]
     if ti == n - 1:
         yaw_t = path[e, n - 1, 2]
-    wz = wp.clamp(kp_yaw * wrap_angle(yaw_t - pyaw), -yaw_rate_max, yaw_rate_max)
+    yerr = wrap_angle(yaw_t - pyaw)
+    wz = wp.clamp(kp_yaw * yerr, -yaw_rate_max, yaw_rate_max)
+    if ti == n - 1 and wp.abs(yaw_end) > tol_yaw and wp.abs(wz) < min_yaw_rate:
+        wz = wp.sign(yerr) * wp.min(min_yaw_rate, yaw_rate_max)
     command[e, 0] = vx * f
     command[e, 1] = vy * f
     command[e, 2] = wz

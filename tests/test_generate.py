@@ -617,3 +617,12 @@ def test_track_base_follows_the_source_motion_from_the_robot_origin():
     np.testing.assert_allclose(v[0], [0.3 + fc.kp_pos * 0.4, 0.0, 0.1 + fc.kp_yaw * 0.2], atol=1e-5)
     np.testing.assert_allclose(v[1], vel[1].numpy(), atol=1e-6)
     np.testing.assert_allclose(v[2], [fc.vx[1], 0.0, 0.0], atol=1e-6)
+    # The integral term: the heading-frame error summed every step (inside the tolerances
+    # too), times ki, held within i_max of command.
+    integral = torch.zeros(3, 3)
+    for _ in range(5):
+        w = track_base(rel, vel, origin, pose, fc, integral=integral, ki=2.0, dt=0.02, i_max=0.3).numpy()
+    e1 = np.array([-0.02 * np.cos(0.05) - 0.01 * np.sin(0.05), 0.02 * np.sin(0.05) - 0.01 * np.cos(0.05), -0.05])
+    np.testing.assert_allclose(integral[1].numpy(), 5 * 0.02 * e1, atol=1e-6)
+    np.testing.assert_allclose(w[1], vel[1].numpy() + 2.0 * integral[1].numpy(), atol=1e-6)
+    np.testing.assert_allclose(integral[2].numpy(), [0.3 / 2.0, 0.0, 0.0], atol=1e-6)  # 3 m off: clamped

@@ -602,6 +602,15 @@ def test_follower_reference():
     np.testing.assert_allclose(cmd[0], [1.0, 0.0, 0.0, 0.7], atol=1e-5)
     assert cmd[1, 1] < 0 and cmd[1, 2] < 0 and abs(cmd[1, 0]) <= 1.0 and abs(cmd[1, 1]) <= 0.4 + 1e-6
     np.testing.assert_allclose(cmd[2], [0, 0, 0, 0.7], atol=1e-6)
+    # Near the end (6 cm short, yaw 0.15 off): kp alone commands 1.5 * 0.06 m/s and 2 * 0.15
+    # rad/s; min_speed_mps / min_yaw_rate lift them outside the tolerances, inside them nothing.
+    near = np.array([[1.94, 0.0, -0.15, 0.7], [1.97, 0.0, 0.0, 0.7]], np.float32)
+    slow, _ = BasePathFollower(path[:2], FollowerCfg(), device=CPU).command(near)
+    np.testing.assert_allclose(slow[0, :3], [1.5 * 0.06 * np.cos(0.15), 1.5 * 0.06 * np.sin(0.15), 0.3], atol=1e-4)
+    cfg = FollowerCfg(min_speed_mps=0.2, min_yaw_rate=0.4)
+    fast, done = BasePathFollower(path[:2], cfg, device=CPU).command(near)
+    np.testing.assert_allclose(fast[0, :3], [0.2 * np.cos(0.15), 0.2 * np.sin(0.15), 0.4], atol=1e-4)
+    assert done.tolist() == [False, True] and np.abs(fast[1, :3]).max() == 0.0
 
 
 def test_follower_drives_the_floating_g1_around_an_obstacle(g1_floating, col):
