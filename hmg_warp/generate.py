@@ -22,8 +22,9 @@ batch's next episode on a fresh layout while the others go on):
    by the IK fast path (torso + arms, warm-started, from the measured base), hands and base
    commands replayed as recorded (optionally with motion noise: a + eps executed, a stored);
    legged, the base tracks the source's motion within the skill from where this robot stood at
-   its start (:func:`track_base`, an integral term meeting steady pushes) and holds the
-   skill's last pose until the check, and between a walk and its skill the follower holds the goal;
+   its start (:func:`track_base`, an integral term meeting steady pushes), and after the last
+   skill, until the check, holds its last pose while the hands keep tracking its last targets;
+   between a walk and its skill the follower holds the goal;
 5. the task's success predicate decides; a successful episode is written as its env finishes
    (gathered into one file per ``flush_s``; :mod:`hmg_warp.datasets`: LeRobot v3 or robomimic
    HDF5), a failed one is counted by reason, and the env starts the batch's next episode.
@@ -1031,13 +1032,18 @@ class _Episodes:
                 standing = ((ph == _SETTLE) | (ph == _ARM))[:, None]
                 cmd = torch.where(standing, torch.cat([walk_cmd[:, :3], cmd[:, 3:]], 1), cmd)
         executed = upper
-        tracking = ph == _TRACK
+        skill = ph == _TRACK
+        # Legged, after the last skill until the check: the hands keep tracking the skill's last
+        # targets from the measured base and the base holds its last pose (a press pushes the
+        # robot back; with the joints frozen, the hand slid off the button as the base gave).
+        final = (ph == _FINAL) & g.act.legged
+        tracking = skill | final
+        t = torch.where(final, self.Lbuf - 1, k.clamp(max=self.Lbuf - 1))
         if bool(tracking.any()):
             # Track the source's commanded hand path, open loop as MimicGen replays its actions.
             # (An integral correction towards its achieved path, tried until 6abce7b, only hurt
             # once the IK tracked from the measured base: CPU, 2 envs, batches rng 0 and 1, gain 0
             # vs 0.05: drill_lift 4/4 vs 2/4, box_lift 3/4 vs 2/4, box_lift_floor 3/4 vs 0/4.)
-            t = k.clamp(max=self.Lbuf - 1)
             lay = self.layer.clamp(max=len(self.layers) - 1)
             tg = {e: {"pose": self.targets[e][rows, t], "rot_weight": g.track_rot_weight,
                       "mask": tracking & self.in_layer[lay, j]} for j, e in enumerate(self.eefs)}
@@ -1056,16 +1062,9 @@ class _Episodes:
             executed = upper
             if g.motion_noise:
                 noise = torch.randn(upper.shape, generator=self.noise_gen, device=dev)
-                executed = torch.where(tr, upper + g.motion_noise * noise, upper)
-        if g.act.legged:
-            # Legged, in a skill and after the last one until the check: the base holds the
-            # source's motion (a press pushes the robot back; standing on the hold alone it
-            # drifts off the button before the check).
-            final = ph == _FINAL
-            held = tracking | final
-            if bool(held.any()):
-                t = torch.where(final, self.Lbuf - 1, k.clamp(max=self.Lbuf - 1))
-                cmd = torch.where(held[:, None], self._skill_command(rows, t, still=final), cmd)
+                executed = torch.where(skill[:, None], upper + g.motion_noise * noise, upper)
+            if g.act.legged:
+                cmd = torch.where(tr, self._skill_command(rows, t, still=final), cmd)
         return upper, executed, hands, cmd
 
     def _skill_command(self, rows, t, still=None):

@@ -580,6 +580,22 @@ def test_legged_generator_walks_with_the_leg_policy():
     assert ((batch.reason >= 0) & (batch.reason <= len(FAILURES))).all()
 
 
+def test_legged_push_button_episodes_succeed():
+    """The legged generator end to end with the shipped leg policy and legged source demo: the
+    walk arrives, the arm reaches, the press holds through the check (the hands keep tracking
+    the press from the measured base after the skill); the written frames are the robot's."""
+    from hmg_warp.generate import Generator
+
+    gen = Generator(GenerateCfg(task="push_button", embodiment="legged", num_envs=2, episodes_per_env=1, device="cpu",
+                                seed=0, progress=False))
+    batch = gen.run_batch(np.random.default_rng([0, 0]))
+    assert int(batch.success.sum()) >= 1, batch.reason
+    r = int(torch.nonzero(batch.success).flatten()[0])
+    T = int(batch.length[r])
+    base = batch.data["base_pose"][r, :T]
+    assert float(base[-1, 0] - base[0, 0]) > 0.5 and float(base[:, 3].min()) > 0.6  # walked, upright
+
+
 def test_heading_velocity_of_a_base_path():
     """A base path's smoothed velocity in its heading frame: a robot walking a circle at
     constant speed (forward 0.4, sideways 0.1 m/s, turning 0.3 rad/s) reads those values at
