@@ -30,6 +30,27 @@ def naive_pairs(c: wp.array2d(dtype=wp.vec3), r: wp.array(dtype=float), out: wp.
     wp.atomic_min(out, b, m)
 
 
+@wp.kernel
+def light_object_spheres(c: wp.array2d(dtype=wp.vec3), r: wp.array(dtype=float), oc: wp.array2d(dtype=wp.vec3),
+                         orad: wp.array2d(dtype=float), eta: float, out: wp.array(dtype=float),
+                         cost_out: wp.array(dtype=float)):
+    """The world query's object-sphere loop alone, with nothing else in the kernel (what the
+    full kernel's registers and branches cost it)."""
+    b, i = wp.tid()
+    ci = c[b, i]
+    ri = r[i]
+    m = float(1.0e9)
+    cost = float(0.0)
+    for n in range(oc.shape[1]):
+        d = wp.length(ci - oc[0, n]) - ri - orad[0, n]
+        m = wp.min(m, d)
+        if d < eta:
+            cost += eta - d
+    wp.atomic_min(out, b, m)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=4096)
@@ -83,19 +104,30 @@ def main():
     t_grad = time_graph(lambda: col.launch(qw, world, env, bufg, fk), device, args.reps)
     t_fk = time_graph(lambda: col.kin.launch_fk(qw, fk), device, args.reps)
     prof = kernel_profile(lambda: col.launch(qw, world, env, buf, fk), device)  # per kernel, CUDA only
-    # The self-collision kernels side by side (the default, "auto", takes "pairs" uncapped and
-    # "groups" under a cap), uncapped and under a planner's 5 cm self cap.
-    variants = {}
-    for kind, n in (("groups", 32), ("pairs", 16), ("pairs", 32), ("pairs", 64), ("pairs", 128)):
-        col._self_kernel, col.cfg.pairs_per_thread = kind, n
-        name = kind if kind == "groups" else f"pairs_{n}"
+    # The self-collision kernels side by side ("auto" takes "dense" uncapped and "groups" under
+    # a cap), uncapped and under a planner's 5 cm self cap, each with its per-kernel profile.
+    variants, default_kernel = {}, col.cfg.self_kernel
+    for kind, n in (("groups", 32), ("dense", 32), ("pairs", 64), ("pairs", 128)):
+        col.cfg.self_kernel, col.cfg.pairs_per_thread = kind, n
+        name = f"pairs_{n}" if kind == "pairs" else kind
         variants[name] = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps) * 1e3
         variants[name + "_cap5cm"] = time_graph(lambda: col.launch(qw, world, env, buf, fk, self_cap_m=0.05),
                                                 device, args.reps) * 1e3
-    col._self_kernel, col.cfg.pairs_per_thread = getattr(col.cfg, "self_kernel", "auto"), 32
+        res.setdefault("self_kernel_profile", {})[name] = kernel_profile(
+            lambda: col.launch(qw, world, env, buf, fk), device)
+    col.cfg.self_kernel, col.cfg.pairs_per_thread = default_kernel, 32
     res["self_kernel_query_with_fk_ms"] = variants
     col.cfg.self_collision = False
     t_world = time_graph(lambda: col.launch(qw, world, env, buf, fk), device, args.reps)
+    # The world query's parts, each alone (FK and sphere placement included in each).
+    parts = {"spheres": dict(spheres=(world.sphere_centers.numpy()[0], world.sphere_radii.numpy()[0])),
+             "boxes": dict(boxes=(world.box_pos.numpy()[0], world.box_quat.numpy()[0], world.box_half.numpy()[0])),
+             "floor": dict(planes=World.floor())}
+    res["world_part_with_fk_ms"] = {
+        name: time_graph(lambda w=World.make(1, device=device, **kw): col.launch(qw, w, env, buf, fk), device,
+                         args.reps) * 1e3 for name, kw in parts.items()}
+    res["world_part_with_fk_ms"]["none"] = time_graph(lambda: col.launch(qw, None, env, buf, fk), device,
+                                                      args.reps) * 1e3
     col.cfg.self_collision = True
     S_robot = len(rs)
     # Pair tests the query answers for (pruned groups count: their pairs are decided by a bound).
@@ -107,6 +139,11 @@ def main():
     t_naive = time_graph(lambda: wp.launch(naive_pairs, dim=(B, S_robot), inputs=[c_robot, radii0, mn], device=device),
                     device, args.reps)
     naive_rate = B * S_robot * S_robot / t_naive
+    cost0 = wp.zeros(B, dtype=float, device=device)
+    res["light_object_spheres_kernel_ms"] = time_graph(lambda: wp.launch(
+        light_object_spheres, dim=(B, S_robot), inputs=[c_robot, radii0, world.sphere_centers, world.sphere_radii,
+                                                        col.cfg.activation_m, mn, cost0], device=device),
+        device, args.reps) * 1e3
 
     # numpy brute force on the CPU, on a few rows, scaled.
     col.launch(qw, world, env, buf, fk)
@@ -143,10 +180,13 @@ def main():
     print(f"{'  same, with the dof gradient':<52}{t_grad * 1e3:>8.3f} ms")
     print(f"{'  of which FK':<52}{t_fk * 1e3:>8.3f} ms")
     print(f"{'  without self-collision (FK + world only)':<52}{t_world * 1e3:>8.3f} ms")
+    for name, ms in res["world_part_with_fk_ms"].items():
+        print(f"{'  world part ' + name + ' alone (with FK)':<52}{ms:>8.3f} ms")
     for name, ms in variants.items():
         print(f"{'  self kernel ' + name:<52}{ms:>8.3f} ms")
     print(f"{'pair tests/s (query without FK)':<52}{pair_tests / (t_query - t_fk):>10.3g}")
     print(f"{'naive all-pairs Warp kernel, pairs/s':<52}{naive_rate:>10.3g}")
+    print(f"{'the object-sphere loop alone, a bare kernel':<52}{res['light_object_spheres_kernel_ms']:>8.3f} ms")
     print(f"{'numpy brute force, 1 core (scaled to B)':<52}{cpu_s * 1e3:>8.1f} ms  (x{cpu_s / t_query:.0f})")
     print(f"target <= 1 ms: {'PASS' if t_query <= 1e-3 else 'FAIL'}; fit <= 10 s: "
           f"{'PASS' if fit_s <= 10 else 'FAIL'}; check err {err:.1e} m")

@@ -38,12 +38,14 @@ class CollisionCfg:
     mesh_max_dist_m: float = 1.0  # mesh queries farther than this report nothing
     held_slots: int = 32  # sphere slots per hand for held objects
     # Self-collision kernel: "groups" prunes sphere groups by their bounds (made for a small
-    # self cap), "pairs" tests a flat pair list at a plain distance kernel's rate (made for
-    # queries that want every distance), "auto" takes "pairs" without a cap and "groups" under
-    # one. "groups", the kernel every GPU figure so far measured, stays the default until
-    # bench/collision.py has timed both on a GPU.
+    # self cap), "dense" walks each warp's 32 spheres through their partners together (one
+    # broadcast load per partner; made for queries that want every distance), "pairs" tests a
+    # flat pair list, "auto" takes "dense" without a cap and "groups" under one.
     self_kernel: str = "groups"
     pairs_per_thread: int = 32  # the "pairs" kernel's pairs per thread
+
+
+_SELF_KERNELS = ("auto", "groups", "dense", "pairs")
 
 
 def _f32(a, shape_tail, name, E):
@@ -152,6 +154,8 @@ class SphereSubset:
     thread_idx: wp.array  # the spheres whose pair_bits rows are not empty (a moving end of each pair)
     thread_groups: wp.array  # their groups
     pairs: wp.array  # (P, 2) the same pairs as a flat list (moving end first), for _k.self_pairs
+    word_lo: wp.array  # per 32 of thread_idx: the first pair_bits word their rows set (_k.self_dense)
+    word_hi: wp.array  # one past the last
     num_pairs: int
     num_spheres: int
 
@@ -246,10 +250,9 @@ class SphereCollision:
     def __init__(self, robot, spheres: RobotSpheres, cfg: CollisionCfg | None = None, device=None,
                  num_envs: int = 1):
         self.cfg = cfg or CollisionCfg()
-        if self.cfg.self_kernel not in ("auto", "groups", "pairs") or int(self.cfg.pairs_per_thread) < 1:
-            raise ValueError(f"CollisionCfg: self_kernel={self.cfg.self_kernel!r} must be 'auto', 'groups' or "
-                             f"'pairs' and pairs_per_thread={self.cfg.pairs_per_thread} at least 1")
-        self._self_kernel = self.cfg.self_kernel
+        if self.cfg.self_kernel not in _SELF_KERNELS or int(self.cfg.pairs_per_thread) < 1:
+            raise ValueError(f"CollisionCfg: self_kernel={self.cfg.self_kernel!r} must be one of {_SELF_KERNELS} "
+                             f"and pairs_per_thread={self.cfg.pairs_per_thread} at least 1")
         self.robot = robot
         self.model = robot.model if hasattr(robot, "model") else robot
         self.device = wp.get_device(device)
@@ -348,6 +351,10 @@ class SphereCollision:
         groups = np.zeros((S0, -(-self.num_groups // 32) * 32), dtype=bool)
         groups[a, self.group_of[z]] = True
         threads = np.unique(a).astype(np.int32)
+        words = check[threads].reshape(len(threads), -1, 32).any(-1)  # (n, W): the row sets a bit there
+        chunks = np.pad(words, ((0, -len(threads) % 32), (0, 0))).reshape(-1, 32, words.shape[1]).any(1)
+        lo = np.where(chunks.any(1), chunks.argmax(1), 0).astype(np.int32)
+        hi = np.where(chunks.any(1), words.shape[1] - chunks[:, ::-1].argmax(1), 0).astype(np.int32)
         flat = np.stack([a, z], axis=1).astype(np.int32)
         flat = flat[np.lexsort((flat[:, 1], flat[:, 0]))] if len(flat) else np.zeros((1, 2), np.int32)
         body_idx, body_start = self.kin.partial(bodies)
@@ -363,6 +370,7 @@ class SphereCollision:
                             thread_idx=wp.array(threads, dtype=int, device=d),
                             thread_groups=wp.array(np.unique(self.group_of[threads]).astype(np.int32), dtype=int,
                                                    device=d), pairs=wp.array(flat, dtype=int, device=d),
+                            word_lo=wp.array(lo, dtype=int, device=d), word_hi=wp.array(hi, dtype=int, device=d),
                             num_pairs=int(keep.sum()),
                             num_spheres=int(moves[:S0].sum()))
 
@@ -538,7 +546,15 @@ class SphereCollision:
                       inputs=[self.group_body, self.group_local, fk.body_pos, fk.body_quat, part.group_idx, on],
                       outputs=[buf.group_centers])
             near = int(cap < _BIG)  # group pairs farther than the cap (and eta) are skipped whole
-            if self._self_kernel == "pairs" or (self._self_kernel == "auto" and not near):
+            kind = self.cfg.self_kernel
+            if kind == "dense" or (kind == "auto" and not near):
+                if sub.num_pairs:
+                    n = sub.thread_idx.shape[0]
+                    wp.launch(_k.self_dense, dim=(B, -(-n // 32) * 32), device=d,
+                              inputs=[sub.pair_bits, sub.thread_idx, sub.word_lo, sub.word_hi, eta, cap, g,
+                                      buf.centers, self.radii, row_env, on],
+                              outputs=[buf.min_self, buf.cost, buf.grad_c])
+            elif kind == "pairs":
                 if sub.num_pairs:
                     n = self.cfg.pairs_per_thread
                     wp.launch(_k.self_pairs, dim=(B, -(-sub.num_pairs // n)), device=d,

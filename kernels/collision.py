@@ -256,6 +256,71 @@ def self_pairs(
 
 
 @wp.kernel
+def self_dense(
+    pair_bits: wp.array2d(dtype=wp.uint32),  # (S_robot, W) as self_collision's
+    thread_idx: wp.array(dtype=int),  # (n,) the spheres whose rows hold pairs (launch dim (B, 32 ceil(n / 32)))
+    word_lo: wp.array(dtype=int),  # (ceil(n / 32),) per 32 threads: the first word any of their rows sets
+    word_hi: wp.array(dtype=int),  # (ceil(n / 32),) one past the last
+    eta: float,
+    cap: float,  # as self_collision (nothing is pruned by it here)
+    want_grad: int,  # 0: distances and cost only (no gradient atomics)
+    # In:
+    centers: wp.array2d(dtype=wp.vec3),  # (B, S)
+    radii: wp.array2d(dtype=float),  # (E, S)
+    row_env: wp.array(dtype=int),  # (B,)
+    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
+    # Out:
+    min_out: wp.array(dtype=float),  # (B,)
+    cost_out: wp.array(dtype=float),  # (B,)
+    grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
+):
+    """Robot self-collision of sphere i against its row of ``pair_bits``, walked densely:
+    the 32 threads of a warp (one row, 32 spheres: the launch is padded to a multiple of 32)
+    step through the same partner j together, over the word range any of them needs, so every
+    partner's centre and radius is one broadcast load for the warp and the loop has no bound
+    to test; the pairs a row does not check are walked past by its thread (about 1.5x the
+    checked pairs of the full G1, for the plain-distance-kernel rate)."""
+    b, t = wp.tid()
+    if row_skipped(row_on, b):
+        return
+    if t >= thread_idx.shape[0]:
+        return
+    i = thread_idx[t]
+    e = row_env[b]
+    ri = radii[e, i]
+    if ri <= 0.0:
+        return
+    ci = centers[b, i]
+    c = t // 32
+    dmin = cap
+    cost = float(0.0)
+    gi = wp.vec3(0.0)
+    for w in range(word_lo[c], word_hi[c]):
+        bits = pair_bits[i, w]
+        for k in range(32):
+            if (bits >> wp.uint32(k)) & wp.uint32(1) != wp.uint32(0):
+                j = w * 32 + k
+                rj = radii[e, j]
+                if rj > 0.0:
+                    v = ci - centers[b, j]
+                    dist = wp.length(v)
+                    d = dist - ri - rj
+                    dmin = wp.min(dmin, d)
+                    if d < eta:
+                        cost += hinge_cost(d, eta)
+                        if want_grad != 0:
+                            gr = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
+                            gi += gr
+                            wp.atomic_sub(grad_c_out, b, j, gr)
+    if dmin < min_out[b]:
+        wp.atomic_min(min_out, b, dmin)
+    if cost > 0.0:
+        wp.atomic_add(cost_out, b, cost)
+        if want_grad != 0:
+            wp.atomic_add(grad_c_out, b, i, gi)
+
+
+@wp.kernel
 def held_self_collision(
     # Model:
     slot_side: wp.array(dtype=int),  # (S,) 0 left slot, 1 right slot, -1 robot sphere

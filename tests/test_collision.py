@@ -127,7 +127,7 @@ def test_self_kernels_agree_with_brute_force(g1_floating, g1f_spheres):
     env = np.arange(B) % E
     la = g1_floating.group_qpos["left_arm"]
     out = {}
-    for kind in ("groups", "pairs"):
+    for kind in ("groups", "dense", "pairs"):
         col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(activation_m=eta, self_kernel=kind,
                                                                      pairs_per_thread=7), device=CPU, num_envs=E)
         full = col.query(q, world, row_env=env, grad=True)
@@ -145,8 +145,10 @@ def test_self_kernels_agree_with_brute_force(g1_floating, g1f_spheres):
         assert np.abs(sub.min_self - ref_sub[:, 0]).max() < 1e-5, kind
         for r in (full, capped):
             assert np.abs(r.cost - ref[:, 2]).max() < 1e-5 * max(1.0, np.abs(ref[:, 2]).max()), kind
-    g, p = out["groups"][0].grad, out["pairs"][0].grad
-    assert np.abs(g).max() > 1e-3 and np.abs(g - p).max() < 1e-4 * max(1.0, np.abs(g).max())
+    g = out["groups"][0].grad
+    assert np.abs(g).max() > 1e-3
+    for kind in ("dense", "pairs"):
+        assert np.abs(g - out[kind][0].grad).max() < 1e-4 * max(1.0, np.abs(g).max()), kind
     with pytest.raises(ValueError, match="self_kernel='bvh' must be"):
         SphereCollision(g1_floating, g1f_spheres, CollisionCfg(self_kernel="bvh"), device=CPU)
 
@@ -516,11 +518,12 @@ def test_cuda_matches_cpu(g1_floating, g1f_spheres):
     assert np.abs(a.min_distance - b.min_distance.numpy()).max() < 1e-5
     assert np.abs(a.cost - b.cost.numpy()).max() < 1e-4 * max(1.0, np.abs(a.cost).max())
     assert np.abs(a.grad - b.grad.numpy()).max() < 1e-3 * max(1.0, np.abs(a.grad).max())
-    # The flat-pair kernel too (the default is the group kernel).
-    c = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(self_kernel="pairs"), device="cuda:0",
-                        num_envs=2).query(qg, world_g, env, grad=True)
-    assert np.abs(a.min_distance - c.min_distance.numpy()).max() < 1e-5
-    assert np.abs(a.grad - c.grad.numpy()).max() < 1e-3 * max(1.0, np.abs(a.grad).max())
+    # The dense and flat-pair kernels too (the default is the group kernel).
+    for kind in ("dense", "pairs"):
+        c = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(self_kernel=kind), device="cuda:0",
+                            num_envs=2).query(qg, world_g, env, grad=True)
+        assert np.abs(a.min_distance - c.min_distance.numpy()).max() < 1e-5, kind
+        assert np.abs(a.grad - c.grad.numpy()).max() < 1e-3 * max(1.0, np.abs(a.grad).max()), kind
     # The planners' paths: the moving subset with a self cap, then a moving-only relaunch.
     la = g1_floating.group_qpos["left_arm"]
     q1 = np.tile(g1_floating.stand_qpos(), (64, 1))
