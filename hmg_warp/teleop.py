@@ -350,9 +350,10 @@ def _to_world(base, local):
 
 def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, side: float = 0.18, via=()):
     """Raise the open right hand above table height (so the arm never sweeps under the table
-    edge), walk up to the drill (legged: the walks, ``via`` included, with the arm down to 0.3 m
-    short, the hand raised there), bring the hand in level with the heading from 12 cm behind
-    the handle, close on its middle. Returns (grip point, last aim, hand quaternion, segment start)."""
+    edge), walk up to the drill (legged: the walks, ``via`` included, with the arm down all the
+    way to the stand point, the hand raised there), bring the hand in level with the heading from
+    12 cm behind the handle, close on its middle. Returns (grip point, last aim, hand quaternion,
+    segment start)."""
     from hmg_warp.props import DIMS
 
     d = DIMS["drill"]
@@ -365,12 +366,12 @@ def _grasp_drill(rec: Recorder, ik, heading: float, stand_back: float = 0.45, si
     rec.hands = open_right
     stand = np.r_[(handle - stand_back * fwd + side * left)[:2], heading]
     walks = [np.asarray(w, np.float64) for w in via]  # detour waypoints (x, y, yaw)
-    if rec.act.legged:  # (walk and turn with the arm down, raise it 0.3 m short, step in)
-        # After a detour the robot comes in from the side, as far from the table's edge as it will
-        # stand: it walks on to the stand point with the arm down. (0.3 m back along the heading
-        # lay in drill_lift_obstacle's shelf, and a 0.28 m sidestep with the arm raised ended 8 cm
-        # short after 15 s.)
-        for w in walks + [stand] if walks else [stand - np.r_[0.3 * fwd[:2], 0.0]]:
+    if rec.act.legged:  # (walk and turn with the arm down, raise it at the stand point)
+        # Raised 0.3 m short with a step in after it, the demos the generator adapted knocked the
+        # drill over in the skill (legged drill_lift, CPU, 4 envs x 2: 1/8 -> 7/8 with the arm
+        # raised at the stand point); after drill_lift_obstacle's detour, 0.3 m back along the
+        # heading lay in the shelf, and a 0.28 m sidestep with the arm raised ended 8 cm short.
+        for w in walks + [stand]:
             _walk_to(rec, w, max_s=15.0)
         base, walks = rec.base_pose(), []
     # (0.3 m ahead, 0.3 m right: the sphere model keeps 12 mm between arm and torso there, so the

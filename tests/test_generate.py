@@ -596,6 +596,17 @@ def test_legged_push_button_episodes_succeed():
     assert float(base[-1, 0] - base[0, 0]) > 0.5 and float(base[:, 3].min()) > 0.6  # walked, upright
 
 
+def test_legged_drill_lift_episodes_succeed():
+    """Legged drill_lift end to end (the shipped policy and demo, whose walk keeps the arm down
+    to the stand point): the drill is grasped and lifted, not knocked over in the skill."""
+    from hmg_warp.generate import Generator
+
+    gen = Generator(GenerateCfg(task="drill_lift", embodiment="legged", num_envs=2, episodes_per_env=1, device="cpu",
+                                seed=0, progress=False))
+    batch = gen.run_batch(np.random.default_rng([0, 0]))
+    assert int(batch.success.sum()) >= 1, batch.reason
+
+
 def test_heading_velocity_of_a_base_path():
     """A base path's smoothed velocity in its heading frame: a robot walking a circle at
     constant speed (forward 0.4, sideways 0.1 m/s, turning 0.3 rad/s) reads those values at
