@@ -61,6 +61,9 @@ class Recorder:
         self.hands = np.full(2, _HAND_REST_M)
         self.command = np.array([0.0, 0.0, 0.0, STAND_HEIGHT_M])
         self.hold = None  # legged: the follower that keeps the base at its last goal between walks
+        # legged: the hand targets (world) the last streamed step commanded, and the base pose
+        # they were mapped through; dropped when the upper body is commanded otherwise
+        self.streamed: tuple[dict, np.ndarray] | None = None
         self.rows: dict[str, list] = {k: [] for k in ("time", "joint_pos", "joint_vel", "base_pose", "left_hand",
                                                      "right_hand", "upper_body", "base_command", "hands")}
         self.objects = {p.name: [] for p in env.task.placements}
@@ -81,6 +84,7 @@ class Recorder:
     def step(self, upper=None, command=None, hands=None):
         if upper is not None:
             self.upper = np.asarray(upper, np.float64)
+            self.streamed = None
         if command is not None:
             self.command = np.asarray(command, np.float64)
         elif self.hold is not None:  # the operator steps back onto the spot the robot drifted from
@@ -175,6 +179,19 @@ def _walk_to(rec: Recorder, goal_xy_yaw, max_s: float = 12.0, height: float = ST
         rec.step()
 
 
+def _base_motion(b0, b1, with_z: bool = True):
+    """Functions carrying a world point and a world orientation (wxyz) fixed to the base from
+    base pose ``b0`` (x, y, yaw, z) to ``b1``: the planar move, and the height change ``with_z``."""
+    dyaw = b1[2] - b0[2]
+    c, s = np.cos(dyaw), np.sin(dyaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    dq = torch.as_tensor(yaw_quat(dyaw))
+    shift = np.r_[b1[:2], b1[3] - b0[3] if with_z else 0.0]
+    move = lambda p: rot @ (np.asarray(p) - np.r_[b0[:2], 0.0]) + shift  # noqa: E731
+    turn = lambda q: quat_mul(dq, torch.as_tensor(np.asarray(q, np.float64))).numpy()  # noqa: E731
+    return move, turn
+
+
 def _site_quat(rec: Recorder, site: str) -> np.ndarray:
     return mats_to_quat(rec.env.sim.d.site_xmat.numpy()[0][rec.env.robot.site_id(site)][None])[0].astype(np.float64)
 
@@ -244,6 +261,12 @@ def _stream(rec: Recorder, ik, aim_p: dict, aim_q: dict, n: int, hold: int, rot_
     nq = rec.env.robot.nq
     p0 = {s: rec.site_pos(s) for s in aim_p}
     q0 = {s: _site_quat(rec, s) for s in aim_p}
+    if rec.streamed is not None:  # start from where the hands are commanded, not where they are
+        last, b0 = rec.streamed  # (a squeeze or a press pushes them short: starting from the
+        move, turn = _base_motion(b0, rec.base_pose())  # measured hands would release it)
+        for s in aim_p:
+            if s in last:
+                p0[s], q0[s] = move(last[s][0]), turn(last[s][1])
     ik.reset_tracking()
     for i in range(1, n + hold + 1):
         a = 0.5 - 0.5 * np.cos(np.pi * min(i, n) / n)
@@ -255,8 +278,14 @@ def _stream(rec: Recorder, ik, aim_p: dict, aim_q: dict, n: int, hold: int, rot_
                           "rot_weight": rot_weight}
         q = rec.qpos()[None, :nq].astype(np.float64)
         q[0, rec.upper_qadr] = rec.upper  # the measured base and legs, the commanded upper body
+        base = rec.base_pose()
         sol, _, _ = ik.track(q, targets)
+        kept = {}  # (hands not in this reach keep theirs, carried to this base pose)
+        if rec.streamed is not None:
+            move, turn = _base_motion(rec.streamed[1], base)
+            kept = {s: (move(p), turn(q)) for s, (p, q) in rec.streamed[0].items() if s not in targets}
         rec.step(upper=np.asarray(sol)[0, rec.upper_qadr])
+        rec.streamed = ({**kept, **{s: (t["pose"][0, :3], t["pose"][0, 3:]) for s, t in targets.items()}}, base)
         if until is not None and until(rec):
             return True
     return False
@@ -574,13 +603,7 @@ def _walk_carrying(rec: Recorder, goal_xy_yaw, face, aims, quats, max_s: float =
     Returns the moved (targets, commands, orientations)."""
     b0 = rec.base_pose()
     _walk_to(rec, goal_xy_yaw, max_s, height=float(rec.command[3]))
-    b1 = rec.base_pose()
-    dyaw = b1[2] - b0[2]
-    c, s = np.cos(dyaw), np.sin(dyaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    dq = torch.as_tensor(yaw_quat(dyaw))
-    move = lambda p: rot @ (p - np.r_[b0[:2], 0.0]) + np.r_[b1[:2], 0.0]  # noqa: E731
-    turn = lambda q: quat_mul(dq, torch.as_tensor(q)).numpy()  # noqa: E731
+    move, turn = _base_motion(b0, rec.base_pose(), with_z=False)
     return ({k: move(v) for k, v in face.items()}, ({k: move(v) for k, v in aims[0].items()},
             {k: turn(v) for k, v in aims[1].items()}), {k: turn(v) for k, v in quats.items()})
 
