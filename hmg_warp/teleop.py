@@ -64,6 +64,7 @@ class Recorder:
         # legged: the hand targets (world) the last streamed step commanded, and the base pose
         # they were mapped through; dropped when the upper body is commanded otherwise
         self.streamed: tuple[dict, np.ndarray] | None = None
+        self.track_free = ("arms", "waist")  # legged: the joint groups a streamed reach moves
         self.rows: dict[str, list] = {k: [] for k in ("time", "joint_pos", "joint_vel", "base_pose", "left_hand",
                                                      "right_hand", "upper_body", "base_command", "hands")}
         self.objects = {p.name: [] for p in env.task.placements}
@@ -279,7 +280,7 @@ def _stream(rec: Recorder, ik, aim_p: dict, aim_q: dict, n: int, hold: int, rot_
         q = rec.qpos()[None, :nq].astype(np.float64)
         q[0, rec.upper_qadr] = rec.upper  # the measured base and legs, the commanded upper body
         base = rec.base_pose()
-        sol, _, _ = ik.track(q, targets)
+        sol, _, _ = ik.track(q, targets, free=rec.track_free)
         kept = {}  # (hands not in this reach keep theirs, carried to this base pose)
         if rec.streamed is not None:
             move, turn = _base_motion(rec.streamed[1], base)
@@ -658,7 +659,9 @@ def script_box_table_to_shelf(rec: Recorder) -> Demo:
 
     env = rec.env
     ik = WholeBodyIK(env.robot, IKCfg(), device="cpu")
-    face, aims, quats, t0 = _grasp_box(rec, ik, stand_back=0.42, grip_below_top=0.05)
+    # (legged: from 0.42 m the arms reached further, the grip tilted the box 10 degrees and it
+    # dropped on the walk to the shelf)
+    face, aims, quats, t0 = _grasp_box(rec, ik, stand_back=0.35 if rec.act.legged else 0.42, grip_below_top=0.05)
     size, _, _, fwd, _ = _box_sides(rec)
     face, aims = _move_box(rec, ik, face, aims, quats, np.array([0.0, 0.0, 0.10]), 1.0)
     pick_end = rec.t
