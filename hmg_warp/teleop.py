@@ -64,7 +64,6 @@ class Recorder:
         # legged: the hand targets (world) the last streamed step commanded, and the base pose
         # they were mapped through; dropped when the upper body is commanded otherwise
         self.streamed: tuple[dict, np.ndarray] | None = None
-        self.track_free = ("arms", "waist")  # legged: the joint groups a streamed reach moves
         self.rows: dict[str, list] = {k: [] for k in ("time", "joint_pos", "joint_vel", "base_pose", "left_hand",
                                                      "right_hand", "upper_body", "base_command", "hands")}
         self.objects = {p.name: [] for p in env.task.placements}
@@ -280,7 +279,7 @@ def _stream(rec: Recorder, ik, aim_p: dict, aim_q: dict, n: int, hold: int, rot_
         q = rec.qpos()[None, :nq].astype(np.float64)
         q[0, rec.upper_qadr] = rec.upper  # the measured base and legs, the commanded upper body
         base = rec.base_pose()
-        sol, _, _ = ik.track(q, targets, free=rec.track_free)
+        sol, _, _ = ik.track(q, targets)
         kept = {}  # (hands not in this reach keep theirs, carried to this base pose)
         if rec.streamed is not None:
             move, turn = _base_motion(rec.streamed[1], base)
