@@ -127,5 +127,5 @@ def test_table1_runs_resumes_and_writes_the_table(tmp_path):
     table1(cfg)  # every cell done: nothing is recomputed
     assert (tmp_path / "push_button" / "hmg" / "eval.json").stat().st_mtime_ns == stamp
     with pytest.raises(SystemExit) as e:
-        main(["table1", "--out", str(tmp_path), "--tasks", "box_lift", "--embodiment", "legged"])  # no legged demo
+        main(["table1", "--out", str(tmp_path), "--tasks", "box_lift_floor", "--embodiment", "legged"])  # no legged demo
     assert e.value.code == 2
