@@ -689,6 +689,7 @@ class _Episodes:
         self.seg_rel = f(N, self.Lbuf, 3, device=dev)
         self.seg_vel = f(N, self.Lbuf, 3, device=dev)
         self.track_origin = f(N, 3, device=dev)
+        self.base_goal = f(N, 3, device=dev)  # each env's walk goal [x, y, yaw] in its layer
         self.traj = f(N, 1, len(gen.upper_qadr), device=dev)  # CARRY's or ARM's joint path
         self.traj_len = torch.ones(N, dtype=torch.long, device=dev)
         frames = {sk["frame"] for layer in self.layers for sk in layer}
@@ -836,9 +837,26 @@ class _Episodes:
             # before walking (drill_lift raises the open hand above table height so the arm never
             # sweeps under the table edge); the generated robot does the same, then plans its
             # base path with that posture.
-            path, n = _linear_joint_path(self.upper[rt].cpu().numpy(), S.upper_body[pick, start].astype(np.float64))
+            q0, q1 = self.upper[rt].cpu().numpy(), S.upper_body[pick, start].astype(np.float64)
+            sq = self._squeezed(l, rt) if g.act.legged else None
+            if sq is not None:
+                # Legged, a prop squeezed between the palms since the last layer keeps the posture
+                # that holds it: the source's was a squeeze of its own box, at its own place
+                # relative to the robot; taken here it opened the palms and dropped the box
+                # (box_table_to_shelf, CPU, 4 envs x 2: 6 of 8 lifts ended 1.4-2.0 rad from it
+                # and put the box back on the table; with their posture kept, 0 of 8).
+                q1 = np.where(sq[:, None], q0, q1)
+            path, n = _linear_joint_path(q0, q1)
             self.hands[rt] = self.f32(S.hands[pick, start])
             self.enter(r, _CARRY, self.set_traj(r, path, n))
+
+    def _squeezed(self, l: int, rt: torch.Tensor) -> np.ndarray | None:
+        """(len(rt),) bool: the envs ``rt`` whose closed hands both hold the prop their last
+        skills acted on, going into layer ``l``; None where no prop is held in both hands."""
+        prop = self.last_frame[l].get("left_hand")
+        if prop is None or prop != self.last_frame[l].get("right_hand") or prop not in self.g.movable:
+            return None
+        return (self.hands[rt] < 0.01).all(1).cpu().numpy()
 
     def plan_base(self, rows):
         from hmg_warp.planning import BasePlanCfg, clear_base_goal, plan_base_path
@@ -876,6 +894,7 @@ class _Episodes:
                     ok, path = res.success, res.waypoints
                 else:
                     ok, path = np.ones(n, bool), _straight_base_path(start_pose, goal)
+            self.base_goal[rt] = self.f32(goal[:, :3])
             self.follower.set_paths(r[ok], path[ok])
             self.enter(self.fail(r, ~ok, "base_plan_failed"), _WALK, self.walk_steps)
 
@@ -934,7 +953,12 @@ class _Episodes:
         rt = self.t(rows)
         self.q_track[rt] = self.q_now(rows)
         g.ik.reset_tracking(rt)
-        self.track_origin[rt] = g._base_pose()[rt, :3]
+        # Legged, the base tracks the source's motion from the walk's goal (where the source
+        # stood, moved with the object), not from where this robot stopped within the walk's
+        # tolerances and swayed to while its arms moved: started from there, a pelvis that the
+        # reach had pushed back 9 cm stayed back, its arms pushed the box away as they squeezed,
+        # and the grip ended behind the box's centre, which pivoted out of the palms.
+        self.track_origin[rt] = self.base_goal[rt]
         self.skill_i[rt] = 0.0
         for l, r in self.by_layer(rows):
             L = self.spans[l][1][r] - self.spans[l][0][r]

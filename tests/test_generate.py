@@ -262,7 +262,7 @@ def test_legged_runs_use_the_floating_source_demo():
     legged run without a legged demo takes the floating one, and its own where one is shipped."""
     from hmg_warp.generate import source_demo
 
-    assert source_demo("box_lift", "legged").name == "box_lift_floating.hdf5"
+    assert source_demo("box_lift_floor", "legged").name == "box_lift_floor_floating.hdf5"
     assert source_demo("push_button", "legged").name == "push_button_legged.hdf5"
 
 
@@ -653,3 +653,25 @@ def test_track_base_follows_the_source_motion_from_the_robot_origin():
     np.testing.assert_allclose(integral[1].numpy(), 5 * 0.02 * e1, atol=1e-6)
     np.testing.assert_allclose(w[1], vel[1].numpy() + 2.0 * integral[1].numpy(), atol=1e-6)
     np.testing.assert_allclose(integral[2].numpy(), [0.3 / 2.0, 0.0, 0.0], atol=1e-6)  # 3 m off: clamped
+
+
+def test_legged_box_squeezed_into_the_next_layer_keeps_its_posture():
+    """Legged box_table_to_shelf: going into the place layer, an env whose closed palms squeeze
+    the box keeps the arm posture that holds it (the source's carrying posture, taken at another
+    place relative to the box, opened the palms and dropped it); an env whose hands opened takes
+    the source's walking posture as every other layer does."""
+    from hmg_warp.generate import _CARRY, Generator, _Episodes
+
+    gen = Generator(GenerateCfg(task="box_table_to_shelf", embodiment="legged", num_envs=2, episodes_per_env=1,
+                                device="cpu", seed=0, progress=False))
+    ep = _Episodes(gen, np.random.default_rng([0, 0]))
+    assert ep._squeezed(0, ep.t(np.arange(2))) is None  # nothing is held going into the picks
+    ep.upper = ep.upper + 0.1  # a posture unlike the source's
+    ep.hands = torch.tensor([[0.0, 0.0], [0.03, 0.0]])  # env 0 squeezes, env 1's left hand opened
+    ep.layer[:] = 1
+    ep.begin_layer(np.arange(2))
+    S, start = gen.sources, ep.spans[1][0]
+    assert (ep.phase == _CARRY).all()
+    assert torch.allclose(ep.traj[0], ep.upper[0].expand_as(ep.traj[0]))  # held still
+    last = ep.traj[1, int(ep.traj_len[1]) - 1]
+    assert torch.allclose(last, torch.as_tensor(S.upper_body[ep.pick[1], start[1]], dtype=torch.float32), atol=1e-5)
