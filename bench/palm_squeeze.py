@@ -20,25 +20,36 @@ import mujoco
 import numpy as np
 
 
-def _xml(iterations: int) -> str:
-    from hmg_warp.props import DIMS
-    from hmg_warp.robot import PALM_HALF_M
+def _xml(iterations: int | None = None) -> str:
+    """The scene, its palms' geometry and contact parameters and its solver options read from
+    the legged G1 model (so the check follows the robot's definition)."""
+    import mujoco as mj
 
-    px, py, pz = PALM_HALF_M
-    bx, by, bz = (s / 2 for s in DIMS["box"]["size"])
+    from hmg_warp.props import DIMS
+    from hmg_warp.robot import G1
+
+    rm = G1("legged").model
+    g = rm.geom("left_palm_collision")
+    px, py, pz = g.size
+    fr = " ".join(f"{v:g}" for v in g.friction)
+    palm = f'type="box" size="{px} {py} {pz}" mass="0.5" condim="{int(g.condim[0])}" friction="{fr}" priority="{int(g.priority[0])}"'
+    o = rm.opt
+    integrator = mj.mjtIntegrator(o.integrator).name.removeprefix("mjINT_").lower()
+    cone = mj.mjtCone(o.cone).name.removeprefix("mjCONE_").lower()
+    bx, by, bz = (v / 2 for v in DIMS["box"]["size"])
     mass = DIMS["box"]["mass"]
-    palm = (f'type="box" size="{px} {py} {pz}" mass="0.5" condim="4" friction="1 0.02 0.001" priority="1"')
     bodies = "".join(
         f'<body name="{n}" pos="0 {s * (by + py)} 0.5"><joint name="{n}y" type="slide" axis="0 1 0"/>'
         f'<joint name="{n}z" type="slide" axis="0 0 1"/><geom {palm}/></body>' for n, s in (("L", 1), ("R", -1)))
-    return f"""<mujoco><option timestep="0.005" integrator="implicitfast" cone="elliptic" impratio="10"
-    iterations="{iterations}" ls_iterations="50"/><worldbody>{bodies}
+    return f"""<mujoco><option timestep="{o.timestep:g}" integrator="{integrator}" cone="{cone}"
+    impratio="{o.impratio:g}" iterations="{o.iterations if iterations is None else iterations}" ls_iterations="{o.ls_iterations}"/><worldbody>{bodies}
     <body name="box" pos="0 0 0.5"><freejoint/><geom type="box" size="{bx} {by} {bz}" mass="{mass}"/></body>
     </worldbody><actuator><motor joint="Ly"/><motor joint="Ry"/>
     <position joint="Lz" kp="2000" kv="100"/><position joint="Rz" kp="2000" kv="100"/></actuator></mujoco>"""
 
 
-def slide(squeeze_n: float, bob_m: float, bob_hz: float, seconds: float, backend: str, iterations: int = 20) -> float:
+def slide(squeeze_n: float, bob_m: float, bob_hz: float, seconds: float, backend: str,
+          iterations: int | None = None) -> float:
     """The box's drop relative to the left palm over ``seconds`` [m] (positive: slid down)."""
     m = mujoco.MjModel.from_xml_string(_xml(iterations))
     d = mujoco.MjData(m)

@@ -477,7 +477,8 @@ class Generator:
             mask[rows] = False
         closed = (hands < 0.01).cpu().numpy()
         mat = lambda q: Rotation.from_quat(np.asarray(q, np.float64)[:, [1, 2, 3, 0]]).as_matrix()  # noqa: E731
-        both = closed.all(1) & (last_frame.get("left_hand") == last_frame.get("right_hand"))
+        both = self._held_in_both(last_frame, hands)
+        both = np.zeros(len(rows), bool) if both is None else both
         for eef, prop in last_frame.items():
             side = eef.split("_")[0]
             if prop not in self.movable or side not in ("left", "right"):
@@ -500,6 +501,15 @@ class Generator:
             T[:, :3, 3] = np.einsum("eji,ej->ei", R_h, p_o - p_h)
             self.col.attach(side, envs, sph.centers, sph.radii, T, both_hands=both[sel])
             carried.setdefault(prop, np.zeros(N, bool))[envs] = True
+
+    def _held_in_both(self, last_frame: dict, hands: torch.Tensor) -> np.ndarray | None:
+        """(n,) bool: the rows whose hands (openings ``hands`` (n, 2)) are both closed on the
+        movable prop both their last skills acted on (a box squeezed between the palms); None
+        where the last skills of the two hands did not share one movable prop."""
+        prop = last_frame.get("left_hand")
+        if prop is None or prop != last_frame.get("right_hand") or prop not in self.movable:
+            return None
+        return (hands < 0.01).all(1).cpu().numpy()
 
     def _regrasp(self, targets, rows, eef, prop, held, pick, start):
         """Hand targets (n, L, 7) of the envs ``rows`` that carry the held ``prop`` where the
@@ -688,8 +698,7 @@ class _Episodes:
         # start ([x, y] in that heading frame, yaw), its smoothed velocity, and this env's origin.
         self.seg_rel = f(N, self.Lbuf, 3, device=dev)
         self.seg_vel = f(N, self.Lbuf, 3, device=dev)
-        self.track_origin = f(N, 3, device=dev)
-        self.base_goal = f(N, 3, device=dev)  # each env's walk goal [x, y, yaw] in its layer
+        self.track_origin = f(N, 3, device=dev)  # the layer's walk goal [x, y, yaw]
         self.traj = f(N, 1, len(gen.upper_qadr), device=dev)  # CARRY's or ARM's joint path
         self.traj_len = torch.ones(N, dtype=torch.long, device=dev)
         frames = {sk["frame"] for layer in self.layers for sk in layer}
@@ -851,12 +860,9 @@ class _Episodes:
             self.enter(r, _CARRY, self.set_traj(r, path, n))
 
     def _squeezed(self, l: int, rt: torch.Tensor) -> np.ndarray | None:
-        """(len(rt),) bool: the envs ``rt`` whose closed hands both hold the prop their last
-        skills acted on, going into layer ``l``; None where no prop is held in both hands."""
-        prop = self.last_frame[l].get("left_hand")
-        if prop is None or prop != self.last_frame[l].get("right_hand") or prop not in self.g.movable:
-            return None
-        return (self.hands[rt] < 0.01).all(1).cpu().numpy()
+        """(len(rt),) bool: the envs ``rt`` whose palms squeeze a prop going into layer ``l``
+        (:meth:`Generator._held_in_both`)."""
+        return self.g._held_in_both(self.last_frame[l], self.hands[rt])
 
     def plan_base(self, rows):
         from hmg_warp.planning import BasePlanCfg, clear_base_goal, plan_base_path
@@ -894,7 +900,12 @@ class _Episodes:
                     ok, path = res.success, res.waypoints
                 else:
                     ok, path = np.ones(n, bool), _straight_base_path(start_pose, goal)
-            self.base_goal[rt] = self.f32(goal[:, :3])
+            # Legged, the skill's base tracks the source's motion from this goal (where the source
+            # stood, moved with the object), not from where the robot stopped within the walk's
+            # tolerances and swayed to while its arms moved: started from there, a pelvis that the
+            # reach had pushed back 9 cm stayed back, its arms pushed the box away as they
+            # squeezed, and the grip ended behind the box's centre, which pivoted out of the palms.
+            self.track_origin[rt] = self.f32(goal[:, :3])
             self.follower.set_paths(r[ok], path[ok])
             self.enter(self.fail(r, ~ok, "base_plan_failed"), _WALK, self.walk_steps)
 
@@ -953,12 +964,6 @@ class _Episodes:
         rt = self.t(rows)
         self.q_track[rt] = self.q_now(rows)
         g.ik.reset_tracking(rt)
-        # Legged, the base tracks the source's motion from the walk's goal (where the source
-        # stood, moved with the object), not from where this robot stopped within the walk's
-        # tolerances and swayed to while its arms moved: started from there, a pelvis that the
-        # reach had pushed back 9 cm stayed back, its arms pushed the box away as they squeezed,
-        # and the grip ended behind the box's centre, which pivoted out of the palms.
-        self.track_origin[rt] = self.base_goal[rt]
         self.skill_i[rt] = 0.0
         for l, r in self.by_layer(rows):
             L = self.spans[l][1][r] - self.spans[l][0][r]
