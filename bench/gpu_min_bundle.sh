@@ -15,7 +15,8 @@ G1=${HMG_G1_DIR:-$HOME/.cache/hmg_warp/g1/mjlab-1.6.0}
 SPHERES=${HMG_CACHE_DIR:-$HOME/.cache/hmg_warp}/spheres
 work=$(mktemp -d); trap 'rm -rf "$work"' EXIT
 mkdir -p "$work/whl" "$work/pack/site" "$work/pack/hmg-cache"
-cp .gpu/[0-9]*/*.whl .gpu/pyt/*.whl "$work/whl/"
+cp .gpu/[0-9]*/*.whl "$work/whl/"
+for w in .gpu/pyt/*.whl; do [ -e "$w" ] && cp "$w" "$work/whl/"; done  # older gpu-bundle versions kept pure-Python wheels there
 for first in .gpu/[0-9]*/*.whl.part000; do  # the wheels gpu-bundle split over its folders
   [ -e "$first" ] || continue
   name=$(basename "$first" .part000)

@@ -1,10 +1,12 @@
 """Ray launcher overhead on one GPU: 2 shards through Ray against 1 plain process (issue 10).
 
-    python bench/ray_overhead.py --num-envs 2048 --num-demos 4096 --task push_button
+    python bench/ray_overhead.py --num-envs 4096 --num-demos 8192 --task push_button [--same-total]
 
 Both runs generate the same dataset (same seed; the Ray run's shards are merged). Each side
 first runs a warm-up batch in its own process(es), so kernel compiles are left out. Reports
-demos/hour of each and the throughput lost to Ray (target <= 5%), with the merge time apart.
+demos/hour of each and the throughput lost to Ray (target <= 5%) against a plain process with
+the shard's envs (``--same-total``: also one with all the shards' envs together); the Ray time
+includes the merge, reported apart with the slowest shard's own run time.
 Needs Ray on the GPU machine (bundle it with ../shared/tools/gpu-bundle: pip extra ``ray``).
 """
 
@@ -25,8 +27,9 @@ def main():
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--task", default="push_button")
-    ap.add_argument("--num-envs", type=int, default=2048)
-    ap.add_argument("--num-demos", type=int, default=4096)
+    ap.add_argument("--num-envs", type=int, default=4096)
+    ap.add_argument("--num-demos", type=int, default=8192)
+    ap.add_argument("--same-total", action="store_true", help="also a plain run with num_envs * shards envs")
     ap.add_argument("--shards", type=int, default=2)
     ap.add_argument("--device", default=None)
     ap.add_argument("--work", default="/tmp/bench_ray")
@@ -35,11 +38,18 @@ def main():
     work = pathlib.Path(a.work)
     shutil.rmtree(work, ignore_errors=True)
     kw = dict(task=a.task, num_envs=a.num_envs, device=a.device, progress=False)
-    # Plain process: warm-up batch, then the timed run.
+    # Plain process: warm-up batch, then the timed run; and once more with as many envs as the
+    # Ray shards hold together (the same load on the GPU: two processes time-share it).
     generate(GenerateCfg(**kw, num_demos=1, max_attempts=a.num_envs, out=str(work / "warm_plain")))
     t0 = time.time()
     plain = generate(GenerateCfg(**kw, num_demos=a.num_demos, out=str(work / "plain")))[a.task]
     plain_s = time.time() - t0
+    total = dict(kw, num_envs=a.num_envs * a.shards)
+    if a.same_total:
+        generate(GenerateCfg(**total, num_demos=1, max_attempts=total["num_envs"], out=str(work / "warm_plain_total")))
+        t0 = time.time()
+        plain_total = generate(GenerateCfg(**total, num_demos=a.num_demos, out=str(work / "plain_total")))[a.task]
+        plain_total_s = time.time() - t0
     # Ray: one cluster for both the warm-up and the timed run, so its workers (and their
     # compiled kernels) are warm.
     ray.init(include_dashboard=False, log_to_driver=False)
@@ -53,16 +63,28 @@ def main():
     finally:
         ray.shutdown()
     plain_rate = plain["written"] / plain_s * 3600
+    total_rate = plain_total["written"] / plain_total_s * 3600 if a.same_total else None
     ray_rate = rayrep["written"] / ray_s * 3600
     res = {"command": "python bench/ray_overhead.py " + " ".join(f"--{k.replace('_', '-')} {v}"
                                                                  for k, v in vars(a).items() if v is not None),
            "device": plain["device"], "plain": {"wall_s": plain_s, "written": plain["written"],
                                                 "demos_per_hour": plain_rate, "dgsr": plain["dgsr"]},
+           "plain_same_total_envs": {"num_envs": total["num_envs"], "wall_s": plain_total_s,
+                                     "written": plain_total["written"], "demos_per_hour": total_rate,
+                                     "dgsr": plain_total["dgsr"]} if a.same_total else None,
            "ray": {"wall_s": ray_s, "written": rayrep["written"], "demos_per_hour": ray_rate,
-                   "dgsr": rayrep["dgsr"], "shards": a.shards, "restarts": rayrep.get("restarts")},
-           "lost_throughput": 1.0 - ray_rate / plain_rate if plain_rate else None, "target": "<= 0.05"}
+                   "dgsr": rayrep["dgsr"], "shards": a.shards, "restarts": rayrep.get("restarts"),
+                   "merge_s": rayrep.get("merge_s"), "slowest_shard_s": rayrep.get("slowest_shard_s"),
+                   "plain_wall_s_of_one_run": plain.get("wall_s")},
+           "lost_throughput": 1.0 - ray_rate / plain_rate if plain_rate else None,
+           "lost_throughput_vs_same_total_envs": 1.0 - ray_rate / total_rate if total_rate else None,
+           "target": "<= 0.05"}
     print(f"plain {plain_rate:,.0f} demos/h ({plain_s:.1f} s), Ray x{a.shards} {ray_rate:,.0f} demos/h "
-          f"({ray_s:.1f} s incl. merge): lost {100 * res['lost_throughput']:.1f}% on {plain['device']}")
+          f"({ray_s:.1f} s: slowest shard {rayrep.get('slowest_shard_s', 0):.1f} s, merge {rayrep.get('merge_s', 0):.1f} s): "
+          f"lost {100 * res['lost_throughput']:.1f}% on {plain['device']}")
+    if a.same_total:
+        print(f"plain at {total['num_envs']} envs {total_rate:,.0f} demos/h ({plain_total_s:.1f} s): Ray lost "
+              f"{100 * res['lost_throughput_vs_same_total_envs']:.1f}% against it")
     save_json(res, a.out)
 
 

@@ -166,9 +166,15 @@ def run_ray(cfg: GenerateCfg) -> dict:
 
             for p in ("meta", "data"):
                 shutil.rmtree(dest / p, ignore_errors=True)
+        t_merge = time.time()
         merged = merge(shards, dest, num_episodes=cfg.num_demos)
+        t_merge = time.time() - t_merge
         rep = _combine([r[name] for r in shard_reports], cfg, t0)
-        rep.update(task=name, written=merged, shards=n, ray_address=cfg.ray_address,
+        # where the launcher's wall time went: the slowest shard's own run, the merge, the rest
+        # (Ray's task start, the workers' imports and model builds before their runs began)
+        shard_wall = max(r[name]["wall_s"] for r in shard_reports if "wall_s" in r.get(name, {}))
+        rep.update(task=name, written=merged, shards=n, ray_address=cfg.ray_address, merge_s=t_merge,
+                   slowest_shard_s=shard_wall,
                    restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},
                    demos_per_hour=merged / rep["wall_s"] * 3600 if rep["wall_s"] > 0 else 0.0)
         _write_json(dest / "stats.json", rep)

@@ -56,6 +56,8 @@ def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path):
         ray.shutdown()
     assert killed, "the worker of shard 0 was never killed"
     assert rep["restarts"] == {"0": 1}, rep["restarts"]
+    # the launcher's time split: the slowest shard's runs (both starts of shard 0) and the merge fit in it
+    assert 0.0 < rep["merge_s"] and rep["slowest_shard_s"] + rep["merge_s"] <= rep["wall_s"]
     one, merged = read_lerobot(tmp_path / "one"), read_lerobot(tmp_path / "ray")
     assert rep["written"] == 4 and len(np.unique(merged["episode_index"])) == 4
     for k in ("action", "observation.state", "observation.environment_state", "episode_index", "index"):

@@ -278,19 +278,23 @@ def _train(args):
 
 def test_ppo_iteration_and_exact_resume(tmp_path):
     script, ckpt = _train(dict(num_envs=4, max_iterations=1, device=CPU, log_dir=str(tmp_path / "run"),
-                               seed=1, chunk=1, export=True, steps_per_env=8))
+                               seed=1, chunk=1, export=True, steps_per_env=8, curriculum_vel_err=0.3))
     with pytest.raises(ValueError, match="--steps-per-env"):
         script.train(script.Train(num_envs=4, device=CPU, log_dir=str(tmp_path / "bad"), steps_per_env=0))
+    with pytest.raises(ValueError, match="--entropy-coef"):
+        script.train(script.Train(num_envs=4, device=CPU, log_dir=str(tmp_path / "bad"), entropy_coef=-1.0))
     state = torch.load(ckpt, weights_only=False)
     level = state["infos"]["env"]["curriculum_level"]
     assert state["iter"] == 0 and 0.0 <= level <= 1.0
+    assert state["infos"]["env"]["cfg"]["curriculum_vel_err"] == 0.3  # --curriculum-vel-err reached the env
     spec = json.loads((tmp_path / "run" / "exported" / "policy.json").read_text())
     assert spec["obs_dim"] == FRAME_DIM * 5 and len(spec["action_scale"]) == 12
     # Resume: the iteration count and the weights come back, then training goes on from there.
     env = script.LocomotionEnv(script.LocomotionCfg(num_envs=4, device=CPU, seed=1))
-    runner = script._Runner(env, script.ppo_cfg(), tmp_path / "resumed", CPU)
+    runner = script._Runner(env, script.ppo_cfg(entropy_coef=0.002), tmp_path / "resumed", CPU)
     runner.load(str(ckpt))
     assert runner.iteration == 0 and float(env.level) == pytest.approx(level)
+    assert runner.runner.alg.entropy_coef == 0.002  # a resumed run's bonus is the one it is given
     for k, v in state["actor_state_dict"].items():
         assert torch.equal(runner.runner.alg.actor.state_dict()[k].cpu(), v.cpu()), k
     # The action std: training holds it at or below max_std (0.5 by default; rsl-rl starts it at
@@ -338,3 +342,20 @@ def test_shipped_policy_stands_and_walks(g1_legged):
 def test_policy_loader_errors(g1_legged, tmp_path):
     with pytest.raises(FileNotFoundError, match="train/locomotion.py"):
         LocomotionPolicy(g1_legged, 4, CPU, tmp_path / "missing.pt")
+
+
+def test_play_reports_the_grid_by_command_and_height(tmp_path):
+    """The eval (train/locomotion.py play) on the shipped policy, 6 envs for 1 s: every env gets
+    the grid's command in order, and the report has the per-command and per-height errors."""
+    script = _script()
+    out = tmp_path / "eval.json"
+    rep = script.play(script.Play(num_envs=6, device=CPU, seconds=1.0, settle_s=0.2, window_s=0.2,
+                                  json_out=str(out), backend="rollout"))
+    assert json.loads(out.read_text())["num_envs"] == 6
+    grid = script.command_grid()
+    assert grid.shape == (108, 4)
+    assert [r["command"]["z"] for r in rep["per_command"][:3]] == pytest.approx(grid[:3, 3].tolist())
+    assert set(rep["by_height"]) == {"0.45", "0.60", "0.76"}  # the first 6 commands hold every height
+    assert rep["fall_rate"] == 0.0  # (1 s from the stand)
+    for h in rep["by_height"].values():
+        assert all(0.0 <= e < 5.0 for e in h["mean_abs_err_window"].values())

@@ -45,7 +45,7 @@ wp.config.log_level = wp.LOG_WARNING
 from hmg_warp.tasks.locomotion import LocomotionCfg, LocomotionEnv  # noqa: E402
 
 
-def ppo_cfg(save_interval: int = 50, steps_per_env: int = 24) -> dict:
+def ppo_cfg(save_interval: int = 50, steps_per_env: int = 24, entropy_coef: float = 0.01) -> dict:
     """rsl-rl 5.x runner configuration of the leg policy."""
     mlp = {"class_name": "MLPModel", "hidden_dims": [512, 256, 128], "activation": "elu",
            "obs_normalization": True}
@@ -57,7 +57,7 @@ def ppo_cfg(save_interval: int = 50, steps_per_env: int = 24) -> dict:
         "critic": dict(mlp),
         "algorithm": {"class_name": "PPO", "num_learning_epochs": 5, "num_mini_batches": 4,
                       "clip_param": 0.2, "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0,
-                      "entropy_coef": 0.01, "learning_rate": 1.0e-3, "max_grad_norm": 1.0,
+                      "entropy_coef": entropy_coef, "learning_rate": 1.0e-3, "max_grad_norm": 1.0,
                       "schedule": "adaptive", "desired_kl": 0.01},
         "logger": "tensorboard",
         "check_for_nan": False,  # the env never returns NaN (non-finite states are falls); the check syncs
@@ -225,6 +225,10 @@ class Train:
     # policy steps per env per PPO iteration; with few envs (a CPU run) raise it for larger
     # minibatches (the GPU run's: 4096 x 24 / 4 = 24,576 samples)
     steps_per_env: int = 24
+    entropy_coef: float = 0.01  # PPO's entropy bonus (a resumed run takes this one, not the checkpoint's)
+    # an episode whose mean planar velocity error is below this (m/s) widens the upper-body
+    # disturbance; None = LocomotionCfg's
+    curriculum_vel_err: float | None = None
 
 
 def train(args: Train) -> pathlib.Path:
@@ -232,6 +236,8 @@ def train(args: Train) -> pathlib.Path:
 
     if args.steps_per_env < 1:
         raise ValueError(f"--steps-per-env must be >= 1, got {args.steps_per_env}")
+    if args.entropy_coef < 0:
+        raise ValueError(f"--entropy-coef must be >= 0, got {args.entropy_coef}")
     rank, world, dev = torchrun_rank(args.device or _default_device())
     device = str(dev)
     torch.manual_seed(args.seed + rank)
@@ -244,9 +250,10 @@ def train(args: Train) -> pathlib.Path:
     else:
         log_dir = ROOT / "logs" / "locomotion" / datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     log_dir.mkdir(parents=True, exist_ok=True)
+    extra = {} if args.curriculum_vel_err is None else {"curriculum_vel_err": args.curriculum_vel_err}
     env = LocomotionEnv(LocomotionCfg(num_envs=args.num_envs, device=device, seed=args.seed + rank,
-                                      backend=args.backend, threads=args.threads))
-    cfg = ppo_cfg(args.save_interval, args.steps_per_env)
+                                      backend=args.backend, threads=args.threads, **extra))
+    cfg = ppo_cfg(args.save_interval, args.steps_per_env, args.entropy_coef)
     runner = _Runner(env, cfg, log_dir, device, args.max_std)
     fresh = True
     if args.resume:
@@ -391,6 +398,19 @@ def play(args: Play) -> dict:
             "fall_rate": float(fallen[sel].float().mean()),
             "mean_abs_err": per_env[ok].mean(0).tolist() if ok.any() else None,
             "mean_abs_err_window": (win_err[ok] / max(n_win, 1)).mean(0).tolist() if ok.any() else None})
+    # By height: below ~0.6 m the G1's ankle pitch is at its limit with the feet flat
+    # (hmg_warp.ik.leg_height_table), which bounds how fast a crouched robot can step.
+    z_of = grid[torch.arange(env.num_envs, device=env.device) % grid.shape[0], 3]
+    report["by_height"] = {}
+    for z in sorted(set(grid[:, 3].tolist())):
+        sel = (z_of - z).abs() < 1e-4
+        ok = sel & alive
+        if not sel.any():
+            continue
+        report["by_height"][f"{z:.2f}"] = {
+            "fall_rate": float(fallen[sel].float().mean()),
+            "mean_abs_err_window": dict(zip(("vx", "vy", "yaw_rate"), (win_err[ok] / max(n_win, 1)).mean(0).tolist()))
+            if ok.any() else None}
     print(json.dumps({k: v for k, v in report.items() if k != "per_command"}, indent=1))
     print(f"per command [vx vy yaw z] -> fall rate, |err| vx vy yaw z | over {args.window_s:g} s windows: vx vy yaw")
     for row in report["per_command"]:
