@@ -25,7 +25,7 @@ nvidia-smi -L
 for step in ${STEPS:-ik loco generate planning collision tasks}; do
   case $step in
     ik) timeout "${IK_S:-200}" python bench/ik.py --out "$OUT/ik.json" > "$OUT/ik.log" 2>&1; tail -12 "$OUT/ik.log" ;;
-    loco) RESUME=${RESUME-train/checkpoints/g1_locomotion_it1924.pt} PLAY=1 bash bench/gpu_issue3.sh 2>&1 | tail -40 ;;
+    loco) RESUME=${RESUME-train/checkpoints/g1_locomotion_it2349.pt} PLAY=1 bash bench/gpu_issue3.sh 2>&1 | tail -40 ;;
     generate) timeout "${GEN_S:-300}" python bench/generate.py --num-envs "${GEN_ENVS:-4096}" \
         --num-demos "${GEN_DEMOS:-4096}" ${GEN_ATTEMPTS:+--max-attempts $GEN_ATTEMPTS} ${GEN_TASKS:+--tasks $GEN_TASKS} \
         ${GEN_METHODS:+--methods $GEN_METHODS} --out "$OUT/generate.json" > "$OUT/generate.log" 2>&1; tail -8 "$OUT/generate.log" ;;

@@ -31,7 +31,7 @@ def main():
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--checkpoint", default=str(ROOT / "train/checkpoints/g1_locomotion_it1924.pt"))
+    ap.add_argument("--checkpoint", default=str(ROOT / "train/checkpoints/g1_locomotion_it2349.pt"))
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     from hmg_warp.locomotion import SHIPPED_POLICY, LocomotionPolicy

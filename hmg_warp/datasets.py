@@ -109,6 +109,15 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 _QKEYS = tuple(f"q{round(100 * q):02d}" for q in QUANTILES)
 
 
+_FEATURES = ("observation.state", "observation.environment_state", "action", "timestamp")
+
+
+def _episodes_stats(t: dict) -> list[dict[str, dict]]:
+    """Every episode's stats from an episodes file read as a dict of columns: {feature: entry}."""
+    cols = {k: [(c[len(f"stats/{k}/"):], t[c]) for c in t if c.startswith(f"stats/{k}/")] for k in _FEATURES}
+    return [{k: {stat: v[i] for stat, v in cs} for k, cs in cols.items()} for i in range(len(t["episode_index"]))]
+
+
 class _Stats:
     """Running min / max / mean / std / count of vector features (Chan's parallel update) and their
     quantiles: exact per added block (an episode), aggregated as the count-weighted mean of the
@@ -135,6 +144,13 @@ class _Stats:
         for name, e in other.s.items():
             q = None if e["qn"] is None else e["qn"] / e["n"]
             self.add(name, e["n"], e["mean"], e["m2"], e["min"], e["max"], q)
+
+    def add_json(self, name: str, e: dict):
+        """Adds a block given as its :meth:`as_json` entry (an episode's stats, as the episodes
+        files hold them)."""
+        n = int(e["count"][0])
+        q = [e[qk] for qk in _QKEYS] if all(e.get(qk) is not None for qk in _QKEYS) else None
+        self.add(name, n, e["mean"], np.asarray(e["std"], dtype=np.float64) ** 2 * n, e["min"], e["max"], q)
 
     def add_array(self, name: str, x: np.ndarray):
         x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
@@ -212,13 +228,9 @@ class LeRobotWriter(_Resumable):
                 eps = self._written.setdefault(int(g), set())
                 if e is not None:
                     eps.add(int(e))
-            for k in ("observation.state", "observation.environment_state", "action", "timestamp"):
-                for i in range(len(t["episode_index"])):
-                    n = int(t[f"stats/{k}/count"][i][0])
-                    std = np.asarray(t[f"stats/{k}/std"][i])
-                    q = [t[f"stats/{k}/{qk}"][i] for qk in _QKEYS] if f"stats/{k}/q99" in t else None
-                    self.stats.add(k, n, t[f"stats/{k}/mean"][i], std ** 2 * n, t[f"stats/{k}/min"][i],
-                                   t[f"stats/{k}/max"][i], q)
+            for ep in _episodes_stats(t):
+                for k, e in ep.items():
+                    self.stats.add_json(k, e)
             self.next_file = max(self.next_file, self._file_index(f) + 1)
         # A data file whose episodes file never landed (killed between the two) holds no counted
         # episode: remove it so the next flush can take its place.
@@ -248,9 +260,12 @@ class LeRobotWriter(_Resumable):
             episodes.append(c)
         return self.write_columns(episodes, extra)
 
-    def write_columns(self, episodes: list[dict[str, np.ndarray]], extra: dict[str, list] | None = None) -> int:
+    def write_columns(self, episodes: list[dict[str, np.ndarray]], extra: dict[str, list] | None = None,
+                      stats: list[dict[str, dict]] | None = None) -> int:
         """Append episodes given as their feature columns (observation.state,
-        observation.environment_state, action, timestamp: (T, ...) each)."""
+        observation.environment_state, action, timestamp: (T, ...) each). ``stats``: the
+        episodes' own stats, already computed ({feature: its stats entry} per episode, as an
+        episodes file holds them: a merge passes the shards' through); default: computed here."""
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -267,14 +282,18 @@ class LeRobotWriter(_Resumable):
         for i, c in enumerate(episodes):
             ep = self.num_episodes + i
             T = len(c["timestamp"])
-            for name in ("observation.state", "observation.environment_state", "action", "timestamp"):
+            for name in _FEATURES:
                 a = c[name]
                 cols[name].append(a)
-                s = _Stats()
-                s.add_array(name, a)
-                for stat, v in s.as_json()[name].items():
+                if stats is None:
+                    s = _Stats()
+                    s.add_array(name, a)
+                    e = s.as_json()[name]
+                else:
+                    e = stats[i][name]
+                for stat, v in e.items():
                     ep_stats.setdefault(f"stats/{name}/{stat}", []).append(v)
-                self.stats.merge(s)
+                self.stats.add_json(name, e)
             cols["frame_index"].append(np.arange(T, dtype=np.int64))
             cols["episode_index"].append(np.full(T, ep, dtype=np.int64))
             cols["index"].append(start + np.arange(T, dtype=np.int64))
@@ -502,10 +521,13 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
         shards.add(shard)
     # Every episode: its sort key and where its rows are.
     records = []
+    ep_stats = {}  # (shard, dataset_from_index) -> the episode's stats, passed through
     for si, r in enumerate(roots):
         for f in sorted((r / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
             t = pq.read_table(f).to_pydict()
             n = len(t["episode_index"])
+            for lo, e in zip(t["dataset_from_index"], _episodes_stats(t)):
+                ep_stats[(si, int(lo))] = e
             batch = t.get("hmg/batch", [0] * n)
             env = t.get("hmg/env", t["episode_index"])
             episode = t.get("hmg/episode", env)  # its index in the batch (datasets before it: the env's)
@@ -536,18 +558,18 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
         return cache[key]
 
     keys = ("hmg/batch", "hmg/end_step", "hmg/episode", "hmg/source", "hmg/env")
-    group, meta = [], {k: [] for k in keys}
+    group, stats, meta = [], [], {k: [] for k in keys}
     for (batch, end, episode, si, chunk, file, lo, hi, source, env) in records:
         d, first = rows(si, chunk, file)
         sl = slice(lo - first, hi - first)
-        group.append({k: d[k][sl] for k in ("observation.state", "observation.environment_state", "action",
-                                             "timestamp")})
+        group.append({k: d[k][sl] for k in _FEATURES})
+        stats.append(ep_stats[(si, lo)])
         for k, v in zip(keys, (batch, end, episode, source, env)):
             meta[k].append(v)
         if len(group) == 256:
-            w.write_columns(group, meta)
-            group, meta = [], {k: [] for k in keys}
-    w.write_columns(group, meta)
+            w.write_columns(group, meta, stats)
+            group, stats, meta = [], [], {k: [] for k in keys}
+    w.write_columns(group, meta, stats)
     w.close()
     return w.num_episodes
 

@@ -353,6 +353,16 @@ def test_shards_merge_into_the_single_process_dataset(tmp_path):
     assert n == 3 and len(set(one["episode_index"].tolist())) == 3
     for k in ("action", "observation.state", "observation.environment_state", "episode_index", "index"):
         np.testing.assert_array_equal(one[k], merged[k], err_msg=k)
+    # the stats too: the merge passes the shards' episode stats through instead of recomputing them
+    assert json.loads((tmp_path / "merged/meta/stats.json").read_text()) == \
+        json.loads((tmp_path / "one/meta/stats.json").read_text())
+    import pyarrow.parquet as pq
+
+    def episodes(root):
+        t = pq.read_table(sorted((root / "meta/episodes").rglob("*.parquet"))).to_pydict()
+        return {k: v for k, v in t.items() if k.startswith("stats/")}
+
+    assert episodes(tmp_path / "merged") == episodes(tmp_path / "one")
     other = tmp_path / "other"
     shutil.copytree(tmp_path / "s1", other)
     info = json.loads((other / "meta/info.json").read_text())
