@@ -40,8 +40,10 @@ class CollisionCfg:
     # Self-collision kernel: "groups" prunes sphere groups by their bounds (made for a small
     # self cap), "dense" walks each warp's 32 spheres through their partners together (one
     # broadcast load per partner; made for queries that want every distance), "pairs" tests a
-    # flat pair list, "auto" takes "dense" without a cap and "groups" under one.
-    self_kernel: str = "groups"
+    # flat pair list, "auto" takes "dense" without a cap on a GPU and "groups" otherwise (H200,
+    # bench/collision.py at fe8f3f8, query with FK: dense 1.274 ms vs groups 1.420 uncapped,
+    # groups 0.848 under a 5 cm cap; on the CPU groups is faster: 4.9 vs 7.4 ms at 32 rows).
+    self_kernel: str = "auto"
     pairs_per_thread: int = 32  # the "pairs" kernel's pairs per thread
 
 
@@ -547,7 +549,7 @@ class SphereCollision:
                       outputs=[buf.group_centers])
             near = int(cap < _BIG)  # group pairs farther than the cap (and eta) are skipped whole
             kind = self.cfg.self_kernel
-            if kind == "dense" or (kind == "auto" and not near):
+            if kind == "dense" or (kind == "auto" and not near and self.device.is_cuda):
                 if sub.num_pairs:
                     n = sub.thread_idx.shape[0]
                     wp.launch(_k.self_dense, dim=(B, -(-n // 32) * 32), device=d,

@@ -127,7 +127,7 @@ def test_self_kernels_agree_with_brute_force(g1_floating, g1f_spheres):
     env = np.arange(B) % E
     la = g1_floating.group_qpos["left_arm"]
     out = {}
-    for kind in ("groups", "dense", "pairs"):
+    for kind in ("groups", "dense", "pairs", "auto"):
         col = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(activation_m=eta, self_kernel=kind,
                                                                      pairs_per_thread=7), device=CPU, num_envs=E)
         full = col.query(q, world, row_env=env, grad=True)
@@ -518,8 +518,8 @@ def test_cuda_matches_cpu(g1_floating, g1f_spheres):
     assert np.abs(a.min_distance - b.min_distance.numpy()).max() < 1e-5
     assert np.abs(a.cost - b.cost.numpy()).max() < 1e-4 * max(1.0, np.abs(a.cost).max())
     assert np.abs(a.grad - b.grad.numpy()).max() < 1e-3 * max(1.0, np.abs(a.grad).max())
-    # The dense and flat-pair kernels too (the default is the group kernel).
-    for kind in ("dense", "pairs"):
+    # Each kernel by name too (the default, "auto", is the dense one here: uncapped on a GPU).
+    for kind in ("groups", "dense", "pairs"):
         c = SphereCollision(g1_floating, g1f_spheres, CollisionCfg(self_kernel=kind), device="cuda:0",
                             num_envs=2).query(qg, world_g, env, grad=True)
         assert np.abs(a.min_distance - c.min_distance.numpy()).max() < 1e-5, kind
