@@ -97,6 +97,14 @@ def random_upper_body(robot, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.nd
     return stand, q, adr
 
 
+def command_line(script: str, args, skip: tuple[str, ...] = ()) -> str:
+    """The command that reran a benchmark: ``python bench/<script>`` with its parsed ``args``
+    (None left out, lists as space-separated values)."""
+    parts = [f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
+             for k, v in vars(args).items() if v is not None and k not in skip]
+    return " ".join([f"python bench/{script}", *parts])
+
+
 def save_json(rows: dict, out: str | None, show: bool = False):
     """Write a benchmark's figures to ``out`` (when given); ``show`` also prints them."""
     import json

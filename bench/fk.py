@@ -16,7 +16,7 @@ import time
 import mujoco
 import numpy as np
 import warp as wp
-from _common import time_graph, save_json
+from _common import command_line, save_json, time_graph
 
 
 def random_qpos(robot, n, seed=0):
@@ -81,8 +81,7 @@ def main():
         "cpu_mj_kinematics_batch_ms": cpu_batch_s * 1e3,
         "speedup_vs_one_core": cpu_batch_s / fk_s, "check_max_abs_err_m": err,
         "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-        "command": "python bench/fk.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
-                                                   if v is not None and k != "out"),
+        "command": command_line("fk.py", args, skip=("out",)),
     }
     print(f"G1 FK, {args.batch} configurations, {m.nbody} bodies + {m.nsite} sites, on {device.name} ({device})")
     print(f"{'what':<44}{'time':>12}")

@@ -16,7 +16,7 @@ import pathlib
 import shutil
 import time
 
-from _common import save_json
+from _common import command_line, save_json
 
 
 def main():
@@ -46,8 +46,7 @@ def main():
     todo = a.tasks or have
     work = pathlib.Path(a.work)
     shutil.rmtree(work, ignore_errors=True)
-    res = {"command": "python bench/generate.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items()
-                                                            if v is not None), "runs": {}}
+    res = {"command": command_line("generate.py", a), "runs": {}}
     for t in todo:
         for m in a.methods:
             if a.warmup:

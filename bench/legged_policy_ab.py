@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from _common import save_json
+from _common import command_line, save_json
 
 
 def main():
@@ -30,9 +30,7 @@ def main():
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     names = ["success", *FAILURES]
-    res = {"command": "python bench/legged_policy_ab.py " + " ".join(
-        f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-        for k, v in vars(a).items() if v is not None), "cells": []}
+    res = {"command": command_line("legged_policy_ab.py", a), "cells": []}
     for task in a.tasks:
         for pol in a.policies:  # alternated per task, the same batch each
             cfg = GenerateCfg(task=task, embodiment="legged", num_envs=a.num_envs, episodes_per_env=a.episodes_per_env,

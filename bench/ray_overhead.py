@@ -17,7 +17,7 @@ import pathlib
 import shutil
 import time
 
-from _common import save_json
+from _common import command_line, save_json
 
 
 def main():
@@ -65,17 +65,16 @@ def main():
     plain_rate = plain["written"] / plain_s * 3600
     total_rate = plain_total["written"] / plain_total_s * 3600 if a.same_total else None
     ray_rate = rayrep["written"] / ray_s * 3600
-    res = {"command": "python bench/ray_overhead.py " + " ".join(f"--{k.replace('_', '-')} {v}"
-                                                                 for k, v in vars(a).items() if v is not None),
+    res = {"command": command_line("ray_overhead.py", a),
            "device": plain["device"], "plain": {"wall_s": plain_s, "written": plain["written"],
-                                                "demos_per_hour": plain_rate, "dgsr": plain["dgsr"]},
+                                                "demos_per_hour": plain_rate, "dgsr": plain["dgsr"],
+                                                "generator_wall_s": plain.get("wall_s")},
            "plain_same_total_envs": {"num_envs": total["num_envs"], "wall_s": plain_total_s,
                                      "written": plain_total["written"], "demos_per_hour": total_rate,
                                      "dgsr": plain_total["dgsr"]} if a.same_total else None,
            "ray": {"wall_s": ray_s, "written": rayrep["written"], "demos_per_hour": ray_rate,
                    "dgsr": rayrep["dgsr"], "shards": a.shards, "restarts": rayrep.get("restarts"),
-                   "merge_s": rayrep.get("merge_s"), "slowest_shard_s": rayrep.get("slowest_shard_s"),
-                   "plain_wall_s_of_one_run": plain.get("wall_s")},
+                   "merge_s": rayrep.get("merge_s"), "slowest_shard_s": rayrep.get("slowest_shard_s")},
            "lost_throughput": 1.0 - ray_rate / plain_rate if plain_rate else None,
            "lost_throughput_vs_same_total_envs": 1.0 - ray_rate / total_rate if total_rate else None,
            "target": "<= 0.05"}

@@ -140,11 +140,6 @@ class _Stats:
         a["n"], a["min"], a["max"] = tot, np.minimum(a["min"], lo), np.maximum(a["max"], hi)
         a["qn"] = None if a["qn"] is None or qn is None else a["qn"] + qn  # a block without: none
 
-    def merge(self, other: "_Stats"):
-        for name, e in other.s.items():
-            q = None if e["qn"] is None else e["qn"] / e["n"]
-            self.add(name, e["n"], e["mean"], e["m2"], e["min"], e["max"], q)
-
     def add_json(self, name: str, e: dict):
         """Adds a block given as its :meth:`as_json` entry (an episode's stats, as the episodes
         files hold them)."""

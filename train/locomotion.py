@@ -349,7 +349,8 @@ def play(args: Play) -> dict:
     env = LocomotionEnv(cfg)
     policy = LocomotionPolicy(env.robot, env.num_envs, env.device, path)
     grid = command_grid().to(env.device)
-    cmds = grid[torch.arange(env.num_envs, device=env.device) % grid.shape[0]]
+    cell = torch.arange(env.num_envs, device=env.device) % grid.shape[0]  # each env's grid command
+    cmds = grid[cell]
     env.command = cmds.clone()
     policy.reset()
     steps = int(round(args.seconds / env.dt))
@@ -390,27 +391,26 @@ def play(args: Play) -> dict:
               "mean_abs_err": dict(zip(("vx", "vy", "yaw_rate", "z"), per_env[alive].mean(0).tolist())),
               "mean_abs_err_window": dict(zip(("vx", "vy", "yaw_rate"), (win_err[alive] / max(n_win, 1)).mean(0).tolist())),
               "window_s": args.window_s, "per_command": []}
+    def window_err(ok):  # the alive envs' mean window errors (vx, vy, yaw rate)
+        return (win_err[ok] / max(n_win, 1)).mean(0).tolist() if ok.any() else None
+
     for i, c in enumerate(grid.tolist()):
-        sel = (torch.arange(env.num_envs, device=env.device) % grid.shape[0]) == i
+        sel = cell == i
         ok = sel & alive
         report["per_command"].append({
             "command": dict(zip(("vx", "vy", "yaw_rate", "z"), c)),
             "fall_rate": float(fallen[sel].float().mean()),
             "mean_abs_err": per_env[ok].mean(0).tolist() if ok.any() else None,
-            "mean_abs_err_window": (win_err[ok] / max(n_win, 1)).mean(0).tolist() if ok.any() else None})
+            "mean_abs_err_window": window_err(ok)})
     # By height: below ~0.6 m the G1's ankle pitch is at its limit with the feet flat
     # (hmg_warp.ik.leg_height_table), which bounds how fast a crouched robot can step.
-    z_of = grid[torch.arange(env.num_envs, device=env.device) % grid.shape[0], 3]
     report["by_height"] = {}
     for z in sorted(set(grid[:, 3].tolist())):
-        sel = (z_of - z).abs() < 1e-4
-        ok = sel & alive
-        if not sel.any():
-            continue
-        report["by_height"][f"{z:.2f}"] = {
-            "fall_rate": float(fallen[sel].float().mean()),
-            "mean_abs_err_window": dict(zip(("vx", "vy", "yaw_rate"), (win_err[ok] / max(n_win, 1)).mean(0).tolist()))
-            if ok.any() else None}
+        sel = (cmds[:, 3] - z).abs() < 1e-4
+        if sel.any():
+            e = window_err(sel & alive)
+            report["by_height"][f"{z:.2f}"] = {"fall_rate": float(fallen[sel].float().mean()),
+                                               "mean_abs_err_window": dict(zip(("vx", "vy", "yaw_rate"), e)) if e else None}
     print(json.dumps({k: v for k, v in report.items() if k != "per_command"}, indent=1))
     print(f"per command [vx vy yaw z] -> fall rate, |err| vx vy yaw z | over {args.window_s:g} s windows: vx vy yaw")
     for row in report["per_command"]:
