@@ -22,6 +22,7 @@ import warp as wp
 
 from hmg_warp._arrays import as_warp_2d
 from hmg_warp.kernels import collision as _k
+from hmg_warp.kernels import collision_tiled as _kt
 from hmg_warp.kinematics import Kinematics
 from hmg_warp.spheres import RobotSpheres
 
@@ -156,7 +157,7 @@ class SphereSubset:
     thread_idx: wp.array  # the spheres whose pair_bits rows are not empty (a moving end of each pair)
     thread_groups: wp.array  # their groups
     pairs: wp.array  # (P, 2) the same pairs as a flat list (moving end first), for _k.self_pairs
-    word_lo: wp.array  # per 32 of thread_idx: the first pair_bits word their rows set (_k.self_dense)
+    word_lo: wp.array  # per 32 of thread_idx: the first pair_bits word their rows set (_kt.self_dense)
     word_hi: wp.array  # one past the last
     num_pairs: int
     num_spheres: int
@@ -552,10 +553,10 @@ class SphereCollision:
             if kind == "dense" or (kind == "auto" and not near and self.device.is_cuda):
                 if sub.num_pairs:
                     n = sub.thread_idx.shape[0]
-                    wp.launch(_k.self_dense, dim=(B, -(-n // 32) * 32), device=d,
-                              inputs=[sub.pair_bits, sub.thread_idx, sub.word_lo, sub.word_hi, eta, cap, g,
-                                      buf.centers, self.radii, row_env, on],
-                              outputs=[buf.min_self, buf.cost, buf.grad_c])
+                    _kt.launch_rows(_kt.self_dense, B, n, device=d,
+                                    inputs=[sub.pair_bits, sub.thread_idx, sub.word_lo, sub.word_hi, eta, cap, g,
+                                            buf.centers, self.radii, row_env, on],
+                                    outputs=[buf.min_self, buf.cost, buf.grad_c])
             elif kind == "pairs":
                 if sub.num_pairs:
                     n = self.cfg.pairs_per_thread
@@ -589,8 +590,8 @@ class SphereCollision:
             per_sphere_world = rigid is None and world_cap_rows is None and wcap >= _BIG
             held = not per_sphere_world and self.held_active and sub.held_idx.shape[0] > 0
             if per_sphere_world:
-                wp.launch(_k.spheres_vs_world, dim=(B, idx.shape[0]), device=d,
-                          inputs=[buf.centers, self.radii, row_env, *scene, g, idx, on], outputs=outs)
+                _kt.launch_rows(_kt.spheres_vs_world, B, idx.shape[0], device=d,
+                                inputs=[buf.centers, self.radii, row_env, *scene, g, idx, on], outputs=outs)
             else:
                 local, *pose = self.sweep_inputs(rigid, fk)
                 groups = self._no_groups if rigid is None else rigid.groups
@@ -605,8 +606,8 @@ class SphereCollision:
                 wp.launch(_k.place_rigid, dim=(B, need.shape[0]), device=d,
                           inputs=[*self.sweep_inputs(rigid, fk), need], outputs=[buf.centers])
             if held:
-                wp.launch(_k.spheres_vs_world, dim=(B, sub.held_idx.shape[0]), device=d,
-                          inputs=[buf.centers, self.radii, row_env, *scene, g, sub.held_idx, on], outputs=outs)
+                _kt.launch_rows(_kt.spheres_vs_world, B, sub.held_idx.shape[0], device=d,
+                                inputs=[buf.centers, self.radii, row_env, *scene, g, sub.held_idx, on], outputs=outs)
             group_of = self.group_of_w if world_cap_rows is not None else self._no_groups_of
             for wm, pos, quat, _ in world.meshes:
                 wp.launch(_k.spheres_vs_mesh, dim=(B, idx.shape[0]), device=d,

@@ -8,7 +8,9 @@ Conventions: signed distance d (negative = penetration); cost c(d) is CHOMP's sm
 activation distance eta: -d + eta/2 (d < 0), (eta - d)^2 / (2 eta) (0 <= d <= eta), 0 beyond;
 gradients are accumulated per sphere centre (``grad_c``) and mapped to joint (dof) space by
 ``sphere_grad_to_dofs`` (one thread per sphere with a gradient). Every query kernel folds into
-the same per-row outputs with atomics: ``min_out`` (atomic min), ``cost_out`` (atomic add).
+the same per-row outputs with atomics: ``min_out`` (atomic min), ``cost_out`` (atomic add);
+the two per-sphere kernels without pruning (world, dense self) are in collision_tiled.py, where
+each block folds its rows' values first.
 """
 
 import warp as wp
@@ -256,71 +258,6 @@ def self_pairs(
 
 
 @wp.kernel
-def self_dense(
-    pair_bits: wp.array2d(dtype=wp.uint32),  # (S_robot, W) as self_collision's
-    thread_idx: wp.array(dtype=int),  # (n,) the spheres whose rows hold pairs (launch dim (B, 32 ceil(n / 32)))
-    word_lo: wp.array(dtype=int),  # (ceil(n / 32),) per 32 threads: the first word any of their rows sets
-    word_hi: wp.array(dtype=int),  # (ceil(n / 32),) one past the last
-    eta: float,
-    cap: float,  # as self_collision (nothing is pruned by it here)
-    want_grad: int,  # 0: distances and cost only (no gradient atomics)
-    # In:
-    centers: wp.array2d(dtype=wp.vec3),  # (B, S)
-    radii: wp.array2d(dtype=float),  # (E, S)
-    row_env: wp.array(dtype=int),  # (B,)
-    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
-    # Out:
-    min_out: wp.array(dtype=float),  # (B,)
-    cost_out: wp.array(dtype=float),  # (B,)
-    grad_c_out: wp.array2d(dtype=wp.vec3),  # (B, S)
-):
-    """Robot self-collision of sphere i against its row of ``pair_bits``, walked densely:
-    the 32 threads of a warp (one row, 32 spheres: the launch is padded to a multiple of 32)
-    step through the same partner j together, over the word range any of them needs, so every
-    partner's centre and radius is one broadcast load for the warp and the loop has no bound
-    to test; the pairs a row does not check are walked past by its thread (about 1.5x the
-    checked pairs of the full G1, for the plain-distance-kernel rate)."""
-    b, t = wp.tid()
-    if row_skipped(row_on, b):
-        return
-    if t >= thread_idx.shape[0]:
-        return
-    i = thread_idx[t]
-    e = row_env[b]
-    ri = radii[e, i]
-    if ri <= 0.0:
-        return
-    ci = centers[b, i]
-    c = t // 32
-    dmin = cap
-    cost = float(0.0)
-    gi = wp.vec3(0.0)
-    for w in range(word_lo[c], word_hi[c]):
-        bits = pair_bits[i, w]
-        for k in range(32):
-            if (bits >> wp.uint32(k)) & wp.uint32(1) != wp.uint32(0):
-                j = w * 32 + k
-                rj = radii[e, j]
-                if rj > 0.0:
-                    v = ci - centers[b, j]
-                    dist = wp.length(v)
-                    d = dist - ri - rj
-                    dmin = wp.min(dmin, d)
-                    if d < eta:
-                        cost += hinge_cost(d, eta)
-                        if want_grad != 0:
-                            gr = hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-                            gi += gr
-                            wp.atomic_sub(grad_c_out, b, j, gr)
-    if dmin < min_out[b]:
-        wp.atomic_min(min_out, b, dmin)
-    if cost > 0.0:
-        wp.atomic_add(cost_out, b, cost)
-        if want_grad != 0:
-            wp.atomic_add(grad_c_out, b, i, gi)
-
-
-@wp.kernel
 def held_self_collision(
     # Model:
     slot_side: wp.array(dtype=int),  # (S,) 0 left slot, 1 right slot, -1 robot sphere
@@ -405,85 +342,6 @@ def box_sdf_grad(p: wp.vec3, h: wp.vec3):
     else:
         g = wp.vec3(0.0, 0.0, sz)
     return d, g
-
-
-@wp.kernel
-def spheres_vs_world(
-    # In:
-    centers: wp.array2d(dtype=wp.vec3),  # (B, S) robot
-    radii: wp.array2d(dtype=float),  # (E, S)
-    row_env: wp.array(dtype=int),
-    obj_centers: wp.array2d(dtype=wp.vec3),  # (E, N) world frame
-    obj_radii: wp.array2d(dtype=float),  # (E, N); <= 0 marks an unused slot
-    box_pos: wp.array2d(dtype=wp.vec3),  # (E, K)
-    box_quat: wp.array2d(dtype=wp.vec4),  # (E, K) wxyz
-    box_half: wp.array2d(dtype=wp.vec3),  # (E, K); a zero extent marks an unused slot
-    plane_normal: wp.array2d(dtype=wp.vec3),  # (E, P) unit normal pointing to free space
-    plane_offset: wp.array2d(dtype=float),  # (E, P): free space is n.x > offset
-    eta: float,
-    cap: float,  # distances at or beyond this are not resolved (read as cap)
-    want_grad: int,  # 0: distances and cost only (no gradient atomics)
-    sphere_idx: wp.array(dtype=int),  # (n,) the spheres to test (launch dim (B, n))
-    row_on: wp.array(dtype=int),  # (B,) 0 = leave this row as it is; empty = every row
-    # Out:
-    min_out: wp.array(dtype=float),
-    cost_out: wp.array(dtype=float),
-    grad_c_out: wp.array2d(dtype=wp.vec3),
-    sphere_min_out: wp.array2d(dtype=float),  # (B, S) per-sphere minimum (shrink rule)
-):
-    """Robot sphere against its environment's object spheres, oriented boxes and half-spaces
-    (one pass: the sphere is read once and each output is updated once)."""
-    b, t = wp.tid()
-    if row_skipped(row_on, b):
-        return
-    i = sphere_idx[t]
-    e = row_env[b]
-    ri = radii[e, i]
-    if ri <= 0.0:
-        return
-    ci = centers[b, i]
-    dmin = cap
-    cost = float(0.0)
-    gi = wp.vec3(0.0)
-    for n in range(obj_centers.shape[1]):
-        rn = obj_radii[e, n]
-        if rn > 0.0:
-            v = ci - obj_centers[e, n]
-            dist = wp.length(v)
-            d = dist - ri - rn
-            dmin = wp.min(dmin, d)
-            if d < eta:
-                cost += hinge_cost(d, eta)
-                gi += hinge_slope(d, eta) * (v / wp.max(dist, 1.0e-9))
-    for k in range(box_pos.shape[1]):
-        h = box_half[e, k]
-        # Exact pruning: the box lies inside its circumscribed sphere, so this lower bound on
-        # the distance tells when the box can neither lower dmin nor add cost.
-        lb = wp.length(ci - box_pos[e, k]) - wp.length(h) - ri
-        if h[0] > 0.0 and (lb < dmin or lb < eta):
-            q = quat_wxyz(box_quat[e, k])
-            p = wp.quat_rotate_inv(q, ci - box_pos[e, k])
-            sd, gl = box_sdf_grad(p, h)
-            d = sd - ri
-            dmin = wp.min(dmin, d)
-            if d < eta:
-                cost += hinge_cost(d, eta)
-                gi += hinge_slope(d, eta) * wp.quat_rotate(q, gl)
-    for k in range(plane_normal.shape[1]):
-        nrm = plane_normal[e, k]
-        if wp.dot(nrm, nrm) > 0.0:
-            d = wp.dot(nrm, ci) - plane_offset[e, k] - ri
-            dmin = wp.min(dmin, d)
-            if d < eta:
-                cost += hinge_cost(d, eta)
-                gi += hinge_slope(d, eta) * nrm
-    if dmin < cap:
-        sphere_min_out[b, i] = wp.min(sphere_min_out[b, i], dmin)
-        wp.atomic_min(min_out, b, dmin)
-    if cost > 0.0:
-        wp.atomic_add(cost_out, b, cost)
-        if want_grad != 0:
-            wp.atomic_add(grad_c_out, b, i, gi)
 
 
 @wp.func
@@ -589,7 +447,7 @@ def groups_vs_world(
     """One sphere group against its environment's object spheres, oriented boxes and
     half-spaces, obstacle by obstacle: an obstacle farther from the group's bounding sphere
     than group_reach skips all of the group's spheres (branch and bound on the group's running
-    minimum). Same distances as spheres_vs_world wherever they are resolved: the row minimum
+    minimum). Same distances as collision_tiled.spheres_vs_world wherever they are resolved: the row minimum
     and cost exactly, a sphere's minimum below eta (sphere_exact 0) or below the cap (1);
     farther sphere minima read at least eta, or the cap. With row caps (``sphere_exact``) every
     row's min_out ends at most its cap, group_min_out holds each group's minimum (at most the
