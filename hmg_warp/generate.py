@@ -1103,7 +1103,15 @@ class _Episodes:
         vel = self.seg_vel[rows, t]
         if still is not None:  # (rows standing at the skill's last pose: no feed-forward)
             vel = vel * ~still[:, None]
-        v = track_base(self.seg_rel[rows, t], vel, self.track_origin, self.g._base_pose(),
+        rel = self.seg_rel[rows, t]
+        # The heading is held at the skill's start: a legged source's yaw within a skill is its
+        # leg policy's sway, not the operator's intent (pick_drill_from_holder -0.42..+0.26 rad,
+        # drill_lift +-0.2). CPU, 4 envs x 2, rng [0, 0], five tasks: 26/40 vs 22/40 tracked
+        # (bench/results/legged_yaw_hold_cpu.json); pick_drill stays 0/8: its pelvis still swings
+        # +-0.4 rad with the yaw command at its 1 rad/s cap, the policy's own sway.
+        keep = torch.tensor([1.0, 1.0, 0.0], device=vel.device)
+        rel, vel = rel * keep, vel * keep
+        v = track_base(rel, vel, self.track_origin, self.g._base_pose(),
                        self.skill_cfg, integral=self.skill_i, ki=self.skill_ki)
         return torch.cat([v, self.seg_cmd[rows, t, 3:]], 1)
 
