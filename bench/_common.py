@@ -97,6 +97,20 @@ def random_upper_body(robot, n: int, rng) -> tuple[np.ndarray, np.ndarray, np.nd
     return stand, q, adr
 
 
+def collision_scene(robot, n: int, device):
+    """The collision benches' scene: ``n`` random upper-body configurations (qpos (n, nq)) and one
+    world of 64 object spheres, 8 boxes and the floor in front of the robot (seed 0)."""
+    from hmg_warp.collision import World
+
+    rng = np.random.default_rng(0)
+    _, q, _ = random_upper_body(robot, n, rng)
+    world = World.make(1, spheres=(rng.uniform([0.1, -0.5, 0.3], [0.8, 0.5, 1.3], (64, 3)), rng.uniform(0.02, 0.08, 64)),
+                       boxes=(rng.uniform([0.3, -0.6, 0.2], [0.9, 0.6, 1.0], (8, 3)), np.tile([1.0, 0, 0, 0], (8, 1)),
+                              rng.uniform(0.05, 0.2, (8, 3))),
+                       planes=World.floor(), device=device)
+    return q, world
+
+
 def command_line(script: str, args, skip: tuple[str, ...] = ()) -> str:
     """The command that reran a benchmark: ``python bench/<script>`` with its parsed ``args``
     (None left out, lists as space-separated values)."""

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 import warp as wp
-from _common import kernel_profile, random_upper_body, save_json, time_graph
+from _common import collision_scene, kernel_profile, save_json, time_graph
 
 
 @wp.kernel
@@ -88,12 +88,7 @@ def main():
                protrusion_p95_max_m=float(max(m.protrusion_p95_m for m in rs.link_metrics.values())))
 
     B = args.batch
-    rng = np.random.default_rng(0)
-    _, q, _ = random_upper_body(robot, B, rng)
-    world = World.make(1, spheres=(rng.uniform([0.1, -0.5, 0.3], [0.8, 0.5, 1.3], (64, 3)), rng.uniform(0.02, 0.08, 64)),
-                       boxes=(rng.uniform([0.3, -0.6, 0.2], [0.9, 0.6, 1.0], (8, 3)), np.tile([1.0, 0, 0, 0], (8, 1)),
-                              rng.uniform(0.05, 0.2, (8, 3))),
-                       planes=World.floor(), device=device)
+    q, world = collision_scene(robot, B, device)
     col = SphereCollision(robot, rs, device=device)
     qw = wp.array(q.astype(np.float32), dtype=float, device=device)
     env = wp.zeros(B, dtype=int, device=device)

@@ -18,7 +18,7 @@ import argparse
 
 import numpy as np
 import warp as wp
-from _common import command_line, random_upper_body, save_json, time_graph
+from _common import collision_scene, command_line, save_json, time_graph
 
 from hmg_warp.kernels import collision as _k
 from hmg_warp.kernels import collision_tiled as _kt
@@ -178,7 +178,7 @@ def main():
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
 
-    from hmg_warp.collision import _BIG, SphereCollision, World
+    from hmg_warp.collision import _BIG, SphereCollision
     from hmg_warp.robot import G1
     from hmg_warp.spheres import robot_spheres
 
@@ -188,12 +188,7 @@ def main():
     robot = G1("legged")
     rs = robot_spheres(robot, budget=300, device=device)
     B = args.batch
-    rng = np.random.default_rng(0)
-    _, q, _ = random_upper_body(robot, B, rng)
-    world = World.make(1, spheres=(rng.uniform([0.1, -0.5, 0.3], [0.8, 0.5, 1.3], (64, 3)), rng.uniform(0.02, 0.08, 64)),
-                       boxes=(rng.uniform([0.3, -0.6, 0.2], [0.9, 0.6, 1.0], (8, 3)), np.tile([1.0, 0, 0, 0], (8, 1)),
-                              rng.uniform(0.05, 0.2, (8, 3))),
-                       planes=World.floor(), device=device)
+    q, world = collision_scene(robot, B, device)
     col = SphereCollision(robot, rs, device=device)
     qw = wp.array(q.astype(np.float32), dtype=float, device=device)
     env = wp.zeros(B, dtype=int, device=device)

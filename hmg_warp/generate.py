@@ -944,12 +944,19 @@ class _Episodes:
             self.seg_hands[rt] = self.f32(S.segment(S.hands, pick, start, end, self.Lbuf))
             self.seg_cmd[rt] = cmd = self.f32(S.segment(S.base_command, pick, start, end, self.Lbuf))
             if g.act.legged:
+                # The heading is held at the skill's start (relative yaw and yaw rate 0): a legged
+                # source's yaw within a skill is its leg policy's sway, not the operator's intent
+                # (pick_drill_from_holder -0.42..+0.26 rad, drill_lift +-0.2). CPU, 4 envs x 2,
+                # rng [0, 0], five tasks: 26/40 vs 22/40 tracked (bench/results/
+                # legged_yaw_hold_cpu.json); pick_drill stays 0/8: its pelvis still swings +-0.4 rad
+                # with the yaw command at its 1 rad/s cap, the policy's own sway.
                 bp = S.segment(S.base_pose, pick, start, end, self.Lbuf).astype(np.float64)
                 d, y0 = bp[..., :2] - bp[:, :1, :2], bp[:, :1, 2]
-                rel = np.concatenate([_in_heading(d[..., 0], d[..., 1], y0),
-                                      np.angle(np.exp(1j * (bp[..., 2] - y0)))[..., None]], -1)
+                rel = np.concatenate([_in_heading(d[..., 0], d[..., 1], y0), np.zeros_like(d[..., :1])], -1)
+                vel = S.segment(S.base_vel, pick, start, end, self.Lbuf)  # (a fresh array)
+                vel[..., 2] = 0.0
                 self.seg_rel[rt] = self.f32(rel)
-                self.seg_vel[rt] = self.f32(S.segment(S.base_vel, pick, start, end, self.Lbuf))
+                self.seg_vel[rt] = self.f32(vel)
             self.seg_hold[rt] = torch.cat([torch.zeros(len(r), 3, device=g.dev),
                                            cmd[torch.arange(len(r), device=g.dev), self.t(L - 1), 3:4]], 1)
             ik_ok, plan_ok = np.asarray(ik_ok, bool), np.asarray(plan_ok, bool)
@@ -1099,19 +1106,12 @@ class _Episodes:
     def _skill_command(self, rows, t, still=None):
         """Legged, inside a skill: a legged source's base commands are its operator's corrections
         of that robot's own sway, so they are not replayed; the base tracks the source's motion
-        within the skill instead (:func:`track_base`), the height is the source's command."""
+        within the skill instead (:func:`track_base`; its heading held, see the segments), the
+        height is the source's command."""
         vel = self.seg_vel[rows, t]
         if still is not None:  # (rows standing at the skill's last pose: no feed-forward)
             vel = vel * ~still[:, None]
-        rel = self.seg_rel[rows, t]
-        # The heading is held at the skill's start: a legged source's yaw within a skill is its
-        # leg policy's sway, not the operator's intent (pick_drill_from_holder -0.42..+0.26 rad,
-        # drill_lift +-0.2). CPU, 4 envs x 2, rng [0, 0], five tasks: 26/40 vs 22/40 tracked
-        # (bench/results/legged_yaw_hold_cpu.json); pick_drill stays 0/8: its pelvis still swings
-        # +-0.4 rad with the yaw command at its 1 rad/s cap, the policy's own sway.
-        keep = torch.tensor([1.0, 1.0, 0.0], device=vel.device)
-        rel, vel = rel * keep, vel * keep
-        v = track_base(rel, vel, self.track_origin, self.g._base_pose(),
+        v = track_base(self.seg_rel[rows, t], vel, self.track_origin, self.g._base_pose(),
                        self.skill_cfg, integral=self.skill_i, ki=self.skill_ki)
         return torch.cat([v, self.seg_cmd[rows, t, 3:]], 1)
 
