@@ -12,7 +12,8 @@
 # generator with the policy loco just trained, else the shipped one), planning (issue 6),
 # planning_small (the same at PLAN_SAMPLES=64 candidates: the base's 20 ms target against success),
 # losplit (issue 3: physics / torch env / policy / update time of a training iteration),
-# collision (issue 4), reduce (issue 4: the kernels' row reductions, bench/collision_reduce.py), tasks (issue 7), ray (issue 10: needs Ray: bench/gpu_ray_bundle.sh packs it for one
+# collision (issue 4), reduce (issue 4: the kernels' row reductions, bench/collision_reduce.py), ik_kernels
+# (issue 5: the IK's normal equations and LM step alone, bench/ik_kernels.py), tasks (issue 7), ray (issue 10: needs Ray: bench/gpu_ray_bundle.sh packs it for one
 # extra call, or build the whole bundle from
 # a pyproject whose dependencies include ray):
 #   mkdir /tmp/proj && cd /tmp/proj && git init -q && sed -e '/imageio-ffmpeg/d' \
@@ -37,6 +38,7 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
     planning_small) timeout "${PLAN_S:-360}" python bench/planning.py --samples "${PLAN_SAMPLES:-64}" --arm-retry-samples 0 \
         --out "$OUT/planning_s${PLAN_SAMPLES:-64}.json" > "$OUT/planning_small.log" 2>&1; tail -15 "$OUT/planning_small.log" ;;
     losplit) timeout "${SPLIT_S:-240}" python bench/loco_split.py --out "$OUT/loco_split.json" > "$OUT/loco_split.log" 2>&1; tail -22 "$OUT/loco_split.log" ;;
+    ik_kernels) timeout 150 python bench/ik_kernels.py --out "$OUT/ik_kernels.json" > "$OUT/ik_kernels.log" 2>&1; tail -12 "$OUT/ik_kernels.log" ;;
     reduce) timeout 150 python bench/collision_reduce.py --out "$OUT/collision_reduce.json" > "$OUT/collision_reduce.log" 2>&1; tail -14 "$OUT/collision_reduce.log" ;;
     collision) timeout 120 python bench/collision.py --out "$OUT/collision.json" > "$OUT/collision.log" 2>&1; tail -12 "$OUT/collision.log" ;;
     ray) timeout "${RAY_S:-400}" python bench/ray_overhead.py --out "$OUT/ray_overhead.json" > "$OUT/ray.log" 2>&1; tail -4 "$OUT/ray.log" ;;

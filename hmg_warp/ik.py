@@ -175,6 +175,9 @@ class WholeBodyIK:
             noise.append(0.6 if kind == 4 else (0.1 if kind == 3 else self.cfg.seed_noise_base_m))
             group.append("locomotion")
         self.nx = len(kinds)
+        if self.nx > _k.NX_MAX:
+            raise ValueError(f"G1 ({robot.embodiment}): {self.nx} IK variables (waist, arms, locomotion); the kernels "
+                             f"factorise at most kernels.ik.NX_MAX={_k.NX_MAX}: raise it")
         self.var_group = np.array(group)
         # Groups counted by the seed ranking ("how many joint groups does this solution move"):
         # waist, left arm, right arm (the variables in that order first), locomotion.
@@ -552,11 +555,11 @@ class WholeBodyIK:
         # The normal equations and their factorisation keep the row index last: one thread per
         # row walks nx^2 entries, so neighbouring threads read neighbouring words (coalesced).
         st["best_x"] = wp.zeros((R, nx), dtype=float, device=d)
-        for k in ("dx", "g", "gb"):
+        for k in ("g", "gb"):
             st[k] = wp.zeros((nx, R), dtype=float, device=d)
         for k in ("best_cost", "lam", "cost", "perr", "rerr"):
             st[k] = wp.zeros(R, dtype=float, device=d)
-        for k in ("H", "Hb", "A"):  # A (and dx) hold the stage's free variables first (compact)
+        for k in ("H", "Hb"):
             st[k] = wp.zeros((nx, nx, R), dtype=float, device=d)
         st["qpos"] = wp.zeros((R, self.model.nq), dtype=float, device=d)
         st["fk"] = self.kin.buffers(R)
@@ -673,8 +676,7 @@ class WholeBodyIK:
                   inputs=[self.var_lo, self.var_hi, float(cfg.max_step), free_idx, st["H"], st["g"], st["cost"],
                           st["perr"], st["rerr"], col_min, float(cfg.stop_fraction * cfg.pos_tol_m),
                           float(cfg.stop_fraction * cfg.rot_tol_rad), float(cfg.stop_step)],
-                  outputs=[st["active"], st["x"], st["best_x"], st["best_cost"], st["Hb"], st["gb"], st["lam"], st["A"],
-                           st["dx"]])
+                  outputs=[st["active"], st["x"], st["best_x"], st["best_cost"], st["Hb"], st["gb"], st["lam"]])
 
     def _solve(self, q0, targets, free, world, env_np, num_seeds) -> IKResult:
         cfg = self.cfg

@@ -17,6 +17,20 @@ VAR_BASE_Y = wp.constant(2)
 VAR_BASE_Z = wp.constant(3)
 VAR_BASE_YAW = wp.constant(4)
 
+# A row's normal equations are accumulated and factorised in thread-local packed triangles
+# (local memory: a thread's own writes read back from L1, where a global scratch went to L2 and
+# back per entry) of at most NX_MAX variables; WholeBodyIK checks its robot's count against it.
+NX_MAX = 24
+VecNX = wp.types.vector(length=NX_MAX, dtype=wp.float32)
+VecTri = wp.types.vector(length=NX_MAX * (NX_MAX + 1) // 2, dtype=wp.float32)  # a packed lower triangle
+
+
+@wp.func
+def _tri(i: int, j: int) -> int:
+    """Index of entry (i, j), j <= i, of a packed lower triangle."""
+    return i * (i + 1) // 2 + j
+Mat6NX = wp.types.matrix(shape=(6, NX_MAX), dtype=wp.float32)
+
 
 @wp.func
 def _q(w: float, x: float, y: float, z: float) -> wp.quat:
@@ -191,11 +205,8 @@ def ik_normal_equations(
         return
     p = row_problem[r]
     nf = free_idx.shape[0]
-    for i in range(nf):
-        a = free_idx[i]
-        g_out[a, r] = 0.0
-        for j in range(i, nf):
-            H_out[a, free_idx[j], r] = 0.0
+    Hl = VecTri()  # packed, compact (free variables first), accumulated here and written once
+    gl = VecNX()
     cost = float(0.0)
     perr = float(0.0)
     rerr = float(0.0)
@@ -212,16 +223,24 @@ def ik_normal_equations(
             if wrot > 0.0:
                 rerr = wp.max(rerr, wp.length(er))
             cost += wpos * wp.dot(ep, ep) + wrot * wp.dot(er, er)
+            Jt = Mat6NX()  # this target's Jacobian columns of the free variables, read once
             for i in range(nf):
                 a = free_idx[i]
-                ja_p = wp.vec3(jx[t, 0, a, r], jx[t, 1, a, r], jx[t, 2, a, r])
-                ja_r = wp.vec3(jx[t, 3, a, r], jx[t, 4, a, r], jx[t, 5, a, r])
-                g_out[a, r] = g_out[a, r] + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
+                for k in range(6):
+                    Jt[k, i] = jx[t, k, a, r]
+            for i in range(nf):
+                ja_p = wp.vec3(Jt[0, i], Jt[1, i], Jt[2, i])
+                ja_r = wp.vec3(Jt[3, i], Jt[4, i], Jt[5, i])
+                gl[i] = gl[i] + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
                 for j in range(i, nf):
-                    b = free_idx[j]
-                    jb_p = wp.vec3(jx[t, 0, b, r], jx[t, 1, b, r], jx[t, 2, b, r])
-                    jb_r = wp.vec3(jx[t, 3, b, r], jx[t, 4, b, r], jx[t, 5, b, r])
-                    H_out[a, b, r] = H_out[a, b, r] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
+                    jb_p = wp.vec3(Jt[0, j], Jt[1, j], Jt[2, j])
+                    jb_r = wp.vec3(Jt[3, j], Jt[4, j], Jt[5, j])
+                    Hl[_tri(j, i)] = Hl[_tri(j, i)] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
+    for i in range(nf):
+        a = free_idx[i]
+        g_out[a, r] = gl[i]
+        for j in range(i, nf):
+            H_out[a, free_idx[j], r] = Hl[_tri(j, i)]
     cost_out[r] = cost
     pos_err_out[r] = perr
     rot_err_out[r] = rerr
@@ -252,9 +271,6 @@ def ik_lm_step(
     H_best: wp.array3d(dtype=float),
     g_best: wp.array2d(dtype=float),
     lam: wp.array(dtype=float),
-    A: wp.array3d(dtype=float),  # (nf, nf, R) scratch for the factorisation
-    # Out:
-    dx: wp.array2d(dtype=float),  # (nf, R) scratch
 ):
     """One Levenberg-Marquardt iteration: accept or reject the trial, then a damped step
     (H + lam (diag H + 1e-6)) dx = g over the free variables (a compact system of the nf
@@ -285,17 +301,16 @@ def ik_lm_step(
     else:
         lam[r] = wp.min(lam[r] * 5.0, 1.0e6)
     l = lam[r]
-    # Damped system over the free variables (compact: row i is variable free_idx[i]).
+    # Damped system over the free variables (compact: row i is variable free_idx[i]), its lower
+    # triangle packed in a thread-local vector.
+    L = VecTri()
+    dx = VecNX()
     for i in range(nf):
         a = free_idx[i]
-        for j in range(nf):
-            b = free_idx[j]
-            if j >= i:
-                A[i, j, r] = H_best[a, b, r]
-            else:
-                A[i, j, r] = H_best[b, a, r]
-        A[i, i, r] = A[i, i, r] * (1.0 + l) + l * 1.0e-3 + 1.0e-9
-        dx[i, r] = g_best[a, r]
+        for j in range(i):
+            L[_tri(i, j)] = H_best[free_idx[j], a, r]
+        L[_tri(i, i)] = H_best[a, a, r] * (1.0 + l) + l * 1.0e-3 + 1.0e-9
+        dx[i] = g_best[a, r]
     # A variable at a limit whose descent direction points out of it is held there (its row and
     # column leave the system): the step of the others then accounts for it instead of being
     # clamped after the fact.
@@ -304,38 +319,39 @@ def ik_lm_step(
         ga = g_best[a, r]
         xa = best_x[r, a]
         if (xa <= var_lo[a] + 1.0e-6 and ga < 0.0) or (xa >= var_hi[a] - 1.0e-6 and ga > 0.0):
-            for j in range(nf):
-                A[i, j, r] = 0.0
-                A[j, i, r] = 0.0
-            A[i, i, r] = 1.0
-            dx[i, r] = 0.0
-    # In-place Cholesky (lower) and two triangular solves.
+            for j in range(i):
+                L[_tri(i, j)] = 0.0
+            for j in range(i + 1, nf):
+                L[_tri(j, i)] = 0.0
+            L[_tri(i, i)] = 1.0
+            dx[i] = 0.0
+    # In-place Cholesky and two triangular solves.
     for j in range(nf):
-        s = A[j, j, r]
+        s = L[_tri(j, j)]
         for k in range(j):
-            s -= A[j, k, r] * A[j, k, r]
+            s -= L[_tri(j, k)] * L[_tri(j, k)]
         s = wp.sqrt(wp.max(s, 1.0e-12))
-        A[j, j, r] = s
+        L[_tri(j, j)] = s
         for i in range(j + 1, nf):
-            t = A[i, j, r]
+            t = L[_tri(i, j)]
             for k in range(j):
-                t -= A[i, k, r] * A[j, k, r]
-            A[i, j, r] = t / s
+                t -= L[_tri(i, k)] * L[_tri(j, k)]
+            L[_tri(i, j)] = t / s
     for i in range(nf):
-        t = dx[i, r]
+        t = dx[i]
         for k in range(i):
-            t -= A[i, k, r] * dx[k, r]
-        dx[i, r] = t / A[i, i, r]
+            t -= L[_tri(i, k)] * dx[k]
+        dx[i] = t / L[_tri(i, i)]
     for ii in range(nf):
         i = nf - 1 - ii
-        t = dx[i, r]
+        t = dx[i]
         for k in range(i + 1, nf):
-            t -= A[k, i, r] * dx[k, r]
-        dx[i, r] = t / A[i, i, r]
+            t -= L[_tri(k, i)] * dx[k]
+        dx[i] = t / L[_tri(i, i)]
     # Trust region on the step size, then the limits.
     n2 = float(0.0)
     for i in range(nf):
-        n2 += dx[i, r] * dx[i, r]
+        n2 += dx[i] * dx[i]
     sc = float(1.0)
     if n2 > max_step * max_step:
         sc = max_step / wp.sqrt(n2)
@@ -346,7 +362,7 @@ def ik_lm_step(
         return
     for i in range(nf):
         a = free_idx[i]
-        x[r, a] = wp.clamp(best_x[r, a] + sc * dx[i, r], var_lo[a], var_hi[a])
+        x[r, a] = wp.clamp(best_x[r, a] + sc * dx[i], var_lo[a], var_hi[a])
 
 
 @wp.kernel

@@ -373,12 +373,11 @@ def test_lm_step_solves_the_free_block_as_numpy_does():
     max_step, stop_pos, stop_rot, stop_step = 0.3, 2e-4, 2e-3, 1e-5
     f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=CPU)  # noqa: E731
     arrs = {"active": wp.array(active.astype(np.int32), dtype=int, device=CPU), "x": f32(x), "best_x": f32(best_x),
-            "best_cost": f32(best_cost), "Hb": f32(Hb), "gb": f32(gb), "lam": f32(lam),
-            "A": wp.zeros((nx, nx, R), dtype=float, device=CPU), "dx": wp.zeros((nx, R), dtype=float, device=CPU)}
+            "best_cost": f32(best_cost), "Hb": f32(Hb), "gb": f32(gb), "lam": f32(lam)}
     wp.launch(_k.ik_lm_step, dim=R, device=CPU,
               inputs=[f32(lo), f32(hi), max_step, wp.array(idx.astype(np.int32), dtype=int, device=CPU), f32(H),
                       f32(g), f32(cost), f32(perr), f32(rerr), f32(col_min), stop_pos, stop_rot, stop_step],
-              outputs=[arrs[k] for k in ("active", "x", "best_x", "best_cost", "Hb", "gb", "lam", "A", "dx")])
+              outputs=[arrs[k] for k in ("active", "x", "best_x", "best_cost", "Hb", "gb", "lam")])
     got = {k: v.numpy() for k, v in arrs.items()}
     np.testing.assert_array_equal(got["active"], [1, 1, 1, 1, 0, 0, 0, 1])
     for r in range(R):
