@@ -2,12 +2,13 @@
 
     python bench/ik_kernels.py [--device cuda:0] [--out results.json]
 
-ik_normal_equations (J^T W J and J^T W r of two hand targets) and ik_lm_step (accept/reject, the
-damped Cholesky solve over the free variables, the step) at the row counts bench/ik.py runs:
+ik_normal_equations (J^T W J and J^T W r of two hand targets) and the LM step (accept/reject,
+the damped Cholesky solve over the free variables, the step) at the row counts bench/ik.py runs:
 4096 (the tracking fast path, waist + arms free: 17 variables) and 4096 x 8 seeds (staged; all 21
-variables free), every row active. Baseline, in the same run: the kernels as they were before the
-thread-local factorisation (their accumulators and Cholesky scratch in global memory, row index
-last), kept here. Both variants' outputs are compared.
+variables free), every row active. Baseline, in the same run: the kernels as they were at
+14eab2f (kept here): one thread per row walking its whole H, the Cholesky in a global scratch.
+Shipped: the normal equations and the copy of an accepted trial's H spread over (variable, row)
+threads, the factorisation in a thread-local packed triangle. Each pair's outputs are compared.
 """
 
 from __future__ import annotations
@@ -25,8 +26,9 @@ from hmg_warp.kernels.ik import _q, _rot_error
 wp.set_module_options({"enable_backward": False})
 
 
+
 @wp.kernel
-def normal_equations_global(
+def normal_equations_per_row(
     # In:
     row_problem: wp.array(dtype=int),
     site_pos: wp.array2d(dtype=wp.vec3),  # (R, nsite) from FK
@@ -46,7 +48,7 @@ def normal_equations_global(
     pos_err_out: wp.array(dtype=float),  # (R,) max over active targets [m]
     rot_err_out: wp.array(dtype=float),  # (R,) max over active targets with orientation [rad]
 ):
-    """Residuals of every target of a row and the Gauss-Newton normal equations in x."""
+    """ik_normal_equations as it was: one thread walks a row's whole H (launch dim R)."""
     r = wp.tid()
     if row_skipped(row_on, r):
         return
@@ -230,7 +232,7 @@ def _case(R: int, nx: int, nf: int, T: int, device, rng) -> dict:
          "lm_state": {"active": np.ones(R, np.int32), "x": x.astype(np.float32), "best_x": x.astype(np.float32),
                       "best_cost": np.ones(R, np.float32), "Hb": H.astype(np.float32),
                       "gb": rng.normal(size=(nx, R)).astype(np.float32), "lam": np.full(R, 1e-2, np.float32)},
-         "R": R, "nx": nx}
+         "R": R, "nx": nx, "nf": nf}
     return c
 
 
@@ -262,33 +264,47 @@ def main():
         {"cpu_256_nf17": (256, 21, 17)}
     rng = np.random.default_rng(0)
     res = {"device": device.name, "command": command_line("ik_kernels.py", a, skip=("out",)), "cases": {}}
-    print(f"IK kernels on {device.name}: each kernel alone, every row active")
+    print(f"IK kernels on {device.name}: each alone, every row active (shipped vs as at 14eab2f)")
     for name, (R, nx, nf) in cases.items():
         c = _case(R, nx, nf, 2, device, rng)
         row = res["cases"][name] = {}
         outs = {}
-        for label, kern in (("normal_equations_global", normal_equations_global),
-                            ("normal_equations_shipped", _k.ik_normal_equations)):
+        nf = c["nf"]
+        for label, kern, dim in (("normal_equations_per_row", normal_equations_per_row, R),
+                                 ("normal_equations_shipped", _k.ik_normal_equations, (nf, R))):
             o = _ne_outs(c, device)
-            row[label + "_ms"] = 1e3 * time_graph(lambda k=kern, o=o: wp.launch(k, dim=R, device=device,
-                                                                               inputs=c["ne_in"], outputs=o), device, a.reps)
+            row[label + "_ms"] = 1e3 * time_graph(lambda k=kern, o=o, dim=dim: wp.launch(
+                k, dim=dim, device=device, inputs=c["ne_in"], outputs=o), device, a.reps)
             outs[label] = [v.numpy() for v in o]
-        # One step from the same state (the state changes as it is replayed: outputs from a fresh copy).
-        for label, kern, scratch in (("lm_step_global", lm_step_global, True), ("lm_step_shipped", _k.ik_lm_step, False)):
+        # One step from the same state (replays change the state: the outputs compared come
+        # from one launch on a fresh copy).
+        lo, hi, max_step, free, H, g, cost, perr, rerr, col_min, *stops = c["lm_in"]
+
+        def lm_global(o):
+            wp.launch(lm_step_global, dim=R, device=device, inputs=c["lm_in"], outputs=o)
+
+        def lm_shipped(o):
+            active, x, best_x, best_cost, Hb, gb, lam = o
+            wp.launch(_k.ik_lm_accept, dim=(nf, R), device=device, inputs=[free, H, g, cost, best_cost, active],
+                      outputs=[Hb, gb])
+            wp.launch(_k.ik_lm_step, dim=R, device=device,
+                      inputs=[lo, hi, max_step, free, Hb, gb, cost, perr, rerr, col_min, *stops],
+                      outputs=[active, x, best_x, best_cost, lam])
+
+        for label, fn, scratch in (("lm_step_global", lm_global, True), ("lm_step_shipped", lm_shipped, False)):
             o = _lm_outs(c, device, scratch)
-            wp.launch(kern, dim=R, device=device, inputs=c["lm_in"], outputs=o)
+            fn(o)
             outs[label] = [v.numpy() for v in o[:7]]
             o = _lm_outs(c, device, scratch)
-            row[label + "_ms"] = 1e3 * time_graph(lambda k=kern, o=o: wp.launch(k, dim=R, device=device,
-                                                                               inputs=c["lm_in"], outputs=o), device, a.reps)
-        ne_err = max(float(np.abs(x - y).max()) for x, y in zip(outs["normal_equations_global"],
+            row[label + "_ms"] = 1e3 * time_graph(lambda fn=fn, o=o: fn(o), device, a.reps)
+        ne_err = max(float(np.abs(x - y).max()) for x, y in zip(outs["normal_equations_per_row"],
                                                                 outs["normal_equations_shipped"]))
         lm_err = max(float(np.abs(x - y).max()) for x, y in zip(outs["lm_step_global"], outs["lm_step_shipped"]))
         row["max_abs_diff"] = {"normal_equations": ne_err, "lm_step": lm_err}
         for k, v in row.items():
             if k.endswith("_ms"):
                 print(f"{name:20s} {k[:-3]:28s} {v:8.3f} ms")
-        print(f"{name:20s} max |shipped - global|: {row['max_abs_diff']}")
+        print(f"{name:20s} max |diff|: {row['max_abs_diff']}")
     save_json(res, a.out)
 
 

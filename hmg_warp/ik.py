@@ -593,7 +593,7 @@ class WholeBodyIK:
                   inputs=[self.var_kind, self.var_dof, int(self.free_base), kin._dof_rot, kin._site_dof_mask,
                           target_site, fk.site_pos, fk.dof_axis, fk.dof_anchor, free_idx, on],
                   outputs=[st["jx"]])
-        wp.launch(_k.ik_normal_equations, dim=R, device=d,
+        wp.launch(_k.ik_normal_equations, dim=(max(free_idx.shape[0], 1), R), device=d,
                   inputs=[st["row_problem"], fk.site_pos, fk.site_quat, target_site, st["jx"], tp, tq, wpw, wrw,
                           free_idx, on],
                   outputs=[st["H"], st["g"], st["cost"], st["perr"], st["rerr"]])
@@ -672,11 +672,15 @@ class WholeBodyIK:
     def _step(self, st, free_idx):
         cfg = self.cfg
         col_min = st["cbuf"].min_all if "world" in st else st["no_world"]
-        wp.launch(_k.ik_lm_step, dim=st["x"].shape[0], device=self.device,
-                  inputs=[self.var_lo, self.var_hi, float(cfg.max_step), free_idx, st["H"], st["g"], st["cost"],
+        R = st["x"].shape[0]
+        wp.launch(_k.ik_lm_accept, dim=(free_idx.shape[0], R), device=self.device,
+                  inputs=[free_idx, st["H"], st["g"], st["cost"], st["best_cost"], st["active"]],
+                  outputs=[st["Hb"], st["gb"]])
+        wp.launch(_k.ik_lm_step, dim=R, device=self.device,
+                  inputs=[self.var_lo, self.var_hi, float(cfg.max_step), free_idx, st["Hb"], st["gb"], st["cost"],
                           st["perr"], st["rerr"], col_min, float(cfg.stop_fraction * cfg.pos_tol_m),
                           float(cfg.stop_fraction * cfg.rot_tol_rad), float(cfg.stop_step)],
-                  outputs=[st["active"], st["x"], st["best_x"], st["best_cost"], st["Hb"], st["gb"], st["lam"]])
+                  outputs=[st["active"], st["x"], st["best_x"], st["best_cost"], st["lam"]])
 
     def _solve(self, q0, targets, free, world, env_np, num_seeds) -> IKResult:
         cfg = self.cfg

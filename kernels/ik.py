@@ -17,9 +17,9 @@ VAR_BASE_Y = wp.constant(2)
 VAR_BASE_Z = wp.constant(3)
 VAR_BASE_YAW = wp.constant(4)
 
-# A row's normal equations are accumulated and factorised in thread-local packed triangles
-# (local memory: a thread's own writes read back from L1, where a global scratch went to L2 and
-# back per entry) of at most NX_MAX variables; WholeBodyIK checks its robot's count against it.
+# The LM step factorises a row's damped system in a thread-local packed triangle (local memory:
+# the thread's own writes read back from L1 where they can, where a global scratch went to L2
+# and back per entry) of at most NX_MAX variables; WholeBodyIK checks its robot's count.
 NX_MAX = 24
 VecNX = wp.types.vector(length=NX_MAX, dtype=wp.float32)
 VecTri = wp.types.vector(length=NX_MAX * (NX_MAX + 1) // 2, dtype=wp.float32)  # a packed lower triangle
@@ -29,7 +29,6 @@ VecTri = wp.types.vector(length=NX_MAX * (NX_MAX + 1) // 2, dtype=wp.float32)  #
 def _tri(i: int, j: int) -> int:
     """Index of entry (i, j), j <= i, of a packed lower triangle."""
     return i * (i + 1) // 2 + j
-Mat6NX = wp.types.matrix(shape=(6, NX_MAX), dtype=wp.float32)
 
 
 @wp.func
@@ -199,14 +198,20 @@ def ik_normal_equations(
     pos_err_out: wp.array(dtype=float),  # (R,) max over active targets [m]
     rot_err_out: wp.array(dtype=float),  # (R,) max over active targets with orientation [rad]
 ):
-    """Residuals of every target of a row and the Gauss-Newton normal equations in x."""
-    r = wp.tid()
+    """Residuals of every target of a row and the Gauss-Newton normal equations in x: thread
+    (i, r) writes row i of H (its upper part) and g[i] (launch dim (max(nf, 1), R): a row's
+    work spread over nf threads, not walked by one), thread (0, r) the cost and errors."""
+    i, r = wp.tid()
     if row_skipped(row_on, r):
         return
     p = row_problem[r]
     nf = free_idx.shape[0]
-    Hl = VecTri()  # packed, compact (free variables first), accumulated here and written once
-    gl = VecNX()
+    a = int(-1)
+    if i < nf:
+        a = free_idx[i]
+        for j in range(i, nf):
+            H_out[a, free_idx[j], r] = 0.0
+    ga = float(0.0)
     cost = float(0.0)
     perr = float(0.0)
     rerr = float(0.0)
@@ -223,27 +228,46 @@ def ik_normal_equations(
             if wrot > 0.0:
                 rerr = wp.max(rerr, wp.length(er))
             cost += wpos * wp.dot(ep, ep) + wrot * wp.dot(er, er)
-            Jt = Mat6NX()  # this target's Jacobian columns of the free variables, read once
-            for i in range(nf):
-                a = free_idx[i]
-                for k in range(6):
-                    Jt[k, i] = jx[t, k, a, r]
-            for i in range(nf):
-                ja_p = wp.vec3(Jt[0, i], Jt[1, i], Jt[2, i])
-                ja_r = wp.vec3(Jt[3, i], Jt[4, i], Jt[5, i])
-                gl[i] = gl[i] + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
+            if a >= 0:
+                ja_p = wp.vec3(jx[t, 0, a, r], jx[t, 1, a, r], jx[t, 2, a, r])
+                ja_r = wp.vec3(jx[t, 3, a, r], jx[t, 4, a, r], jx[t, 5, a, r])
+                ga = ga + wpos * wp.dot(ja_p, ep) + wrot * wp.dot(ja_r, er)
                 for j in range(i, nf):
-                    jb_p = wp.vec3(Jt[0, j], Jt[1, j], Jt[2, j])
-                    jb_r = wp.vec3(Jt[3, j], Jt[4, j], Jt[5, j])
-                    Hl[_tri(j, i)] = Hl[_tri(j, i)] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
-    for i in range(nf):
-        a = free_idx[i]
-        g_out[a, r] = gl[i]
-        for j in range(i, nf):
-            H_out[a, free_idx[j], r] = Hl[_tri(j, i)]
-    cost_out[r] = cost
-    pos_err_out[r] = perr
-    rot_err_out[r] = rerr
+                    b = free_idx[j]
+                    jb_p = wp.vec3(jx[t, 0, b, r], jx[t, 1, b, r], jx[t, 2, b, r])
+                    jb_r = wp.vec3(jx[t, 3, b, r], jx[t, 4, b, r], jx[t, 5, b, r])
+                    H_out[a, b, r] = H_out[a, b, r] + wpos * wp.dot(ja_p, jb_p) + wrot * wp.dot(ja_r, jb_r)
+    if a >= 0:
+        g_out[a, r] = ga
+    if i == 0:
+        cost_out[r] = cost
+        pos_err_out[r] = perr
+        rot_err_out[r] = rerr
+
+
+@wp.kernel
+def ik_lm_accept(
+    free_idx: wp.array(dtype=int),  # (nf,) launch dim (nf, R)
+    H: wp.array3d(dtype=float),  # (nx, nx, R) trial normal equations
+    g: wp.array2d(dtype=float),
+    cost: wp.array(dtype=float),
+    best_cost: wp.array(dtype=float),
+    active: wp.array(dtype=int),
+    # Out:
+    H_best: wp.array3d(dtype=float),
+    g_best: wp.array2d(dtype=float),
+):
+    """The first half of an LM iteration, before ik_lm_step: where the trial improves on the
+    row's best, its normal equations become the best's (thread (i, r): row i of H and g)."""
+    i, r = wp.tid()
+    if active[r] == 0 or not cost[r] < best_cost[r]:
+        return
+    nf = free_idx.shape[0]
+    a = free_idx[i]
+    g_best[a, r] = g[a, r]
+    for j in range(i, nf):
+        b = free_idx[j]
+        H_best[a, b, r] = H[a, b, r]
 
 
 @wp.kernel
@@ -254,8 +278,8 @@ def ik_lm_step(
     max_step: float,
     # In:
     free_idx: wp.array(dtype=int),  # (nf,) the variables free in this stage, ascending
-    H: wp.array3d(dtype=float),  # (nx, nx, R) trial normal equations (at x; free entries)
-    g: wp.array2d(dtype=float),
+    H_best: wp.array3d(dtype=float),  # (nx, nx, R) normal equations at the best point (ik_lm_accept)
+    g_best: wp.array2d(dtype=float),
     cost: wp.array(dtype=float),
     perr: wp.array(dtype=float),  # (R,) errors at the trial point
     rerr: wp.array(dtype=float),
@@ -268,11 +292,9 @@ def ik_lm_step(
     x: wp.array2d(dtype=float),  # trial point in, next trial point out
     best_x: wp.array2d(dtype=float),
     best_cost: wp.array(dtype=float),
-    H_best: wp.array3d(dtype=float),
-    g_best: wp.array2d(dtype=float),
     lam: wp.array(dtype=float),
 ):
-    """One Levenberg-Marquardt iteration: accept or reject the trial, then a damped step
+    """One Levenberg-Marquardt iteration (after ik_lm_accept): accept or reject the trial, then a damped step
     (H + lam (diag H + 1e-6)) dx = g over the free variables (a compact system of the nf
     of them) with the variables held that sit at a limit they are pushed against, clamped to
     the limits. A row stops (``active`` 0, x = best_x) once an accepted trial meets the stop
@@ -291,12 +313,6 @@ def ik_lm_step(
         if perr[r] <= stop_pos and rerr[r] <= stop_rot and (col_min.shape[0] == 0 or col_min[r] >= 0.0):
             active[r] = 0  # x is best_x
             return
-        for i in range(nf):
-            a = free_idx[i]
-            g_best[a, r] = g[a, r]
-            for j in range(i, nf):
-                b = free_idx[j]
-                H_best[a, b, r] = H[a, b, r]
         lam[r] = wp.max(lam[r] * 0.3, 1.0e-6)
     else:
         lam[r] = wp.min(lam[r] * 5.0, 1.0e6)

@@ -336,7 +336,7 @@ def test_variable_jacobian_matches_finite_differences(embodiment, device, g1_leg
 
 
 def test_lm_step_solves_the_free_block_as_numpy_does():
-    """ik_lm_step against numpy: accept/reject, the damped system over the free variables
+    """ik_lm_accept + ik_lm_step against numpy: accept/reject, the damped system over the free variables
     only (a compact block) with the variables held that sit at a limit they are pushed
     against, the trust region and the limits; a frozen row keeps its best; a row stops on an
     accepted point within the stop errors (collision-free) or on a step below stop_step."""
@@ -374,10 +374,14 @@ def test_lm_step_solves_the_free_block_as_numpy_does():
     f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=CPU)  # noqa: E731
     arrs = {"active": wp.array(active.astype(np.int32), dtype=int, device=CPU), "x": f32(x), "best_x": f32(best_x),
             "best_cost": f32(best_cost), "Hb": f32(Hb), "gb": f32(gb), "lam": f32(lam)}
+    idx_w = wp.array(idx.astype(np.int32), dtype=int, device=CPU)
+    wp.launch(_k.ik_lm_accept, dim=(idx.size, R), device=CPU,
+              inputs=[idx_w, f32(H), f32(g), f32(cost), arrs["best_cost"], arrs["active"]],
+              outputs=[arrs["Hb"], arrs["gb"]])
     wp.launch(_k.ik_lm_step, dim=R, device=CPU,
-              inputs=[f32(lo), f32(hi), max_step, wp.array(idx.astype(np.int32), dtype=int, device=CPU), f32(H),
-                      f32(g), f32(cost), f32(perr), f32(rerr), f32(col_min), stop_pos, stop_rot, stop_step],
-              outputs=[arrs[k] for k in ("active", "x", "best_x", "best_cost", "Hb", "gb", "lam")])
+              inputs=[f32(lo), f32(hi), max_step, idx_w, arrs["Hb"], arrs["gb"], f32(cost), f32(perr), f32(rerr),
+                      f32(col_min), stop_pos, stop_rot, stop_step],
+              outputs=[arrs[k] for k in ("active", "x", "best_x", "best_cost", "lam")])
     got = {k: v.numpy() for k, v in arrs.items()}
     np.testing.assert_array_equal(got["active"], [1, 1, 1, 1, 0, 0, 0, 1])
     for r in range(R):
