@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The gpu-bundle wheels in fewer device calls: gpu-bundle's wheels are deflate-zipped (warp alone
 # is 149 MB, four calls); here they are unpacked into one site folder and packed with the G1
-# assets and the sphere cache as one tar.xz, split in 36 MiB parts under .gpu/m1, .gpu/m2, ...
-# (the working tree, ~22 MiB with the demos, travels with each: 64 MiB a call). Every wheel gpu-bundle resolved goes in (a
+# assets and the sphere cache as one tar.xz, split in 30 MiB parts under .gpu/m1, .gpu/m2, ...
+# (the working tree, ~29 MiB with the demos and results, travels with each: 64 MiB a call). Every wheel gpu-bundle resolved goes in (a
 # bundle built with ray carries Ray) except mujoco-studio (MuJoCo's new viewer, never imported).
 #   bash bench/gpu_min_bundle.sh          # after gpu-bundle wrote .gpu/1..5 and .gpu/pyt
 # Device calls, back to back (the machine stays warm ~30 s), the last one also starting the work:
@@ -32,7 +32,7 @@ cp -r "$G1" "$work/pack/g1"
 [ -d "$SPHERES" ] && cp -r "$SPHERES" "$work/pack/hmg-cache/"
 (cd "$work/pack" && tar -cf - site g1 hmg-cache | xz -T0 -6 > "$work/all.tar.xz")
 rm -rf .gpu/m[0-9]*
-(cd "$work" && split -b 36M -d -a 2 all.tar.xz all.part)
+(cd "$work" && split -b 30M -d -a 2 all.tar.xz all.part)
 k=0
 for part in "$work"/all.part*; do k=$((k + 1)); mkdir -p .gpu/m$k; mv "$part" .gpu/m$k/; done
 sha256sum "$work/all.tar.xz" | cut -d' ' -f1 > .gpu/m$k/sum

@@ -599,7 +599,9 @@ class Generator:
         feasible = reach & plan.success.reshape(N, K)
         first = np.argmax(feasible, 1)  # the first feasible candidate (0 when none: the env fails anyway)
         pick = np.arange(N) * K + first
-        return (plan.traj[pick][:, :, self.upper_qadr], plan.length[pick], reach.any(1), feasible.any(1))
+        # The picked rows only, evaluated on the device (the candidates' trajectories never
+        # come to the host).
+        return (plan.traj_torch(pick, cols=self.upper_qadr), plan.length[pick], reach.any(1), feasible.any(1))
 
     def demos(self, batch: Batch, rows: torch.Tensor) -> list[Demo]:
         """Host copies of the episodes ``rows`` of ``batch`` (one transfer per stream)."""
@@ -806,8 +808,8 @@ class _Episodes:
 
     def set_traj(self, rows: np.ndarray, traj, lengths):
         """Joint paths (n, L, 17) with their lengths (n,) for ``rows`` (the buffer grows, padded
-        with each row's last point)."""
-        traj = self.f32(traj)
+        with each row's last point); numpy or torch."""
+        traj = traj.to(self.g.dev, torch.float32) if torch.is_tensor(traj) else self.f32(traj)
         L = traj.shape[1]
         if L > self.traj.shape[1]:
             pad = self.traj[:, -1:].expand(-1, L - self.traj.shape[1], -1)
@@ -964,7 +966,9 @@ class _Episodes:
             self.fail(r, ~ik_ok, "ik_exhausted")
             self.fail(r, ik_ok & ~plan_ok, "arm_plan_failed")
             if ok.any():
-                self.enter(r[ok], _ARM, self.set_traj(r[ok], np.asarray(traj)[ok], np.asarray(lengths)[ok]))
+                traj = traj if torch.is_tensor(traj) else self.f32(traj)
+                keep = torch.as_tensor(np.flatnonzero(ok), device=traj.device)
+                self.enter(r[ok], _ARM, self.set_traj(r[ok], traj[keep], np.asarray(lengths)[ok]))
 
     def begin_skill(self, rows):
         g = self.g

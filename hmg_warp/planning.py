@@ -82,12 +82,63 @@ class PlanCfg:
 
 
 @dataclass
+class JointPath:
+    """B planned joint paths in closed form, a few host floats a row: start and goal, the path's
+    sine-mode coefficients over the free joints and its trapezoidal time profile. The controller
+    -rate trajectory is evaluated on the device when asked for (``PlanResult.traj``, or
+    ``traj_torch`` for the rows a caller keeps), not copied back for every candidate."""
+
+    qs: np.ndarray  # (B, nq) float32
+    qg: np.ndarray  # (B, nq)
+    coeffs: np.ndarray  # (B, M, nf) float32
+    t_acc: np.ndarray  # (B,) float32: the time profile (kernels.planning.trapezoid_s)
+    v_peak: np.ndarray
+    acc: np.ndarray
+    duration: np.ndarray
+    ticks: np.ndarray  # (B,) int32: controller steps to the goal, the goal included
+    qadr: np.ndarray  # (nf,) qpos addresses of the free joints
+    lo: np.ndarray  # (nf,) their limits
+    hi: np.ndarray
+    dt_s: float
+    device: object
+    version: int = 0  # bumped by assign (PlanResult.traj's cache key)
+
+    def assign(self, rows: np.ndarray, other: "JointPath"):
+        """Rows ``rows`` take ``other``'s paths (same free joints; a shorter coefficient axis is
+        zero-padded: the missing modes are zero)."""
+        if other.coeffs.shape[1] > self.coeffs.shape[1]:
+            pad = np.zeros(self.coeffs.shape[:1] + (other.coeffs.shape[1] - self.coeffs.shape[1],) + self.coeffs.shape[2:],
+                           np.float32)
+            self.coeffs = np.concatenate([self.coeffs, pad], 1)
+        for f in ("qs", "qg", "t_acc", "v_peak", "acc", "duration", "ticks"):
+            getattr(self, f)[rows] = getattr(other, f)
+        self.coeffs[rows] = 0.0
+        self.coeffs[rows, :other.coeffs.shape[1]] = other.coeffs
+        self.version += 1
+
+    def evaluate(self, rows=None) -> wp.array:
+        """(n, L, nq) device array of the paths ``rows`` (all by default) at the controller rate,
+        L the longest of their ticks, each padded with its goal."""
+        rows = np.arange(len(self.ticks)) if rows is None else np.asarray(rows).reshape(-1)
+        d, n = self.device, rows.size
+        s_w = _s_grid(self.t_acc[rows], self.v_peak[rows], self.acc[rows], self.duration[rows], self.ticks[rows],
+                      self.dt_s, d)
+        f32 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=float, device=d)  # noqa: E731
+        out = _joint_rows(f32(self.qs[rows]), f32(self.qg[rows]), f32(self.coeffs[rows][:, None]),
+                          wp.array(self.qadr.astype(np.int32), dtype=int, device=d), f32(self.lo), f32(self.hi),
+                          s_w, self.qs.shape[1], d)
+        L = s_w.shape[1]
+        return out.reshape((n, L, self.qs.shape[1]))
+
+
+@dataclass
 class PlanResult:
-    """traj (B, L, nq) at cfg.dt_s, padded with the goal after length[b] steps; success,
+    """traj (B, L, nq) at cfg.dt_s, padded with the goal after length[b] steps (evaluated from
+    ``path`` on first access; ``traj_torch`` gives rows of it on the device); success,
     min_distance [m] along the dense check, cost (score of the chosen candidate), reason,
     duration_s (B,) and the checked waypoints (B, T, nq)."""
 
-    traj: np.ndarray
+    path: JointPath
     length: np.ndarray
     success: np.ndarray
     min_distance: np.ndarray
@@ -95,6 +146,27 @@ class PlanResult:
     reason: np.ndarray
     duration_s: np.ndarray
     waypoints: np.ndarray
+
+    @property
+    def traj(self) -> np.ndarray:
+        """(B, L, nq) host trajectories (evaluated once, then cached)."""
+        key = (id(self.path), self.path.version)
+        cached = self.__dict__.get("_traj")
+        if cached is None or cached[0] != key:
+            self.__dict__["_traj"] = cached = (key, self.path.evaluate().numpy())
+        return cached[1]
+
+    def traj_torch(self, rows, cols=None):
+        """Trajectories of ``rows`` (n,) as a torch tensor on the planner's device, (n, L, nq),
+        or (n, L, len(cols)) with ``cols`` qpos addresses, L the longest of those rows."""
+        t = wp.to_torch(self.path.evaluate(rows))
+        return t if cols is None else t[:, :, _torch_index(cols, t.device)]
+
+
+def _torch_index(cols, device):
+    import torch
+
+    return torch.as_tensor(np.asarray(cols), dtype=torch.long, device=device)
 
 
 @dataclass
@@ -406,9 +478,13 @@ def _straight_first(plan, cfg, env, B, collision):
 
 def _merge(first, rest, redo):
     """Write result ``rest`` into rows ``redo`` of ``first``, in place (a time axis shorter
-    than the other's is padded with its last row; only a longer ``rest`` reallocates)."""
+    than the other's is padded with its last row; only a longer ``rest`` reallocates; a
+    JointPath takes the rows' paths)."""
     for f in fields(first):
         a, b = getattr(first, f.name), getattr(rest, f.name)
+        if isinstance(a, JointPath):
+            a.assign(redo, b)
+            continue
         if a.ndim >= 2 and a.shape[1] < b.shape[1]:
             grown = np.empty((a.shape[0], b.shape[1]) + a.shape[2:], a.dtype)
             grown[:, :a.shape[1]] = a
@@ -500,9 +576,12 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
     # Waypoints of the chosen path and its time parametrisation under the velocity and
     # acceleration limits: s(t) trapezoidal with |q'| s' <= v and |q'| s'' + |q''| s'^2 <= a.
     waypoints = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, np.linspace(0, 1, cfg.num_waypoints), B, robot, d)
-    s_w, length, duration = _time_scaling(qs, qg, best, qadr_w, cfg)
-    traj = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, s_w, B, robot, d)
-    return PlanResult(traj=traj, length=length, success=success,
+    prof = _time_profile(qs, qg, best, qadr_w, cfg)
+    length, duration = prof["ticks"], prof["duration"]
+    path = JointPath(qs=qs_np.astype(np.float32), qg=qg_np.astype(np.float32), coeffs=mean.astype(np.float32),
+                     qadr=qadr, lo=lo.astype(np.float32), hi=hi.astype(np.float32), dt_s=float(cfg.dt_s), device=d,
+                     **{k: v for k, v in prof.items() if k != "duration"}, duration=duration.astype(np.float32))
+    return PlanResult(path=path, length=length, success=success,
                       min_distance=np.minimum(dmin, np.minimum(start_clear, goal_clear)),
                       cost=np.where(ok, score, np.inf), reason=reason.astype(np.int32),
                       duration_s=duration, waypoints=waypoints)
@@ -527,9 +606,9 @@ def _eval_joint(qs, qg, coeffs, qadr_w, lo_w, hi_w, s, B, robot, d):
     return out.numpy().reshape(B, s.shape[1], -1)
 
 
-def _time_scaling(qs, qg, coeffs, qadr_w, cfg: PlanCfg, num_s: int = 513):
-    """Per problem (path 0 of ``coeffs`` (B, 1, M, nf) on the device): s at every control
-    tick (B, L) as a device array (1 after the end), ticks (B,), duration [s] (B,).
+def _time_profile(qs, qg, coeffs, qadr_w, cfg: PlanCfg, num_s: int = 513) -> dict:
+    """Per problem (path 0 of ``coeffs`` (B, 1, M, nf) on the device) the trapezoidal time
+    profile's parameters (host (B,) arrays t_acc, v_peak, acc, duration [s], ticks).
 
     s(t) is trapezoidal with |q'| s' <= v and |q'| s'' + |q''| s'^2 <= a, |q'| and |q''| the
     path's largest slopes over num_s points (path_slope_bounds); only those (B,) bounds and
@@ -548,12 +627,21 @@ def _time_scaling(qs, qg, coeffs, qadr_w, cfg: PlanCfg, num_s: int = 513):
     duration = np.where(tri, 2 * t_acc, 1.0 / vs + vs / acc)
     duration = np.where(d1 < 1e-6, 0.0, duration)
     ticks = np.ceil(duration / cfg.dt_s).astype(np.int64) + 1
-    L = int(ticks.max()) if B else 1
-    f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=d)  # noqa: E731
-    s_w = wp.zeros((B, L), dtype=float, device=d)
-    wp.launch(_k.trapezoid_s, dim=(B, L), device=d, inputs=[f32(t_acc), f32(vpk), f32(acc), f32(duration),
-                                                             float(cfg.dt_s)], outputs=[s_w])
-    return s_w, ticks.astype(np.int32), duration
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
+    return {"t_acc": f32(t_acc), "v_peak": f32(vpk), "acc": f32(acc), "duration": duration,
+            "ticks": ticks.astype(np.int32)}
+
+
+def _s_grid(t_acc, v_peak, acc, duration, ticks, dt_s: float, d) -> wp.array:
+    """(n, L) device array: s at every control tick of each time profile (1 after its end), L
+    the longest ``ticks``."""
+    n = len(ticks)
+    L = int(np.max(ticks)) if n else 1
+    f32 = lambda a: wp.array(np.ascontiguousarray(a, np.float32), dtype=float, device=d)  # noqa: E731
+    s_w = wp.zeros((n, L), dtype=float, device=d)
+    wp.launch(_k.trapezoid_s, dim=(n, L), device=d,
+              inputs=[f32(t_acc), f32(v_peak), f32(acc), f32(duration), float(dt_s)], outputs=[s_w])
+    return s_w
 
 
 def _base_adr(robot) -> np.ndarray:

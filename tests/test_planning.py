@@ -395,7 +395,7 @@ def test_time_scaling_matches_numpy(g1_floating):
     """The arm trajectory's time scaling on the device (slope bounds, trapezoid) against numpy."""
     import warp as wp
 
-    from hmg_warp.planning import _time_scaling
+    from hmg_warp.planning import _s_grid, _time_profile
 
     rng = np.random.default_rng(3)
     B, M, nq = 6, 4, g1_floating.nq
@@ -407,8 +407,9 @@ def test_time_scaling_matches_numpy(g1_floating):
     coeffs[1] = 0.0
     cfg = PlanCfg(vel_limit=1.0, acc_limit=4.0)
     f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=CPU)  # noqa: E731
-    s_w, ticks, dur = _time_scaling(f32(qs), f32(qg), f32(coeffs[:, None]), wp.array(qadr, dtype=int, device=CPU),
-                                    cfg)
+    prof = _time_profile(f32(qs), f32(qg), f32(coeffs[:, None]), wp.array(qadr, dtype=int, device=CPU), cfg)
+    ticks, dur = prof["ticks"], prof["duration"]
+    s_w = _s_grid(prof["t_acc"], prof["v_peak"], prof["acc"], dur, ticks, cfg.dt_s, CPU)
     ref_s, ref_ticks, ref_dur = _time_scaling_reference(qs[:, qadr].astype(np.float32).astype(np.float64),
                                                         qg[:, qadr].astype(np.float32).astype(np.float64),
                                                         coeffs.astype(np.float32).astype(np.float64), cfg)
@@ -418,28 +419,42 @@ def test_time_scaling_matches_numpy(g1_floating):
     np.testing.assert_allclose(s_w.numpy(), ref_s, atol=2e-5)
 
 
-def test_merge_pads_time_axes_with_the_last_row():
-    """straight_first's write-back: the redo rows take the later result; a shorter time axis
-    (either side's) is padded with its last row; the other rows are untouched."""
-    from hmg_warp.planning import PlanResult, _merge
+def test_merge_writes_the_redo_rows_and_their_paths():
+    """straight_first's write-back: the redo rows take the later result (values and paths), the
+    other rows are untouched; the trajectory's time axis is the longest row's, each row held at
+    its goal after its own length; a shorter waypoint axis is padded with its last row."""
+    from hmg_warp.planning import JointPath, PlanResult, _merge
 
-    def result(n, L, v):
-        traj = np.full((n, L, 2), v, np.float32)
-        traj[:, -1] = v + 0.5
-        return PlanResult(traj=traj, length=np.full(n, L, np.int32), success=np.zeros(n, bool),
+    def result(n, ticks, v, T=4):
+        dur = (ticks - 1) * 0.02
+        ta = dur / 2  # a triangular profile: s = 0.5 at half time
+        acc = 1.0 / np.maximum(ta, 1e-6) ** 2
+        path = JointPath(qs=np.zeros((n, 2), np.float32), qg=np.full((n, 2), v, np.float32),
+                         coeffs=np.zeros((n, 2, 2), np.float32), t_acc=ta.astype(np.float32),
+                         v_peak=(acc * ta).astype(np.float32), acc=acc.astype(np.float32),
+                         duration=dur.astype(np.float32), ticks=ticks.astype(np.int32), qadr=np.arange(2),
+                         lo=np.full(2, -10, np.float32), hi=np.full(2, 10, np.float32), dt_s=0.02, device=CPU)
+        wpts = np.full((n, T, 2), v, np.float32)
+        wpts[:, -1] = v + 0.5
+        return PlanResult(path=path, length=ticks.astype(np.int32), success=np.zeros(n, bool),
                           min_distance=np.zeros(n), cost=np.zeros(n), reason=np.full(n, 3, np.int32),
-                          duration_s=np.zeros(n), waypoints=np.full((n, 4, 2), v, np.float32))
+                          duration_s=dur, waypoints=wpts)
 
-    first, redo = result(5, 3, 0.0), np.array([1, 3])
-    _merge(first, result(2, 6, 1.0), redo)  # longer: the others padded with their last row
-    assert first.traj.shape == (5, 6, 2)
-    np.testing.assert_array_equal(first.traj[0, :, 0], [0, 0, 0.5, 0.5, 0.5, 0.5])
-    np.testing.assert_array_equal(first.traj[1, :, 0], [1, 1, 1, 1, 1, 1.5])
-    np.testing.assert_array_equal(first.length, [3, 6, 3, 6, 3])
-    _merge(first, result(2, 2, 2.0), np.array([0, 3]))  # shorter: its rows padded
-    np.testing.assert_array_equal(first.traj[0, :, 0], [2, 2.5, 2.5, 2.5, 2.5, 2.5])
-    np.testing.assert_array_equal(first.traj[1, :, 0], [1, 1, 1, 1, 1, 1.5])
-    np.testing.assert_array_equal(first.waypoints[:, 0, 0], [2, 1, 0, 2, 0])
+    first, redo = result(5, np.full(5, 3), 1.0), np.array([1, 3])
+    assert first.traj.shape == (5, 3, 2)
+    _merge(first, result(2, np.array([6, 5]), 2.0, T=6), redo)
+    traj = first.traj
+    assert traj.shape == (5, 6, 2)  # the longest row's ticks
+    np.testing.assert_array_equal(first.length, [3, 6, 3, 5, 3])
+    for r, (n, goal) in enumerate(zip([3, 6, 3, 5, 3], [1, 2, 1, 2, 1])):
+        np.testing.assert_array_equal(traj[r, 0], [0, 0])
+        np.testing.assert_allclose(traj[r, n - 1:], goal, atol=1e-6)  # the goal from its last tick on
+        assert 0 < traj[r, 1, 0] < goal
+    np.testing.assert_array_equal(first.waypoints[:, :, 0], [[1, 1, 1, 1.5, 1.5, 1.5], [2, 2, 2, 2, 2, 2.5],
+                                                             [1, 1, 1, 1.5, 1.5, 1.5], [2, 2, 2, 2, 2, 2.5],
+                                                             [1, 1, 1, 1.5, 1.5, 1.5]])
+    np.testing.assert_allclose(first.traj_torch(np.array([3]), cols=[1]).cpu().numpy()[0, :, 0], traj[3, :5, 1],
+                               atol=1e-7)
 
 
 def test_every_chunk_after_the_first_recomputes_only_what_moves(g1_floating, col, monkeypatch):
