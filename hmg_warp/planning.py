@@ -2,6 +2,7 @@
 
     plan = plan_joint_motion(q_start, q_goal, ("left_arm",), world, collision=col)
     plan.traj[b, :plan.length[b]]        # joint targets at the controller rate, within limits
+    plan.traj_torch(rows, cols)          # the same for some rows (and qpos columns), on the device
 
     path = plan_base_path(base_start, base_goal, world, collision=col, posture=q_walk)
     follower = BasePathFollower(path)
