@@ -940,6 +940,7 @@ class _Episodes:
                 else:
                     ik_ok = plan_ok = sol.success
                     traj, lengths = _linear_joint_path(q_np[:, g.upper_qadr], sol.q[:, g.upper_qadr])
+                    traj = self.f32(traj)
             for e in eefs:
                 self.targets[e][rt] = tgt[e]
             L = end - start
@@ -966,7 +967,6 @@ class _Episodes:
             self.fail(r, ~ik_ok, "ik_exhausted")
             self.fail(r, ik_ok & ~plan_ok, "arm_plan_failed")
             if ok.any():
-                traj = traj if torch.is_tensor(traj) else self.f32(traj)
                 keep = torch.as_tensor(np.flatnonzero(ok), device=traj.device)
                 self.enter(r[ok], _ARM, self.set_traj(r[ok], traj[keep], np.asarray(lengths)[ok]))
 

@@ -552,8 +552,8 @@ class WholeBodyIK:
               "stage_on": wp.array(np.ones(R, np.int32), dtype=int, device=d),
               "no_world": wp.zeros(0, dtype=float, device=d),
               "x": wp.zeros((R, nx), dtype=float, device=d)}
-        # The normal equations and their factorisation keep the row index last: one thread per
-        # row walks nx^2 entries, so neighbouring threads read neighbouring words (coalesced).
+        # The normal equations keep the row index last: their (variable, row) threads read and
+        # write neighbouring words (coalesced); the LM step factorises in thread-local memory.
         st["best_x"] = wp.zeros((R, nx), dtype=float, device=d)
         for k in ("g", "gb"):
             st[k] = wp.zeros((nx, R), dtype=float, device=d)

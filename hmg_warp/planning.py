@@ -95,7 +95,7 @@ class JointPath:
     t_acc: np.ndarray  # (B,) float32: the time profile (kernels.planning.trapezoid_s)
     v_peak: np.ndarray
     acc: np.ndarray
-    duration: np.ndarray
+    duration: np.ndarray  # (B,) [s]
     ticks: np.ndarray  # (B,) int32: controller steps to the goal, the goal included
     qadr: np.ndarray  # (nf,) qpos addresses of the free joints
     lo: np.ndarray  # (nf,) their limits
@@ -135,18 +135,24 @@ class JointPath:
 @dataclass
 class PlanResult:
     """traj (B, L, nq) at cfg.dt_s, padded with the goal after length[b] steps (evaluated from
-    ``path`` on first access; ``traj_torch`` gives rows of it on the device); success,
-    min_distance [m] along the dense check, cost (score of the chosen candidate), reason,
-    duration_s (B,) and the checked waypoints (B, T, nq)."""
+    ``path`` on first access; ``traj_torch`` gives rows of it on the device); length (B,) and
+    duration_s (B,) are the path's; success, min_distance [m] along the dense check, cost (score
+    of the chosen candidate), reason and the checked waypoints (B, T, nq)."""
 
     path: JointPath
-    length: np.ndarray
     success: np.ndarray
     min_distance: np.ndarray
     cost: np.ndarray
     reason: np.ndarray
-    duration_s: np.ndarray
     waypoints: np.ndarray
+
+    @property
+    def length(self) -> np.ndarray:
+        return self.path.ticks
+
+    @property
+    def duration_s(self) -> np.ndarray:
+        return self.path.duration
 
     @property
     def traj(self) -> np.ndarray:
@@ -160,14 +166,10 @@ class PlanResult:
     def traj_torch(self, rows, cols=None):
         """Trajectories of ``rows`` (n,) as a torch tensor on the planner's device, (n, L, nq),
         or (n, L, len(cols)) with ``cols`` qpos addresses, L the longest of those rows."""
+        import torch
+
         t = wp.to_torch(self.path.evaluate(rows))
-        return t if cols is None else t[:, :, _torch_index(cols, t.device)]
-
-
-def _torch_index(cols, device):
-    import torch
-
-    return torch.as_tensor(np.asarray(cols), dtype=torch.long, device=device)
+        return t if cols is None else t[:, :, torch.as_tensor(np.asarray(cols), dtype=torch.long, device=t.device)]
 
 
 @dataclass
@@ -577,15 +579,12 @@ def plan_joint_motion(q_start, q_goal, free_joints, world=None, cfg: PlanCfg | N
     # Waypoints of the chosen path and its time parametrisation under the velocity and
     # acceleration limits: s(t) trapezoidal with |q'| s' <= v and |q'| s'' + |q''| s'^2 <= a.
     waypoints = _eval_joint(qs, qg, best, qadr_w, lo_w, hi_w, np.linspace(0, 1, cfg.num_waypoints), B, robot, d)
-    prof = _time_profile(qs, qg, best, qadr_w, cfg)
-    length, duration = prof["ticks"], prof["duration"]
     path = JointPath(qs=qs_np.astype(np.float32), qg=qg_np.astype(np.float32), coeffs=mean.astype(np.float32),
                      qadr=qadr, lo=lo.astype(np.float32), hi=hi.astype(np.float32), dt_s=float(cfg.dt_s), device=d,
-                     **{k: v for k, v in prof.items() if k != "duration"}, duration=duration.astype(np.float32))
-    return PlanResult(path=path, length=length, success=success,
+                     **_time_profile(qs, qg, best, qadr_w, cfg))
+    return PlanResult(path=path, success=success,
                       min_distance=np.minimum(dmin, np.minimum(start_clear, goal_clear)),
-                      cost=np.where(ok, score, np.inf), reason=reason.astype(np.int32),
-                      duration_s=duration, waypoints=waypoints)
+                      cost=np.where(ok, score, np.inf), reason=reason.astype(np.int32), waypoints=waypoints)
 
 
 def _joint_rows(qs, qg, coeffs, qadr_w, lo_w, hi_w, s_w, nq, d) -> wp.array:

@@ -436,9 +436,8 @@ def test_merge_writes_the_redo_rows_and_their_paths():
                          lo=np.full(2, -10, np.float32), hi=np.full(2, 10, np.float32), dt_s=0.02, device=CPU)
         wpts = np.full((n, T, 2), v, np.float32)
         wpts[:, -1] = v + 0.5
-        return PlanResult(path=path, length=ticks.astype(np.int32), success=np.zeros(n, bool),
-                          min_distance=np.zeros(n), cost=np.zeros(n), reason=np.full(n, 3, np.int32),
-                          duration_s=dur, waypoints=wpts)
+        return PlanResult(path=path, success=np.zeros(n, bool), min_distance=np.zeros(n), cost=np.zeros(n),
+                          reason=np.full(n, 3, np.int32), waypoints=wpts)
 
     first, redo = result(5, np.full(5, 3), 1.0), np.array([1, 3])
     assert first.traj.shape == (5, 3, 2)
