@@ -15,7 +15,7 @@ done
 if [ -n "${W// /}" ]; then python -m pip install -q --no-index --no-deps --target /tmp/pyt $W && export PYTHONPATH=$PYTHONPATH:/tmp/pyt; fi
 HMG_CACHE_DIR=${HMG_SPHERES_CACHE:-/tmp/hmg-cache} timeout "${TEST_S:-200}" python -m pytest -q -x -p no:cacheprovider \
   tests/test_collision.py::test_cuda_matches_cpu tests/test_kinematics.py::test_cuda_matches_cpu \
-  tests/test_planning.py::test_cuda_plans_match_cpu tests/test_ik.py::test_cuda_graph_solve_matches_uncaptured \
+  tests/test_planning.py::test_cuda_plans_match_cpu tests/test_planning.py::test_cuda_routes_match_cpu tests/test_ik.py::test_cuda_graph_solve_matches_uncaptured \
   tests/test_ik.py::test_cuda_graph_tracking_matches_uncaptured "tests/test_ik.py::test_variable_jacobian_matches_finite_differences" \
   tests/test_ik.py::test_cuda_solves_and_tracking_match_cpu 2>&1 \
   | tail -15 | tee "$OUT/cuda_tests.log"

@@ -1,13 +1,17 @@
 """Benchmark: batched arm and base planning (issue 6), with the straight-line baseline in the same run.
 
     python bench/planning.py [--batch 4096] [--samples 256] [--waypoints 32] [--no-straight-first]
-                             [--arm-retry-samples 256] [--base-step-m 0.05] [--out results.json]
+                             [--arm-retry-samples 256] [--base-step-m 0.05] [--no-base-route]
+                             [--base-lean-samples 16 64] [--out results.json]
 
 Arm: left-arm motions of the floating G1 between random in-limit configurations whose ends are
 collision-free, in front of a table with 19 boxes on it (20 objects). Base: random start/goal
 poses in a 6 m x 6 m room with 10 box obstacles, whole-body spheres in the standing posture.
 Rows: wall time per call (after a warm-up call of the same shape, host work included) and
-success rates of the planner and of the straight line (the DexMimicGen+ behaviour); arm_retry:
+success rates of the planner and of the straight line (the DexMimicGen+ behaviour); the base
+planner's route alone (route_only: one candidate along each problem's shortest route around the
+obstacles' footprints, BasePlanCfg.route), with fewer samples (base_samples_N) and sampling
+around the straight line as before routes (base_no_route); arm_retry:
 the planner again with the rows it left without a path sampled once more; kernel_profile (CUDA):
 the GPU time per kernel of the arm and base planners' warm-up calls; arm_one_pass: the arm
 planner again with every point checked in one pass (PlanCfg.coarse_stride 0), the A/B of the
@@ -55,6 +59,10 @@ def main():
                     help="also plan the arm with PlanCfg.retry_samples (0 = skip that row)")
     ap.add_argument("--base-refine-fraction", type=float, default=BasePlanCfg.refine_fraction)
     ap.add_argument("--base-retry-samples", type=int, default=BasePlanCfg.retry_samples)
+    ap.add_argument("--base-route", action=argparse.BooleanOptionalAction, default=BasePlanCfg.route,
+                    help="base paths around the shortest route (--no-base-route: around the straight line)")
+    ap.add_argument("--base-lean-samples", type=int, nargs="*", default=[16, 64],
+                    help="also plan the base with these num_samples (rows base_samples_N)")
     ap.add_argument("--coarse-stride", type=int, default=PlanCfg.coarse_stride,
                     help="two-pass checks of the sampled candidates, both planners (0: one pass)")
     ap.add_argument("--one-pass-baseline", action=argparse.BooleanOptionalAction, default=True,
@@ -124,15 +132,31 @@ def main():
     bg = pool[rng.integers(0, len(pool), B)]
     bcfg = BasePlanCfg(num_samples=a.samples, num_waypoints=a.waypoints, straight_first=a.straight_first,
                        coarse_stride=a.coarse_stride,
-                       refine_fraction=a.base_refine_fraction, retry_samples=a.base_retry_samples)
-    bline = BasePlanCfg(num_samples=1, num_waypoints=a.waypoints, refine_rounds=0)
+                       refine_fraction=a.base_refine_fraction, retry_samples=a.base_retry_samples,
+                       route=a.base_route)
+    bline = BasePlanCfg(num_samples=1, num_waypoints=a.waypoints, refine_rounds=0, route=False)
+    broute = replace(bline, route=True)
     r, tb = timed(lambda: plan_base_path(bs, bg, room, bcfg, collision=col, posture=post), dev, prof, "base")
     r0, tb0 = timed(lambda: plan_base_path(bs, bg, room, bline, collision=col, posture=post), dev)
+    r1, tb1 = timed(lambda: plan_base_path(bs, bg, room, broute, collision=col, posture=post), dev, prof, "base_route")
     rows["base"] = {"coarse_stride": a.coarse_stride, "refine_fraction": bcfg.refine_fraction,
-                    "retry_samples": bcfg.retry_samples,
+                    "retry_samples": bcfg.retry_samples, "route": bcfg.route,
                     "planner_ms": 1e3 * tb, "planner_success": float(r.success.mean()),
-                    "straight_ms": 1e3 * tb0, "straight_success": float(r0.success.mean()), "target_ms": 20.0}
+                    "rows_sampled": int((r1.reason == 3).sum()) if bcfg.route else None,
+                    "straight_ms": 1e3 * tb0, "straight_success": float(r0.success.mean()),
+                    "route_only_ms": 1e3 * tb1, "route_only_success": float(r1.success.mean()), "target_ms": 20.0}
     save_json(rows, a.out)
+    for n in a.base_lean_samples:  # the same planner with fewer candidates where the route is not enough
+        lcfg = replace(bcfg, num_samples=n)
+        rl, tl = timed(lambda: plan_base_path(bs, bg, room, lcfg, collision=col, posture=post), dev)
+        rows[f"base_samples_{n}"] = {"planner_ms": 1e3 * tl, "planner_success": float(rl.success.mean()),
+                                     "target_ms": 20.0}
+        save_json(rows, a.out)
+    if bcfg.route:  # the planner as it was: sampling around the straight line
+        ncfg = replace(bcfg, route=False)
+        rn, tn = timed(lambda: plan_base_path(bs, bg, room, ncfg, collision=col, posture=post), dev)
+        rows["base_no_route"] = {"planner_ms": 1e3 * tn, "planner_success": float(rn.success.mean())}
+        save_json(rows, a.out)
     # The same problems checked every --base-step-m or closer (BasePlanCfg.max_step_m, as the
     # generator plans): most failures above are detours the 32 coarse points cannot certify
     # (the segment test needs a clearance of half the chord), not detours that collide.

@@ -204,7 +204,13 @@ class BasePlanCfg:
     collision_weight: float = 10.0
     coarse_stride: int = 4  # two-pass checks of sampled candidates, as PlanCfg
     max_rows: int = 1 << 20
-    straight_first: bool = True  # sample only where the straight line collides
+    straight_first: bool = True  # sample only where the first path (the route, or the straight line) collides
+    # Paths follow each problem's shortest route around the obstacles' footprints (boxes and
+    # object spheres seen from above, kept the robot's reach at their heights plus
+    # route_margin_m away; meshes are not seen) instead of the straight line, the sine modes
+    # added to it. False: the straight line (DexMimicGen+'s path, the baseline).
+    route: bool = True
+    route_margin_m: float = 0.1
     seed: int = 0
 
 
@@ -653,6 +659,44 @@ def _base_adr(robot) -> np.ndarray:
     return np.array([m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
 
 
+def _no_route(device) -> tuple:
+    """base_paths' route inputs for straight lines."""
+    return (wp.empty((0, 0), dtype=wp.vec2, device=device), wp.empty((0, 0), dtype=float, device=device),
+            wp.empty(0, dtype=int, device=device))
+
+
+def base_routes(collision, start: wp.array, goal: wp.array, q_start: wp.array, world, env_np,
+                margin_m: float = BasePlanCfg.route_margin_m) -> tuple:
+    """Each problem's shortest route from ``start`` to ``goal`` (B, 4) [x, y, yaw, z] around
+    the footprints of ``world``'s boxes and object spheres, kept the reach of the robot in
+    ``q_start`` (B, nq; the posture at the start pose) at each obstacle's height plus
+    ``margin_m`` away (``kernels.planning.base_routes``). Returns (route (B, V) vec2, its
+    arc-length fractions (B, V), its vertex count (B,); 0 where the straight line is the route
+    or none exists), the base path kernel's route inputs."""
+    d, B = collision.device, start.shape[0]
+    E, K = world.box_pos.shape
+    n_obs = K + world.sphere_centers.shape[1]
+    fp = [wp.zeros((E, n_obs), dtype=wp.vec2, device=d) for _ in range(4)]  # centre, axis, half, z range
+    wp.launch(_k.obstacle_footprints, dim=(E, n_obs), device=d,
+              inputs=[world.box_pos, world.box_quat, world.box_half, world.sphere_centers, world.sphere_radii],
+              outputs=fp)
+    rows = wp.array(np.asarray(env_np, np.int32), dtype=int, device=d)
+    buf = collision.buffers(B, grad=False)
+    collision.launch(q_start, None, rows, buf, self_collision=False)  # FK and sphere centres
+    reach = wp.zeros((B, n_obs), dtype=float, device=d)
+    wp.launch(_k.obstacle_reach, dim=(B, n_obs), device=d,
+              inputs=[buf.centers, collision.radii, rows, start, goal, fp[2], fp[3], float(margin_m)], outputs=[reach])
+    NN = 2 + 4 * n_obs
+    pos = wp.zeros((B, NN), dtype=wp.vec2, device=d)
+    cost = wp.zeros((B, NN), dtype=float, device=d)
+    prev, state = wp.zeros((B, NN), dtype=int, device=d), wp.zeros((B, NN), dtype=int, device=d)
+    route, route_s = wp.zeros((B, NN), dtype=wp.vec2, device=d), wp.zeros((B, NN), dtype=float, device=d)
+    route_n = wp.zeros(B, dtype=int, device=d)
+    wp.launch(_k.base_routes, dim=B, device=d, inputs=[start, goal, rows, fp[0], fp[1], fp[2], reach],
+              outputs=[pos, cost, prev, state, route, route_s, route_n])
+    return route, route_s, route_n
+
+
 def _rigid_placer(collision, q_start, env_np):
     """The base planner's sphere placement: the posture moves rigidly with the root body, so
     each problem's sphere centres in the root frame are computed once (from its start rows
@@ -697,7 +741,7 @@ def clear_base_goal(base_goal, world, *, collision, posture, env=None, margin_m:
     wp.launch(_k.base_paths, dim=(B * K, 1, 1), device=d,
               inputs=[cw, cw, wp.zeros((B * K, 1, BasePlanCfg.num_modes, 3), dtype=float, device=d),
                       wp.array(np.ascontiguousarray(np.repeat(post, K, 0)), dtype=float, device=d), int(legged),
-                      wp.array(adr, dtype=int, device=d), wp.ones((B * K, 1), dtype=float, device=d)],
+                      wp.array(adr, dtype=int, device=d), wp.ones((B * K, 1), dtype=float, device=d), *_no_route(d)],
               outputs=[q, p])
     clear = (_clearance(collision, q, world, np.repeat(env_np, K), self_collision=False)
              >= margin_m).reshape(B, K)
@@ -750,10 +794,11 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     smp = _Sampler(collision, B, 3, cfg, world, env_np)
     qrows = wp.zeros((smp.rows, m.nq), dtype=float, device=d)
     poses = wp.zeros((smp.rows, 4), dtype=float, device=d)
+    route = _no_route(d)
 
     def make_rows(coeffs, s_of, q_out=qrows, p_out=poses):
         wp.launch(_k.base_paths, dim=(B, coeffs.shape[1], s_of.shape[1]), device=d,
-                  inputs=[st, gl, coeffs, post_w, int(legged), adr_w, s_of], outputs=[q_out, p_out])
+                  inputs=[st, gl, coeffs, post_w, int(legged), adr_w, s_of, *route], outputs=[q_out, p_out])
         return q_out
 
     def endpoint_rows(pose):
@@ -761,15 +806,18 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
         p = wp.zeros((B, 4), dtype=float, device=d)
         zero = wp.zeros((B, 1, cfg.num_modes, 3), dtype=float, device=d)
         s0 = wp.array(np.full((B, 1), pose, np.float32), dtype=float, device=d)
-        wp.launch(_k.base_paths, dim=(B, 1, 1), device=d, inputs=[st, gl, zero, post_w, int(legged), adr_w, s0],
-                  outputs=[q, p])
+        wp.launch(_k.base_paths, dim=(B, 1, 1), device=d,
+                  inputs=[st, gl, zero, post_w, int(legged), adr_w, s0, *_no_route(d)], outputs=[q, p])
         return q
 
     def endpoint(pose):
         return _clearance(collision, endpoint_rows(pose), world, env_np, self_collision=False)
 
     start_clear, goal_clear = endpoint(0.0), endpoint(1.0)
-    place = _rigid_placer(collision, endpoint_rows(0.0), env_np)
+    q_start = endpoint_rows(0.0)
+    place = _rigid_placer(collision, q_start, env_np)
+    if cfg.route:
+        route = base_routes(collision, st, gl, q_start, world, env_np, cfg.route_margin_m)
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
     mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),

@@ -11,7 +11,7 @@ curve is smooth with analytic derivatives). Sample 0 of every problem is the cur
 
 import warp as wp
 
-from .collision import placed, root_pose
+from .collision import placed, quat_wxyz, root_pose
 
 PI = wp.constant(3.14159265358979)
 
@@ -109,20 +109,42 @@ def trapezoid_s(t_acc: wp.array(dtype=float), v_peak: wp.array(dtype=float), acc
     s_out[b, k] = s
 
 
+@wp.func
+def route_at(route: wp.array2d(dtype=wp.vec2), route_s: wp.array2d(dtype=float), n: int, b: int,
+             s: float) -> wp.vec2:
+    """The point at arc-length fraction s of problem b's route (its n vertices)."""
+    i = int(0)
+    while i < n - 2 and route_s[b, i + 1] < s:
+        i += 1
+    s0 = route_s[b, i]
+    u = wp.clamp((s - s0) / wp.max(route_s[b, i + 1] - s0, 1.0e-9), 0.0, 1.0)
+    return route[b, i] + u * (route[b, i + 1] - route[b, i])
+
+
 @wp.kernel
 def base_paths(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), coeffs: wp.array4d(dtype=float),
                posture: wp.array2d(dtype=float), legged: int, adr: wp.array(dtype=int),
-               s_of: wp.array2d(dtype=float), qpos: wp.array2d(dtype=float), pose: wp.array2d(dtype=float)):
+               s_of: wp.array2d(dtype=float), route: wp.array2d(dtype=wp.vec2), route_s: wp.array2d(dtype=float),
+               route_n: wp.array(dtype=int), qpos: wp.array2d(dtype=float), pose: wp.array2d(dtype=float)):
     """Row (b, k, t): the posture of problem b with its base at path k's pose [x, y, yaw, z]
     at s_of[b, t]. legged: base in the free joint (qpos 0..6, upright); else the slide/hinge
-    joints at adr = (x, y, z, yaw)."""
+    joints at adr = (x, y, z, yaw). Where problem b has a route (``route_n[b]`` > 2 vertices,
+    :func:`base_routes`; empty arrays: none), x and y follow it in place of the straight line
+    (the sine modes added to it); yaw and z stay linear."""
     b, k, t = wp.tid()
     K = coeffs.shape[1]
     T = s_of.shape[1]
     row = (b * K + k) * T + t
     s = s_of[b, t]
-    x = path_value(start[b, 0], goal[b, 0], s, coeffs, b, k, 0)
-    y = path_value(start[b, 1], goal[b, 1], s, coeffs, b, k, 1)
+    x = float(0.0)
+    y = float(0.0)
+    if route_n.shape[0] > 0 and route_n[b] > 2:
+        p = route_at(route, route_s, route_n[b], b, s)
+        x = p[0] + path_value(0.0, 0.0, s, coeffs, b, k, 0)
+        y = p[1] + path_value(0.0, 0.0, s, coeffs, b, k, 1)
+    else:
+        x = path_value(start[b, 0], goal[b, 0], s, coeffs, b, k, 0)
+        y = path_value(start[b, 1], goal[b, 1], s, coeffs, b, k, 1)
     yaw = path_value(start[b, 2], goal[b, 2], s, coeffs, b, k, 2)
     z = start[b, 3] + s * (goal[b, 3] - start[b, 3])
     for i in range(qpos.shape[1]):
@@ -144,6 +166,262 @@ def base_paths(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), co
     pose[row, 1] = y
     pose[row, 2] = yaw
     pose[row, 3] = z
+
+
+# -- base routes: shortest paths around the obstacles' footprints ----------------------------
+#
+# Each obstacle (box, or object sphere as its bounding square) is a rectangle on the floor with
+# a height range; the robot, in its walking posture and any heading, is a disc around its base
+# axis whose radius for that obstacle is the farthest of its spheres that share the obstacle's
+# height range (the reach). A route is the shortest polyline from start to goal whose segments
+# keep every footprint at least its reach away: A* over the corners of the footprints grown by
+# their reaches (the visibility graph). A route is a guide, not a certificate: the planner
+# checks the paths along it sphere by sphere.
+
+_UNUSED = wp.constant(-1.0)
+
+
+@wp.kernel
+def obstacle_footprints(box_pos: wp.array2d(dtype=wp.vec3), box_quat: wp.array2d(dtype=wp.vec4),
+                        box_half: wp.array2d(dtype=wp.vec3), obj_centers: wp.array2d(dtype=wp.vec3),
+                        obj_radii: wp.array2d(dtype=float), center: wp.array2d(dtype=wp.vec2),
+                        axis: wp.array2d(dtype=wp.vec2), half: wp.array2d(dtype=wp.vec2),
+                        z_range: wp.array2d(dtype=wp.vec2)):
+    """Obstacle k of env e (the K boxes, then the object spheres) as a floor rectangle (centre,
+    unit axis u, half extents along u and its normal) holding its projection, and its height
+    range; half[e, k][0] = -1 marks an unused slot."""
+    e, k = wp.tid()
+    K = box_pos.shape[1]
+    if k < K:
+        h = box_half[e, k]
+        if h[0] <= 0.0:
+            half[e, k] = wp.vec2(_UNUSED, _UNUSED)
+            return
+        q = quat_wxyz(box_quat[e, k])
+        ax = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+        ay = wp.quat_rotate(q, wp.vec3(0.0, 1.0, 0.0))
+        az = wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))
+        # The rectangle's axis: the most horizontal of the box's axes (its own x for a box on the floor).
+        u = wp.vec2(ax[0], ax[1])
+        if ay[0] * ay[0] + ay[1] * ay[1] > wp.dot(u, u) + 1.0e-6:
+            u = wp.vec2(ay[0], ay[1])
+        if az[0] * az[0] + az[1] * az[1] > wp.dot(u, u) + 1.0e-6:
+            u = wp.vec2(az[0], az[1])
+        u = wp.normalize(u)
+        v = wp.vec2(-u[1], u[0])
+        hu = (wp.abs(ax[0] * u[0] + ax[1] * u[1]) * h[0] + wp.abs(ay[0] * u[0] + ay[1] * u[1]) * h[1]
+              + wp.abs(az[0] * u[0] + az[1] * u[1]) * h[2])
+        hv = (wp.abs(ax[0] * v[0] + ax[1] * v[1]) * h[0] + wp.abs(ay[0] * v[0] + ay[1] * v[1]) * h[1]
+              + wp.abs(az[0] * v[0] + az[1] * v[1]) * h[2])
+        hz = wp.abs(ax[2]) * h[0] + wp.abs(ay[2]) * h[1] + wp.abs(az[2]) * h[2]
+        p = box_pos[e, k]
+        center[e, k] = wp.vec2(p[0], p[1])
+        axis[e, k] = u
+        half[e, k] = wp.vec2(hu, hv)
+        z_range[e, k] = wp.vec2(p[2] - hz, p[2] + hz)
+    else:
+        r = obj_radii[e, k - K]
+        if r <= 0.0:
+            half[e, k] = wp.vec2(_UNUSED, _UNUSED)
+            return
+        c = obj_centers[e, k - K]
+        center[e, k] = wp.vec2(c[0], c[1])
+        axis[e, k] = wp.vec2(1.0, 0.0)
+        half[e, k] = wp.vec2(r, r)
+        z_range[e, k] = wp.vec2(c[2] - r, c[2] + r)
+
+
+@wp.kernel
+def obstacle_reach(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=float),
+                   row_env: wp.array(dtype=int), start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float),
+                   half: wp.array2d(dtype=wp.vec2), z_range: wp.array2d(dtype=wp.vec2), margin: float,
+                   reach: wp.array2d(dtype=float)):
+    """reach[b, k]: how far from its base axis problem b's robot (sphere ``centers`` at its
+    start pose, the height moving linearly to the goal's) extends within obstacle k's height
+    range, plus ``margin``; 0: nothing of it shares that range (the obstacle is no obstacle)."""
+    b, k = wp.tid()
+    e = row_env[b]
+    reach[b, k] = 0.0
+    if half[e, k][0] < 0.0:
+        return
+    dz = goal[b, 3] - start[b, 3]
+    lo = z_range[e, k][0]
+    hi = z_range[e, k][1]
+    base = wp.vec2(start[b, 0], start[b, 1])
+    r_max = float(0.0)
+    for s in range(centers.shape[1]):
+        r = radii[e, s]
+        if r > 0.0:
+            c = centers[b, s]
+            if c[2] + r + wp.max(dz, 0.0) > lo and c[2] - r + wp.min(dz, 0.0) < hi:
+                r_max = wp.max(r_max, wp.length(wp.vec2(c[0], c[1]) - base) + r)
+    if r_max > 0.0:
+        reach[b, k] = r_max + margin
+
+
+@wp.func
+def footprint_dist(p: wp.vec2, c: wp.vec2, u: wp.vec2, h: wp.vec2) -> float:
+    """Signed distance from p to the rectangle (centre c, axis u, half extents h)."""
+    d = p - c
+    lx = wp.abs(wp.dot(d, u)) - h[0]
+    ly = wp.abs(u[0] * d[1] - u[1] * d[0]) - h[1]
+    out = wp.length(wp.vec2(wp.max(lx, 0.0), wp.max(ly, 0.0)))
+    if out > 0.0:
+        return out
+    return wp.max(lx, ly)
+
+
+@wp.func
+def point_segment_dist(p: wp.vec2, a: wp.vec2, b: wp.vec2) -> float:
+    ab = b - a
+    t = wp.clamp(wp.dot(p - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-12), 0.0, 1.0)
+    return wp.length(p - (a + t * ab))
+
+
+@wp.func
+def segment_footprint_dist(a: wp.vec2, b: wp.vec2, c: wp.vec2, u: wp.vec2, h: wp.vec2) -> float:
+    """Distance from the segment ab to the rectangle (0 where they meet): slab clipping for the
+    intersection, else the nearest of the segment's ends and the rectangle's corners."""
+    la = wp.vec2(wp.dot(a - c, u), u[0] * (a[1] - c[1]) - u[1] * (a[0] - c[0]))
+    lb = wp.vec2(wp.dot(b - c, u), u[0] * (b[1] - c[1]) - u[1] * (b[0] - c[0]))
+    dl = lb - la
+    t0 = float(0.0)
+    t1 = float(1.0)
+    meets = int(1)
+    for i in range(2):
+        if wp.abs(dl[i]) < 1.0e-12:
+            if wp.abs(la[i]) > h[i]:
+                meets = 0
+        else:
+            ta = (-h[i] - la[i]) / dl[i]
+            tb = (h[i] - la[i]) / dl[i]
+            t0 = wp.max(t0, wp.min(ta, tb))
+            t1 = wp.min(t1, wp.max(ta, tb))
+    if meets == 1 and t0 <= t1:
+        return 0.0
+    d = wp.min(footprint_dist(a, c, u, h), footprint_dist(b, c, u, h))
+    for i in range(4):
+        sx = float(2 * (i % 2) - 1)
+        sy = float(2 * (i // 2) - 1)
+        d = wp.min(d, point_segment_dist(wp.vec2(sx * h[0], sy * h[1]), la, lb))
+    return d
+
+
+@wp.func
+def route_node(b: int, e: int, n: int, start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float),
+               center: wp.array2d(dtype=wp.vec2), axis: wp.array2d(dtype=wp.vec2), half: wp.array2d(dtype=wp.vec2),
+               reach: wp.array2d(dtype=float)) -> wp.vec2:
+    """Node n of problem b's graph: 0 the start, 1 the goal, 2 + 4 k + i corner i of obstacle
+    k's footprint grown by its reach (and 1 mm)."""
+    if n == 0:
+        return wp.vec2(start[b, 0], start[b, 1])
+    if n == 1:
+        return wp.vec2(goal[b, 0], goal[b, 1])
+    k = (n - 2) // 4
+    i = (n - 2) % 4
+    u = axis[e, k]
+    w = reach[b, k] + 1.0e-3
+    h = half[e, k]
+    sx = float(2 * (i % 2) - 1)
+    sy = float(2 * (i // 2) - 1)
+    return center[e, k] + (sx * (h[0] + w)) * u + (sy * (h[1] + w)) * wp.vec2(-u[1], u[0])
+
+
+@wp.func
+def route_edge_ok(b: int, e: int, m: int, n: int, pm: wp.vec2, pn: wp.vec2, center: wp.array2d(dtype=wp.vec2),
+                  axis: wp.array2d(dtype=wp.vec2), half: wp.array2d(dtype=wp.vec2),
+                  reach: wp.array2d(dtype=float)) -> int:
+    """The segment between nodes m and n keeps every obstacle its reach away. A start or goal
+    already nearer an obstacle (the robot stands at a table) may come no nearer to it."""
+    for k in range(reach.shape[1]):
+        need = reach[b, k]
+        if need > 0.0:
+            c = center[e, k]
+            u = axis[e, k]
+            h = half[e, k]
+            if m <= 1:
+                need = wp.min(need, footprint_dist(pm, c, u, h) - 1.0e-4)
+            if n <= 1:
+                need = wp.min(need, footprint_dist(pn, c, u, h) - 1.0e-4)
+            if need > 0.0:
+                if segment_footprint_dist(pm, pn, c, u, h) < need:
+                    return 0
+    return 1
+
+
+@wp.kernel
+def base_routes(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), row_env: wp.array(dtype=int),
+                center: wp.array2d(dtype=wp.vec2), axis: wp.array2d(dtype=wp.vec2), half: wp.array2d(dtype=wp.vec2),
+                reach: wp.array2d(dtype=float), pos: wp.array2d(dtype=wp.vec2), cost: wp.array2d(dtype=float),
+                prev: wp.array2d(dtype=int), state: wp.array2d(dtype=int), route: wp.array2d(dtype=wp.vec2),
+                route_s: wp.array2d(dtype=float), route_n: wp.array(dtype=int)):
+    """Problem b's shortest route (A*, straight-line heuristic, edges tested as they are
+    relaxed) into route[b, :route_n[b]] with its arc-length fractions; route_n 0 where the
+    straight line is the route or none exists. pos, cost, prev, state: (B, 2 + 4 K) scratch."""
+    b = wp.tid()
+    e = row_env[b]
+    NN = pos.shape[1]
+    for n in range(NN):
+        p = route_node(b, e, n, start, goal, center, axis, half, reach)
+        pos[b, n] = p
+        cost[b, n] = 1.0e30
+        prev[b, n] = -1
+        ok = int(1)
+        if n > 1:
+            k = (n - 2) // 4
+            if reach[b, k] <= 0.0:
+                ok = 0
+            else:
+                for j in range(reach.shape[1]):
+                    if j != k and reach[b, j] > 0.0:
+                        if footprint_dist(p, center[e, j], axis[e, j], half[e, j]) < reach[b, j]:
+                            ok = 0
+        state[b, n] = ok - 1  # 0 open, -1 unusable, 1 closed
+    cost[b, 0] = 0.0
+    pg = pos[b, 1]
+    found = int(0)
+    for it in range(NN):
+        if found == 0:
+            best = int(-1)
+            bf = float(1.0e30)
+            for n in range(NN):
+                if state[b, n] == 0 and cost[b, n] < 1.0e29:
+                    f = cost[b, n] + wp.length(pos[b, n] - pg)
+                    if f < bf:
+                        bf = f
+                        best = n
+            if best < 0:
+                found = -1
+            elif best == 1:
+                found = 1
+            else:
+                state[b, best] = 1
+                pu = pos[b, best]
+                gu = cost[b, best]
+                for n in range(NN):
+                    if state[b, n] == 0:
+                        pn = pos[b, n]
+                        g = gu + wp.length(pn - pu)
+                        if g < cost[b, n]:
+                            if route_edge_ok(b, e, best, n, pu, pn, center, axis, half, reach) == 1:
+                                cost[b, n] = g
+                                prev[b, n] = best
+    route_n[b] = 0
+    if found == 1:
+        count = int(0)
+        n = int(1)
+        while n >= 0:
+            count += 1
+            n = prev[b, n]
+        if count > 2:
+            i = count - 1
+            n = int(1)
+            while n >= 0:
+                route[b, i] = pos[b, n]
+                route_s[b, i] = cost[b, n] / wp.max(cost[b, 1], 1.0e-9)
+                i -= 1
+                n = prev[b, n]
+            route_n[b] = count
 
 
 @wp.func

@@ -44,15 +44,19 @@ def _dense_base_clearance(col, robot, waypoints, world, n=400):
     return float(res.min_world.min())
 
 
-def test_base_path_goes_around_a_wall(g1_floating, col):
+@pytest.mark.parametrize("route", [False, True], ids=["sampled", "route"])
+def test_base_path_goes_around_a_wall(g1_floating, col, route):
+    """The straight line hits the wall; the sampler (around the straight line) and the route
+    (the shortest way round the wall's footprint, alone: one candidate) both go round it."""
     wall = _boxes([[1.0, 0.0, 0.5]], [[0.1, 0.6, 0.5]])
     start = np.tile([0.0, 0.0, 0.0, 0.76], (2, 1))
     goal = np.tile([2.0, 0.0, 0.0, 0.76], (2, 1))
-    straight = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=1, refine_rounds=0), collision=col,
-                              posture=g1_floating.stand_qpos())
+    straight = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=1, refine_rounds=0, route=False),
+                              collision=col, posture=g1_floating.stand_qpos())
     assert not straight.success.any() and (straight.reason == 3).all()
-    res = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2),
-                         collision=col, posture=g1_floating.stand_qpos())
+    cfg = (BasePlanCfg(num_samples=1, num_waypoints=32, refine_rounds=0) if route else
+           BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2, route=False))
+    res = plan_base_path(start, goal, wall, cfg, collision=col, posture=g1_floating.stand_qpos())
     assert res.success.all() and (res.reason == 0).all()
     for b in range(2):
         wpts = res.waypoints[b]
@@ -66,6 +70,151 @@ def test_base_path_goes_around_a_wall(g1_floating, col):
         assert res.min_distance[b] == pytest.approx(at_points, abs=1e-5)
 
 
+def _ref_segment_rect_dist(a, b, c, yaw, h):
+    """Distance from segment ab to a yaw-rotated rectangle: 0 if an end is inside or the segment
+    crosses an edge, else the least of the segment-to-edge distances (numpy reference)."""
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    la, lb = R.T @ (a - c), R.T @ (b - c)
+    corners = np.array([[-h[0], -h[1]], [h[0], -h[1]], [h[0], h[1]], [-h[0], h[1]]])
+
+    def pt_seg(p, q0, q1):
+        d = q1 - q0
+        t = np.clip(np.dot(p - q0, d) / max(np.dot(d, d), 1e-12), 0, 1)
+        return np.linalg.norm(p - (q0 + t * d))
+
+    def cross(o, p, q):
+        return (p[0] - o[0]) * (q[1] - o[1]) - (p[1] - o[1]) * (q[0] - o[0])
+
+    if any(np.all(np.abs(p) <= h) for p in (la, lb)):
+        return 0.0
+    best = np.inf
+    for i in range(4):
+        q0, q1 = corners[i], corners[(i + 1) % 4]
+        if cross(la, lb, q0) * cross(la, lb, q1) < 0 and cross(q0, q1, la) * cross(q0, q1, lb) < 0:
+            return 0.0
+        best = min(best, pt_seg(la, q0, q1), pt_seg(lb, q0, q1), pt_seg(q0, la, lb), pt_seg(q1, la, lb))
+    return best
+
+
+def _ref_point_rect_dist(p, c, yaw, h):
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    q = np.abs(R.T @ (p - c)) - h
+    out = np.linalg.norm(np.maximum(q, 0))
+    return out if out > 0 else q.max()
+
+
+def _ref_route(start, goal, centers, radii, rects, margin):
+    """Numpy reference of kernels.planning.base_routes: rects (K, 7) [cx, cy, yaw, hx, hy, zlo, zhi];
+    Dijkstra over the start, the goal and the corners of the rectangles grown by their reaches."""
+    dz = goal[3] - start[3]
+    reach = []
+    for cx, cy, yaw, hx, hy, zlo, zhi in rects:
+        live = (radii > 0) & (centers[:, 2] + radii + max(dz, 0) > zlo) & (centers[:, 2] - radii + min(dz, 0) < zhi)
+        rr = (np.linalg.norm(centers[live, :2] - start[:2], axis=1) + radii[live]).max() if live.any() else 0.0
+        reach.append(rr + margin if rr > 0 else 0.0)
+    nodes, valid = [start[:2], goal[:2]], [True, True]
+    for k, (cx, cy, yaw, hx, hy, _, _) in enumerate(rects):
+        w = reach[k] + 1e-3
+        R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        for i in range(4):
+            sx, sy = 2 * (i % 2) - 1, 2 * (i // 2) - 1
+            p = np.array([cx, cy]) + R @ [sx * (hx + w), sy * (hy + w)]
+            nodes.append(p)
+            valid.append(reach[k] > 0 and all(_ref_point_rect_dist(p, r[:2], r[2], r[3:5]) >= reach[j]
+                                              for j, r in enumerate(rects) if j != k and reach[j] > 0))
+    n = len(nodes)
+
+    def edge_ok(i, j):
+        for k, r in enumerate(rects):
+            need = reach[k]
+            for m in (i, j):
+                if m <= 1:
+                    need = min(need, _ref_point_rect_dist(nodes[m], r[:2], r[2], r[3:5]) - 1e-4)
+            if need > 0 and _ref_segment_rect_dist(nodes[i], nodes[j], r[:2], r[2], r[3:5]) < need:
+                return False
+        return True
+
+    dist, prev, done = np.full(n, np.inf), np.full(n, -1), np.zeros(n, bool)
+    dist[0] = 0
+    while True:
+        open_ = np.where(~done & np.array(valid) & np.isfinite(dist))[0]
+        if open_.size == 0:
+            return None
+        u = open_[np.argmin(dist[open_])]
+        if u == 1:
+            break
+        done[u] = True
+        for v in range(n):
+            if valid[v] and not done[v] and dist[u] + np.linalg.norm(nodes[v] - nodes[u]) < dist[v] and edge_ok(u, v):
+                dist[v], prev[v] = dist[u] + np.linalg.norm(nodes[v] - nodes[u]), u
+    path, v = [], 1
+    while v >= 0:
+        path.append(nodes[v])
+        v = prev[v]
+    return np.array(path[::-1])
+
+
+def _route_scene(device):
+    """Boxes (one turned 30 degrees), an object sphere, a low box; six start/goal pairs, the
+    last goal 35 cm in front of the wall (nearer than its reach). Returns the world, its
+    footprints as [cx, cy, yaw, hx, hy, zlo, zhi] rows, start and goal (6, 4)."""
+    yaws = np.array([0.0, np.pi / 6, 0.0, 0.0])
+    pos = np.array([[1.0, 0.0, 0.5], [2.5, 1.0, 0.5], [1.8, -1.2, 0.5], [3.0, -0.3, 0.2]])
+    half = np.array([[0.1, 0.6, 0.5], [0.4, 0.2, 0.5], [0.3, 0.3, 0.5], [0.3, 0.6, 0.2]])
+    quat = np.c_[np.cos(yaws / 2), np.zeros((4, 2)), np.sin(yaws / 2)]
+    sphere = (np.array([[0.4, 1.4, 0.9]]), np.array([0.15]))
+    world = World.make(1, spheres=sphere, boxes=(pos, quat, half), device=device)
+    rects = np.c_[pos[:, :2], yaws, half[:, :2], pos[:, 2] - half[:, 2], pos[:, 2] + half[:, 2]]
+    rects = np.r_[rects, [[0.4, 1.4, 0.0, 0.15, 0.15, 0.75, 1.05]]]
+    rng = np.random.default_rng(3)
+    start = np.c_[rng.uniform(-0.5, 0.2, (6, 2)), rng.uniform(-np.pi, np.pi, 6), np.full(6, 0.76)]
+    goal = np.c_[rng.uniform(3.0, 4.0, (6, 1)), rng.uniform(-1.5, 1.5, (6, 1)), rng.uniform(-np.pi, np.pi, 6),
+                 np.full(6, 0.76)]
+    goal[5] = [1.0 - 0.1 - 0.35, 0.0, 0.0, 0.76]
+    start[0], goal[0] = [0.0, 0.0, 0.0, 0.76], [2.0, 0.0, 0.0, 0.76]
+    return world, rects, start, goal
+
+
+def _routes(robot, col, world, start, goal):
+    import warp as wp
+
+    from hmg_warp.planning import base_routes
+
+    d = col.device
+    q = wp.array(_base_configs(robot, start).astype(np.float32), dtype=float, device=d)
+    out = base_routes(col, wp.array(start.astype(np.float32), dtype=float, device=d),
+                      wp.array(goal.astype(np.float32), dtype=float, device=d), q, world,
+                      np.zeros(len(start), np.int32), 0.1)
+    return [a.numpy() for a in out]
+
+
+def test_base_routes_match_a_numpy_visibility_graph(g1_floating, col):
+    """Routes of the kernels against the numpy reference: boxes (one turned 30 degrees), an
+    object sphere (its bounding square), a low box the floating G1 (no legs, spheres from 0.6 m)
+    passes over; a goal in front of a wall nearer than its reach (may come no nearer)."""
+    import warp as wp
+
+    world, rects, start, goal = _route_scene(CPU)
+    buf = col.buffers(6, grad=False)
+    col.launch(wp.array(_base_configs(g1_floating, start).astype(np.float32), dtype=float, device=CPU), None,
+               wp.zeros(6, dtype=int, device=CPU), buf, self_collision=False)
+    centers, radii = buf.centers.numpy(), col.radii.numpy()[0]
+    route, route_s, route_n = _routes(g1_floating, col, world, start, goal)
+    turned = 0
+    for b in range(6):
+        ref = _ref_route(start[b], goal[b], centers[b], radii, rects, 0.1)
+        assert ref is not None
+        if len(ref) == 2:  # the straight line: no route
+            assert route_n[b] == 0
+            continue
+        turned += 1
+        assert route_n[b] == len(ref), b
+        np.testing.assert_allclose(route[b, :route_n[b]], ref, atol=1e-4)
+        seg = np.linalg.norm(np.diff(ref, axis=0), axis=1)
+        np.testing.assert_allclose(route_s[b, :route_n[b]], np.r_[0, np.cumsum(seg)] / seg.sum(), atol=1e-5)
+    assert turned >= 4 and route_n[0] > 2 and route_n[5] == 0
+
+
 def test_straight_first_samples_only_where_the_line_collides(g1_floating, col):
     """Row 0 is clear (the straight line is taken as it is), row 1 is blocked by the wall (sampled);
     the same rows planned without straight_first agree on success."""
@@ -73,12 +222,10 @@ def test_straight_first_samples_only_where_the_line_collides(g1_floating, col):
     start = np.array([[0.0, 2.0, 0.0, 0.76], [0.0, 0.0, 0.0, 0.76]])
     goal = np.array([[2.0, 2.0, 0.0, 0.76], [2.0, 0.0, 0.0, 0.76]])
     post = g1_floating.stand_qpos()
-    cfg = BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2)
+    cfg = BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2, route=False)
     fast = plan_base_path(start, goal, wall, cfg, collision=col, posture=post)
-    line = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=1, num_waypoints=32, refine_rounds=0),
-                          collision=col, posture=post)
-    full = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=64, num_waypoints=32, refine_rounds=2,
-                                                         straight_first=False), collision=col, posture=post)
+    line = plan_base_path(start, goal, wall, replace(cfg, num_samples=1, refine_rounds=0), collision=col, posture=post)
+    full = plan_base_path(start, goal, wall, replace(cfg, straight_first=False), collision=col, posture=post)
     assert fast.success.all() and full.success.all() and line.success.tolist() == [True, False]
     np.testing.assert_allclose(fast.waypoints[0], line.waypoints[0], atol=1e-6)
     np.testing.assert_allclose(fast.waypoints[0, :, 0], np.linspace(0, 2, 32), atol=1e-5)
@@ -117,10 +264,10 @@ def test_retry_samples_replan_only_the_rows_left_without_a_path(g1_floating, col
     start = np.array([[0.0, 2.0, 0.0, 0.76], [0.0, 0.0, 0.0, 0.76], [0.0, 0.1, 0.0, 0.76]])
     goal = start + [2.0, 0.0, 0.0, 0.0]
     post = g1_floating.stand_qpos()
-    few = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=2, refine_rounds=0), collision=col, posture=post)
+    cfg = BasePlanCfg(num_samples=2, refine_rounds=0, route=False)
+    few = plan_base_path(start, goal, wall, cfg, collision=col, posture=post)
     assert few.reason.tolist() == [0, 3, 3]
-    res = plan_base_path(start, goal, wall, BasePlanCfg(num_samples=2, refine_rounds=0, retry_samples=64),
-                         collision=col, posture=post)
+    res = plan_base_path(start, goal, wall, replace(cfg, retry_samples=64), collision=col, posture=post)
     assert res.success.all()
     np.testing.assert_allclose(res.waypoints[0], few.waypoints[0], atol=1e-6)
     for b in (1, 2):
@@ -685,3 +832,17 @@ def test_cuda_plans_match_cpu(g1_floating, col):
            for c, dev in ((col, CPU), (col_g, "cuda:0"))]
     assert arm[0].success.all() and arm[1].success.all()
     np.testing.assert_allclose(arm[0].min_distance, arm[1].min_distance, atol=2e-3)
+
+
+@requires_cuda
+def test_cuda_routes_match_cpu(g1_floating, col):
+    from hmg_warp.spheres import robot_spheres
+
+    col_g = SphereCollision(g1_floating, robot_spheres(g1_floating, device=CPU), device="cuda:0")
+    world, _, start, goal = _route_scene(CPU)
+    cpu = _routes(g1_floating, col, world, start, goal)
+    gpu = _routes(g1_floating, col_g, _route_scene("cuda:0")[0], start, goal)
+    np.testing.assert_array_equal(cpu[2], gpu[2])
+    for b in np.nonzero(cpu[2])[0]:
+        np.testing.assert_allclose(cpu[0][b, :cpu[2][b]], gpu[0][b, :gpu[2][b]], atol=1e-4)
+        np.testing.assert_allclose(cpu[1][b, :cpu[2][b]], gpu[1][b, :gpu[2][b]], atol=1e-5)
