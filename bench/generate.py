@@ -38,6 +38,8 @@ def main():
     ap.add_argument("--leg-policy", default=None, help="legged: an exported policy.pt (default: the shipped one)")
     ap.add_argument("--work", default="/tmp/bench_generate")
     ap.add_argument("--warmup", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--base-route", nargs="*", type=int, default=[1],
+                    help="GenerateCfg.base_route per run, 1 and/or 0 (0: base paths sampled around the straight line)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     if a.max_attempts is None:
@@ -47,25 +49,29 @@ def main():
     work = pathlib.Path(a.work)
     shutil.rmtree(work, ignore_errors=True)
     res = {"command": command_line("generate.py", a), "runs": {}}
-    for t in todo:
-        for m in a.methods:
-            if a.warmup:
-                t0 = time.time()
-                generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=1, max_attempts=a.num_envs,
-                                     episodes_per_env=1, device=a.device, method=m, out=str(work / f"warm_{t}_{m}"),
-                                     embodiment=a.embodiment, leg_policy=a.leg_policy,
-                                     progress=False))
-                res.setdefault("warmup_s", {})[f"{t}/{m}"] = time.time() - t0
-            rep = generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=a.num_demos,
-                                       episodes_per_env=a.episodes_per_env, max_attempts=a.max_attempts,
-                                       device=a.device, method=m, embodiment=a.embodiment,
-                                       leg_policy=a.leg_policy, out=str(work / f"{t}_{m}"), progress=False))[t]
-            res["runs"][f"{t}/{m}"] = rep
-            print(f"{t:20s} {m:18s} DGSR {100 * rep['dgsr']:5.1f}% ({rep['successes']}/{rep['attempts']}) "
-                  f"{rep['demos_per_hour']:10.0f} demos/h  GPU {rep.get('gpu_util_mean')}  "
-                  f"split {({k: round(v, 1) for k, v in rep['time_split_s'].items()})}  "
-                  f"failures {({k: v for k, v in rep['failures'].items() if v})}", flush=True)
-            save_json(res, a.out)  # after every run: a call cut short keeps the runs it finished
+    runs = [(t, m, r) for t in todo for m in a.methods for r in (a.base_route if m == "hmg" else [1])]
+    warmed = set()
+    for t, m, route in runs:
+        key = f"{t}/{m}" + ("" if route else "/no_route")
+        if a.warmup and (t, m) not in warmed:
+            warmed.add((t, m))
+            t0 = time.time()
+            generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=1, max_attempts=a.num_envs,
+                                 episodes_per_env=1, device=a.device, method=m, out=str(work / f"warm_{t}_{m}"),
+                                 embodiment=a.embodiment, leg_policy=a.leg_policy,
+                                 progress=False))
+            res.setdefault("warmup_s", {})[key] = time.time() - t0
+        rep = generate(GenerateCfg(task=t, num_envs=a.num_envs, num_demos=a.num_demos,
+                                   episodes_per_env=a.episodes_per_env, max_attempts=a.max_attempts,
+                                   device=a.device, method=m, embodiment=a.embodiment, base_route=bool(route),
+                                   leg_policy=a.leg_policy, out=str(work / key.replace("/", "_")),
+                                   progress=False))[t]
+        res["runs"][key] = rep
+        print(f"{key:38s} DGSR {100 * rep['dgsr']:5.1f}% ({rep['successes']}/{rep['attempts']}) "
+              f"{rep['demos_per_hour']:10.0f} demos/h  GPU {rep.get('gpu_util_mean')}  "
+              f"split {({k: round(v, 1) for k, v in rep['time_split_s'].items()})}  "
+              f"failures {({k: v for k, v in rep['failures'].items() if v})}", flush=True)
+        save_json(res, a.out)  # after every run: a call cut short keeps the runs it finished
 
 
 if __name__ == "__main__":

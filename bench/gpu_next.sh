@@ -7,7 +7,7 @@
 #   RESUME=/tmp/loco/model_<it>.pt STEPS=loco MINUTES=8 bash bench/gpu_next.sh   # same machine
 # loco resumes the committed checkpoint (train/checkpoints/) unless RESUME is set ('' = fresh).
 # Steps: ik (issue 5, re-measures the coalesced IK layout), loco (issue 3: train or RESUME, then
-# eval), generate (issue 8: DGSR and demos/h, HMG vs DexMimicGen+; GEN_TASKS, GEN_METHODS and
+# eval), generate (issue 8: DGSR and demos/h, HMG vs DexMimicGen+; GEN_TASKS, GEN_METHODS, GEN_ROUTE ("1 0": also without base routes) and
 # GEN_ATTEMPTS narrow it), legged (issue 8: the legged
 # generator with the policy loco just trained, else the shipped one), planning (issue 6),
 # planning_small (the same at PLAN_SAMPLES=64 candidates: the base's 20 ms target against success),
@@ -28,7 +28,7 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
     ik) timeout "${IK_S:-200}" python bench/ik.py --out "$OUT/ik.json" > "$OUT/ik.log" 2>&1; tail -12 "$OUT/ik.log" ;;
     loco) RESUME=${RESUME-train/checkpoints/g1_locomotion_it2349.pt} PLAY=1 bash bench/gpu_issue3.sh 2>&1 | tail -40 ;;
     generate) timeout "${GEN_S:-300}" python bench/generate.py --num-envs "${GEN_ENVS:-4096}" \
-        --num-demos "${GEN_DEMOS:-4096}" ${GEN_ATTEMPTS:+--max-attempts $GEN_ATTEMPTS} ${GEN_TASKS:+--tasks $GEN_TASKS} \
+        --num-demos "${GEN_DEMOS:-4096}" ${GEN_ATTEMPTS:+--max-attempts $GEN_ATTEMPTS} ${GEN_TASKS:+--tasks $GEN_TASKS} ${GEN_ROUTE:+--base-route $GEN_ROUTE} \
         ${GEN_METHODS:+--methods $GEN_METHODS} --out "$OUT/generate.json" > "$OUT/generate.log" 2>&1; tail -8 "$OUT/generate.log" ;;
     legged) pol=${LEG_POLICY:-/tmp/loco/exported/policy.pt}; [ -f "$pol" ] || pol=hmg_warp/policies/g1_locomotion.pt
       timeout "${LEG_S:-240}" python bench/generate.py --embodiment legged --leg-policy "$pol" --methods hmg \

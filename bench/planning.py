@@ -165,9 +165,12 @@ def main():
         fline = replace(bline, max_step_m=a.base_step_m)
         rf, tf = timed(lambda: plan_base_path(bs, bg, room, fcfg, collision=col, posture=post), dev)
         rf0, tf0 = timed(lambda: plan_base_path(bs, bg, room, fline, collision=col, posture=post), dev)
+        rf1, tf1 = timed(lambda: plan_base_path(bs, bg, room, replace(fline, route=True), collision=col,
+                                                posture=post), dev)
         rows["base_fine"] = {"max_step_m": a.base_step_m, "planner_ms": 1e3 * tf,
                              "planner_success": float(rf.success.mean()), "straight_ms": 1e3 * tf0,
-                             "straight_success": float(rf0.success.mean()), "target_ms": 20.0}
+                             "straight_success": float(rf0.success.mean()), "route_only_ms": 1e3 * tf1,
+                             "route_only_success": float(rf1.success.mean()), "target_ms": 20.0}
         save_json(rows, a.out)
     if a.one_pass_baseline and a.coarse_stride > 1:  # the arm's two-pass checks against one pass
         ocfg = replace(cfg, coarse_stride=0)

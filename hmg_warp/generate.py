@@ -116,6 +116,9 @@ class GenerateCfg:
     # with 64 samples, 0/2 with 256 from the start, 1/2 with 64 and this retry (sampling luck:
     # two envs are a sign, not a rate).
     base_retry_samples: int = 256
+    # Base paths follow the shortest route around the props' footprints (BasePlanCfg.route);
+    # False (--no-base-route): sampled around the straight line, as before routes (an ablation).
+    base_route: bool = True
     arm_samples: int = 64  # candidate arm motions per env (PlanCfg.num_samples)
     ik_candidates: int = 4  # IK solutions per env tried for the arm plan (the paper's batch Q), best first
     settle_s: float = 0.5  # standing still after a walk, and before the final check
@@ -897,7 +900,8 @@ class _Episodes:
                                          BasePlanCfg(num_samples=cfg.base_samples,
                                                      seed=int(self.rng.integers(1 << 30)),
                                                      max_step_m=cfg.base_step_m,
-                                                     retry_samples=cfg.base_retry_samples),
+                                                     retry_samples=cfg.base_retry_samples,
+                                                     route=cfg.base_route),
                                          collision=g.col, posture=posture, env=r)
                     ok, path = res.success, res.waypoints
                 else:

@@ -211,6 +211,12 @@ class BasePlanCfg:
     # added to it. False: the straight line (DexMimicGen+'s path, the baseline).
     route: bool = True
     route_margin_m: float = 0.1
+    # Where the reach finds no route (a door narrower than the robot's arm span), search again
+    # with the base-axis distances of the robot's spheres scaled by each of these in turn: a
+    # guide through the gap for the sampler, which finds the heading that fits. CPU, 256
+    # room problems checked every 5 cm, 64 samples: 98.0% in 11.6 s with (0.6,), 92.6% in 28.0 s
+    # without; the route alone 87.5% against 82.4%.
+    route_retry_scales: tuple = (0.6,)
     seed: int = 0
 
 
@@ -666,13 +672,15 @@ def _no_route(device) -> tuple:
 
 
 def base_routes(collision, start: wp.array, goal: wp.array, q_start: wp.array, world, env_np,
-                margin_m: float = BasePlanCfg.route_margin_m) -> tuple:
+                margin_m: float = BasePlanCfg.route_margin_m, retry_scales=()) -> tuple:
     """Each problem's shortest route from ``start`` to ``goal`` (B, 4) [x, y, yaw, z] around
     the footprints of ``world``'s boxes and object spheres, kept the reach of the robot in
     ``q_start`` (B, nq; the posture at the start pose) at each obstacle's height plus
     ``margin_m`` away (``kernels.planning.base_routes``). Returns (route (B, V) vec2, its
-    arc-length fractions (B, V), its vertex count (B,); 0 where the straight line is the route
-    or none exists), the base path kernel's route inputs."""
+    arc-length fractions (B, V), its vertex count (B,); 0 where the straight line is the route,
+    -1 where none exists), the base path kernel's route inputs. ``retry_scales``: the rows
+    without a route are searched again with the spheres' base-axis distances scaled by each in
+    turn (:attr:`BasePlanCfg.route_retry_scales`)."""
     d, B = collision.device, start.shape[0]
     E, K = world.box_pos.shape
     n_obs = K + world.sphere_centers.shape[1]
@@ -684,16 +692,18 @@ def base_routes(collision, start: wp.array, goal: wp.array, q_start: wp.array, w
     buf = collision.buffers(B, grad=False)
     collision.launch(q_start, None, rows, buf, self_collision=False)  # FK and sphere centres
     reach = wp.zeros((B, n_obs), dtype=float, device=d)
-    wp.launch(_k.obstacle_reach, dim=(B, n_obs), device=d,
-              inputs=[buf.centers, collision.radii, rows, start, goal, fp[2], fp[3], float(margin_m)], outputs=[reach])
     NN = 2 + 4 * n_obs
     pos = wp.zeros((B, NN), dtype=wp.vec2, device=d)
     cost = wp.zeros((B, NN), dtype=float, device=d)
     prev, state = wp.zeros((B, NN), dtype=int, device=d), wp.zeros((B, NN), dtype=int, device=d)
     route, route_s = wp.zeros((B, NN), dtype=wp.vec2, device=d), wp.zeros((B, NN), dtype=float, device=d)
     route_n = wp.zeros(B, dtype=int, device=d)
-    wp.launch(_k.base_routes, dim=B, device=d, inputs=[start, goal, rows, fp[0], fp[1], fp[2], reach],
-              outputs=[pos, cost, prev, state, route, route_s, route_n])
+    for i, scale in enumerate((1.0,) + tuple(retry_scales)):
+        wp.launch(_k.obstacle_reach, dim=(B, n_obs), device=d,
+                  inputs=[buf.centers, collision.radii, rows, start, goal, fp[2], fp[3], float(margin_m), float(scale)],
+                  outputs=[reach])
+        wp.launch(_k.base_routes, dim=B, device=d, inputs=[start, goal, rows, fp[0], fp[1], fp[2], reach],
+                  outputs=[pos, cost, prev, state, route, route_s, route_n, int(i > 0)])
     return route, route_s, route_n
 
 
@@ -817,7 +827,7 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     q_start = endpoint_rows(0.0)
     place = _rigid_placer(collision, q_start, env_np)
     if cfg.route:
-        route = base_routes(collision, st, gl, q_start, world, env_np, cfg.route_margin_m)
+        route = base_routes(collision, st, gl, q_start, world, env_np, cfg.route_margin_m, cfg.route_retry_scales)
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
     mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),

@@ -235,7 +235,7 @@ def obstacle_footprints(box_pos: wp.array2d(dtype=wp.vec3), box_quat: wp.array2d
 def obstacle_reach(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=float),
                    row_env: wp.array(dtype=int), start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float),
                    half: wp.array2d(dtype=wp.vec2), z_range: wp.array2d(dtype=wp.vec2), margin: float,
-                   reach: wp.array2d(dtype=float)):
+                   scale: float, reach: wp.array2d(dtype=float)):
     """reach[b, k]: how far from its base axis problem b's robot (sphere ``centers`` at its
     start pose, the height moving linearly to the goal's) extends within obstacle k's height
     range, plus ``margin``; 0: nothing of it shares that range (the obstacle is no obstacle)."""
@@ -254,7 +254,7 @@ def obstacle_reach(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=f
         if r > 0.0:
             c = centers[b, s]
             if c[2] + r + wp.max(dz, 0.0) > lo and c[2] - r + wp.min(dz, 0.0) < hi:
-                r_max = wp.max(r_max, wp.length(wp.vec2(c[0], c[1]) - base) + r)
+                r_max = wp.max(r_max, scale * wp.length(wp.vec2(c[0], c[1]) - base) + r)
     if r_max > 0.0:
         reach[b, k] = r_max + margin
 
@@ -354,11 +354,15 @@ def base_routes(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), r
                 center: wp.array2d(dtype=wp.vec2), axis: wp.array2d(dtype=wp.vec2), half: wp.array2d(dtype=wp.vec2),
                 reach: wp.array2d(dtype=float), pos: wp.array2d(dtype=wp.vec2), cost: wp.array2d(dtype=float),
                 prev: wp.array2d(dtype=int), state: wp.array2d(dtype=int), route: wp.array2d(dtype=wp.vec2),
-                route_s: wp.array2d(dtype=float), route_n: wp.array(dtype=int)):
+                route_s: wp.array2d(dtype=float), route_n: wp.array(dtype=int), retry: int):
     """Problem b's shortest route (A*, straight-line heuristic, edges tested as they are
     relaxed) into route[b, :route_n[b]] with its arc-length fractions; route_n 0 where the
-    straight line is the route or none exists. pos, cost, prev, state: (B, 2 + 4 K) scratch."""
+    straight line is the route, -1 where none exists. ``retry``: only the rows left at -1 by
+    an earlier launch are searched (with other reaches). pos, cost, prev, state: (B, 2 + 4 K)
+    scratch."""
     b = wp.tid()
+    if retry != 0 and route_n[b] != -1:
+        return
     e = row_env[b]
     NN = pos.shape[1]
     for n in range(NN):
@@ -407,7 +411,9 @@ def base_routes(start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float), r
                                 cost[b, n] = g
                                 prev[b, n] = best
     route_n[b] = 0
-    if found == 1:
+    if found != 1:
+        route_n[b] = -1
+    else:
         count = int(0)
         n = int(1)
         while n >= 0:

@@ -175,7 +175,7 @@ def _route_scene(device):
     return world, rects, start, goal
 
 
-def _routes(robot, col, world, start, goal):
+def _routes(robot, col, world, start, goal, retry_scales=()):
     import warp as wp
 
     from hmg_warp.planning import base_routes
@@ -184,8 +184,31 @@ def _routes(robot, col, world, start, goal):
     q = wp.array(_base_configs(robot, start).astype(np.float32), dtype=float, device=d)
     out = base_routes(col, wp.array(start.astype(np.float32), dtype=float, device=d),
                       wp.array(goal.astype(np.float32), dtype=float, device=d), q, world,
-                      np.zeros(len(start), np.int32), 0.1)
+                      np.zeros(len(start), np.int32), 0.1, retry_scales)
     return [a.numpy() for a in out]
+
+
+def test_base_route_retry_squeezes_through_a_door(g1_floating, col):
+    """A room with an 80 cm door: the robot's full reach (plus 10 cm) does not fit through it
+    (no route: -1); the retry at 0.6 of the reach goes through the door, and the path along
+    that route, the robot sideways to it (facing +y, its depth across the door), is certified
+    sphere by sphere."""
+    walls = _boxes([[-1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, -1.0, 0.5], [1.0, 0.75, 0.5], [1.0, -0.75, 0.5]],
+                   [[0.05, 1.05, 0.5], [1.05, 0.05, 0.5], [1.05, 0.05, 0.5], [0.05, 0.35, 0.5], [0.05, 0.35, 0.5]])
+    start, goal = np.array([[0.0, 0.3, np.pi / 2, 0.76]]), np.array([[2.5, -0.8, np.pi / 2, 0.76]])
+    assert _routes(g1_floating, col, walls, start, goal)[2][0] == -1
+    route, _, route_n = _routes(g1_floating, col, walls, start, goal, retry_scales=(0.6,))
+    assert route_n[0] >= 3
+    pts = route[0, :route_n[0]]
+    # Every crossing of the wall line x = 1 lies in the door.
+    for a, b in zip(pts[:-1], pts[1:]):
+        if (a[0] - 1.0) * (b[0] - 1.0) < 0:
+            assert abs(a[1] + (1.0 - a[0]) / (b[0] - a[0]) * (b[1] - a[1])) < 0.4
+    res = plan_base_path(start, goal, walls, BasePlanCfg(num_samples=1, refine_rounds=0, max_step_m=0.03,
+                                                         route_retry_scales=(0.6,)),
+                         collision=col, posture=g1_floating.stand_qpos())
+    assert res.success[0]
+    assert _dense_base_clearance(col, g1_floating, res.waypoints[0], walls, n=2000) > 0.0
 
 
 def test_base_routes_match_a_numpy_visibility_graph(g1_floating, col):
@@ -204,7 +227,7 @@ def test_base_routes_match_a_numpy_visibility_graph(g1_floating, col):
     for b in range(6):
         ref = _ref_route(start[b], goal[b], centers[b], radii, rects, 0.1)
         assert ref is not None
-        if len(ref) == 2:  # the straight line: no route
+        if len(ref) == 2:  # the straight line (route_n 0)
             assert route_n[b] == 0
             continue
         turned += 1
