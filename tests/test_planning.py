@@ -211,6 +211,40 @@ def test_base_route_retry_squeezes_through_a_door(g1_floating, col):
     assert _dense_base_clearance(col, g1_floating, res.waypoints[0], walls, n=2000) > 0.0
 
 
+def test_obstacle_footprints_hold_every_corner():
+    """A box in any orientation: its floor rectangle holds the projection of its 8 corners and
+    its height range their heights, tightly for a box turned about z alone; an object sphere
+    is its bounding square."""
+    import warp as wp
+
+    from hmg_warp.planning import _k
+
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(6, 4))
+    q[0] = [np.cos(0.3), 0, 0, np.sin(0.3)]  # about z only
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    pos, half = rng.uniform(-1, 1, (6, 3)), rng.uniform(0.05, 0.5, (6, 3))
+    world = World.make(1, spheres=(np.array([[0.2, -0.3, 0.9]]), np.array([0.1])), boxes=(pos, q, half), device=CPU)
+    fp = [wp.zeros((1, 7), dtype=wp.vec2, device=CPU) for _ in range(4)]
+    wp.launch(_k.obstacle_footprints, dim=(1, 7), device=CPU,
+              inputs=[world.box_pos, world.box_quat, world.box_half, world.sphere_centers, world.sphere_radii],
+              outputs=fp)
+    c, u, h, z = (a.numpy()[0] for a in fp)
+    from scipy.spatial.transform import Rotation
+
+    signs = np.array([[x, y, w] for x in (-1, 1) for y in (-1, 1) for w in (-1, 1)], float)
+    for k in range(6):
+        corners = pos[k] + Rotation.from_quat(q[k, [1, 2, 3, 0]]).apply(signs * half[k])
+        d = corners[:, :2] - c[k]
+        lu, lv = d @ u[k], d @ np.array([-u[k, 1], u[k, 0]])
+        assert np.abs(lu).max() <= h[k, 0] + 1e-5 and np.abs(lv).max() <= h[k, 1] + 1e-5
+        assert z[k, 0] <= corners[:, 2].min() + 1e-5 and z[k, 1] >= corners[:, 2].max() - 1e-5
+        if k == 0:
+            np.testing.assert_allclose([np.abs(lu).max(), np.abs(lv).max()], h[k], atol=1e-5)
+            np.testing.assert_allclose(z[k], [corners[:, 2].min(), corners[:, 2].max()], atol=1e-5)
+    np.testing.assert_allclose([c[6], h[6], z[6]], [[0.2, -0.3], [0.1, 0.1], [0.8, 1.0]], atol=1e-6)
+
+
 def test_base_routes_match_a_numpy_visibility_graph(g1_floating, col):
     """Routes of the kernels against the numpy reference: boxes (one turned 30 degrees), an
     object sphere (its bounding square), a low box the floating G1 (no legs, spheres from 0.6 m)
