@@ -210,12 +210,16 @@ class BasePlanCfg:
     # route_margin_m away; meshes are not seen) instead of the straight line, the sine modes
     # added to it. False: the straight line (DexMimicGen+'s path, the baseline).
     route: bool = True
-    route_margin_m: float = 0.1
+    # None: what the segment test needs at the checked points, per problem: margin_m, plus half
+    # the chord between checked points of a route 1.3x the straight line (turn at the robot's
+    # reach included), plus 1 cm. CPU, 512 of bench/planning.py's room problems, the route
+    # alone: 76.6% at 32 points (66.0% at a fixed 0.1 m), 93.0% checked every 5 cm (89.6%).
+    route_margin_m: float | None = None
     # Where the reach finds no route (a door narrower than the robot's arm span), search again
     # with the base-axis distances of the robot's spheres scaled by each of these in turn: a
     # guide through the gap for the sampler, which finds the heading that fits. CPU, 256
-    # room problems checked every 5 cm, 64 samples: 98.0% in 11.6 s with (0.6,), 92.6% in 28.0 s
-    # without; the route alone 87.5% against 82.4%.
+    # room problems checked every 5 cm, 64 samples, a fixed 0.1 m route margin: 98.0% in 11.6 s
+    # with (0.6,), 92.6% in 28.0 s without; the route alone 87.5% against 82.4%.
     route_retry_scales: tuple = (0.6,)
     seed: int = 0
 
@@ -672,11 +676,11 @@ def _no_route(device) -> tuple:
 
 
 def base_routes(collision, start: wp.array, goal: wp.array, q_start: wp.array, world, env_np,
-                margin_m: float = BasePlanCfg.route_margin_m, retry_scales=()) -> tuple:
+                margin_m=0.1, retry_scales=()) -> tuple:
     """Each problem's shortest route from ``start`` to ``goal`` (B, 4) [x, y, yaw, z] around
     the footprints of ``world``'s boxes and object spheres, kept the reach of the robot in
     ``q_start`` (B, nq; the posture at the start pose) at each obstacle's height plus
-    ``margin_m`` away (``kernels.planning.base_routes``). Returns (route (B, V) vec2, its
+    ``margin_m`` (one, or (B,) per problem) away (``kernels.planning.base_routes``). Returns (route (B, V) vec2, its
     arc-length fractions (B, V), its vertex count (B,); 0 where the straight line is the route,
     -1 where none exists), the base path kernel's route inputs. ``retry_scales``: the rows
     without a route are searched again with the spheres' base-axis distances scaled by each in
@@ -692,6 +696,7 @@ def base_routes(collision, start: wp.array, goal: wp.array, q_start: wp.array, w
     buf = collision.buffers(B, grad=False)
     collision.launch(q_start, None, rows, buf, self_collision=False)  # FK and sphere centres
     reach = wp.zeros((B, n_obs), dtype=float, device=d)
+    margin = wp.array(np.broadcast_to(np.asarray(margin_m, np.float32), (B,)).copy(), dtype=float, device=d)
     NN = 2 + 4 * n_obs
     pos = wp.zeros((B, NN), dtype=wp.vec2, device=d)
     cost = wp.zeros((B, NN), dtype=float, device=d)
@@ -700,7 +705,7 @@ def base_routes(collision, start: wp.array, goal: wp.array, q_start: wp.array, w
     route_n = wp.zeros(B, dtype=int, device=d)
     for i, scale in enumerate((1.0,) + tuple(retry_scales)):
         wp.launch(_k.obstacle_reach, dim=(B, n_obs), device=d,
-                  inputs=[buf.centers, collision.radii, rows, start, goal, fp[2], fp[3], float(margin_m), float(scale)],
+                  inputs=[buf.centers, collision.radii, rows, start, goal, fp[2], fp[3], margin, float(scale)],
                   outputs=[reach])
         wp.launch(_k.base_routes, dim=B, device=d, inputs=[start, goal, rows, fp[0], fp[1], fp[2], reach],
                   outputs=[pos, cost, prev, state, route, route_s, route_n, int(i > 0)])
@@ -827,7 +832,11 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
     q_start = endpoint_rows(0.0)
     place = _rigid_placer(collision, q_start, env_np)
     if cfg.route:
-        route = base_routes(collision, st, gl, q_start, world, env_np, cfg.route_margin_m, cfg.route_retry_scales)
+        margin = cfg.route_margin_m
+        if margin is None:
+            chord = (1.3 * np.linalg.norm(g_np[:, :2] - s_np[:, :2], axis=1) + reach * np.abs(g_np[:, 2] - s_np[:, 2]))
+            margin = cfg.margin_m + 0.5 * chord / (smp.T - 1) + 0.01
+        route = base_routes(collision, st, gl, q_start, world, env_np, margin, cfg.route_retry_scales)
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
     mean, ok, dmin, score = smp.run(sigma, make_rows, lambda: poses, np.arange(3), np.array([1.0, 1.0, yw]),

@@ -234,11 +234,11 @@ def obstacle_footprints(box_pos: wp.array2d(dtype=wp.vec3), box_quat: wp.array2d
 @wp.kernel
 def obstacle_reach(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=float),
                    row_env: wp.array(dtype=int), start: wp.array2d(dtype=float), goal: wp.array2d(dtype=float),
-                   half: wp.array2d(dtype=wp.vec2), z_range: wp.array2d(dtype=wp.vec2), margin: float,
+                   half: wp.array2d(dtype=wp.vec2), z_range: wp.array2d(dtype=wp.vec2), margin: wp.array(dtype=float),
                    scale: float, reach: wp.array2d(dtype=float)):
     """reach[b, k]: how far from its base axis problem b's robot (sphere ``centers`` at its
     start pose, the height moving linearly to the goal's) extends within obstacle k's height
-    range, plus ``margin``; 0: nothing of it shares that range (the obstacle is no obstacle)."""
+    range, plus ``margin[b]``; 0: nothing of it shares that range (the obstacle is no obstacle)."""
     b, k = wp.tid()
     e = row_env[b]
     reach[b, k] = 0.0
@@ -256,7 +256,7 @@ def obstacle_reach(centers: wp.array2d(dtype=wp.vec3), radii: wp.array2d(dtype=f
             if c[2] + r + wp.max(dz, 0.0) > lo and c[2] - r + wp.min(dz, 0.0) < hi:
                 r_max = wp.max(r_max, scale * wp.length(wp.vec2(c[0], c[1]) - base) + r)
     if r_max > 0.0:
-        reach[b, k] = r_max + margin
+        reach[b, k] = r_max + margin[b]
 
 
 @wp.func
