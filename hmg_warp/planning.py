@@ -212,8 +212,9 @@ class BasePlanCfg:
     route: bool = True
     # None: what the segment test needs at the checked points, per problem: margin_m, plus half
     # the chord between checked points of a route 1.3x the straight line (turn at the robot's
-    # reach included), plus 1 cm. CPU, 512 of bench/planning.py's room problems, the route
-    # alone: 76.6% at 32 points (66.0% at a fixed 0.1 m), 93.0% checked every 5 cm (89.6%).
+    # reach included), plus 1 cm, and at least 0.1 m (_ROUTE_MARGIN_MIN_M). CPU, 512 of
+    # bench/planning.py's room problems, the route alone: 76.4% at 32 points (66.0% at a fixed
+    # 0.1 m); checked every 5 cm 89.6% (the floor; 93.0% without it).
     route_margin_m: float | None = None
     # Where the reach finds no route (a door narrower than the robot's arm span), search again
     # with the base-axis distances of the robot's spheres scaled by each of these in turn: a
@@ -669,6 +670,12 @@ def _base_adr(robot) -> np.ndarray:
     return np.array([m.joint(n).qposadr[0] for n in ("base_x", "base_y", "base_z", "base_yaw")], np.int32)
 
 
+# The least default route margin. drill_lift_obstacle's first base plans (CPU, 16 envs, the route
+# alone, checked every 3 cm as the generator plans): 9/16 certified at 0.1 m, 4/16 at the chord's
+# need alone (4.5 cm), which lets routes squeeze past the blocking shelf's end.
+_ROUTE_MARGIN_MIN_M = 0.1
+
+
 def _no_route(device) -> tuple:
     """base_paths' route inputs for straight lines."""
     return (wp.empty((0, 0), dtype=wp.vec2, device=device), wp.empty((0, 0), dtype=float, device=device),
@@ -835,7 +842,7 @@ def plan_base_path(base_start, base_goal, world, cfg: BasePlanCfg | None = None,
         margin = cfg.route_margin_m
         if margin is None:
             chord = (1.3 * np.linalg.norm(g_np[:, :2] - s_np[:, :2], axis=1) + reach * np.abs(g_np[:, 2] - s_np[:, 2]))
-            margin = cfg.margin_m + 0.5 * chord / (smp.T - 1) + 0.01
+            margin = np.maximum(cfg.margin_m + 0.5 * chord / (smp.T - 1) + 0.01, _ROUTE_MARGIN_MIN_M)
         route = base_routes(collision, st, gl, q_start, world, env_np, margin, cfg.route_retry_scales)
     sigma = np.array([cfg.noise_m, cfg.noise_m, cfg.noise_yaw_rad])
     yw = cfg.yaw_weight_m_per_rad ** 2
