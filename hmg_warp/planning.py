@@ -687,11 +687,11 @@ def base_routes(collision, start: wp.array, goal: wp.array, q_start: wp.array, w
     """Each problem's shortest route from ``start`` to ``goal`` (B, 4) [x, y, yaw, z] around
     the footprints of ``world``'s boxes and object spheres, kept the reach of the robot in
     ``q_start`` (B, nq; the posture at the start pose) at each obstacle's height plus
-    ``margin_m`` (one, or (B,) per problem) away (``kernels.planning.base_routes``). Returns (route (B, V) vec2, its
-    arc-length fractions (B, V), its vertex count (B,); 0 where the straight line is the route,
-    -1 where none exists), the base path kernel's route inputs. ``retry_scales``: the rows
-    without a route are searched again with the spheres' base-axis distances scaled by each in
-    turn (:attr:`BasePlanCfg.route_retry_scales`)."""
+    ``margin_m`` (one, or (B,) per problem) away (``kernels.planning.base_routes``). Returns
+    (route (B, V) vec2, its arc-length fractions (B, V), its vertex count (B,); 0 where the
+    straight line is the route, -1 where none exists), the base path kernel's route inputs.
+    ``retry_scales``: the rows without a route are searched again with the spheres' base-axis
+    distances scaled by each in turn (:attr:`BasePlanCfg.route_retry_scales`)."""
     d, B = collision.device, start.shape[0]
     E, K = world.box_pos.shape
     n_obs = K + world.sphere_centers.shape[1]
