@@ -683,7 +683,7 @@ def _no_route(device) -> tuple:
 
 
 def base_routes(collision, start: wp.array, goal: wp.array, q_start: wp.array, world, env_np,
-                margin_m=0.1, retry_scales=()) -> tuple:
+                margin_m=_ROUTE_MARGIN_MIN_M, retry_scales=()) -> tuple:
     """Each problem's shortest route from ``start`` to ``goal`` (B, 4) [x, y, yaw, z] around
     the footprints of ``world``'s boxes and object spheres, kept the reach of the robot in
     ``q_start`` (B, nq; the posture at the start pose) at each obstacle's height plus
