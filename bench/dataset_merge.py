@@ -3,13 +3,16 @@
 
     python bench/dataset_merge.py --episodes 1024 --frames 250
     PYTHONPATH=<worktree of another commit> python bench/dataset_merge.py   # that commit's merge
+    git show REV:hmg_warp/datasets.py > /tmp/d.py && python bench/dataset_merge.py --module /tmp/d.py
 
-Run both lines in one session for a same-machine baseline.
+Run both lines in one session for a same-machine baseline (``--module``: the writer and merge of
+another commit's datasets.py, loaded in place of hmg_warp.datasets).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import shutil
 import tempfile
@@ -17,18 +20,32 @@ import time
 
 import numpy as np
 
-from _common import save_json
+from _common import command_line, save_json
+
+
+def _datasets(path: str | None):
+    if path is None:
+        import hmg_warp.datasets as mod
+
+        return mod
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("hmg_warp._bench_datasets", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def main():
-    from hmg_warp.datasets import LeRobotWriter, feature_names, merge
-
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=1024, help="per shard")
     ap.add_argument("--frames", type=int, default=250)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--module", default=None, help="a datasets.py to use instead of hmg_warp.datasets")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
+    mod = _datasets(a.module)
+    LeRobotWriter, feature_names, merge = mod.LeRobotWriter, mod.feature_names, mod.merge
     props = ["button_panel"]
     dims = {k: len(v) for k, v in feature_names("floating", props).items()}
     rng = np.random.default_rng(0)
@@ -51,7 +68,8 @@ def main():
             t0 = time.perf_counter()
             n = merge(shards, root / f"merged{r}")
             times.append(time.perf_counter() - t0)
-        res = {"episodes": n, "frames_per_episode": a.frames, "merge_s": times, "merge_s_min": min(times),
+        res = {"command": command_line("dataset_merge.py", a), "module": a.module or "hmg_warp.datasets",
+               "cpus": os.cpu_count(), "episodes": n, "frames_per_episode": a.frames, "merge_s": times, "merge_s_min": min(times),
                "ms_per_episode": 1e3 * min(times) / n}
         print(f"merged {n} episodes of {a.frames} frames: {min(times):.2f} s (best of {a.repeats}), "
               f"{res['ms_per_episode']:.2f} ms an episode")

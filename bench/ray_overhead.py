@@ -6,7 +6,8 @@ Both runs generate the same dataset (same seed; the Ray run's shards are merged)
 first runs a warm-up batch in its own process(es), so kernel compiles are left out. Reports
 demos/hour of each and the throughput lost to Ray (target <= 5%) against a plain process with
 the shard's envs (``--same-total``: also one with all the shards' envs together); the Ray time
-includes the merge, reported apart with the slowest shard's own run time.
+includes the merge, reported apart with the slowest GPU's own run time (its shards in turn) and
+the rest (the launcher: Ray's task start, progress, the generator build).
 Needs Ray on the GPU machine (bundle it with ../shared/tools/gpu-bundle: pip extra ``ray``).
 """
 
@@ -74,12 +75,14 @@ def main():
                                      "dgsr": plain_total["dgsr"]} if a.same_total else None,
            "ray": {"wall_s": ray_s, "written": rayrep["written"], "demos_per_hour": ray_rate,
                    "dgsr": rayrep["dgsr"], "shards": a.shards, "restarts": rayrep.get("restarts"),
-                   "merge_s": rayrep.get("merge_s"), "slowest_shard_s": rayrep.get("slowest_shard_s")},
+                   "merge_s": rayrep.get("merge_s"), "slowest_shard_s": rayrep.get("slowest_shard_s"),
+                   "rest_s": ray_s - rayrep.get("merge_s", 0.0) - rayrep.get("slowest_shard_s", 0.0)},
            "lost_throughput": 1.0 - ray_rate / plain_rate if plain_rate else None,
            "lost_throughput_vs_same_total_envs": 1.0 - ray_rate / total_rate if total_rate else None,
            "target": "<= 0.05"}
     print(f"plain {plain_rate:,.0f} demos/h ({plain_s:.1f} s), Ray x{a.shards} {ray_rate:,.0f} demos/h "
-          f"({ray_s:.1f} s: slowest shard {rayrep.get('slowest_shard_s', 0):.1f} s, merge {rayrep.get('merge_s', 0):.1f} s): "
+          f"({ray_s:.1f} s: slowest GPU's shards {rayrep.get('slowest_shard_s', 0):.1f} s, merge "
+          f"{rayrep.get('merge_s', 0):.1f} s, the rest {res['ray']['rest_s']:.1f} s): "
           f"lost {100 * res['lost_throughput']:.1f}% on {plain['device']}")
     if a.same_total:
         print(f"plain at {total['num_envs']} envs {total_rate:,.0f} demos/h ({plain_total_s:.1f} s): Ray lost "

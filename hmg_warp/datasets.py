@@ -30,6 +30,7 @@ when the writer closes.
 
 from __future__ import annotations
 
+import concurrent.futures
 import importlib
 import json
 import os
@@ -112,52 +113,71 @@ _QKEYS = tuple(f"q{round(100 * q):02d}" for q in QUANTILES)
 _FEATURES = ("observation.state", "observation.environment_state", "action", "timestamp")
 
 
-def _episodes_stats(t: dict) -> list[dict[str, dict]]:
-    """Every episode's stats from an episodes file read as a dict of columns: {feature: entry}."""
-    cols = {k: [(c[len(f"stats/{k}/"):], t[c]) for c in t if c.startswith(f"stats/{k}/")] for k in _FEATURES}
-    return [{k: {stat: v[i] for stat, v in cs} for k, cs in cols.items()} for i in range(len(t["episode_index"]))]
+_STATS = ("min", "max", "mean", "std", "count") + _QKEYS
+
+
+def _episode_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """One episode's stats of a feature (T, D), as its episodes file row holds them."""
+    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+    mean = x.mean(0)
+    q = np.quantile(x, QUANTILES, axis=0)
+    return {"min": x.min(0), "max": x.max(0), "mean": mean, "std": np.sqrt(((x - mean) ** 2).sum(0) / len(x)),
+            "count": np.array([len(x)]), **dict(zip(_QKEYS, q))}
+
+
+def _list_column(col, n: int) -> np.ndarray:
+    """A list column of ``n`` rows of equal length (an episodes file's stats) as an (n, D) array."""
+    import pyarrow as pa
+
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    return col.flatten().to_numpy(zero_copy_only=False).reshape(n, -1)
 
 
 class _Stats:
-    """Running min / max / mean / std / count of vector features (Chan's parallel update) and their
-    quantiles: exact per added block (an episode), aggregated as the count-weighted mean of the
-    blocks' quantiles, as LeRobot aggregates its episode stats."""
+    """A dataset's stats of its vector features from its episodes' (min / max / mean / std /
+    count and quantiles, as the episodes files hold them): min and max over the episodes; mean and
+    std from the count-weighted sums of the episodes' means and second moments; the quantiles
+    the count-weighted mean of the episodes', as LeRobot aggregates them. The sums add one
+    episode at a time in episode order (``np.add.accumulate``), so however the episodes were split
+    into files (one process's flushes, a merge's groups) the figures are the same to the bit."""
 
     def __init__(self):
         self.s: dict[str, dict] = {}
 
-    def add(self, name: str, n: int, mean, m2, lo, hi, q=None):
-        mean, m2, lo, hi = (np.asarray(a, dtype=np.float64) for a in (mean, m2, lo, hi))
-        qn = None if q is None else np.asarray(q, dtype=np.float64) * n
-        if name not in self.s:
-            self.s[name] = {"n": n, "mean": mean, "m2": m2, "min": lo, "max": hi, "qn": qn}
+    def add_table(self, t):
+        """Adds the episodes of an episodes table (its ``stats/<feature>/<stat>`` columns)."""
+        n = t.num_rows
+        if not n:
             return
-        a = self.s[name]
-        tot = a["n"] + n
-        delta = mean - a["mean"]
-        a["mean"] = a["mean"] + delta * n / tot
-        a["m2"] = a["m2"] + m2 + delta ** 2 * a["n"] * n / tot
-        a["n"], a["min"], a["max"] = tot, np.minimum(a["min"], lo), np.maximum(a["max"], hi)
-        a["qn"] = None if a["qn"] is None or qn is None else a["qn"] + qn  # a block without: none
-
-    def add_json(self, name: str, e: dict):
-        """Adds a block given as its :meth:`as_json` entry (an episode's stats, as the episodes
-        files hold them)."""
-        n = int(e["count"][0])
-        q = [e[qk] for qk in _QKEYS] if all(e.get(qk) is not None for qk in _QKEYS) else None
-        self.add(name, n, e["mean"], np.asarray(e["std"], dtype=np.float64) ** 2 * n, e["min"], e["max"], q)
-
-    def add_array(self, name: str, x: np.ndarray):
-        x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
-        mean = x.mean(0)
-        self.add(name, len(x), mean, ((x - mean) ** 2).sum(0), x.min(0), x.max(0), np.quantile(x, QUANTILES, axis=0))
+        for name in _FEATURES:
+            if f"stats/{name}/mean" not in t.column_names:
+                continue
+            col = {k: _list_column(t.column(f"stats/{name}/{k}"), n) for k in _STATS
+                   if f"stats/{name}/{k}" in t.column_names}
+            cnt = col["count"][:, 0].astype(np.float64)[:, None]
+            mean, std = col["mean"], col["std"]
+            q = np.stack([col[k] for k in _QKEYS], 1) * cnt[:, None] if all(k in col for k in _QKEYS) else None
+            a = self.s.get(name)
+            if a is None:
+                z = np.zeros_like(mean[0])
+                a = self.s[name] = {"n": 0, "s1": z, "s2": z, "min": col["min"].min(0), "max": col["max"].max(0),
+                                    "qn": None if q is None else np.zeros_like(q[0])}
+            seq = lambda start, x: np.add.accumulate(np.concatenate([start[None], x]), 0)[-1]  # noqa: E731
+            a["n"] += int(col["count"][:, 0].sum())
+            a["s1"] = seq(a["s1"], cnt * mean)
+            a["s2"] = seq(a["s2"], cnt * (std ** 2 + mean ** 2))
+            a["min"], a["max"] = np.minimum(a["min"], col["min"].min(0)), np.maximum(a["max"], col["max"].max(0))
+            # a block without quantiles (datasets before them): the dataset has none
+            a["qn"] = None if a["qn"] is None or q is None else seq(a["qn"], q)
 
     def as_json(self) -> dict:
         out = {}
         for k, a in self.s.items():
             n = max(a["n"], 1)
-            out[k] = {"min": a["min"].tolist(), "max": a["max"].tolist(), "mean": a["mean"].tolist(),
-                      "std": np.sqrt(a["m2"] / n).tolist(), "count": [int(a["n"])]}
+            mean = a["s1"] / n
+            out[k] = {"min": a["min"].tolist(), "max": a["max"].tolist(), "mean": mean.tolist(),
+                      "std": np.sqrt(np.maximum(a["s2"] / n - mean ** 2, 0.0)).tolist(), "count": [int(a["n"])]}
             if a["qn"] is not None:
                 out[k].update({qk: (a["qn"][i] / n).tolist() for i, qk in enumerate(_QKEYS)})
         return out
@@ -215,7 +235,8 @@ class LeRobotWriter(_Resumable):
                                   f"writes {names} (another task or embodiment?); choose another folder")
         ep_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         for f in ep_files:
-            t = pq.read_table(f).to_pydict()
+            table = pq.read_table(f)
+            t = table.select([c for c in table.column_names if not c.startswith("stats/")]).to_pydict()
             self.num_episodes += len(t["episode_index"])
             self.num_frames += int(sum(t["length"]))
             batches = t.get("hmg/batch") or []
@@ -223,9 +244,7 @@ class LeRobotWriter(_Resumable):
                 eps = self._written.setdefault(int(g), set())
                 if e is not None:
                     eps.add(int(e))
-            for ep in _episodes_stats(t):
-                for k, e in ep.items():
-                    self.stats.add_json(k, e)
+            self.stats.add_table(table)
             self.next_file = max(self.next_file, self._file_index(f) + 1)
         # A data file whose episodes file never landed (killed between the two) holds no counted
         # episode: remove it so the next flush can take its place.
@@ -255,73 +274,83 @@ class LeRobotWriter(_Resumable):
             episodes.append(c)
         return self.write_columns(episodes, extra)
 
-    def write_columns(self, episodes: list[dict[str, np.ndarray]], extra: dict[str, list] | None = None,
-                      stats: list[dict[str, dict]] | None = None) -> int:
+    def write_columns(self, episodes: list[dict[str, np.ndarray]], extra: dict[str, list] | None = None) -> int:
         """Append episodes given as their feature columns (observation.state,
-        observation.environment_state, action, timestamp: (T, ...) each). ``stats``: the
-        episodes' own stats, already computed ({feature: its stats entry} per episode, as an
-        episodes file holds them: a merge passes the shards' through); default: computed here."""
+        observation.environment_state, action, timestamp: (T, ...) each) as one data file."""
         import pyarrow as pa
-        import pyarrow.parquet as pq
 
         if not episodes:
             return 0
-        k = self.next_file
-        cols = {"observation.state": [], "observation.environment_state": [], "action": [], "timestamp": [],
-                "frame_index": [], "episode_index": [], "index": []}
-        eps = {"episode_index": [], "tasks": [], "length": [], "dataset_from_index": [], "dataset_to_index": [],
-               "data/chunk_index": [], "data/file_index": [], "meta/episodes/chunk_index": [],
-               "meta/episodes/file_index": []}
-        ep_stats: dict[str, list] = {}
-        start = self.num_frames
-        for i, c in enumerate(episodes):
-            ep = self.num_episodes + i
-            T = len(c["timestamp"])
-            for name in _FEATURES:
-                a = c[name]
-                cols[name].append(a)
-                if stats is None:
-                    s = _Stats()
-                    s.add_array(name, a)
-                    e = s.as_json()[name]
-                else:
-                    e = stats[i][name]
-                for stat, v in e.items():
-                    ep_stats.setdefault(f"stats/{name}/{stat}", []).append(v)
-                self.stats.add_json(name, e)
-            cols["frame_index"].append(np.arange(T, dtype=np.int64))
-            cols["episode_index"].append(np.full(T, ep, dtype=np.int64))
-            cols["index"].append(start + np.arange(T, dtype=np.int64))
-            for key, v in (("episode_index", ep), ("tasks", [self._task_string()]), ("length", T),
-                           ("dataset_from_index", start), ("dataset_to_index", start + T),
-                           ("data/chunk_index", k // CHUNK_SIZE), ("data/file_index", k % CHUNK_SIZE),
-                           ("meta/episodes/chunk_index", k // CHUNK_SIZE), ("meta/episodes/file_index", k % CHUNK_SIZE)):
-                eps[key].append(v)
-            start += T
         arrays = {}
-        for name, parts in cols.items():
-            a = np.concatenate(parts)
-            if a.ndim == 2:
-                arrays[name] = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), a.shape[1])
-            else:
-                arrays[name] = pa.array(a)
-        arrays["task_index"] = pa.array(np.zeros(len(arrays["index"]), dtype=np.int64))
-        table = pa.table(arrays)
-        # No dictionary pages: generated episodes never repeat a float, so pyarrow's attempt at one
-        # per column only costs (256 distinct push_button episodes on 2 CPU cores, alternated
-        # against the writer with them: 2.4-3.4 vs 4.3-4.7 ms an episode, 44 vs 49 MB;
-        # bench/dataset_write.py).
-        _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p, use_dictionary=False))
-        for key, v in (extra or {}).items():
-            if len(v) != len(episodes):
-                raise ValueError(f"extra[{key!r}]: {len(v)} values for {len(episodes)} episodes")
-        ep_table = pa.table({**eps, **ep_stats, **(extra or {})})
-        _write_atomic(self._path("episodes", k), lambda p: pq.write_table(ep_table, p))
-        self.next_file += 1
-        self.num_episodes += len(episodes)
-        self.num_frames = start
-        self._write_meta()
+        for name in _FEATURES:
+            a = np.concatenate([c[name] for c in episodes])
+            arrays[name] = (pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), a.shape[1]) if a.ndim == 2
+                            else pa.array(a))
+        stats: dict[str, list] = {}
+        for c in episodes:
+            for name in _FEATURES:
+                for stat, v in _episode_stats(c[name]).items():
+                    stats.setdefault(f"stats/{name}/{stat}", []).append(v.tolist())
+        self.append(pa.table(arrays), np.array([len(c["timestamp"]) for c in episodes]), pa.table(stats), extra)
         return len(episodes)
+
+    def append(self, features, lengths: np.ndarray, stats, extra: dict[str, list] | None = None, pool=None):
+        """Append ``len(lengths)`` episodes as one data file: ``features`` a pyarrow table of their
+        rows (the columns of ``_FEATURES``), ``stats`` a table of their ``stats/<feature>/<stat>``
+        columns (one row each, as an episodes file holds them), ``extra`` more per-episode columns
+        for the episodes file (e.g. the generator's batch and env index). With ``pool`` (an
+        executor) the files are written there, the data file before its episodes file, and the
+        metadata waits for :meth:`close` (what the pool's caller must call once it is done)."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        E = len(lengths)
+        if not E:
+            return
+        for key, v in (extra or {}).items():
+            if len(v) != E:
+                raise ValueError(f"extra[{key!r}]: {len(v)} values for {E} episodes")
+        k = self.next_file
+        lengths = np.asarray(lengths, dtype=np.int64)
+        ends = np.cumsum(lengths)
+        rows = int(ends[-1])
+        start = self.num_frames
+        ep = self.num_episodes + np.arange(E, dtype=np.int64)
+        table = features.select(list(_FEATURES))
+        for name, col in (("frame_index", np.arange(rows, dtype=np.int64) - np.repeat(ends - lengths, lengths)),
+                          ("episode_index", np.repeat(ep, lengths)),
+                          ("index", start + np.arange(rows, dtype=np.int64)),
+                          ("task_index", np.zeros(rows, dtype=np.int64))):
+            table = table.append_column(name, pa.array(col))
+        chunk, file = k // CHUNK_SIZE, k % CHUNK_SIZE
+        eps = {"episode_index": pa.array(ep), "tasks": pa.array([[self._task_string()]] * E),
+               "length": pa.array(lengths), "dataset_from_index": pa.array(start + ends - lengths),
+               "dataset_to_index": pa.array(start + ends)}
+        for key, v in (("data/chunk_index", chunk), ("data/file_index", file), ("meta/episodes/chunk_index", chunk),
+                       ("meta/episodes/file_index", file)):
+            eps[key] = pa.array(np.full(E, v, dtype=np.int64))
+        ep_table = pa.table(eps)
+        for name in stats.column_names:
+            ep_table = ep_table.append_column(name, stats.column(name))
+        for key, v in (extra or {}).items():
+            ep_table = ep_table.append_column(key, pa.array(v))
+        self.stats.add_table(stats)
+        self.next_file += 1
+        self.num_episodes += E
+        self.num_frames = start + rows
+
+        def write():
+            # No dictionary pages: generated episodes never repeat a float, so pyarrow's attempt
+            # at one per column only costs (256 distinct push_button episodes on 2 CPU cores,
+            # alternated against the writer with them: 2.4-3.4 vs 4.3-4.7 ms an episode, 44 vs
+            # 49 MB; bench/dataset_write.py).
+            _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p, use_dictionary=False))
+            _write_atomic(self._path("episodes", k), lambda p: pq.write_table(ep_table, p))
+
+        if pool is not None:
+            return pool.submit(write)
+        write()
+        self._write_meta()
 
     def _task_string(self) -> str:
         return self.task.replace("_", " ")
@@ -481,8 +510,6 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
     order one process writes them in, so N shards give the dataset one process with the same
     seed would; ``num_episodes`` keeps the first ones. Shards of different
     runs are refused, naming the differing field. Returns the number of episodes written."""
-    import pyarrow.parquet as pq
-
     roots = [pathlib.Path(r) for r in inputs]
     if not roots:
         raise OutputError("merge: no input datasets")
@@ -514,24 +541,36 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
         if shard in shards:
             raise OutputError(f"merge: {r}: shard {shard} given twice")
         shards.add(shard)
-    # Every episode: its sort key and where its rows are.
-    records = []
-    ep_stats = {}  # (shard, dataset_from_index) -> the episode's stats, passed through
-    for si, r in enumerate(roots):
-        for f in sorted((r / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-            t = pq.read_table(f).to_pydict()
-            n = len(t["episode_index"])
-            for lo, e in zip(t["dataset_from_index"], _episodes_stats(t)):
-                ep_stats[(si, int(lo))] = e
-            batch = t.get("hmg/batch", [0] * n)
-            env = t.get("hmg/env", t["episode_index"])
-            episode = t.get("hmg/episode", env)  # its index in the batch (datasets before it: the env's)
-            source = t.get("hmg/source", [0] * n)
-            end = t.get("hmg/end_step", [0] * n)  # the generator writes a batch in finish order
-            for i in range(n):
-                records.append((int(batch[i]), int(end[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
-                                int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
-                                int(t["dataset_to_index"][i]), int(source[i]), int(env[i])))
+    # pyarrow's parquet reads and writes run outside the GIL: the shards' files are read and the
+    # merged ones written on a thread pool, the data files read ahead of their use.
+    threads = max(1, min(8, os.cpu_count() or 1))
+    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+        n_out = _merge_into(roots, base, out, num_episodes, pool, threads)
+    return n_out
+
+
+def _merge_into(roots, base: dict, out, num_episodes: int | None, pool, threads: int) -> int:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    # Every episode: its sort key, where its rows are and its row in its shard's episodes file
+    # (its stats are passed through, not computed again).
+    ep_files = [(si, f) for si, r in enumerate(roots) for f in sorted((r / "meta" / "episodes").glob("chunk-*/file-*.parquet"))]
+    records, ep_tables = [], []
+    for (si, _), table in zip(ep_files, pool.map(lambda x: pq.read_table(x[1]), ep_files)):
+        t = table.select([c for c in table.column_names if not c.startswith("stats/")]).to_pydict()
+        ti = len(ep_tables)
+        ep_tables.append(table.select([c for c in table.column_names if c.startswith("stats/")]))
+        n = len(t["episode_index"])
+        batch = t.get("hmg/batch", [0] * n)
+        env = t.get("hmg/env", t["episode_index"])
+        episode = t.get("hmg/episode", env)  # its index in the batch (datasets before it: the env's)
+        source = t.get("hmg/source", [0] * n)
+        end = t.get("hmg/end_step", [0] * n)  # the generator writes a batch in finish order
+        for i in range(n):
+            records.append((int(batch[i]), int(end[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
+                            int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
+                            int(t["dataset_to_index"][i]), int(source[i]), int(env[i]), ti, i))
     records.sort()
     if num_episodes is not None:
         records = records[:num_episodes]
@@ -541,32 +580,59 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
     cfg = {k: v for k, v in h0.get("config", {}).items() if k != "shard"}
     w = LeRobotWriter(out, h0.get("task", "task"), h0.get("embodiment", "floating"), props, base["fps"],
                       robot_type=base.get("robot_type", "unitree_g1"), config=cfg)
-    cache: dict = {}
+    # One output file per 256 episodes, gathered as zero-copy slices of the shards' data files;
+    # each source run: ((shard, chunk, file), first row index, stop, episodes).
+    groups = [records[g0:g0 + 256] for g0 in range(0, len(records), 256)]
+    group_runs = [_runs(g, lambda r: ((r[3], r[4], r[5]), r[6], r[7])) for g in groups]
+    first_use, last_use = {}, {}
+    for gi, rs in enumerate(group_runs):
+        for key, *_ in rs:
+            first_use.setdefault(key, gi)
+            last_use[key] = gi
+    order = sorted(first_use, key=first_use.get)
+    reads: dict = {}
 
-    def rows(si, chunk, file):
-        key = (si, chunk, file)
-        if key not in cache:
-            cache.clear()
-            path = roots[si] / "data" / _FILE.format(chunk=chunk, file=file)
-            d = _table_numpy(pq.read_table(path))
-            cache[key] = (d, int(d["index"][0]) if len(d["index"]) else 0)
-        return cache[key]
+    def read(key):
+        si, chunk, file = key
+        t = pq.read_table(roots[si] / "data" / _FILE.format(chunk=chunk, file=file), columns=["index", *_FEATURES])
+        return t, int(t.column("index")[0].as_py()) if t.num_rows else 0
 
     keys = ("hmg/batch", "hmg/end_step", "hmg/episode", "hmg/source", "hmg/env")
-    group, stats, meta = [], [], {k: [] for k in keys}
-    for (batch, end, episode, si, chunk, file, lo, hi, source, env) in records:
-        d, first = rows(si, chunk, file)
-        sl = slice(lo - first, hi - first)
-        group.append({k: d[k][sl] for k in _FEATURES})
-        stats.append(ep_stats[(si, lo)])
-        for k, v in zip(keys, (batch, end, episode, source, env)):
-            meta[k].append(v)
-        if len(group) == 256:
-            w.write_columns(group, meta, stats)
-            group, stats, meta = [], [], {k: [] for k in keys}
-    w.write_columns(group, meta, stats)
+    pending, ahead = [], 0
+    for gi, (group, rs) in enumerate(zip(groups, group_runs)):
+        while ahead < len(order) and first_use[order[ahead]] <= gi + threads:
+            reads[order[ahead]] = pool.submit(read, order[ahead])
+            ahead += 1
+        parts = []
+        for key, lo, hi, _ in rs:
+            t, first = reads[key].result()
+            parts.append(t.slice(lo - first, hi - lo))
+            if last_use[key] == gi:
+                del reads[key]
+        stats = pa.concat_tables([ep_tables[ti].slice(row, cnt) for ti, row, _, cnt
+                                  in _runs(group, lambda r: (r[10], r[11], r[11] + 1))])
+        extra = {k: [r[j] for r in group] for k, j in zip(keys, (0, 1, 2, 8, 9))}
+        pending.append(w.append(pa.concat_tables(parts), np.array([r[7] - r[6] for r in group]), stats, extra,
+                                pool=pool))
+        while len(pending) > 2 * threads:  # the slices hold their files' tables until written
+            pending.pop(0).result()
+    for f in pending:
+        f.result()
     w.close()
     return w.num_episodes
+
+
+def _runs(items, at) -> list[list]:
+    """Consecutive ``items`` whose ``at`` keys continue one another, as [source, start, stop,
+    count] lists (``at(item)``: (source, start, stop))."""
+    out = []
+    for it in items:
+        src, lo, hi = at(it)
+        if out and out[-1][0] == src and out[-1][2] == lo:
+            out[-1][2], out[-1][3] = hi, out[-1][3] + 1
+        else:
+            out.append([src, lo, hi, 1])
+    return out
 
 
 def _check_batches_covered(roots, records):

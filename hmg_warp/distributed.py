@@ -4,8 +4,9 @@
     python -m hmg_warp.generate --ray --ray-address auto ...        # an existing (multi-node) cluster
 
 Shard ``I`` of ``N`` runs the generator's batches ``I, I+N, ...`` (``generate --shard I/N``)
-into ``OUT/shards/shard-I``; a shard whose worker dies is restarted by Ray and resumes from what
-it already wrote (no batch is written twice); at the end the shards are merged into ``OUT``
+into ``OUT/shards/shard-I``; with more shards than GPUs a GPU runs its shards in turn, in one
+worker; a shard whose worker dies is restarted by Ray and resumes from what it already wrote
+(no batch is written twice); at the end the shards are merged into ``OUT``
 (``hmg_warp.datasets.merge``), which is the dataset one process with the same seed writes.
 ``OUT`` must be on a filesystem every node sees. Ray is an optional extra: ``pip install
 hmg_warp[ray]``.
@@ -65,19 +66,36 @@ def shard_dir(out: pathlib.Path, i: int) -> pathlib.Path:
     return out / "shards" / f"shard-{i:03d}"
 
 
-def _shard_cfg(cfg: GenerateCfg, i: int, n: int) -> GenerateCfg:
+def _shard_cfg(cfg: GenerateCfg, i: int, n: int, task: str) -> GenerateCfg:
     # Every start of a shard resumes its folder: a retried worker continues where it died.
-    return replace(cfg, ray=False, shard=f"{i}/{n}", out=str(shard_dir(pathlib.Path(cfg.out), i)), resume=True,
-                   progress=False)
+    out = shard_dir(pathlib.Path(cfg.out), i)
+    if cfg.task == "all":
+        cfg, out = replace(cfg, task=task, demo=None), out / task
+    return replace(cfg, ray=False, shard=f"{i}/{n}", out=str(out), resume=True, progress=False)
 
 
-def _run_shard(cfg_dict: dict, i: int, n: int, progress) -> dict:
-    """Body of one Ray task: the generator on shard ``i/n``, reporting every batch to ``progress``."""
-    cfg = _shard_cfg(GenerateCfg(**cfg_dict), i, n)
+def _run_slot(cfg_dict: dict, shards: list[int], n: int, progress) -> dict[int, dict]:
+    """Body of one Ray task: shards ``shards`` of ``n`` in turn (a GPU runs one at a time; two
+    processes time-sharing it lose a third), task by task, each task's Generator built once for
+    all of them; every batch reported to ``progress``. Returns {shard: {task: stats}}."""
     import ray
 
-    ray.get(progress.started.remote(i, os.getpid()))
-    return generate(cfg, on_batch=lambda task, rep: progress.update.remote(i, task, rep))
+    from hmg_warp.generate import task_list
+
+    cfg = GenerateCfg(**cfg_dict)
+    for i in shards:
+        ray.get(progress.started.remote(i, os.getpid()))
+    reports: dict[int, dict] = {i: {} for i in shards}
+    keep: dict = {}
+    for task, skipped in task_list(cfg):
+        for i in shards:
+            if skipped:
+                reports[i][task] = {"task": task, "skipped": skipped}
+                continue
+            rep = generate(_shard_cfg(cfg, i, n, task), keep=keep,
+                           on_batch=lambda t, r, i=i: progress.update.remote(i, t, r))
+            reports[i].update(rep)
+    return reports
 
 
 class _ProgressState:
@@ -120,7 +138,11 @@ def run_ray(cfg: GenerateCfg) -> dict:
                                            if k.startswith(("HMG_", "WARP_"))}})
     t0 = time.time()
     try:
-        gpus = 0.0 if cfg.device == "cpu" else cfg.num_gpus / n
+        # One task per GPU, running its shards in turn (on the CPU device one per shard: they
+        # run side by side on the cluster's cores).
+        cpu = cfg.device == "cpu"
+        slots = n if cpu else min(n, cfg.num_gpus)
+        gpus = 0.0 if cpu else cfg.num_gpus / slots
         have = ray.cluster_resources().get("GPU", 0)
         if gpus and have < cfg.num_gpus:
             raise ValueError(f"--num-gpus {cfg.num_gpus}: the Ray cluster has {have:g} GPUs; pass a smaller "
@@ -128,8 +150,10 @@ def run_ray(cfg: GenerateCfg) -> dict:
         import uuid
 
         progress = ray.remote(num_cpus=0)(_ProgressState).options(name=f"hmg_progress-{uuid.uuid4().hex[:8]}").remote()
-        task = ray.remote(_run_shard).options(num_gpus=gpus, num_cpus=1, max_retries=cfg.ray_retries)
-        pending = [task.remote(asdict(cfg), i, n, progress) for i in range(n)]
+        # max_calls=0: a GPU worker is kept for the next task (Ray's default for a function
+        # declared with GPUs starts a new process, imports and CUDA context included, for each).
+        task = ray.remote(max_calls=0)(_run_slot).options(num_gpus=gpus, num_cpus=1, max_retries=cfg.ray_retries)
+        pending = [task.remote(asdict(cfg), list(range(j, n, slots)), n, progress) for j in range(slots)]
         refs = list(pending)
         names = tasks.names() if cfg.task == "all" else [cfg.task]
         bar = _progress(cfg, cfg.task, 0, total=cfg.num_demos * len(names))
@@ -146,7 +170,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
                                             + (f", {now_restarts} restarted" if now_restarts else ""))
                 bar.update(done - shown, rep)
                 shown, restarts = done, now_restarts
-        shard_reports = ray.get(refs)  # raises a shard's error once its retries are spent
+        shard_reports = {i: r for slot in ray.get(refs) for i, r in slot.items()}  # raises once retries are spent
         starts = ray.get(progress.snapshot.remote())["starts"]
         bar.close()
     finally:
@@ -156,7 +180,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
     for name in names:
         sub = (lambda p: p / name) if cfg.task == "all" else (lambda p: p)
         shards = [sub(shard_dir(out, i)) for i in range(n)
-                  if "skipped" not in shard_reports[i].get(name, {}) and (sub(shard_dir(out, i)) / "meta").exists()]
+                  if "skipped" not in shard_reports[i][name] and (sub(shard_dir(out, i)) / "meta").exists()]
         if not shards:
             reports[name] = shard_reports[0].get(name, {"task": name, "skipped": "no shard wrote a dataset"})
             continue
@@ -169,10 +193,11 @@ def run_ray(cfg: GenerateCfg) -> dict:
         t_merge = time.time()
         merged = merge(shards, dest, num_episodes=cfg.num_demos)
         t_merge = time.time() - t_merge
-        rep = _combine([r[name] for r in shard_reports], cfg, t0)
-        # where the launcher's wall time went: the slowest shard's own run, the merge, the rest
-        # (Ray's task start, the workers' imports and model builds before their runs began)
-        shard_wall = max(r[name]["wall_s"] for r in shard_reports if "wall_s" in r.get(name, {}))
+        rep = _combine([r[name] for r in shard_reports.values()], cfg, t0)
+        # where the launcher's wall time went: the slowest GPU's own runs (its shards' in turn),
+        # the merge, the rest (Ray's task start, the workers' imports and model builds)
+        shard_wall = max(sum(shard_reports[i][name].get("wall_s", 0.0) for i in range(j, n, slots))
+                         for j in range(slots))
         rep.update(task=name, written=merged, shards=n, ray_address=cfg.ray_address, merge_s=t_merge,
                    slowest_shard_s=shard_wall,
                    restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},

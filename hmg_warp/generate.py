@@ -135,7 +135,7 @@ class GenerateCfg:
     ray: bool = False  # run --num-shards shards as Ray tasks (pip install hmg_warp[ray])
     ray_address: str | None = None  # an existing cluster ("auto", "ray://host:10001"); default: start a local one
     num_gpus: int = 1  # GPUs the Ray run uses
-    num_shards: int | None = None  # default: one per GPU (2 shards on --num-gpus 1 share that GPU)
+    num_shards: int | None = None  # default: one per GPU (more: a GPU runs its shards in turn)
     ray_retries: int = 3  # restarts of a shard whose worker dies (each resumes what the shard wrote)
 
     def validate(self):
@@ -1232,7 +1232,15 @@ def _device_name(gen: Generator) -> str:
     return torch.cuda.get_device_name(d.ordinal) if d.is_cuda else f"cpu ({os.cpu_count()} cores)"
 
 
-def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> dict:
+def _build_key(cfg: GenerateCfg) -> dict:
+    """What a Generator is built from: the config less the fields that may differ between the
+    shards (and resumes) of one run."""
+    from hmg_warp.datasets import MERGE_IGNORED
+
+    return {k: v for k, v in asdict(cfg).items() if k not in MERGE_IGNORED or k == "device"}
+
+
+def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, keep: dict | None = None) -> dict:
     from hmg_warp.datasets import make_writer
 
     task_cfg = GenerateCfg(**{**asdict(cfg), "task": task})
@@ -1243,7 +1251,15 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None) -> 
 
     writer = make_writer(cfg.format, out, task, cfg.embodiment, [p.name for p in TASKS[task].placements],
                          CONTROL_HZ, cfg.resume, config=asdict(task_cfg))
-    gen = Generator(task_cfg, demo_path)
+    key = _build_key(task_cfg)
+    if keep is not None and keep.get("key") == key:
+        gen = keep["gen"]
+    else:
+        if keep is not None:
+            keep.clear()  # the old one's GPU memory goes before the new one takes its own
+        gen = Generator(task_cfg, demo_path)
+        if keep is not None:
+            keep.update(key=key, gen=gen)
     stats_path = out / "stats.json"
     prev = json.loads(stats_path.read_text()) if cfg.resume and stats_path.exists() else {}
     attempts, successes = int(prev.get("attempts", 0)), int(prev.get("successes", 0))
@@ -1468,10 +1484,13 @@ class _progress:
             self.bar.close()
 
 
-def generate(cfg: GenerateCfg, on_batch=None) -> dict:
+def generate(cfg: GenerateCfg, on_batch=None, keep: dict | None = None) -> dict:
     """Run the generator; returns {task: stats} (the same figures as each task's stats.json).
     ``on_batch(task, stats)`` is called after every batch; ``cfg.ray`` runs it on Ray
-    (:func:`hmg_warp.distributed.run_ray`)."""
+    (:func:`hmg_warp.distributed.run_ray`). ``keep``: a dict passed to several calls; it holds
+    the last task's Generator, which a later call whose config differs only in the fields a
+    shard or a resume may change (``--shard``, ``--out``, ``--num-demos``, ...) uses instead of
+    building its own (a Ray worker runs its GPU's shards in turn this way)."""
     cfg.validate()
     if cfg.ray:
         from hmg_warp.distributed import run_ray
@@ -1480,18 +1499,31 @@ def generate(cfg: GenerateCfg, on_batch=None) -> dict:
     wp.config.log_level = wp.LOG_WARNING
     out = pathlib.Path(cfg.out)
     if cfg.task != "all":
-        return {cfg.task: _run_task(cfg, cfg.task, out, on_batch)}
+        return {cfg.task: _run_task(cfg, cfg.task, out, on_batch, keep)}
     reports = {}
+    for task, skipped in task_list(cfg):
+        if skipped:
+            reports[task] = {"task": task, "skipped": skipped}
+            print(f"{task}: skipped ({skipped})", file=sys.stderr)
+            continue
+        reports[task] = _run_task(replace(cfg, demo=None), task, out / task, on_batch, keep)
+    _write_json(out / "stats_all.json", reports)
+    return reports
+
+
+def task_list(cfg: GenerateCfg) -> list[tuple[str, str | None]]:
+    """The tasks ``cfg`` runs, each with why it is skipped (None: it runs): ``--task all`` runs
+    every task that has a source demo for the embodiment (each from its own)."""
+    if cfg.task != "all":
+        return [(cfg.task, None)]
+    out = []
     for task in tasks.names():
         try:
             source_demo(task, cfg.embodiment, None)
+            out.append((task, None))
         except FileNotFoundError as e:
-            reports[task] = {"task": task, "skipped": str(e)}
-            print(f"{task}: skipped ({e})", file=sys.stderr)
-            continue
-        reports[task] = _run_task(GenerateCfg(**{**asdict(cfg), "demo": None}), task, out / task, on_batch)
-    _write_json(out / "stats_all.json", reports)
-    return reports
+            out.append((task, str(e)))
+    return out
 
 
 def stream(cfg: GenerateCfg, num_batches: int | None = None,

@@ -337,8 +337,9 @@ def test_stream_feeds_a_trainer_on_the_device():
 
 
 def test_shards_merge_into_the_single_process_dataset(tmp_path):
-    """Two shards (batches 0 and 1) merged give exactly what one process with the same seed
-    writes; shards of another run are refused, naming the field."""
+    """Two shards (batches 0 and 1, run in turn on one Generator as a Ray worker runs a GPU's
+    shards) merged give exactly what one process with the same seed writes; shards of another
+    run are refused, naming the field."""
     import shutil
 
     from hmg_warp.datasets import OutputError, merge, read_lerobot
@@ -346,8 +347,11 @@ def test_shards_merge_into_the_single_process_dataset(tmp_path):
     kw = dict(task="push_button", num_envs=2, num_demos=3, device="cpu", seed=3, base_samples=32, arm_samples=16,
               progress=False)
     generate(GenerateCfg(out=str(tmp_path / "one"), **kw))
+    keep, built = {}, []
     for i in range(2):
-        generate(GenerateCfg(out=str(tmp_path / f"s{i}"), shard=f"{i}/2", **kw))
+        generate(GenerateCfg(out=str(tmp_path / f"s{i}"), shard=f"{i}/2", **kw), keep=keep)
+        built.append(keep["gen"])
+    assert built[0] is built[1]  # the second shard ran on the first one's Generator
     n = merge([tmp_path / "s1", tmp_path / "s0"], tmp_path / "merged", num_episodes=3)
     one, merged = read_lerobot(tmp_path / "one"), read_lerobot(tmp_path / "merged")
     assert n == 3 and len(set(one["episode_index"].tolist())) == 3
