@@ -7,7 +7,8 @@ first runs a warm-up batch in its own process(es), so kernel compiles are left o
 demos/hour of each and the throughput lost to Ray (target <= 5%) against a plain process with
 the shard's envs (``--same-total``: also one with all the shards' envs together); the Ray time
 includes the merge, reported apart with the slowest GPU's own run time (its shards in turn) and
-the rest (the launcher: Ray's task start, progress, the generator build).
+the rest (the launcher: Ray's task start, progress, the generator build); the merge done while
+the shards ran is reported too.
 Needs Ray on the GPU machine (bundle it with ../shared/tools/gpu-bundle: pip extra ``ray``).
 """
 
@@ -19,6 +20,10 @@ import shutil
 import time
 
 from _common import command_line, save_json
+
+
+def _say(msg: str):
+    print(msg, flush=True)  # a call stopped by its time limit still shows how far it got
 
 
 def main():
@@ -41,10 +46,13 @@ def main():
     kw = dict(task=a.task, num_envs=a.num_envs, device=a.device, progress=False)
     # Plain process: warm-up batch, then the timed run; and once more with as many envs as the
     # Ray shards hold together (the same load on the GPU: two processes time-share it).
+    t_start = time.time()
     generate(GenerateCfg(**kw, num_demos=1, max_attempts=a.num_envs, out=str(work / "warm_plain")))
+    _say(f"plain warm-up (kernel compiles on a fresh machine) {time.time() - t_start:.1f} s")
     t0 = time.time()
     plain = generate(GenerateCfg(**kw, num_demos=a.num_demos, out=str(work / "plain")))[a.task]
     plain_s = time.time() - t0
+    _say(f"plain {plain_s:.1f} s")
     total = dict(kw, num_envs=a.num_envs * a.shards)
     if a.same_total:
         generate(GenerateCfg(**total, num_demos=1, max_attempts=total["num_envs"], out=str(work / "warm_plain_total")))
@@ -57,10 +65,12 @@ def main():
     try:
         generate(GenerateCfg(**kw, num_demos=a.shards, max_attempts=a.num_envs * a.shards, ray=True,
                              num_shards=a.shards, out=str(work / "warm_ray")))
+        _say("Ray warm-up done")
         t0 = time.time()
         rayrep = generate(GenerateCfg(**kw, num_demos=a.num_demos, ray=True, num_shards=a.shards,
                                       out=str(work / "ray")))[a.task]
         ray_s = time.time() - t0
+        _say(f"Ray {ray_s:.1f} s")
     finally:
         ray.shutdown()
     plain_rate = plain["written"] / plain_s * 3600
@@ -75,14 +85,16 @@ def main():
                                      "dgsr": plain_total["dgsr"]} if a.same_total else None,
            "ray": {"wall_s": ray_s, "written": rayrep["written"], "demos_per_hour": ray_rate,
                    "dgsr": rayrep["dgsr"], "shards": a.shards, "restarts": rayrep.get("restarts"),
-                   "merge_s": rayrep.get("merge_s"), "slowest_shard_s": rayrep.get("slowest_shard_s"),
+                   "merge_s": rayrep.get("merge_s"), "merge_overlapped_s": rayrep.get("merge_overlapped_s"),
+                   "slowest_shard_s": rayrep.get("slowest_shard_s"),
                    "rest_s": ray_s - rayrep.get("merge_s", 0.0) - rayrep.get("slowest_shard_s", 0.0)},
            "lost_throughput": 1.0 - ray_rate / plain_rate if plain_rate else None,
            "lost_throughput_vs_same_total_envs": 1.0 - ray_rate / total_rate if total_rate else None,
            "target": "<= 0.05"}
     print(f"plain {plain_rate:,.0f} demos/h ({plain_s:.1f} s), Ray x{a.shards} {ray_rate:,.0f} demos/h "
           f"({ray_s:.1f} s: slowest GPU's shards {rayrep.get('slowest_shard_s', 0):.1f} s, merge "
-          f"{rayrep.get('merge_s', 0):.1f} s, the rest {res['ray']['rest_s']:.1f} s): "
+          f"{rayrep.get('merge_s', 0):.1f} s after them and {rayrep.get('merge_overlapped_s', 0):.1f} s while they ran, "
+          f"the rest {res['ray']['rest_s']:.1f} s): "
           f"lost {100 * res['lost_throughput']:.1f}% on {plain['device']}")
     if a.same_total:
         print(f"plain at {total['num_envs']} envs {total_rate:,.0f} demos/h ({plain_total_s:.1f} s): Ray lost "

@@ -40,8 +40,8 @@ import numpy as np
 
 from hmg_warp.demos import Demo, action_names, joint_names, load, save
 
-__all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "read_episode", "merge", "OutputError",
-           "FORMATS", "CHUNK_SIZE", "MERGE_IGNORED"]
+__all__ = ["LeRobotWriter", "HDF5Writer", "make_writer", "feature_names", "read_lerobot", "read_episode", "merge",
+           "ShardMerge", "OutputError", "FORMATS", "CHUNK_SIZE", "MERGE_IGNORED"]
 
 FORMATS = ("lerobot", "hdf5")
 CHUNK_SIZE = 1000
@@ -513,113 +513,167 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
     roots = [pathlib.Path(r) for r in inputs]
     if not roots:
         raise OutputError("merge: no input datasets")
-    infos = []
     for r in roots:
+        if not (r / "meta" / "info.json").is_file():
+            raise OutputError(f"merge: {r}: no meta/info.json (not a LeRobot dataset)")
+    with ShardMerge(roots, out, num_episodes) as m:
+        m.add()
+    return m.written
+
+
+class ShardMerge:
+    """:func:`merge` batch by batch, while the shards still run (the Ray launcher's): each
+    :meth:`add` writes the episodes of the generator batches below ``upto`` not yet written, in
+    the order :func:`merge` writes them, so what a run merged as it went is the dataset one
+    merge at the end writes. A shard with no dataset yet (no episode so far) joins when it has one.
+
+    pyarrow's parquet reads and writes run outside the GIL: the shards' files are read and the
+    merged ones written on a thread pool, the data files read ahead of their use."""
+
+    def __init__(self, inputs, out, num_episodes: int | None = None):
+        self.roots = [pathlib.Path(r) for r in inputs]
+        self.out, self.num_episodes = out, num_episodes
+        self.threads = max(1, min(8, os.cpu_count() or 1))
+        self.pool = concurrent.futures.ThreadPoolExecutor(self.threads)
+        self.base, self.base_root, self.shards = None, None, set()
+        self.joined: set[int] = set()
+        self.seen: set[pathlib.Path] = set()  # the episodes files read (a file, once written, never changes)
+        self.records: list[tuple] = []  # episodes read, not yet written
+        self.ep_tables: list = []
+        self.writer: LeRobotWriter | None = None
+        self.written = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _join(self, si: int) -> bool:
+        """Checks shard ``si``'s info.json against the first shard's once it has one."""
+        r = self.roots[si]
+        if si in self.joined:
+            return True
         f = r / "meta" / "info.json"
         if not f.is_file():
-            raise OutputError(f"merge: {r}: no meta/info.json (not a LeRobot dataset)")
-        infos.append(json.loads(f.read_text()))
-    base = infos[0]
-    shards = set()
-    for r, inf in zip(roots, infos):
+            return False
+        inf = json.loads(f.read_text())
+        if self.base is None:
+            self.base, self.base_root = inf, r
+        base, r0 = self.base, self.base_root
         for key in ("fps", "robot_type", "codebase_version"):
             if inf.get(key) != base.get(key):
-                raise OutputError(f"merge: {r}: {key} is {inf.get(key)!r}, {roots[0]} has {base.get(key)!r}")
+                raise OutputError(f"merge: {r}: {key} is {inf.get(key)!r}, {r0} has {base.get(key)!r}")
         for k in ("observation.state", "observation.environment_state", "action"):
             if inf["features"].get(k) != base["features"].get(k):
-                raise OutputError(f"merge: {r}: feature {k!r} differs from {roots[0]}")
+                raise OutputError(f"merge: {r}: feature {k!r} differs from {r0}")
         h0, h = base.get("hmg_warp", {}), inf.get("hmg_warp", {})
         for key in ("task", "embodiment"):
             if h.get(key) != h0.get(key):
-                raise OutputError(f"merge: {r}: {key} is {h.get(key)!r}, {roots[0]} has {h0.get(key)!r}")
+                raise OutputError(f"merge: {r}: {key} is {h.get(key)!r}, {r0} has {h0.get(key)!r}")
         c0, c = h0.get("config", {}), h.get("config", {})
         for key in sorted(set(c0) | set(c)):
             if key not in MERGE_IGNORED and c.get(key) != c0.get(key):
-                raise OutputError(f"merge: {r}: config field {key!r} is {c.get(key)!r}, {roots[0]} has "
+                raise OutputError(f"merge: {r}: config field {key!r} is {c.get(key)!r}, {r0} has "
                                   f"{c0.get(key)!r}; merge only the shards of one run")
         shard = c.get("shard") or "0/1"
-        if shard in shards:
+        if shard in self.shards:
             raise OutputError(f"merge: {r}: shard {shard} given twice")
-        shards.add(shard)
-    # pyarrow's parquet reads and writes run outside the GIL: the shards' files are read and the
-    # merged ones written on a thread pool, the data files read ahead of their use.
-    threads = max(1, min(8, os.cpu_count() or 1))
-    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
-        n_out = _merge_into(roots, base, out, num_episodes, pool, threads)
-    return n_out
+        self.shards.add(shard)
+        self.joined.add(si)
+        return True
 
+    def _read_new(self):
+        """Every episode of the episodes files not read yet: its sort key, where its rows are and
+        its row in its episodes file (its stats are passed through, not computed again)."""
+        import pyarrow.parquet as pq
 
-def _merge_into(roots, base: dict, out, num_episodes: int | None, pool, threads: int) -> int:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+        files = [(si, f) for si, r in enumerate(self.roots) if self._join(si)
+                 for f in sorted((r / "meta" / "episodes").glob("chunk-*/file-*.parquet")) if f not in self.seen]
+        for (si, f), table in zip(files, self.pool.map(lambda x: pq.read_table(x[1]), files)):
+            self.seen.add(f)
+            t = table.select([c for c in table.column_names if not c.startswith("stats/")]).to_pydict()
+            ti = len(self.ep_tables)
+            self.ep_tables.append(table.select([c for c in table.column_names if c.startswith("stats/")]))
+            n = len(t["episode_index"])
+            batch = t.get("hmg/batch", [0] * n)
+            env = t.get("hmg/env", t["episode_index"])
+            episode = t.get("hmg/episode", env)  # its index in the batch (datasets before it: the env's)
+            source = t.get("hmg/source", [0] * n)
+            end = t.get("hmg/end_step", [0] * n)  # the generator writes a batch in finish order
+            for i in range(n):
+                self.records.append((int(batch[i]), int(end[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
+                                     int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
+                                     int(t["dataset_to_index"][i]), int(source[i]), int(env[i]), ti, i))
 
-    # Every episode: its sort key, where its rows are and its row in its shard's episodes file
-    # (its stats are passed through, not computed again).
-    ep_files = [(si, f) for si, r in enumerate(roots) for f in sorted((r / "meta" / "episodes").glob("chunk-*/file-*.parquet"))]
-    records, ep_tables = [], []
-    for (si, _), table in zip(ep_files, pool.map(lambda x: pq.read_table(x[1]), ep_files)):
-        t = table.select([c for c in table.column_names if not c.startswith("stats/")]).to_pydict()
-        ti = len(ep_tables)
-        ep_tables.append(table.select([c for c in table.column_names if c.startswith("stats/")]))
-        n = len(t["episode_index"])
-        batch = t.get("hmg/batch", [0] * n)
-        env = t.get("hmg/env", t["episode_index"])
-        episode = t.get("hmg/episode", env)  # its index in the batch (datasets before it: the env's)
-        source = t.get("hmg/source", [0] * n)
-        end = t.get("hmg/end_step", [0] * n)  # the generator writes a batch in finish order
-        for i in range(n):
-            records.append((int(batch[i]), int(end[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
-                            int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
-                            int(t["dataset_to_index"][i]), int(source[i]), int(env[i]), ti, i))
-    records.sort()
-    if num_episodes is not None:
-        records = records[:num_episodes]
-    _check_batches_covered(roots, records)
-    h0 = base.get("hmg_warp", {})
-    props = [n.rsplit(".", 1)[0] for n in base["features"]["observation.environment_state"]["names"][::7]]
-    cfg = {k: v for k, v in h0.get("config", {}).items() if k != "shard"}
-    w = LeRobotWriter(out, h0.get("task", "task"), h0.get("embodiment", "floating"), props, base["fps"],
-                      robot_type=base.get("robot_type", "unitree_g1"), config=cfg)
-    # One output file per 256 episodes, gathered as zero-copy slices of the shards' data files;
-    # each source run: ((shard, chunk, file), first row index, stop, episodes).
-    groups = [records[g0:g0 + 256] for g0 in range(0, len(records), 256)]
-    group_runs = [_runs(g, lambda r: ((r[3], r[4], r[5]), r[6], r[7])) for g in groups]
-    first_use, last_use = {}, {}
-    for gi, rs in enumerate(group_runs):
-        for key, *_ in rs:
-            first_use.setdefault(key, gi)
-            last_use[key] = gi
-    order = sorted(first_use, key=first_use.get)
-    reads: dict = {}
+    def add(self, upto: int | None = None):
+        """Write the episodes of the batches below ``upto`` (None: all) not written yet; the
+        caller vouches that those batches have ended in every shard."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
 
-    def read(key):
-        si, chunk, file = key
-        t = pq.read_table(roots[si] / "data" / _FILE.format(chunk=chunk, file=file), columns=["index", *_FEATURES])
-        return t, int(t.column("index")[0].as_py()) if t.num_rows else 0
+        self._read_new()
+        self.records.sort()
+        cut = len(self.records) if upto is None else next(
+            (j for j, r in enumerate(self.records) if r[0] >= upto), len(self.records))
+        if self.num_episodes is not None:
+            cut = min(cut, self.num_episodes - self.written)
+        records, self.records = self.records[:cut], self.records[cut:]
+        if not records:
+            return
+        if upto is None:
+            _check_batches_covered(self.roots, records)
+        if self.writer is None:
+            h0 = self.base.get("hmg_warp", {})
+            props = [n.rsplit(".", 1)[0] for n in self.base["features"]["observation.environment_state"]["names"][::7]]
+            cfg = {k: v for k, v in h0.get("config", {}).items() if k != "shard"}
+            self.writer = LeRobotWriter(self.out, h0.get("task", "task"), h0.get("embodiment", "floating"), props,
+                                        self.base["fps"], robot_type=self.base.get("robot_type", "unitree_g1"),
+                                        config=cfg)
+        # One output file per 256 episodes, gathered as zero-copy slices of the shards' data
+        # files; each source run: ((shard, chunk, file), first row index, stop, episodes).
+        groups = [records[g0:g0 + 256] for g0 in range(0, len(records), 256)]
+        group_runs = [_runs(g, lambda r: ((r[3], r[4], r[5]), r[6], r[7])) for g in groups]
+        first_use, last_use = {}, {}
+        for gi, rs in enumerate(group_runs):
+            for key, *_ in rs:
+                first_use.setdefault(key, gi)
+                last_use[key] = gi
+        order = sorted(first_use, key=first_use.get)
+        reads: dict = {}
 
-    keys = ("hmg/batch", "hmg/end_step", "hmg/episode", "hmg/source", "hmg/env")
-    pending, ahead = [], 0
-    for gi, (group, rs) in enumerate(zip(groups, group_runs)):
-        while ahead < len(order) and first_use[order[ahead]] <= gi + threads:
-            reads[order[ahead]] = pool.submit(read, order[ahead])
-            ahead += 1
-        parts = []
-        for key, lo, hi, _ in rs:
-            t, first = reads[key].result()
-            parts.append(t.slice(lo - first, hi - lo))
-            if last_use[key] == gi:
-                del reads[key]
-        stats = pa.concat_tables([ep_tables[ti].slice(row, cnt) for ti, row, _, cnt
-                                  in _runs(group, lambda r: (r[10], r[11], r[11] + 1))])
-        extra = {k: [r[j] for r in group] for k, j in zip(keys, (0, 1, 2, 8, 9))}
-        pending.append(w.append(pa.concat_tables(parts), np.array([r[7] - r[6] for r in group]), stats, extra,
-                                pool=pool))
-        while len(pending) > 2 * threads:  # the slices hold their files' tables until written
-            pending.pop(0).result()
-    for f in pending:
-        f.result()
-    w.close()
-    return w.num_episodes
+        def read(key):
+            si, chunk, file = key
+            t = pq.read_table(self.roots[si] / "data" / _FILE.format(chunk=chunk, file=file),
+                              columns=["index", *_FEATURES])
+            return t, int(t.column("index")[0].as_py()) if t.num_rows else 0
+
+        keys = ("hmg/batch", "hmg/end_step", "hmg/episode", "hmg/source", "hmg/env")
+        pending, ahead = [], 0
+        for gi, (group, rs) in enumerate(zip(groups, group_runs)):
+            while ahead < len(order) and first_use[order[ahead]] <= gi + self.threads:
+                reads[order[ahead]] = self.pool.submit(read, order[ahead])
+                ahead += 1
+            parts = []
+            for key, lo, hi, _ in rs:
+                t, first = reads[key].result()
+                parts.append(t.slice(lo - first, hi - lo))
+                if last_use[key] == gi:
+                    del reads[key]
+            stats = pa.concat_tables([self.ep_tables[ti].slice(row, cnt) for ti, row, _, cnt
+                                      in _runs(group, lambda r: (r[10], r[11], r[11] + 1))])
+            extra = {k: [r[j] for r in group] for k, j in zip(keys, (0, 1, 2, 8, 9))}
+            pending.append(self.writer.append(pa.concat_tables(parts), np.array([r[7] - r[6] for r in group]), stats,
+                                              extra, pool=self.pool))
+            while len(pending) > 2 * self.threads:  # the slices hold their files' tables until written
+                pending.pop(0).result()
+        for f in pending:
+            f.result()
+        self.written = self.writer.num_episodes
+        self.writer.close()  # the metadata of what is written so far
+
+    def close(self):
+        self.pool.shutdown()
 
 
 def _runs(items, at) -> list[list]:

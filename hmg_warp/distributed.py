@@ -6,8 +6,9 @@
 Shard ``I`` of ``N`` runs the generator's batches ``I, I+N, ...`` (``generate --shard I/N``)
 into ``OUT/shards/shard-I``; with more shards than GPUs a GPU runs its shards in turn, in one
 worker; a shard whose worker dies is restarted by Ray and resumes from what it already wrote
-(no batch is written twice); at the end the shards are merged into ``OUT``
-(``hmg_warp.datasets.merge``), which is the dataset one process with the same seed writes.
+(no batch is written twice). The shards are merged into ``OUT`` as they go (batch g once every
+batch before it has ended; ``hmg_warp.datasets.ShardMerge``) and the rest at the end: the
+dataset one process with the same seed writes.
 ``OUT`` must be on a filesystem every node sees. Ray is an optional extra: ``pip install
 hmg_warp[ray]``.
 
@@ -17,6 +18,7 @@ Trainers (``train/locomotion.py``, ``train/policy.py``) call :func:`torchrun_ran
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
@@ -119,7 +121,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
     """Run ``cfg`` as ``cfg.num_shards`` (default ``cfg.num_gpus``) shards on Ray and merge them
     into ``cfg.out``; returns ``{task: stats}`` like :func:`hmg_warp.generate.generate`."""
     from hmg_warp import tasks
-    from hmg_warp.datasets import OutputError, merge
+    from hmg_warp.datasets import OutputError, ShardMerge
 
     cfg.validate()
     if cfg.format != "lerobot":
@@ -137,6 +139,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
                  runtime_env={"env_vars": {k: v for k, v in os.environ.items()
                                            if k.startswith(("HMG_", "WARP_"))}})
     t0 = time.time()
+    stack = contextlib.ExitStack()  # the merges' thread pools
     try:
         # One task per GPU, running its shards in turn (on the CPU device one per shard: they
         # run side by side on the cluster's cores).
@@ -156,11 +159,29 @@ def run_ray(cfg: GenerateCfg) -> dict:
         pending = [task.remote(asdict(cfg), list(range(j, n, slots)), n, progress) for j in range(slots)]
         refs = list(pending)
         names = tasks.names() if cfg.task == "all" else [cfg.task]
+        sub = {name: (lambda p, name=name: p / name) if cfg.task == "all" else (lambda p: p) for name in names}
+        for name in names:
+            if (sub[name](out) / "meta" / "info.json").exists():  # a resumed run merges again
+                import shutil
+
+                for d in ("meta", "data"):
+                    shutil.rmtree(sub[name](out) / d, ignore_errors=True)
+        # Each task's shards are merged as they go: batch g once every batch before it has ended
+        # in its shard (what the run waits for at the end is the rest).
+        merges = {name: stack.enter_context(ShardMerge([sub[name](shard_dir(out, i)) for i in range(n)], sub[name](out),
+                                                       cfg.num_demos)) for name in names}
+        merged_s = {name: 0.0 for name in names}
         bar = _progress(cfg, cfg.task, 0, total=cfg.num_demos * len(names))
         shown, restarts = 0, 0
         while pending:
             _, pending = ray.wait(pending, timeout=1.0)
             snap = ray.get(progress.snapshot.remote())
+            for name in names:
+                # shard i has ended its batches i + n k for k < next_batch_k
+                upto = min(i + n * int(snap["reports"].get((i, name), {}).get("next_batch_k", 0)) for i in range(n))
+                t = time.time()
+                merges[name].add(upto)
+                merged_s[name] += time.time() - t
             rep = {**_combine(snap["reports"].values(), cfg, t0), "task": cfg.task}
             done = min(rep["written"], bar.total)
             now_restarts = sum(len(v) - 1 for v in snap["starts"].values())
@@ -173,37 +194,31 @@ def run_ray(cfg: GenerateCfg) -> dict:
         shard_reports = {i: r for slot in ray.get(refs) for i, r in slot.items()}  # raises once retries are spent
         starts = ray.get(progress.snapshot.remote())["starts"]
         bar.close()
+        reports = {}
+        for name in names:
+            t_merge, m = time.time(), merges[name]
+            m.add()
+            t_merge = time.time() - t_merge
+            if not m.written:
+                r0 = shard_reports[0][name]
+                reports[name] = r0 if "skipped" in r0 else {"task": name, "skipped": "no shard wrote a dataset"}
+                continue
+            rep = _combine([r[name] for r in shard_reports.values()], cfg, t0)
+            # where the launcher's wall time went: the slowest GPU's own runs (its shards' in
+            # turn), the merge after them (merge_overlapped_s: merged while they ran), the rest
+            # (Ray's task start, the workers' imports and model builds)
+            shard_wall = max(sum(shard_reports[i][name].get("wall_s", 0.0) for i in range(j, n, slots))
+                             for j in range(slots))
+            rep.update(task=name, written=m.written, shards=n, ray_address=cfg.ray_address, merge_s=t_merge,
+                       merge_overlapped_s=merged_s[name], slowest_shard_s=shard_wall,
+                       restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},
+                       demos_per_hour=m.written / rep["wall_s"] * 3600 if rep["wall_s"] > 0 else 0.0)
+            _write_json(sub[name](out) / "stats.json", rep)
+            reports[name] = rep
     finally:
+        stack.close()
         if started_here:
             ray.shutdown()
-    reports = {}
-    for name in names:
-        sub = (lambda p: p / name) if cfg.task == "all" else (lambda p: p)
-        shards = [sub(shard_dir(out, i)) for i in range(n)
-                  if "skipped" not in shard_reports[i][name] and (sub(shard_dir(out, i)) / "meta").exists()]
-        if not shards:
-            reports[name] = shard_reports[0].get(name, {"task": name, "skipped": "no shard wrote a dataset"})
-            continue
-        dest = sub(out)
-        if (dest / "meta" / "info.json").exists():  # a resumed run re-merges
-            import shutil
-
-            for p in ("meta", "data"):
-                shutil.rmtree(dest / p, ignore_errors=True)
-        t_merge = time.time()
-        merged = merge(shards, dest, num_episodes=cfg.num_demos)
-        t_merge = time.time() - t_merge
-        rep = _combine([r[name] for r in shard_reports.values()], cfg, t0)
-        # where the launcher's wall time went: the slowest GPU's own runs (its shards' in turn),
-        # the merge, the rest (Ray's task start, the workers' imports and model builds)
-        shard_wall = max(sum(shard_reports[i][name].get("wall_s", 0.0) for i in range(j, n, slots))
-                         for j in range(slots))
-        rep.update(task=name, written=merged, shards=n, ray_address=cfg.ray_address, merge_s=t_merge,
-                   slowest_shard_s=shard_wall,
-                   restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},
-                   demos_per_hour=merged / rep["wall_s"] * 3600 if rep["wall_s"] > 0 else 0.0)
-        _write_json(dest / "stats.json", rep)
-        reports[name] = rep
     if cfg.task == "all":
         _write_json(out / "stats_all.json", reports)
     return reports

@@ -342,7 +342,7 @@ def test_shards_merge_into_the_single_process_dataset(tmp_path):
     run are refused, naming the field."""
     import shutil
 
-    from hmg_warp.datasets import OutputError, merge, read_lerobot
+    from hmg_warp.datasets import OutputError, ShardMerge, merge, read_lerobot
 
     kw = dict(task="push_button", num_envs=2, num_demos=3, device="cpu", seed=3, base_samples=32, arm_samples=16,
               progress=False)
@@ -367,6 +367,20 @@ def test_shards_merge_into_the_single_process_dataset(tmp_path):
         return {k: v for k, v in t.items() if k.startswith("stats/")}
 
     assert episodes(tmp_path / "merged") == episodes(tmp_path / "one")
+    # merged as the Ray launcher does while shards run: batch 0 first (shard 1 has not joined:
+    # its dataset is hidden), the rest at the end
+    (tmp_path / "s1").rename(tmp_path / "s1_later")
+    with ShardMerge([tmp_path / "s1", tmp_path / "s0"], tmp_path / "inc", num_episodes=3) as m:
+        m.add(upto=1)
+        first = m.written
+        (tmp_path / "s1_later").rename(tmp_path / "s1")
+        m.add()
+    inc = read_lerobot(tmp_path / "inc")
+    assert first > 0 and m.written == 3
+    for k in ("action", "observation.state", "episode_index", "index"):
+        np.testing.assert_array_equal(one[k], inc[k], err_msg=k)
+    assert json.loads((tmp_path / "inc/meta/stats.json").read_text()) == \
+        json.loads((tmp_path / "one/meta/stats.json").read_text())
     other = tmp_path / "other"
     shutil.copytree(tmp_path / "s1", other)
     info = json.loads((other / "meta/info.json").read_text())
