@@ -77,9 +77,9 @@ def _shard_cfg(cfg: GenerateCfg, i: int, n: int, task: str) -> GenerateCfg:
 
 
 def _run_slot(cfg_dict: dict, shards: list[int], n: int, progress) -> dict[int, dict]:
-    """Body of one Ray task: shards ``shards`` of ``n`` in turn (a GPU runs one at a time; two
-    processes time-sharing it lose a third), task by task, each task's Generator built once for
-    all of them; every batch reported to ``progress``. Returns {shard: {task: stats}}."""
+    """Body of one Ray task: shards ``shards`` of ``n`` in turn (:func:`shard_slots`), task by
+    task, each task's Generator built once for all of them; every batch reported to
+    ``progress``. Returns {shard: {task: stats}}."""
     import ray
 
     from hmg_warp.generate import task_list
@@ -117,6 +117,14 @@ class _ProgressState:
         return {"reports": dict(self.reports), "starts": {k: list(v) for k, v in self.starts.items()}}
 
 
+def shard_slots(n: int, num_gpus: int, cpu: bool) -> list[list[int]]:
+    """The shards each Ray task runs in turn: one task per GPU, shard i on GPU i mod num_gpus (a
+    GPU runs one process at a time: two time-sharing it lost a third); on the CPU device one task
+    per shard, side by side on the cluster's cores."""
+    slots = n if cpu else min(n, num_gpus)
+    return [list(range(j, n, slots)) for j in range(slots)]
+
+
 def run_ray(cfg: GenerateCfg) -> dict:
     """Run ``cfg`` as ``cfg.num_shards`` (default ``cfg.num_gpus``) shards on Ray and merge them
     into ``cfg.out``; returns ``{task: stats}`` like :func:`hmg_warp.generate.generate`."""
@@ -141,11 +149,8 @@ def run_ray(cfg: GenerateCfg) -> dict:
     t0 = time.time()
     stack = contextlib.ExitStack()  # the merges' thread pools
     try:
-        # One task per GPU, running its shards in turn (on the CPU device one per shard: they
-        # run side by side on the cluster's cores).
-        cpu = cfg.device == "cpu"
-        slots = n if cpu else min(n, cfg.num_gpus)
-        gpus = 0.0 if cpu else cfg.num_gpus / slots
+        slots = shard_slots(n, cfg.num_gpus, cfg.device == "cpu")
+        gpus = 0.0 if cfg.device == "cpu" else cfg.num_gpus / len(slots)
         have = ray.cluster_resources().get("GPU", 0)
         if gpus and have < cfg.num_gpus:
             raise ValueError(f"--num-gpus {cfg.num_gpus}: the Ray cluster has {have:g} GPUs; pass a smaller "
@@ -156,7 +161,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
         # max_calls=0: a GPU worker is kept for the next task (Ray's default for a function
         # declared with GPUs starts a new process, imports and CUDA context included, for each).
         task = ray.remote(max_calls=0)(_run_slot).options(num_gpus=gpus, num_cpus=1, max_retries=cfg.ray_retries)
-        pending = [task.remote(asdict(cfg), list(range(j, n, slots)), n, progress) for j in range(slots)]
+        pending = [task.remote(asdict(cfg), shards, n, progress) for shards in slots]
         refs = list(pending)
         names = tasks.names() if cfg.task == "all" else [cfg.task]
         sub = {name: (lambda p, name=name: p / name) if cfg.task == "all" else (lambda p: p) for name in names}
@@ -207,8 +212,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
             # where the launcher's wall time went: the slowest GPU's own runs (its shards' in
             # turn), the merge after them (merge_overlapped_s: merged while they ran), the rest
             # (Ray's task start, the workers' imports and model builds)
-            shard_wall = max(sum(shard_reports[i][name].get("wall_s", 0.0) for i in range(j, n, slots))
-                             for j in range(slots))
+            shard_wall = max(sum(shard_reports[i][name].get("wall_s", 0.0) for i in shards) for shards in slots)
             rep.update(task=name, written=m.written, shards=n, ray_address=cfg.ray_address, merge_s=t_merge,
                        merge_overlapped_s=merged_s[name], slowest_shard_s=shard_wall,
                        restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},

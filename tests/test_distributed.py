@@ -69,6 +69,15 @@ def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path):
     assert len(keys) == len(set(keys)) == 4
 
 
+def test_shards_run_in_turn_one_task_per_gpu():
+    from hmg_warp.distributed import shard_slots
+
+    assert shard_slots(2, 1, cpu=False) == [[0, 1]]  # one GPU: both shards in one worker, in turn
+    assert shard_slots(5, 2, cpu=False) == [[0, 2, 4], [1, 3]]
+    assert shard_slots(2, 4, cpu=False) == [[0], [1]]
+    assert shard_slots(3, 1, cpu=True) == [[0], [1], [2]]  # the CPU device: side by side
+
+
 def test_ray_refuses_bad_options(tmp_path):
     with pytest.raises(ValueError, match="--shard"):
         GenerateCfg(ray=True, shard="0/2").validate()
