@@ -14,7 +14,8 @@
 # losplit (issue 3: physics / torch env / policy / update time of a training iteration),
 # collision (issue 4), reduce (issue 4: the kernels' row reductions, bench/collision_reduce.py), ik_kernels
 # (issue 5: the IK's normal equations and LM step alone, bench/ik_kernels.py), tasks (issue 7), merge (issue 10:
-# bench/dataset_merge.py; MERGE_BASE=<an older datasets.py> also runs that one), ray (issue 10: needs Ray: bench/gpu_ray_bundle.sh packs it for one
+# bench/dataset_merge.py; MERGE_BASE=<an older datasets.py> also runs that one), ray (issue 10; on a fresh
+# machine its plain warm-up compiles the generator's kernels and had not ended after 313 s on an H200: a call of its own; needs Ray: bench/gpu_ray_bundle.sh packs it for one
 # extra call, or build the whole bundle from
 # a pyproject whose dependencies include ray):
 #   mkdir /tmp/proj && cd /tmp/proj && git init -q && sed -e '/imageio-ffmpeg/d' \
@@ -42,7 +43,7 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
     ik_kernels) timeout 150 python bench/ik_kernels.py --out "$OUT/ik_kernels.json" > "$OUT/ik_kernels.log" 2>&1; tail -12 "$OUT/ik_kernels.log" ;;
     reduce) timeout 150 python bench/collision_reduce.py --out "$OUT/collision_reduce.json" > "$OUT/collision_reduce.log" 2>&1; tail -14 "$OUT/collision_reduce.log" ;;
     collision) timeout 120 python bench/collision.py --out "$OUT/collision.json" > "$OUT/collision.log" 2>&1; tail -12 "$OUT/collision.log" ;;
-    ray) timeout "${RAY_S:-400}" python bench/ray_overhead.py --out "$OUT/ray_overhead.json" > "$OUT/ray.log" 2>&1; tail -4 "$OUT/ray.log" ;;
+    ray) timeout "${RAY_S:-570}" python bench/ray_overhead.py --out "$OUT/ray_overhead.json" > "$OUT/ray.log" 2>&1; tail -4 "$OUT/ray.log" ;;
     merge) for m in "" ${MERGE_BASE:-}; do  # the merge alone; MERGE_BASE: another commit's datasets.py, the same run
         timeout "${MERGE_S:-150}" python bench/dataset_merge.py --episodes "${MERGE_EPS:-4096}" --frames "${MERGE_FRAMES:-400}" \
           --repeats 2 ${m:+--module $m} --out "$OUT/dataset_merge${m:+_base}.json" >> "$OUT/merge.log" 2>&1; done; tail -4 "$OUT/merge.log" ;;
