@@ -202,6 +202,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
         reports = {}
         for name in names:
             t_merge, m = time.time(), merges[name]
+            early = m.written
             m.add()
             t_merge = time.time() - t_merge
             if not m.written:
@@ -214,7 +215,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
             # (Ray's task start, the workers' imports and model builds)
             shard_wall = max(sum(shard_reports[i][name].get("wall_s", 0.0) for i in shards) for shards in slots)
             rep.update(task=name, written=m.written, shards=n, ray_address=cfg.ray_address, merge_s=t_merge,
-                       merge_overlapped_s=merged_s[name], slowest_shard_s=shard_wall,
+                       merge_overlapped_s=merged_s[name], merged_while_running=early, slowest_shard_s=shard_wall,
                        restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},
                        demos_per_hour=m.written / rep["wall_s"] * 3600 if rep["wall_s"] > 0 else 0.0)
             _write_json(sub[name](out) / "stats.json", rep)

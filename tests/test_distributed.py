@@ -36,15 +36,26 @@ def _kill_first_shard_after_one_batch(stop: threading.Event, killed: list):
         time.sleep(0.2)
 
 
-def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path):
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+    """The dataset of one process with KW."""
+    out = tmp_path_factory.mktemp("one")
+    generate(GenerateCfg(out=str(out), **KW))
+    return out
+
+
+def _ray_init(ray):
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {k: v for k, v in os.environ.items() if k.startswith(("HMG_", "WARP_"))}})
+
+
+def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path, one_process):
     """2 CPU shards on a local Ray cluster, shard 0's worker killed after its first batch: Ray
     restarts it, it resumes, and the merged dataset is the single-process one (no duplicates)."""
     ray = pytest.importorskip("ray")
     from hmg_warp.datasets import read_lerobot
 
-    generate(GenerateCfg(out=str(tmp_path / "one"), **KW))
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {k: v for k, v in os.environ.items() if k.startswith(("HMG_", "WARP_"))}})
+    _ray_init(ray)
     stop, killed = threading.Event(), []
     killer = threading.Thread(target=_kill_first_shard_after_one_batch, args=(stop, killed), daemon=True)
     killer.start()
@@ -58,7 +69,7 @@ def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path):
     assert rep["restarts"] == {"0": 1}, rep["restarts"]
     # the launcher's time split: the slowest shard's runs (both starts of shard 0) and the merge fit in it
     assert 0.0 < rep["merge_s"] and rep["slowest_shard_s"] + rep["merge_s"] <= rep["wall_s"]
-    one, merged = read_lerobot(tmp_path / "one"), read_lerobot(tmp_path / "ray")
+    one, merged = read_lerobot(one_process), read_lerobot(tmp_path / "ray")
     assert rep["written"] == 4 and len(np.unique(merged["episode_index"])) == 4
     for k in ("action", "observation.state", "observation.environment_state", "episode_index", "index"):
         np.testing.assert_array_equal(one[k], merged[k], err_msg=k)
@@ -67,6 +78,25 @@ def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path):
     eps = [pq.read_table(f).to_pydict() for f in sorted((tmp_path / "ray/meta/episodes").rglob("*.parquet"))]
     keys = [(b, e) for t in eps for b, e in zip(t["hmg/batch"], t["hmg/episode"])]
     assert len(keys) == len(set(keys)) == 4
+
+
+def test_ray_shards_in_turn_merge_while_running(tmp_path, one_process, monkeypatch):
+    """Both shards in one Ray task, one after the other, as on a single GPU: the launcher
+    merges shard 0's first batch while shard 1 runs, and the dataset is the single-process one."""
+    ray = pytest.importorskip("ray")
+    import hmg_warp.distributed as dist
+    from hmg_warp.datasets import read_lerobot
+
+    monkeypatch.setattr(dist, "shard_slots", lambda n, num_gpus, cpu: [list(range(n))])
+    _ray_init(ray)
+    try:
+        rep = generate(GenerateCfg(out=str(tmp_path / "ray"), ray=True, num_shards=2, **KW))["push_button"]
+    finally:
+        ray.shutdown()
+    assert rep["written"] == 4 and rep["merged_while_running"] > 0, rep
+    one, merged = read_lerobot(one_process), read_lerobot(tmp_path / "ray")
+    for k in ("action", "observation.state", "episode_index", "index"):
+        np.testing.assert_array_equal(one[k], merged[k], err_msg=k)
 
 
 def test_shards_run_in_turn_one_task_per_gpu():
