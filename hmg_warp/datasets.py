@@ -35,6 +35,7 @@ import importlib
 import json
 import os
 import pathlib
+from typing import NamedTuple
 
 import numpy as np
 
@@ -134,6 +135,18 @@ def _list_column(col, n: int) -> np.ndarray:
     return col.flatten().to_numpy(zero_copy_only=False).reshape(n, -1)
 
 
+def _split_episodes(table) -> tuple[dict, object]:
+    """An episodes file's table as (its columns but the stats, as lists; its stats columns, a table)."""
+    stats = [c for c in table.column_names if c.startswith("stats/")]
+    return table.drop_columns(stats).to_pydict(), table.select(stats)
+
+
+def _running_sum(start: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``start`` plus the rows of ``x`` added one at a time in order (not pairwise), so a sum split
+    anywhere into blocks gives the same bits."""
+    return np.add.accumulate(np.concatenate([start[None], x]), 0)[-1]
+
+
 class _Stats:
     """A dataset's stats of its vector features from its episodes' (min / max / mean / std /
     count and quantiles, as the episodes files hold them): min and max over the episodes; mean and
@@ -163,13 +176,12 @@ class _Stats:
                 z = np.zeros_like(mean[0])
                 a = self.s[name] = {"n": 0, "s1": z, "s2": z, "min": col["min"].min(0), "max": col["max"].max(0),
                                     "qn": None if q is None else np.zeros_like(q[0])}
-            seq = lambda start, x: np.add.accumulate(np.concatenate([start[None], x]), 0)[-1]  # noqa: E731
             a["n"] += int(col["count"][:, 0].sum())
-            a["s1"] = seq(a["s1"], cnt * mean)
-            a["s2"] = seq(a["s2"], cnt * (std ** 2 + mean ** 2))
+            a["s1"] = _running_sum(a["s1"], cnt * mean)
+            a["s2"] = _running_sum(a["s2"], cnt * (std ** 2 + mean ** 2))
             a["min"], a["max"] = np.minimum(a["min"], col["min"].min(0)), np.maximum(a["max"], col["max"].max(0))
             # a block without quantiles (datasets before them): the dataset has none
-            a["qn"] = None if a["qn"] is None or q is None else seq(a["qn"], q)
+            a["qn"] = None if a["qn"] is None or q is None else _running_sum(a["qn"], q)
 
     def as_json(self) -> dict:
         out = {}
@@ -235,8 +247,7 @@ class LeRobotWriter(_Resumable):
                                   f"writes {names} (another task or embodiment?); choose another folder")
         ep_files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         for f in ep_files:
-            table = pq.read_table(f)
-            t = table.select([c for c in table.column_names if not c.startswith("stats/")]).to_pydict()
+            t, stats = _split_episodes(pq.read_table(f))
             self.num_episodes += len(t["episode_index"])
             self.num_frames += int(sum(t["length"]))
             batches = t.get("hmg/batch") or []
@@ -244,7 +255,7 @@ class LeRobotWriter(_Resumable):
                 eps = self._written.setdefault(int(g), set())
                 if e is not None:
                     eps.add(int(e))
-            self.stats.add_table(table)
+            self.stats.add_table(stats)
             self.next_file = max(self.next_file, self._file_index(f) + 1)
         # A data file whose episodes file never landed (killed between the two) holds no counted
         # episode: remove it so the next flush can take its place.
@@ -521,6 +532,24 @@ def merge(inputs, out, num_episodes: int | None = None) -> int:
     return m.written
 
 
+class _Episode(NamedTuple):
+    """A shard's episode as a merge orders and finds it: the sort key first (the generator batch,
+    the step it ended in, its index in the batch), then where its rows and its stats are."""
+
+    batch: int
+    end_step: int
+    episode: int
+    shard: int
+    chunk: int
+    file: int
+    lo: int  # its rows: dataset_from_index, dataset_to_index of its shard
+    hi: int
+    source: int
+    env: int
+    table: int  # its episodes file (ShardMerge.ep_tables) and row there
+    row: int
+
+
 class ShardMerge:
     """:func:`merge` batch by batch, while the shards still run (the Ray launcher's): each
     :meth:`add` writes the episodes of the generator batches below ``upto`` not yet written, in
@@ -541,7 +570,11 @@ class ShardMerge:
         self.records: list[tuple] = []  # episodes read, not yet written
         self.ep_tables: list = []
         self.writer: LeRobotWriter | None = None
-        self.written = 0
+
+    @property
+    def written(self) -> int:
+        """The episodes written so far."""
+        return self.writer.num_episodes if self.writer is not None else 0
 
     def __enter__(self):
         return self
@@ -592,9 +625,9 @@ class ShardMerge:
                  for f in sorted((r / "meta" / "episodes").glob("chunk-*/file-*.parquet")) if f not in self.seen]
         for (si, f), table in zip(files, self.pool.map(lambda x: pq.read_table(x[1]), files)):
             self.seen.add(f)
-            t = table.select([c for c in table.column_names if not c.startswith("stats/")]).to_pydict()
+            t, stats = _split_episodes(table)
             ti = len(self.ep_tables)
-            self.ep_tables.append(table.select([c for c in table.column_names if c.startswith("stats/")]))
+            self.ep_tables.append(stats)
             n = len(t["episode_index"])
             batch = t.get("hmg/batch", [0] * n)
             env = t.get("hmg/env", t["episode_index"])
@@ -602,9 +635,9 @@ class ShardMerge:
             source = t.get("hmg/source", [0] * n)
             end = t.get("hmg/end_step", [0] * n)  # the generator writes a batch in finish order
             for i in range(n):
-                self.records.append((int(batch[i]), int(end[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
-                                     int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
-                                     int(t["dataset_to_index"][i]), int(source[i]), int(env[i]), ti, i))
+                self.records.append(_Episode(int(batch[i]), int(end[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
+                                             int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
+                                             int(t["dataset_to_index"][i]), int(source[i]), int(env[i]), ti, i))
 
     def add(self, upto: int | None = None):
         """Write the episodes of the batches below ``upto`` (None: all) not written yet; the
@@ -615,7 +648,7 @@ class ShardMerge:
         self._read_new()
         self.records.sort()
         cut = len(self.records) if upto is None else next(
-            (j for j, r in enumerate(self.records) if r[0] >= upto), len(self.records))
+            (j for j, r in enumerate(self.records) if r.batch >= upto), len(self.records))
         if self.num_episodes is not None:
             cut = min(cut, self.num_episodes - self.written)
         records, self.records = self.records[:cut], self.records[cut:]
@@ -633,7 +666,7 @@ class ShardMerge:
         # One output file per 256 episodes, gathered as zero-copy slices of the shards' data
         # files; each source run: ((shard, chunk, file), first row index, stop, episodes).
         groups = [records[g0:g0 + 256] for g0 in range(0, len(records), 256)]
-        group_runs = [_runs(g, lambda r: ((r[3], r[4], r[5]), r[6], r[7])) for g in groups]
+        group_runs = [_runs(g, lambda r: ((r.shard, r.chunk, r.file), r.lo, r.hi)) for g in groups]
         first_use, last_use = {}, {}
         for gi, rs in enumerate(group_runs):
             for key, *_ in rs:
@@ -648,7 +681,8 @@ class ShardMerge:
                               columns=["index", *_FEATURES])
             return t, int(t.column("index")[0].as_py()) if t.num_rows else 0
 
-        keys = ("hmg/batch", "hmg/end_step", "hmg/episode", "hmg/source", "hmg/env")
+        keys = {"hmg/batch": "batch", "hmg/end_step": "end_step", "hmg/episode": "episode", "hmg/source": "source",
+                "hmg/env": "env"}
         pending, ahead = [], 0
         for gi, (group, rs) in enumerate(zip(groups, group_runs)):
             while ahead < len(order) and first_use[order[ahead]] <= gi + self.threads:
@@ -661,15 +695,14 @@ class ShardMerge:
                 if last_use[key] == gi:
                     del reads[key]
             stats = pa.concat_tables([self.ep_tables[ti].slice(row, cnt) for ti, row, _, cnt
-                                      in _runs(group, lambda r: (r[10], r[11], r[11] + 1))])
-            extra = {k: [r[j] for r in group] for k, j in zip(keys, (0, 1, 2, 8, 9))}
-            pending.append(self.writer.append(pa.concat_tables(parts), np.array([r[7] - r[6] for r in group]), stats,
+                                      in _runs(group, lambda r: (r.table, r.row, r.row + 1))])
+            extra = {k: [getattr(r, f) for r in group] for k, f in keys.items()}
+            pending.append(self.writer.append(pa.concat_tables(parts), np.array([r.hi - r.lo for r in group]), stats,
                                               extra, pool=self.pool))
             while len(pending) > 2 * self.threads:  # the slices hold their files' tables until written
                 pending.pop(0).result()
         for f in pending:
             f.result()
-        self.written = self.writer.num_episodes
         self.writer.close()  # the metadata of what is written so far
 
     def close(self):

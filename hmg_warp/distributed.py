@@ -164,16 +164,19 @@ def run_ray(cfg: GenerateCfg) -> dict:
         pending = [task.remote(asdict(cfg), shards, n, progress) for shards in slots]
         refs = list(pending)
         names = tasks.names() if cfg.task == "all" else [cfg.task]
-        sub = {name: (lambda p, name=name: p / name) if cfg.task == "all" else (lambda p: p) for name in names}
+
+        def sub(p: pathlib.Path, name: str) -> pathlib.Path:  # a task's folder under p
+            return p / name if cfg.task == "all" else p
+
         for name in names:
-            if (sub[name](out) / "meta" / "info.json").exists():  # a resumed run merges again
+            if (sub(out, name) / "meta" / "info.json").exists():  # a resumed run merges again
                 import shutil
 
                 for d in ("meta", "data"):
-                    shutil.rmtree(sub[name](out) / d, ignore_errors=True)
+                    shutil.rmtree(sub(out, name) / d, ignore_errors=True)
         # Each task's shards are merged as they go: batch g once every batch before it has ended
         # in its shard (what the run waits for at the end is the rest).
-        merges = {name: stack.enter_context(ShardMerge([sub[name](shard_dir(out, i)) for i in range(n)], sub[name](out),
+        merges = {name: stack.enter_context(ShardMerge([sub(shard_dir(out, i), name) for i in range(n)], sub(out, name),
                                                        cfg.num_demos)) for name in names}
         merged_s = {name: 0.0 for name in names}
         bar = _progress(cfg, cfg.task, 0, total=cfg.num_demos * len(names))
@@ -218,7 +221,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
                        merge_overlapped_s=merged_s[name], merged_while_running=early, slowest_shard_s=shard_wall,
                        restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},
                        demos_per_hour=m.written / rep["wall_s"] * 3600 if rep["wall_s"] > 0 else 0.0)
-            _write_json(sub[name](out) / "stats.json", rep)
+            _write_json(sub(out, name) / "stats.json", rep)
             reports[name] = rep
     finally:
         stack.close()

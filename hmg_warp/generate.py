@@ -1234,7 +1234,7 @@ def _device_name(gen: Generator) -> str:
 
 def _build_key(cfg: GenerateCfg) -> dict:
     """What a Generator is built from: the config less the fields that may differ between the
-    shards (and resumes) of one run."""
+    shards (and resumes) of one run, but the device (a Generator lives on one)."""
     from hmg_warp.datasets import MERGE_IGNORED
 
     return {k: v for k, v in asdict(cfg).items() if k not in MERGE_IGNORED or k == "device"}
