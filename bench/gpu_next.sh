@@ -13,9 +13,12 @@
 # planning_small (the same at PLAN_SAMPLES=64 candidates: the base's 20 ms target against success),
 # losplit (issue 3: physics / torch env / policy / update time of a training iteration),
 # collision (issue 4), reduce (issue 4: the kernels' row reductions, bench/collision_reduce.py), ik_kernels
-# (issue 5: the IK's normal equations and LM step alone, bench/ik_kernels.py), tasks (issue 7), merge (issue 10:
+# (issue 5: the IK's normal equations and LM step alone, bench/ik_kernels.py), tasks (issue 7), warm (the generator's kernels compiled, nothing timed), merge (issue 10:
 # bench/dataset_merge.py; MERGE_BASE=<an older datasets.py> also runs that one), ray (issue 10; on a fresh
-# machine its plain warm-up compiles the generator's kernels and had not ended after 313 s on an H200: a call of its own; needs Ray: bench/gpu_ray_bundle.sh packs it for one
+# machine its plain warm-up compiles the generator's kernels, 283 s on an H200: compile in a call before,
+# or carry a kernel cache that WARPCACHE=1 left in $OUT: its parts in .gpu/wc, one call
+# `mkdir -p /tmp/warpcache && cat .gpu/wc/warpcache.* | xz -dc | tar -x -C /tmp`; sm_90, H100 and H200 alike;
+# the ray step then fits in one call; needs Ray: bench/gpu_ray_bundle.sh packs it for one
 # extra call, or build the whole bundle from
 # a pyproject whose dependencies include ray):
 #   mkdir /tmp/proj && cd /tmp/proj && git init -q && sed -e '/imageio-ffmpeg/d' \
@@ -48,5 +51,11 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
         timeout "${MERGE_S:-150}" python bench/dataset_merge.py --episodes "${MERGE_EPS:-4096}" --frames "${MERGE_FRAMES:-400}" \
           --repeats 2 ${m:+--module $m} --out "$OUT/dataset_merge${m:+_base}.json" >> "$OUT/merge.log" 2>&1; done; tail -4 "$OUT/merge.log" ;;
     tasks) timeout 200 python bench/tasks.py --out "$OUT/tasks.json" > "$OUT/tasks.log" 2>&1; tail -12 "$OUT/tasks.log" ;;
+    warm) timeout "${WARM_S:-420}" python -c "from hmg_warp.generate import GenerateCfg as C, generate as g
+g(C(task='push_button', num_envs=4096, progress=False, num_demos=1, max_attempts=4096, out='/tmp/warm0'))" \
+        > "$OUT/warm.log" 2>&1; tail -2 "$OUT/warm.log" ;;  # compiles the generator's kernels (283 s, H200)
   esac
 done
+# WARPCACHE=1: the kernel cache comes back in $OUT (xz parts of 15 MiB) for a later machine's call
+[ -n "${WARPCACHE:-}" ] && tar -C /tmp -cf - warpcache | xz -T0 -6 | split -b 15M -d - "$OUT/warpcache.tar.xz." \
+  && ls -la "$OUT"/warpcache.*

@@ -76,45 +76,59 @@ def _shard_cfg(cfg: GenerateCfg, i: int, n: int, task: str) -> GenerateCfg:
     return replace(cfg, ray=False, shard=f"{i}/{n}", out=str(out), resume=True, progress=False)
 
 
-def _run_slot(cfg_dict: dict, shards: list[int], n: int, progress) -> dict[int, dict]:
-    """Body of one Ray task: shards ``shards`` of ``n`` in turn (:func:`shard_slots`), task by
-    task, each task's Generator built once for all of them; every batch reported to
-    ``progress``. Returns {shard: {task: stats}}."""
-    import ray
+def _need(roots: list[pathlib.Path], g: int, num_demos: int) -> int | None:
+    """How many episodes of batch g the merged dataset takes, from every shard's ended batches
+    (``batch_written`` in its stats.json; shard ``j``'s folder ``roots[j]``): ``num_demos`` less
+    those of the batches before g once all of them have ended, 0 once those that have ended
+    hold ``num_demos``, else None (the whole batch: what it yields may be needed)."""
+    ended: dict[int, int] = {}
+    for r in roots:
+        with contextlib.suppress(FileNotFoundError):
+            ended.update((int(k), int(v)) for k, v in json.loads((r / "stats.json").read_text())
+                         .get("batch_written", {}).items())
+    have = sum(v for k, v in ended.items() if k < g)
+    if have >= num_demos:
+        return 0
+    return num_demos - have if all(h in ended for h in range(g)) else None
 
+
+def _starts(root: pathlib.Path) -> pathlib.Path:
+    return root / "shards" / "starts"
+
+
+def _run_slot(cfg_dict: dict, shards: list[int], n: int) -> dict[int, dict]:
+    """Body of one Ray task: shards ``shards`` of ``n`` (:func:`shard_slots`), task by task,
+    one batch of each in turn (in batch order, as one process runs them), each task's
+    Generator built once for all of them; each batch takes what :func:`_need` says the merged
+    dataset lacks, so the shards together run the batches one process would. Returns
+    {shard: {task: stats}}."""
     from hmg_warp.generate import task_list
 
     cfg = GenerateCfg(**cfg_dict)
-    for i in shards:
-        ray.get(progress.started.remote(i, os.getpid()))
+    out = pathlib.Path(cfg.out)
+    with _starts(out).open("a") as f:  # the launcher counts a shard's restarts here
+        f.writelines(f"{i} {os.getpid()}\n" for i in shards)
     reports: dict[int, dict] = {i: {} for i in shards}
     keep: dict = {}
     for task, skipped in task_list(cfg):
-        for i in shards:
-            if skipped:
+        if skipped:
+            for i in shards:
                 reports[i][task] = {"task": task, "skipped": skipped}
-                continue
-            rep = generate(_shard_cfg(cfg, i, n, task), keep=keep,
-                           on_batch=lambda t, r, i=i: progress.update.remote(i, t, r))
-            reports[i].update(rep)
+            continue
+        roots = [pathlib.Path(_shard_cfg(cfg, j, n, task).out) for j in range(n)]
+        live = list(shards)
+        while live:
+            for i in list(live):
+                asked: list = []
+
+                def budget(g: int) -> int | None:  # this call runs one batch, the next of shard i
+                    asked.append(0 if asked else _need(roots, g, cfg.num_demos))
+                    return asked[-1]
+
+                reports[i].update(generate(_shard_cfg(cfg, i, n, task), keep=keep, budget=budget))
+                if not asked or asked[0] == 0:  # none needed (or its attempts spent): shard i is done
+                    live.remove(i)
     return reports
-
-
-class _ProgressState:
-    """What the shards reported: the latest stats per (shard, task) and each shard's starts."""
-
-    def __init__(self):
-        self.reports: dict[tuple[int, str], dict] = {}
-        self.starts: dict[int, list[int]] = {}
-
-    def started(self, shard: int, pid: int):
-        self.starts.setdefault(shard, []).append(pid)
-
-    def update(self, shard: int, task: str, rep: dict):
-        self.reports[(shard, task)] = rep
-
-    def snapshot(self) -> dict:
-        return {"reports": dict(self.reports), "starts": {k: list(v) for k, v in self.starts.items()}}
 
 
 def shard_slots(n: int, num_gpus: int, cpu: bool) -> list[list[int]]:
@@ -123,6 +137,23 @@ def shard_slots(n: int, num_gpus: int, cpu: bool) -> list[list[int]]:
     per shard, side by side on the cluster's cores."""
     slots = n if cpu else min(n, num_gpus)
     return [list(range(j, n, slots)) for j in range(slots)]
+
+
+def shard_starts(out: pathlib.Path) -> dict[int, list[int]]:
+    """The worker pids each shard of the Ray run in ``out`` started in, in order."""
+    starts: dict[int, list[int]] = {}
+    with contextlib.suppress(FileNotFoundError):
+        for line in _starts(out).read_text().splitlines():
+            i, pid = (int(v) for v in line.split())
+            starts.setdefault(i, []).append(pid)
+    return starts
+
+
+def _read_json(path: pathlib.Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
 
 
 def run_ray(cfg: GenerateCfg) -> dict:
@@ -155,13 +186,14 @@ def run_ray(cfg: GenerateCfg) -> dict:
         if gpus and have < cfg.num_gpus:
             raise ValueError(f"--num-gpus {cfg.num_gpus}: the Ray cluster has {have:g} GPUs; pass a smaller "
                              "--num-gpus or --device cpu")
-        import uuid
-
-        progress = ray.remote(num_cpus=0)(_ProgressState).options(name=f"hmg_progress-{uuid.uuid4().hex[:8]}").remote()
+        # What the shards did comes from their folders: stats.json after each batch, and a line
+        # in shards/starts each time a task starts (a restarted one again).
+        _starts(out).parent.mkdir(parents=True, exist_ok=True)
+        _starts(out).unlink(missing_ok=True)
         # max_calls=0: a GPU worker is kept for the next task (Ray's default for a function
         # declared with GPUs starts a new process, imports and CUDA context included, for each).
         task = ray.remote(max_calls=0)(_run_slot).options(num_gpus=gpus, num_cpus=1, max_retries=cfg.ray_retries)
-        pending = [task.remote(asdict(cfg), shards, n, progress) for shards in slots]
+        pending = [task.remote(asdict(cfg), shards, n) for shards in slots]
         refs = list(pending)
         names = tasks.names() if cfg.task == "all" else [cfg.task]
 
@@ -183,16 +215,17 @@ def run_ray(cfg: GenerateCfg) -> dict:
         shown, restarts = 0, 0
         while pending:
             _, pending = ray.wait(pending, timeout=1.0)
-            snap = ray.get(progress.snapshot.remote())
+            now = {(i, name): r for name in names for i in range(n)
+                   if (r := _read_json(sub(shard_dir(out, i), name) / "stats.json")) is not None}
             for name in names:
                 # shard i has ended its batches i + n k for k < next_batch_k
-                upto = min(i + n * int(snap["reports"].get((i, name), {}).get("next_batch_k", 0)) for i in range(n))
+                upto = min(i + n * int(now.get((i, name), {}).get("next_batch_k", 0)) for i in range(n))
                 t = time.time()
                 merges[name].add(upto)
                 merged_s[name] += time.time() - t
-            rep = {**_combine(snap["reports"].values(), cfg, t0), "task": cfg.task}
+            rep = {**_combine(now.values(), cfg, t0), "task": cfg.task}
             done = min(rep["written"], bar.total)
-            now_restarts = sum(len(v) - 1 for v in snap["starts"].values())
+            now_restarts = sum(len(v) - 1 for v in shard_starts(out).values())
             if (done, now_restarts) != (shown, restarts):
                 if bar.bar is not None:
                     bar.bar.set_description(f"{cfg.task} x{n} shards"
@@ -200,7 +233,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
                 bar.update(done - shown, rep)
                 shown, restarts = done, now_restarts
         shard_reports = {i: r for slot in ray.get(refs) for i, r in slot.items()}  # raises once retries are spent
-        starts = ray.get(progress.snapshot.remote())["starts"]
+        starts = shard_starts(out)
         bar.close()
         reports = {}
         for name in names:

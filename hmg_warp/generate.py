@@ -1240,7 +1240,8 @@ def _build_key(cfg: GenerateCfg) -> dict:
     return {k: v for k, v in asdict(cfg).items() if k not in MERGE_IGNORED or k == "device"}
 
 
-def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, keep: dict | None = None) -> dict:
+def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, keep: dict | None = None,
+              budget=None) -> dict:
     from hmg_warp.datasets import make_writer
 
     task_cfg = GenerateCfg(**{**asdict(cfg), "task": task})
@@ -1265,6 +1266,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
     attempts, successes = int(prev.get("attempts", 0)), int(prev.get("successes", 0))
     failures = {n: int(prev.get("failures", {}).get(n, 0)) for n in FAILURES}
     split = {k: float(v) for k, v in prev.get("time_split_s", {}).items()}
+    batch_written = {str(k): int(v) for k, v in prev.get("batch_written", {}).items()}  # ended batches
     wall0 = float(prev.get("wall_s", 0.0))
     max_attempts = cfg.max_attempts or max(20 * cfg.num_demos, cfg.num_envs * cfg.episodes_per_env)
     # Batch g draws everything from default_rng([seed, g]): a resumed run continues with the
@@ -1290,8 +1292,20 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
     last = writer.last_batch()
     if last is not None:
         next_k = max(next_k, (last - shard_i) // shard_n)
-    # A shard writes whole batches (the merge takes the first num_demos in batch order).
-    quota = cfg.num_demos if shard_n == 1 else -(-cfg.num_demos // shard_n)
+    # budget(g): how many episodes of batch g the dataset takes (None: all it yields; 0: none,
+    # and none of a later batch's: the run stops). A run alone knows: num_demos less what its
+    # earlier batches wrote. A shard on its own writes whole batches, its share of num_demos
+    # (the merge takes the first num_demos in batch order); the Ray launcher passes a budget
+    # from every shard's ended batches (hmg_warp.distributed), so the shards run no more than
+    # one process would.
+    quota = -(-cfg.num_demos // shard_n)
+
+    def own_budget(g: int) -> int | None:
+        if shard_n == 1:
+            return max(0, cfg.num_demos - writer.num_episodes + len(writer.episodes_of(g)))
+        return None if writer.num_episodes < quota else 0
+
+    budget = budget or own_budget
     t0 = time.time()
     bar = _progress(cfg, task, writer.num_episodes)
     util = _GpuUtil(gen.wdev)
@@ -1309,12 +1323,14 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
                 "dgsr": s / a if a else 0.0, "failures": failures, "wall_s": wall,
                 "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
                 "time_split_s": split, "device": _device_name(gen), "gpu_util_mean": util.mean(),
-                "next_batch_k": next_k, "open_batch": open_batch, "cfg": asdict(cfg)}
+                "next_batch_k": next_k, "open_batch": open_batch, "batch_written": batch_written, "cfg": asdict(cfg)}
 
-    while writer.num_episodes < quota and attempts < max_attempts:
+    while attempts < max_attempts:
         g = shard_i + shard_n * next_k
-        sink = _Sink(gen, writer, g, cfg.flush_s, cfg.num_demos if shard_n == 1 else None,
-                     on_flush=lambda n, live: bar.update(n, report(live), live=True))
+        need = budget(g)
+        if need == 0:
+            break
+        sink = _Sink(gen, writer, g, cfg.flush_s, need, on_flush=lambda n, live: bar.update(n, report(live), live=True))
         try:
             batch = gen.run_batch(np.random.default_rng([cfg.seed, g]), on_episodes=sink)
         finally:
@@ -1325,6 +1341,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
              "failures": {n: int(counts[i + 1]) for i, n in enumerate(FAILURES)}}
         tally(c)
         open_batch = None if len(reason) == len(batch.reason) else {"k": next_k, **c}
+        batch_written[str(g)] = sink.in_batch
         next_k += 1
         batch.timing["writing"] = sink.seconds
         for k, v in batch.timing.items():
@@ -1346,16 +1363,17 @@ class _Sink:
     """Writes batch ``g``'s successful episodes as their envs finish (``on_episodes`` of
     :meth:`Generator.run_batch`), in finish order (``hmg/end_step``, the batch's control step
     they ended in, then episode), gathered into one write per ``flush_s``; skips those a killed
-    run already wrote; with ``num_demos`` stops the batch once the dataset has them.
+    run already wrote; with ``need`` stops the batch once the dataset has that many of its
+    episodes (those a killed run wrote included).
 
     The episodes are copied off the device here, and written by one writer thread, in order,
     while the batch goes on (parquet and HDF5 writing release the GIL). A write's error is
     raised here at the next call. :meth:`close` waits for every write."""
 
-    def __init__(self, gen: Generator, writer, g: int, flush_s: float, num_demos: int | None, on_flush=None):
+    def __init__(self, gen: Generator, writer, g: int, flush_s: float, need: int | None, on_flush=None):
         from concurrent.futures import ThreadPoolExecutor
 
-        self.gen, self.writer, self.g, self.flush_s, self.num_demos = gen, writer, g, flush_s, num_demos
+        self.gen, self.writer, self.g, self.flush_s, self.need = gen, writer, g, flush_s, need
         self.on_flush, self.batch = on_flush, None  # on_flush(n written, the batch so far)
         self.skip = writer.episodes_of(g)
         self.pending: list = []
@@ -1363,9 +1381,9 @@ class _Sink:
                                                       "hmg/end_step")}
         self.since = time.perf_counter()
         self.seconds, self.written = 0.0, 0
-        # Episodes in the dataset once every handed-off write lands (the writer's own count
-        # moves inside its thread).
-        self.total = writer.num_episodes
+        # The batch's episodes in the dataset once every handed-off write lands (the writer's
+        # own count moves inside its thread).
+        self.in_batch = len(self.skip)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hmg-writer")
         self._inflight: list = []
 
@@ -1374,15 +1392,15 @@ class _Sink:
         self.batch = batch
         self._collect(wait=False)
         eps = np.asarray(sorted(e for e in eps.tolist() if e not in self.skip), np.int64)
-        if self.num_demos is not None:
-            eps = eps[: max(0, self.num_demos - self.total - len(self.pending))]
+        if self.need is not None:
+            eps = eps[: max(0, self.need - self.in_batch - len(self.pending))]
         if eps.size:
             self.pending += self.gen.demos(batch, torch.as_tensor(eps))
             for k, v in (("hmg/batch", [self.g] * eps.size), ("hmg/episode", eps.tolist()),
                          ("hmg/env", batch.env[eps].tolist()), ("hmg/source", batch.source[eps].tolist()),
                          ("hmg/end_step", (batch.start[eps] + batch.length[eps]).tolist())):
                 self.meta[k] += v
-        full = self.num_demos is not None and self.total + len(self.pending) >= self.num_demos
+        full = self.need is not None and self.in_batch + len(self.pending) >= self.need
         self.seconds += time.perf_counter() - t0
         if full or time.perf_counter() - self.since >= self.flush_s:
             self.flush()
@@ -1393,7 +1411,7 @@ class _Sink:
         t0 = time.perf_counter()
         if self.pending:
             self._inflight.append(self._pool.submit(self.writer.write, self.pending, extra=self.meta))
-            self.total += len(self.pending)
+            self.in_batch += len(self.pending)
         self.pending, self.meta = [], {k: [] for k in self.meta}
         self.since = time.perf_counter()
         self.seconds += time.perf_counter() - t0
@@ -1484,13 +1502,15 @@ class _progress:
             self.bar.close()
 
 
-def generate(cfg: GenerateCfg, on_batch=None, keep: dict | None = None) -> dict:
+def generate(cfg: GenerateCfg, on_batch=None, keep: dict | None = None, budget=None) -> dict:
     """Run the generator; returns {task: stats} (the same figures as each task's stats.json).
     ``on_batch(task, stats)`` is called after every batch; ``cfg.ray`` runs it on Ray
     (:func:`hmg_warp.distributed.run_ray`). ``keep``: a dict passed to several calls; it holds
     the last task's Generator, which a later call whose config differs only in the fields a
     shard or a resume may change (``--shard``, ``--out``, ``--num-demos``, ...) uses instead of
-    building its own (a Ray worker runs its GPU's shards in turn this way)."""
+    building its own (a Ray worker runs its GPU's shards in turn this way). ``budget(g)``: how
+    many episodes of batch g the dataset takes (None: every one; 0: none, and the run stops);
+    default: up to ``num_demos`` (a shard: whole batches up to its share)."""
     cfg.validate()
     if cfg.ray:
         from hmg_warp.distributed import run_ray
@@ -1499,7 +1519,7 @@ def generate(cfg: GenerateCfg, on_batch=None, keep: dict | None = None) -> dict:
     wp.config.log_level = wp.LOG_WARNING
     out = pathlib.Path(cfg.out)
     if cfg.task != "all":
-        return {cfg.task: _run_task(cfg, cfg.task, out, on_batch, keep)}
+        return {cfg.task: _run_task(cfg, cfg.task, out, on_batch, keep, budget)}
     reports = {}
     for task, skipped in task_list(cfg):
         if skipped:

@@ -19,20 +19,21 @@ KW = dict(task="push_button", num_envs=1, episodes_per_env=1, num_demos=4, devic
           progress=False)
 
 
-def _kill_first_shard_after_one_batch(stop: threading.Event, killed: list):
-    """Find the launcher's progress actor, wait for shard 0's first batch, SIGKILL its worker."""
-    import ray
+def _kill_first_shard_after_one_batch(out: pathlib.Path, stop: threading.Event, killed: list):
+    """Wait for shard 0's first batch (its stats.json), SIGKILL its worker (shards/starts)."""
+    import json
 
-    actor = None
+    from hmg_warp.distributed import shard_dir, shard_starts
+
     while not stop.is_set() and not killed:
-        if actor is None:
-            names = [a for a in ray.util.list_named_actors() if a.startswith("hmg_progress")]
-            actor = ray.get_actor(names[0]) if names else None
-        if actor is not None:
-            snap = ray.get(actor.snapshot.remote())
-            if any(s == 0 for s, _ in snap["reports"]) and snap["starts"].get(0):
-                os.kill(snap["starts"][0][-1], signal.SIGKILL)
-                killed.append(snap["starts"][0][-1])
+        try:
+            ended = json.loads((shard_dir(out, 0) / "stats.json").read_text())["next_batch_k"] >= 1
+        except (FileNotFoundError, json.JSONDecodeError):
+            ended = False
+        pids = shard_starts(out).get(0)
+        if ended and pids:
+            os.kill(pids[-1], signal.SIGKILL)
+            killed.append(pids[-1])
         time.sleep(0.2)
 
 
@@ -57,7 +58,8 @@ def test_ray_shards_with_a_killed_worker_equal_one_process(tmp_path, one_process
 
     _ray_init(ray)
     stop, killed = threading.Event(), []
-    killer = threading.Thread(target=_kill_first_shard_after_one_batch, args=(stop, killed), daemon=True)
+    killer = threading.Thread(target=_kill_first_shard_after_one_batch, args=(tmp_path / "ray", stop, killed),
+                              daemon=True)
     killer.start()
     try:
         rep = generate(GenerateCfg(out=str(tmp_path / "ray"), ray=True, num_shards=2, **KW))["push_button"]
@@ -94,9 +96,32 @@ def test_ray_shards_in_turn_merge_while_running(tmp_path, one_process, monkeypat
     finally:
         ray.shutdown()
     assert rep["written"] == 4 and rep["merged_while_running"] > 0, rep
+    # one batch of each shard in turn, each taking what the dataset lacks: the batches one process runs
+    import json
+
+    assert rep["attempts"] == json.loads((one_process / "stats.json").read_text())["attempts"], rep
     one, merged = read_lerobot(one_process), read_lerobot(tmp_path / "ray")
     for k in ("action", "observation.state", "episode_index", "index"):
         np.testing.assert_array_equal(one[k], merged[k], err_msg=k)
+
+
+def test_need_counts_the_ended_batches_of_every_shard(tmp_path):
+    """What batch g of a Ray run takes: num_demos less the batches before it, once they have all
+    ended; 0 once the ended ones hold num_demos; None (all it yields) while one before it runs."""
+    import json
+
+    from hmg_warp.distributed import _need
+
+    roots = [tmp_path / "s0", tmp_path / "s1"]
+    for r, ended in zip(roots, ({"0": 3, "2": 2}, {"1": 4})):
+        r.mkdir()
+        (r / "stats.json").write_text(json.dumps({"batch_written": ended}))
+    assert _need(roots, 0, 10) == 10
+    assert _need(roots, 2, 10) == 3  # batches 0, 1 ended with 3 + 4
+    assert _need(roots, 3, 10) == 1
+    assert _need(roots, 4, 9) == 0 and _need(roots, 3, 9) == 0  # 0-2 hold 9
+    assert _need(roots, 4, 10) is None  # batch 3 (shard 1) has not ended
+    assert _need([tmp_path / "none"], 1, 5) is None and _need([tmp_path / "none"], 0, 5) == 5
 
 
 def test_shards_run_in_turn_one_task_per_gpu():
