@@ -4,9 +4,11 @@
     python -m hmg_warp.generate --ray --ray-address auto ...        # an existing (multi-node) cluster
 
 Shard ``I`` of ``N`` runs the generator's batches ``I, I+N, ...`` (``generate --shard I/N``)
-into ``OUT/shards/shard-I``; with more shards than GPUs a GPU runs its shards in turn, in one
-worker; a shard whose worker dies is restarted by Ray and resumes from what it already wrote
-(no batch is written twice). The shards are merged into ``OUT`` as they go (batch g once every
+into ``OUT/shards/shard-I``, each batch only what the merged dataset still lacks (so the shards
+run the batches one process runs, but for those still running on other GPUs when it fills);
+with more shards than GPUs a GPU runs its shards one batch each in turn, in one worker; a shard
+whose worker dies is restarted by Ray and resumes from what it already wrote (no batch is
+written twice). The shards are merged into ``OUT`` as they go (batch g once every
 batch before it has ended; ``hmg_warp.datasets.ShardMerge``) and the rest at the end: the
 dataset one process with the same seed writes.
 ``OUT`` must be on a filesystem every node sees. Ray is an optional extra: ``pip install
