@@ -46,14 +46,13 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
     ik_kernels) timeout 150 python bench/ik_kernels.py --out "$OUT/ik_kernels.json" > "$OUT/ik_kernels.log" 2>&1; tail -12 "$OUT/ik_kernels.log" ;;
     reduce) timeout 150 python bench/collision_reduce.py --out "$OUT/collision_reduce.json" > "$OUT/collision_reduce.log" 2>&1; tail -14 "$OUT/collision_reduce.log" ;;
     collision) timeout 120 python bench/collision.py --out "$OUT/collision.json" > "$OUT/collision.log" 2>&1; tail -12 "$OUT/collision.log" ;;
-    ray) timeout "${RAY_S:-570}" python bench/ray_overhead.py --out "$OUT/ray_overhead.json" > "$OUT/ray.log" 2>&1; tail -4 "$OUT/ray.log" ;;
+    ray) timeout "${RAY_S:-570}" python bench/ray_overhead.py ${RAY_ARGS:-} --out "$OUT/ray_overhead.json" > "$OUT/ray.log" 2>&1; tail -4 "$OUT/ray.log" ;;
     merge) for m in "" ${MERGE_BASE:-}; do  # the merge alone; MERGE_BASE: another commit's datasets.py, the same run
         timeout "${MERGE_S:-150}" python bench/dataset_merge.py --episodes "${MERGE_EPS:-4096}" --frames "${MERGE_FRAMES:-400}" \
           --repeats 2 ${m:+--module $m} --out "$OUT/dataset_merge${m:+_base}.json" >> "$OUT/merge.log" 2>&1; done; tail -4 "$OUT/merge.log" ;;
     tasks) timeout 200 python bench/tasks.py --out "$OUT/tasks.json" > "$OUT/tasks.log" 2>&1; tail -12 "$OUT/tasks.log" ;;
-    warm) timeout "${WARM_S:-420}" python -c "from hmg_warp.generate import GenerateCfg as C, generate as g
-g(C(task='push_button', num_envs=4096, progress=False, num_demos=1, max_attempts=4096, out='/tmp/warm0'))" \
-        > "$OUT/warm.log" 2>&1; tail -2 "$OUT/warm.log" ;;  # compiles the generator's kernels (283 s, H200)
+    warm) timeout "${WARM_S:-420}" python bench/cold_start.py --workers "${WARM_WORKERS:-16}" --out "$OUT/cold_start.json" \
+        > "$OUT/warm.log" 2>&1; tail -2 "$OUT/warm.log" ;;  # compiles the generator's kernels (283 s on one thread, H200)
   esac
 done
 # WARPCACHE=1: the kernel cache comes back in $OUT (xz parts of 15 MiB) for a later machine's call
