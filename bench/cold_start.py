@@ -55,7 +55,7 @@ def main():
     res["total_s"] = res["load_modules_s"] + res["first_batch_s"]
     print(f"first batch (one demo) {res['first_batch_s']:.1f} s; total {res['total_s']:.1f} s", flush=True)
     if a.out:
-        save_json(a.out, res)
+        save_json(res, a.out)
 
 
 if __name__ == "__main__":
