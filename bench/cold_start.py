@@ -8,12 +8,18 @@ mujoco_warp on N threads (``--workers 0`` skips that step). Then it times the wa
 bench/ray_overhead.py runs, one batch stopped at its first demo. That batch still compiles what
 the first step did not reach, such as kernels built for a model at run time. Nothing else is
 timed, so the run doubles as the ``warm`` step of bench/gpu_next.sh.
+
+On this project's CPU machine (2 cores, ``--device cpu --num-envs 2``, empty caches) the
+compiles took 75.3 s with 2 threads and 75.1 s serially
+(``bench/results/cold_start_cpu_2cores.json``): the threads compiled modules the run never
+loads, and the run's own model-specialised kernels still compile one after another.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
 
 from _common import command_line, save_json
@@ -49,8 +55,9 @@ def main():
     res["load_modules_s"] = time.time() - t0
     print(f"modules compiled on {a.workers} threads: {res['load_modules_s']:.1f} s", flush=True)
     t0 = time.time()
-    generate(GenerateCfg(task=a.task, num_envs=a.num_envs, device=a.device, progress=False, num_demos=1,
-                         max_attempts=a.num_envs, out="/tmp/cold_start_warm"))
+    with tempfile.TemporaryDirectory() as out:
+        generate(GenerateCfg(task=a.task, num_envs=a.num_envs, device=a.device, progress=False, num_demos=1,
+                             max_attempts=a.num_envs, out=out))
     res["first_batch_s"] = time.time() - t0
     res["total_s"] = res["load_modules_s"] + res["first_batch_s"]
     print(f"first batch (one demo) {res['first_batch_s']:.1f} s; total {res['total_s']:.1f} s", flush=True)
