@@ -83,11 +83,8 @@ def _need(roots: list[pathlib.Path], g: int, num_demos: int) -> int | None:
     (``batch_written`` in its stats.json; shard ``j``'s folder ``roots[j]``): ``num_demos`` less
     those of the batches before g once all of them have ended, 0 once those that have ended
     hold ``num_demos``, else None (the whole batch: what it yields may be needed)."""
-    ended: dict[int, int] = {}
-    for r in roots:
-        with contextlib.suppress(FileNotFoundError):
-            ended.update((int(k), int(v)) for k, v in json.loads((r / "stats.json").read_text())
-                         .get("batch_written", {}).items())
+    ended = {int(k): int(v) for r in roots
+             for k, v in (_read_json(r / "stats.json") or {}).get("batch_written", {}).items()}
     have = sum(v for k, v in ended.items() if k < g)
     if have >= num_demos:
         return 0
