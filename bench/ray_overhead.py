@@ -52,7 +52,7 @@ def main():
     t0 = time.time()
     plain = generate(GenerateCfg(**kw, num_demos=a.num_demos, out=str(work / "plain")))[a.task]
     plain_s = time.time() - t0
-    _say(f"plain {plain_s:.1f} s")
+    _say(f"plain {plain_s:.1f} s (build {plain.get('build_s', 0):.1f} s)")
     total = dict(kw, num_envs=a.num_envs * a.shards)
     if a.same_total:
         generate(GenerateCfg(**total, num_demos=1, max_attempts=total["num_envs"], out=str(work / "warm_plain_total")))
@@ -80,7 +80,7 @@ def main():
            "device": plain["device"], "plain": {"wall_s": plain_s, "written": plain["written"],
                                                 "attempts": plain["attempts"], "demos_per_hour": plain_rate,
                                                 "dgsr": plain["dgsr"],
-                                                "generator_wall_s": plain.get("wall_s")},
+                                                "generator_wall_s": plain.get("wall_s"), "build_s": plain.get("build_s")},
            "plain_same_total_envs": {"num_envs": total["num_envs"], "wall_s": plain_total_s,
                                      "written": plain_total["written"], "demos_per_hour": total_rate,
                                      "dgsr": plain_total["dgsr"]} if a.same_total else None,
@@ -89,14 +89,17 @@ def main():
                    "dgsr": rayrep["dgsr"], "shards": a.shards, "restarts": rayrep.get("restarts"),
                    "merge_s": rayrep.get("merge_s"), "merge_overlapped_s": rayrep.get("merge_overlapped_s"),
                    "slowest_shard_s": rayrep.get("slowest_shard_s"),
-                   "rest_s": ray_s - rayrep.get("merge_s", 0.0) - rayrep.get("slowest_shard_s", 0.0)},
+                   "rest_s": ray_s - rayrep.get("merge_s", 0.0) - rayrep.get("slowest_shard_s", 0.0),
+                   # the rest, in part: to the task's start, the builds in it, its return to the driver
+                   **{k: rayrep.get(k) for k in ("launch_s", "builds_s", "return_s")}},
            "lost_throughput": 1.0 - ray_rate / plain_rate if plain_rate else None,
            "lost_throughput_vs_same_total_envs": 1.0 - ray_rate / total_rate if total_rate else None,
            "target": "<= 0.05"}
     print(f"plain {plain_rate:,.0f} demos/h ({plain_s:.1f} s), Ray x{a.shards} {ray_rate:,.0f} demos/h "
           f"({ray_s:.1f} s: slowest GPU's shards {rayrep.get('slowest_shard_s', 0):.1f} s, merge "
           f"{rayrep.get('merge_s', 0):.1f} s after them and {rayrep.get('merge_overlapped_s', 0):.1f} s while they ran, "
-          f"the rest {res['ray']['rest_s']:.1f} s): "
+          f"the rest {res['ray']['rest_s']:.1f} s, of it task start {rayrep.get('launch_s', 0):.1f} s, builds "
+          f"{rayrep.get('builds_s', 0):.1f} s, return {rayrep.get('return_s', 0):.1f} s): "
           f"lost {100 * res['lost_throughput']:.1f}% on {plain['device']}")
     if a.same_total:
         print(f"plain at {total['num_envs']} envs {total_rate:,.0f} demos/h ({plain_total_s:.1f} s): Ray lost "

@@ -30,6 +30,7 @@ def _map_source_tree():
             spec = _ilu.spec_from_file_location(name, init, submodule_search_locations=[str(init.parent)])
             mod = _ilu.module_from_spec(spec)
             _sys.modules[name] = mod
+            globals()[sub] = mod  # hmg_warp.kernels as an attribute too, as an import of a subpackage binds it
             spec.loader.exec_module(mod)
 
 

@@ -81,12 +81,13 @@ def _shard_cfg(cfg: GenerateCfg, i: int, n: int, task: str) -> GenerateCfg:
 def _need(roots: list[pathlib.Path], g: int, num_demos: int) -> int | None:
     """How many episodes of batch g the merged dataset takes, from every shard's ended batches
     (``batch_written`` in its stats.json; shard ``j``'s folder ``roots[j]``): ``num_demos`` less
-    those of the batches before g once all of them have ended, 0 once those that have ended
-    hold ``num_demos``, else None (the whole batch: what it yields may be needed)."""
+    those of the batches before g once all of them have ended, 0 once those that have ended up
+    to g (g itself, stopped at what it took) hold ``num_demos``, else None (the whole batch:
+    what it yields may be needed)."""
     ended = {int(k): int(v) for r in roots
              for k, v in (_read_json(r / "stats.json") or {}).get("batch_written", {}).items()}
     have = sum(v for k, v in ended.items() if k < g)
-    if have >= num_demos:
+    if have + ended.get(g, 0) >= num_demos:
         return 0
     return num_demos - have if all(h in ended for h in range(g)) else None
 
@@ -103,6 +104,7 @@ def _run_slot(cfg_dict: dict, shards: list[int], n: int) -> dict[int, dict]:
     {shard: {task: stats}}."""
     from hmg_warp.generate import task_list
 
+    slot_start = time.time()
     cfg = GenerateCfg(**cfg_dict)
     out = pathlib.Path(cfg.out)
     with _starts(out).open("a") as f:  # the launcher counts a shard's restarts here
@@ -124,7 +126,11 @@ def _run_slot(cfg_dict: dict, shards: list[int], n: int) -> dict[int, dict]:
                     asked.append(0 if asked else _need(roots, g, cfg.num_demos))
                     return asked[-1]
 
-                reports[i].update(generate(_shard_cfg(cfg, i, n, task), keep=keep, budget=budget))
+                before = reports[i].get(task, {})
+                rep = generate(_shard_cfg(cfg, i, n, task), keep=keep, budget=budget)[task]
+                # the launcher's time split: this shard's builds, over all its calls
+                reports[i][task] = {**rep, "slot_start": slot_start, "builds_s": before.get("builds_s", 0.0)
+                                    + rep["build_s"]}
                 if not asked or asked[0] == 0:  # none needed (or its attempts spent): shard i is done
                     live.remove(i)
     return reports
@@ -232,6 +238,7 @@ def run_ray(cfg: GenerateCfg) -> dict:
                 bar.update(done - shown, rep)
                 shown, restarts = done, now_restarts
         shard_reports = {i: r for slot in ray.get(refs) for i, r in slot.items()}  # raises once retries are spent
+        t_returned = time.time()
         starts = shard_starts(out)
         bar.close()
         reports = {}
@@ -248,9 +255,16 @@ def run_ray(cfg: GenerateCfg) -> dict:
             # where the launcher's wall time went: the slowest GPU's own runs (its shards' in
             # turn), the merge after them (merge_overlapped_s: merged while they ran), the rest
             # (Ray's task start, the workers' imports and model builds)
-            shard_wall = max(sum(shard_reports[i][name].get("wall_s", 0.0) for i in shards) for shards in slots)
+            # (launch_s: to the first task's start; builds_s: the slowest GPU's generator and writer
+            # builds; return_s: from its last shard's end to the driver's)
+            ran = [shard_reports[i][name] for i in range(n)]
+            slowest = max(slots, key=lambda shards: sum(shard_reports[i][name].get("wall_s", 0.0) for i in shards))
+            shard_wall = sum(shard_reports[i][name].get("wall_s", 0.0) for i in slowest)
             rep.update(task=name, written=m.written, shards=n, ray_address=cfg.ray_address, merge_s=t_merge,
                        merge_overlapped_s=merged_s[name], merged_while_running=early, slowest_shard_s=shard_wall,
+                       launch_s=min(r.get("slot_start", t0) for r in ran) - t0,
+                       builds_s=sum(shard_reports[i][name].get("builds_s", 0.0) for i in slowest),
+                       return_s=t_returned - max(r.get("at", t_returned) for r in ran),
                        restarts={str(i): len(p) - 1 for i, p in sorted(starts.items()) if len(p) > 1},
                        demos_per_hour=m.written / rep["wall_s"] * 3600 if rep["wall_s"] > 0 else 0.0)
             _write_json(sub(out, name) / "stats.json", rep)

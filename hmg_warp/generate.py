@@ -1244,6 +1244,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
               budget=None) -> dict:
     from hmg_warp.datasets import make_writer
 
+    started = time.time()
     task_cfg = GenerateCfg(**{**asdict(cfg), "task": task})
     demo_path = source_demos(task, cfg.embodiment, cfg.demo)
     for f in demo_path:
@@ -1261,6 +1262,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
         gen = Generator(task_cfg, demo_path)
         if keep is not None:
             keep.update(key=key, gen=gen)
+    build_s = time.time() - started  # the source demos, the writer, the Generator (if not kept)
     stats_path = out / "stats.json"
     prev = json.loads(stats_path.read_text()) if cfg.resume and stats_path.exists() else {}
     attempts, successes = int(prev.get("attempts", 0)), int(prev.get("successes", 0))
@@ -1273,8 +1275,9 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
     # next batch (the dataset an uninterrupted run writes), and shard I/N runs g = I, I+N, ...
     shard_i, shard_n = _parse_shard(cfg.shard)
     next_k = int(prev.get("next_batch_k", 0))
-    # A batch stopped at --num-demos (``open_batch``) is run again to the new count: its figures
-    # come off the totals, and it skips the episodes it wrote, as an uninterrupted run goes on.
+    # A batch stopped at --num-demos (``open_batch``) is run again if the dataset now takes more
+    # of it (a larger --num-demos): its figures come off the totals, and it skips the episodes it
+    # wrote, as an uninterrupted run goes on. Else it stays as it ended.
     def tally(c: dict, sign: int = 1):
         nonlocal attempts, successes
         attempts += sign * int(c["attempts"])
@@ -1285,8 +1288,6 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
     open_batch = prev.get("open_batch")
     if open_batch:
         next_k = int(open_batch["k"])
-        tally(open_batch, -1)
-        open_batch = None
     # A run killed inside a batch (or before its stats.json) wrote some of its episodes: that
     # batch runs again and skips them, so none is written twice and none goes missing.
     last = writer.last_batch()
@@ -1323,13 +1324,21 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
                 "dgsr": s / a if a else 0.0, "failures": failures, "wall_s": wall,
                 "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
                 "time_split_s": split, "device": _device_name(gen), "gpu_util_mean": util.mean(),
-                "next_batch_k": next_k, "open_batch": open_batch, "batch_written": batch_written, "cfg": asdict(cfg)}
+                "next_batch_k": next_k, "open_batch": open_batch, "batch_written": batch_written,
+                "started_at": started, "build_s": build_s, "at": time.time(), "cfg": asdict(cfg)}
 
     while attempts < max_attempts:
         g = shard_i + shard_n * next_k
         need = budget(g)
+        reopen = open_batch is not None and int(open_batch["k"]) == next_k
+        if reopen and need is not None and need <= len(writer.episodes_of(g)):
+            need = 0  # it holds what the dataset takes of it
         if need == 0:
+            next_k += int(reopen)
             break
+        if reopen:
+            tally(open_batch, -1)
+            open_batch = None
         sink = _Sink(gen, writer, g, cfg.flush_s, need, on_flush=lambda n, live: bar.update(n, report(live), live=True))
         try:
             batch = gen.run_batch(np.random.default_rng([cfg.seed, g]), on_episodes=sink)

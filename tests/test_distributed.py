@@ -96,6 +96,9 @@ def test_ray_shards_in_turn_merge_while_running(tmp_path, one_process, monkeypat
     finally:
         ray.shutdown()
     assert rep["written"] == 4 and rep["merged_while_running"] > 0, rep
+    # where the launcher's time went: disjoint parts of its wall time
+    assert min(rep["launch_s"], rep["builds_s"], rep["return_s"]) >= 0, rep
+    assert rep["launch_s"] + rep["builds_s"] + rep["slowest_shard_s"] + rep["merge_s"] <= rep["wall_s"], rep
     # one batch of each shard in turn, each taking what the dataset lacks: the batches one process runs
     import json
 
@@ -120,8 +123,35 @@ def test_need_counts_the_ended_batches_of_every_shard(tmp_path):
     assert _need(roots, 2, 10) == 3  # batches 0, 1 ended with 3 + 4
     assert _need(roots, 3, 10) == 1
     assert _need(roots, 4, 9) == 0 and _need(roots, 3, 9) == 0  # 0-2 hold 9
+    assert _need(roots, 2, 9) == 0  # batch 2 ended with what it took: it runs no more
     assert _need(roots, 4, 10) is None  # batch 3 (shard 1) has not ended
     assert _need([tmp_path / "none"], 1, 5) is None and _need([tmp_path / "none"], 0, 5) == 5
+
+
+def test_a_slot_stops_once_a_batch_stopped_short_fills_the_dataset(tmp_path, monkeypatch):
+    """The body of a GPU's Ray task, in this process: batch 0 (2 episodes) is stopped at
+    num_demos=1, shard 1 then needs nothing, and shard 0's next turn runs nothing: the batch
+    stopped short stays as it ended (its figures kept), the slot returns."""
+    from dataclasses import asdict
+
+    import hmg_warp.distributed as dist
+
+    calls = []
+
+    def counted(cfg, keep=None, budget=None):
+        assert len(calls) < 4, f"the slot keeps running batches: {calls}"
+        rep = generate(cfg, keep=keep, budget=budget)["push_button"]
+        calls.append((cfg.shard, rep["attempts"], rep["written"], rep["next_batch_k"], rep["open_batch"]))
+        return {"push_button": rep}
+
+    monkeypatch.setattr(dist, "generate", counted)
+    cfg = GenerateCfg(out=str(tmp_path / "ray"), **{**KW, "num_envs": 2, "num_demos": 1})
+    (tmp_path / "ray" / "shards").mkdir(parents=True)  # the launcher's
+    reports = dist._run_slot(asdict(cfg), [0, 1], 2)
+    assert [c[0] for c in calls] == ["0/2", "1/2", "0/2"], calls
+    assert calls[2][1:] == calls[0][1:] and calls[0][2:4] == (1, 1), calls  # shard 0: one batch, one episode
+    assert calls[1][1:4] == (0, 0, 0), calls  # shard 1 ran no batch
+    assert reports[0]["push_button"]["written"] == 1
 
 
 def test_shards_run_in_turn_one_task_per_gpu():

@@ -95,6 +95,10 @@ def test_generate_push_button_on_cpu(tmp_path):
     batches = [b for t in eps for b in t["hmg/batch"]]
     if rep1["open_batch"] and batches == [0, 0]:  # both of batch 0's episodes succeeded
         assert (rep2["attempts"], rep2["successes"], rep2["open_batch"]) == (2, 2, None), rep2
+    # Resumed at the same count, the run is complete: no batch runs again, its figures stay.
+    rep3 = generate(cfg2)["push_button"]
+    keys = ("written", "attempts", "successes", "next_batch_k", "open_batch", "batch_written")
+    assert {k: rep3[k] for k in keys} == {k: rep2[k] for k in keys}, (rep2, rep3)
     data = read_lerobot(out2)
     np.testing.assert_array_equal(data["index"], np.arange(len(data["index"])))
     assert sorted(set(data["episode_index"].tolist())) == [0, 1]
