@@ -25,6 +25,8 @@
 #     -e 's/^    "tqdm>=4.60",/    "tqdm>=4.60", "ray>=2.40",/' /work/main/pyproject.toml > pyproject.toml \
 #     && ../shared/tools/gpu-bundle --project /tmp/proj --data <g1 dir>:g1
 set -uo pipefail
+# one OpenMP thread, as `python -m hmg_warp.generate` sets it (figures before 2026-12-25 ran with the default)
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 export PYTHONUNBUFFERED=1 HMG_G1_DIR=${HMG_G1_DIR:-/tmp/gpu-data/g1} HMG_CACHE_DIR=/tmp/hmg-cache
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi -L

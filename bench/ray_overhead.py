@@ -15,9 +15,14 @@ Needs Ray on the GPU machine (bundle it with ../shared/tools/gpu-bundle: pip ext
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import shutil
 import time
+
+# the plain process runs as `python -m hmg_warp.generate` does (its default; Ray's workers get
+# one thread from Ray): set before numpy and torch are imported
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from _common import command_line, save_json
 

@@ -42,9 +42,16 @@ copied to the host once, when it ends successfully.
 
 from __future__ import annotations
 
+import os
+
+if __name__ == "__main__":
+    # One OpenMP thread for the host-side numpy/torch work, read when they are imported (an
+    # H200 machine's 16 cores: 8192 push_button demos at 4096 envs took 33.2 s against 58.4 s
+    # with the default threads, bench/ray_overhead.py at f3e82ea). Ray workers get it from Ray.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import contextlib
 import json
-import os
 import pathlib
 import sys
 import time
