@@ -199,6 +199,7 @@ class _Resumable:
     """What a writer found on resume: the generator batches and their episodes it holds."""
 
     _written: dict[int, set[int]]  # generator batch -> its episodes (``hmg/episode``)
+    _held: dict[int, list[int]]  # generator batch -> [episodes, frames] of it held (found and written)
 
     def last_batch(self) -> int | None:
         """The highest generator batch (``hmg/batch``) among the episodes found on resume."""
@@ -207,6 +208,24 @@ class _Resumable:
     def episodes_of(self, batch: int) -> set[int]:
         """The episodes (``hmg/episode``) of generator batch ``batch`` found on resume."""
         return set(self._written.get(batch, ()))
+
+    def frames_of(self, batch: int) -> int:
+        """The frames of generator batch ``batch``'s episodes this dataset holds."""
+        return self._held.get(batch, [0, 0])[1]
+
+    def place(self, batch: int, episodes: int, frames: int):
+        """Where generator batch ``batch`` starts in the dataset its shards merge into (the
+        episodes and frames of the batches before it); HDF5 parts carry no indices."""
+
+    def _count(self, batches, lengths):
+        """Counts in episodes of generator batches ``batches`` (one each) of ``lengths`` frames."""
+        if batches is None or not len(batches):
+            return
+        b, inv, n = np.unique(np.asarray(batches, dtype=np.int64), return_inverse=True, return_counts=True)
+        f = np.bincount(inv, weights=np.asarray(lengths, dtype=np.float64))
+        for g, ng, fg in zip(b.tolist(), n.tolist(), f.tolist()):
+            h = self._held.setdefault(g, [0, 0])
+            h[0], h[1] = h[0] + ng, h[1] + int(fg)
 
 
 class LeRobotWriter(_Resumable):
@@ -230,7 +249,7 @@ class LeRobotWriter(_Resumable):
                               "choose an empty folder")
         _check_writable(self.root)
         self.num_episodes, self.num_frames, self.next_file = 0, 0, 0
-        self._written = {}
+        self._written, self._held, self._placed = {}, {}, {}
         self.stats = _Stats()
         if info.exists():
             self._reopen(json.loads(info.read_text()))
@@ -255,6 +274,7 @@ class LeRobotWriter(_Resumable):
                 eps = self._written.setdefault(int(g), set())
                 if e is not None:
                     eps.add(int(e))
+            self._count(batches, t["length"])
             self.stats.add_table(stats)
             self.next_file = max(self.next_file, self._file_index(f) + 1)
         # A data file whose episodes file never landed (killed between the two) holds no counted
@@ -321,20 +341,82 @@ class LeRobotWriter(_Resumable):
         for key, v in (extra or {}).items():
             if len(v) != E:
                 raise ValueError(f"extra[{key!r}]: {len(v)} values for {E} episodes")
-        k = self.next_file
         lengths = np.asarray(lengths, dtype=np.int64)
         ends = np.cumsum(lengths)
         rows = int(ends[-1])
-        start = self.num_frames
-        ep = self.num_episodes + np.arange(E, dtype=np.int64)
+        ep0, start = self._first(extra)
         table = features.select(list(_FEATURES))
         for name, col in (("frame_index", np.arange(rows, dtype=np.int64) - np.repeat(ends - lengths, lengths)),
-                          ("episode_index", np.repeat(ep, lengths)),
+                          ("episode_index", np.repeat(ep0 + np.arange(E, dtype=np.int64), lengths)),
                           ("index", start + np.arange(rows, dtype=np.int64)),
                           ("task_index", np.zeros(rows, dtype=np.int64))):
             table = table.append_column(name, pa.array(col))
+        k, ep_table = self._add_episodes(ep0, start, lengths, stats, extra)
+
+        def write():
+            # No dictionary pages: generated episodes never repeat a float, so pyarrow's attempt
+            # at one per column only costs (256 distinct push_button episodes on 2 CPU cores,
+            # alternated against the writer with them: 2.4-3.4 vs 4.3-4.7 ms an episode, 44 vs
+            # 49 MB; bench/dataset_write.py).
+            _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p, use_dictionary=False))
+            _write_atomic(self._path("episodes", k), lambda p: pq.write_table(ep_table, p))
+
+        return self._run(write, pool)
+
+    def adopt(self, src, lengths: np.ndarray, stats, extra: dict[str, list] | None = None, pool=None):
+        """Append the episodes of ``src``, another LeRobot dataset's data file whose rows already
+        carry this dataset's next episode and frame indices (a shard's batch written where the
+        merge places it, :meth:`place`), as this dataset's next data file: hard-linked (copied
+        where the filesystem has no links), not read or written again. The caller vouches for
+        the indices; ``lengths``, ``stats``, ``extra`` and ``pool`` as in :meth:`append`."""
+        import shutil
+
+        import pyarrow.parquet as pq
+
+        lengths = np.asarray(lengths, dtype=np.int64)
+        if not len(lengths):
+            return
+        k, ep_table = self._add_episodes(self.num_episodes, self.num_frames, lengths, stats, extra)
+
+        def write():
+            dst = self._path("data", k)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            dst.unlink(missing_ok=True)
+            try:
+                os.link(src, dst)
+            except OSError:  # no hard links here (or another filesystem): a plain copy, still no re-encoding
+                _write_atomic(dst, lambda p: shutil.copyfile(src, p))
+            _write_atomic(self._path("episodes", k), lambda p: pq.write_table(ep_table, p))
+
+        return self._run(write, pool)
+
+    def _first(self, extra: dict[str, list] | None) -> tuple[int, int]:
+        """The first episode and frame index of the next episodes: this dataset's next, or where
+        :meth:`place` put their generator batch (in the dataset the shards merge into)."""
+        b = (extra or {}).get("hmg/batch")
+        if b is not None and len(b) and int(b[0]) in self._placed and all(int(x) == int(b[0]) for x in b):
+            g = int(b[0])
+            e0, f0 = self._placed[g]
+            return e0 + self._held.get(g, [0, 0])[0], f0 + self.frames_of(g)
+        return self.num_episodes, self.num_frames
+
+    def place(self, batch: int, episodes: int, frames: int):
+        """Number generator batch ``batch``'s episodes and rows from ``episodes`` and ``frames`` on,
+        where the merge of the shards puts them, so the merge links its data files instead of
+        rewriting them (:meth:`adopt`); such a shard dataset's indices are the merged one's."""
+        self._placed[int(batch)] = (int(episodes), int(frames))
+
+    def _add_episodes(self, ep0: int, start: int, lengths: np.ndarray, stats, extra) -> tuple[int, object]:
+        """The next data file's index and its episodes table (episodes from ``ep0``, rows from
+        ``start``); counts them in."""
+        import pyarrow as pa
+
+        E = len(lengths)
+        k = self.next_file
+        ends = np.cumsum(lengths)
         chunk, file = k // CHUNK_SIZE, k % CHUNK_SIZE
-        eps = {"episode_index": pa.array(ep), "tasks": pa.array([[self._task_string()]] * E),
+        eps = {"episode_index": pa.array(ep0 + np.arange(E, dtype=np.int64)),
+               "tasks": pa.array([[self._task_string()]] * E),
                "length": pa.array(lengths), "dataset_from_index": pa.array(start + ends - lengths),
                "dataset_to_index": pa.array(start + ends)}
         for key, v in (("data/chunk_index", chunk), ("data/file_index", file), ("meta/episodes/chunk_index", chunk),
@@ -346,18 +428,13 @@ class LeRobotWriter(_Resumable):
         for key, v in (extra or {}).items():
             ep_table = ep_table.append_column(key, pa.array(v))
         self.stats.add_table(stats)
+        self._count((extra or {}).get("hmg/batch"), lengths)
         self.next_file += 1
         self.num_episodes += E
-        self.num_frames = start + rows
+        self.num_frames += int(ends[-1])
+        return k, ep_table
 
-        def write():
-            # No dictionary pages: generated episodes never repeat a float, so pyarrow's attempt
-            # at one per column only costs (256 distinct push_button episodes on 2 CPU cores,
-            # alternated against the writer with them: 2.4-3.4 vs 4.3-4.7 ms an episode, 44 vs
-            # 49 MB; bench/dataset_write.py).
-            _write_atomic(self._path("data", k), lambda p: pq.write_table(table, p, use_dictionary=False))
-            _write_atomic(self._path("episodes", k), lambda p: pq.write_table(ep_table, p))
-
+    def _run(self, write, pool):
         if pool is not None:
             return pool.submit(write)
         write()
@@ -409,13 +486,16 @@ class HDF5Writer(_Resumable):
         _check_writable(self.root)
         for f in self.parts.glob("*.tmp") if self.parts.exists() else []:
             f.unlink()
-        self.num_episodes = sum(len(load(f)) for f in existing)
+        self.num_episodes = 0
         self.next_file = 1 + max((int(f.stem.split("-")[1]) for f in existing), default=-1)
         # part-<n>-b<batch>.hdf5: the generator batch of the part; its /data attrs "hmg/episode"
         # (JSON) its episodes, for resume
-        self._written = {}
+        self._written, self._held = {}, {}
         for f in existing:
+            demos = load(f)
+            self.num_episodes += len(demos)
             if "-b" in f.stem:
+                self._count([int(f.stem.split("-b")[1])] * len(demos), [len(d.time) for d in demos])
                 with h5py.File(f, "r") as h:
                     eps = json.loads(h["data"].attrs.get("hmg/episode", "[]"))
                 self._written.setdefault(int(f.stem.split("-b")[1]), set()).update(int(e) for e in eps)
@@ -433,6 +513,7 @@ class HDF5Writer(_Resumable):
             tag = f"-b{extra['hmg/batch'][0]}"
             attrs["hmg/episode"] = json.dumps([int(e) for e in extra.get("hmg/episode", [])])
         save(self.parts / f"part-{self.next_file:05d}{tag}.hdf5", demos, attrs=attrs)
+        self._count((extra or {}).get("hmg/batch"), [len(d.time) for d in demos])
         self.next_file += 1
         self.num_episodes += len(demos)
         return len(demos)
@@ -548,6 +629,7 @@ class _Episode(NamedTuple):
     env: int
     table: int  # its episodes file (ShardMerge.ep_tables) and row there
     row: int
+    index: int  # its episode_index in its shard (the merged one's where the shard was placed)
 
 
 class ShardMerge:
@@ -637,14 +719,12 @@ class ShardMerge:
             for i in range(n):
                 self.records.append(_Episode(int(batch[i]), int(end[i]), int(episode[i]), si, int(t["data/chunk_index"][i]),
                                              int(t["data/file_index"][i]), int(t["dataset_from_index"][i]),
-                                             int(t["dataset_to_index"][i]), int(source[i]), int(env[i]), ti, i))
+                                             int(t["dataset_to_index"][i]), int(source[i]), int(env[i]), ti, i,
+                                             int(t["episode_index"][i])))
 
     def add(self, upto: int | None = None):
         """Write the episodes of the batches below ``upto`` (None: all) not written yet; the
         caller vouches that those batches have ended in every shard."""
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
         self._read_new()
         self.records.sort()
         cut = len(self.records) if upto is None else next(
@@ -663,8 +743,46 @@ class ShardMerge:
             self.writer = LeRobotWriter(self.out, h0.get("task", "task"), h0.get("embodiment", "floating"), props,
                                         self.base["fps"], robot_type=self.base.get("robot_type", "unitree_g1"),
                                         config=cfg)
-        # One output file per 256 episodes, gathered as zero-copy slices of the shards' data
-        # files; each source run: ((shard, chunk, file), first row index, stop, episodes).
+        keys = {"hmg/batch": "batch", "hmg/end_step": "end_step", "hmg/episode": "episode", "hmg/source": "source",
+                "hmg/env": "env"}
+        pending: list = []
+        for adopt, recs in self._segments(records):
+            if adopt:  # a shard's whole data file, its rows already numbered as here: linked
+                r0 = recs[0]
+                src = self.roots[r0.shard] / "data" / _FILE.format(chunk=r0.chunk, file=r0.file)
+                pending.append(self.writer.adopt(src, np.array([r.hi - r.lo for r in recs]), self.ep_tables[r0.table],
+                                                 {k: [getattr(r, f) for r in recs] for k, f in keys.items()},
+                                                 pool=self.pool))
+            else:
+                self._rewrite(recs, keys, pending)
+        for f in pending:
+            f.result()
+        self.writer.close()  # the metadata of what is written so far
+
+    def _segments(self, records) -> list[tuple[bool, list]]:
+        """``records`` (in merged order) cut into runs to link (True: a shard's whole data file,
+        in its order, whose episode and frame indices are those the merged dataset gives them) and
+        runs to rewrite (False)."""
+        e, f, at = self.writer.num_episodes, self.writer.num_frames, 0
+        out: list[tuple[bool, list]] = []
+        for ti, row, stop, cnt in _runs(records, lambda r: (r.table, r.row, r.row + 1)):
+            recs, at = records[at:at + cnt], at + cnt
+            whole = (row == 0 and stop == self.ep_tables[ti].num_rows and recs[0].index == e and recs[0].lo == f
+                     and all(b.lo == a.hi for a, b in zip(recs, recs[1:])))
+            if whole or not out or out[-1][0]:
+                out.append((whole, list(recs)))
+            else:
+                out[-1][1].extend(recs)
+            e, f = e + cnt, f + sum(r.hi - r.lo for r in recs)
+        return out
+
+    def _rewrite(self, records, keys, pending):
+        """Writes ``records`` anew: one output file per 256 episodes, gathered as zero-copy slices
+        of the shards' data files (read ahead on the pool)."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        # each source run: ((shard, chunk, file), first row index, stop, episodes)
         groups = [records[g0:g0 + 256] for g0 in range(0, len(records), 256)]
         group_runs = [_runs(g, lambda r: ((r.shard, r.chunk, r.file), r.lo, r.hi)) for g in groups]
         first_use, last_use = {}, {}
@@ -681,9 +799,7 @@ class ShardMerge:
                               columns=["index", *_FEATURES])
             return t, int(t.column("index")[0].as_py()) if t.num_rows else 0
 
-        keys = {"hmg/batch": "batch", "hmg/end_step": "end_step", "hmg/episode": "episode", "hmg/source": "source",
-                "hmg/env": "env"}
-        pending, ahead = [], 0
+        ahead = 0
         for gi, (group, rs) in enumerate(zip(groups, group_runs)):
             while ahead < len(order) and first_use[order[ahead]] <= gi + self.threads:
                 reads[order[ahead]] = self.pool.submit(read, order[ahead])
@@ -701,9 +817,6 @@ class ShardMerge:
                                               extra, pool=self.pool))
             while len(pending) > 2 * self.threads:  # the slices hold their files' tables until written
                 pending.pop(0).result()
-        for f in pending:
-            f.result()
-        self.writer.close()  # the metadata of what is written so far
 
     def close(self):
         self.pool.shutdown()

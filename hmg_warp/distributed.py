@@ -10,7 +10,9 @@ with more shards than GPUs a GPU runs its shards one batch each in turn, in one 
 whose worker dies is restarted by Ray and resumes from what it already wrote (no batch is
 written twice). The shards are merged into ``OUT`` as they go (batch g once every
 batch before it has ended; ``hmg_warp.datasets.ShardMerge``) and the rest at the end: the
-dataset one process with the same seed writes.
+dataset one process with the same seed writes. A batch that starts once every batch before it
+has ended (on one GPU, each) is written with the merged dataset's indices, so the merge links
+its files instead of rewriting them.
 ``OUT`` must be on a filesystem every node sees. Ray is an optional extra: ``pip install
 hmg_warp[ray]``.
 
@@ -92,6 +94,21 @@ def _need(roots: list[pathlib.Path], g: int, num_demos: int) -> int | None:
     return num_demos - have if all(h in ended for h in range(g)) else None
 
 
+def _offset(roots: list[pathlib.Path], g: int) -> tuple[int, int] | None:
+    """Where batch g starts in the merged dataset, (episodes, frames) of the batches before it,
+    once all of them have ended (``batch_written``, ``batch_frames`` in the shards' stats.json);
+    else None."""
+    written: dict[int, int] = {}
+    frames: dict[int, int] = {}
+    for r in roots:
+        st = _read_json(r / "stats.json") or {}
+        written.update((int(k), int(v)) for k, v in st.get("batch_written", {}).items())
+        frames.update((int(k), int(v)) for k, v in st.get("batch_frames", {}).items())
+    if not all(h in written and h in frames for h in range(g)):
+        return None
+    return sum(written[h] for h in range(g)), sum(frames[h] for h in range(g))
+
+
 def _starts(root: pathlib.Path) -> pathlib.Path:
     return root / "shards" / "starts"
 
@@ -100,8 +117,9 @@ def _run_slot(cfg_dict: dict, shards: list[int], n: int) -> dict[int, dict]:
     """Body of one Ray task: shards ``shards`` of ``n`` (:func:`shard_slots`), task by task,
     one batch of each in turn (in batch order, as one process runs them), each task's
     Generator built once for all of them; each batch takes what :func:`_need` says the merged
-    dataset lacks, so the shards together run the batches one process would. Returns
-    {shard: {task: stats}}."""
+    dataset lacks, so the shards together run the batches one process would, and where the
+    batches before it have all ended it is written with the merged dataset's indices
+    (:func:`_offset`), so the merge links its files. Returns {shard: {task: stats}}."""
     from hmg_warp.generate import task_list
 
     slot_start = time.time()
@@ -127,7 +145,8 @@ def _run_slot(cfg_dict: dict, shards: list[int], n: int) -> dict[int, dict]:
                     return asked[-1]
 
                 before = reports[i].get(task, {})
-                rep = generate(_shard_cfg(cfg, i, n, task), keep=keep, budget=budget)[task]
+                rep = generate(_shard_cfg(cfg, i, n, task), keep=keep, budget=budget,
+                               place=lambda g: _offset(roots, g))[task]
                 # the launcher's time split: this shard's builds, over all its calls
                 reports[i][task] = {**rep, "slot_start": slot_start, "builds_s": before.get("builds_s", 0.0)
                                     + rep["build_s"]}

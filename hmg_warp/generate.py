@@ -1248,7 +1248,7 @@ def _build_key(cfg: GenerateCfg) -> dict:
 
 
 def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, keep: dict | None = None,
-              budget=None) -> dict:
+              budget=None, place=None) -> dict:
     from hmg_warp.datasets import make_writer
 
     started = time.time()
@@ -1276,6 +1276,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
     failures = {n: int(prev.get("failures", {}).get(n, 0)) for n in FAILURES}
     split = {k: float(v) for k, v in prev.get("time_split_s", {}).items()}
     batch_written = {str(k): int(v) for k, v in prev.get("batch_written", {}).items()}  # ended batches
+    batch_frames = {str(k): int(v) for k, v in prev.get("batch_frames", {}).items()}  # and their frames
     wall0 = float(prev.get("wall_s", 0.0))
     max_attempts = cfg.max_attempts or max(20 * cfg.num_demos, cfg.num_envs * cfg.episodes_per_env)
     # Batch g draws everything from default_rng([seed, g]): a resumed run continues with the
@@ -1332,6 +1333,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
                 "demos_per_hour": writer.num_episodes / wall * 3600 if wall > 0 else 0.0,
                 "time_split_s": split, "device": _device_name(gen), "gpu_util_mean": util.mean(),
                 "next_batch_k": next_k, "open_batch": open_batch, "batch_written": batch_written,
+                "batch_frames": batch_frames,
                 "started_at": started, "build_s": build_s, "at": time.time(), "cfg": asdict(cfg)}
 
     while attempts < max_attempts:
@@ -1346,6 +1348,9 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
         if reopen:
             tally(open_batch, -1)
             open_batch = None
+        at = place(g) if place is not None else None
+        if at is not None:
+            writer.place(g, *at)
         sink = _Sink(gen, writer, g, cfg.flush_s, need, on_flush=lambda n, live: bar.update(n, report(live), live=True))
         try:
             batch = gen.run_batch(np.random.default_rng([cfg.seed, g]), on_episodes=sink)
@@ -1358,6 +1363,7 @@ def _run_task(cfg: GenerateCfg, task: str, out: pathlib.Path, on_batch=None, kee
         tally(c)
         open_batch = None if len(reason) == len(batch.reason) else {"k": next_k, **c}
         batch_written[str(g)] = sink.in_batch
+        batch_frames[str(g)] = writer.frames_of(g)
         next_k += 1
         batch.timing["writing"] = sink.seconds
         for k, v in batch.timing.items():
@@ -1518,7 +1524,7 @@ class _progress:
             self.bar.close()
 
 
-def generate(cfg: GenerateCfg, on_batch=None, keep: dict | None = None, budget=None) -> dict:
+def generate(cfg: GenerateCfg, on_batch=None, keep: dict | None = None, budget=None, place=None) -> dict:
     """Run the generator; returns {task: stats} (the same figures as each task's stats.json).
     ``on_batch(task, stats)`` is called after every batch; ``cfg.ray`` runs it on Ray
     (:func:`hmg_warp.distributed.run_ray`). ``keep``: a dict passed to several calls; it holds
@@ -1526,7 +1532,10 @@ def generate(cfg: GenerateCfg, on_batch=None, keep: dict | None = None, budget=N
     shard or a resume may change (``--shard``, ``--out``, ``--num-demos``, ...) uses instead of
     building its own (a Ray worker runs its GPU's shards in turn this way). ``budget(g)``: how
     many episodes of batch g the dataset takes (None: every one; 0: none, and the run stops);
-    default: up to ``num_demos`` (a shard: whole batches up to its share)."""
+    default: up to ``num_demos`` (a shard: whole batches up to its share). ``place(g)``: where
+    batch g starts in the dataset the shards merge into, (episodes, frames) before it, or None
+    where not known yet; a placed batch's rows carry those indices, so the merge links its
+    files instead of rewriting them (:meth:`hmg_warp.datasets.LeRobotWriter.place`)."""
     cfg.validate()
     if cfg.ray:
         from hmg_warp.distributed import run_ray
@@ -1535,7 +1544,7 @@ def generate(cfg: GenerateCfg, on_batch=None, keep: dict | None = None, budget=N
     wp.config.log_level = wp.LOG_WARNING
     out = pathlib.Path(cfg.out)
     if cfg.task != "all":
-        return {cfg.task: _run_task(cfg, cfg.task, out, on_batch, keep, budget)}
+        return {cfg.task: _run_task(cfg, cfg.task, out, on_batch, keep, budget, place)}
     reports = {}
     for task, skipped in task_list(cfg):
         if skipped:

@@ -113,7 +113,7 @@ def test_hdf5_writer_parts_merge_and_resume(tmp_path, demo):
         w.write([_short(demo, 9, 0.0)] * 2, extra={"hmg/batch": [1, 2], "hmg/episode": [3, 3]})
     assert not (tmp_path / "demos.hdf5").exists()  # parts are durable; the merge comes at close
     w2 = HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0, resume=True)
-    assert w2.num_episodes == 2
+    assert w2.num_episodes == 2 and w2.frames_of(1) == 21  # a resumed batch's frames, for the Ray merge
     assert (w2.last_batch(), w2.episodes_of(1), w2.episodes_of(0)) == (1, {0, 5}, set())
     w2.write([_short(demo, 12, 2.0)])
     w2.close()
@@ -121,6 +121,82 @@ def test_hdf5_writer_parts_merge_and_resume(tmp_path, demo):
     assert [d.num_samples for d in got] == [10, 11, 12]
     with pytest.raises(OutputError, match="--resume"):
         HDF5Writer(tmp_path, "push_button", "floating", ["button_panel"], 50.0)
+
+
+def _shard(root, demo, batch, lengths, shift, shard, place=None, files=(2, 1)):
+    """A shard's dataset as the generator writes it: batch ``batch``'s episodes in finish order,
+    ``files`` episodes a data file, placed in the merged dataset at ``place``."""
+    w = LeRobotWriter(root, "push_button", "floating", ["button_panel"], 50.0, config={"shard": shard})
+    if place is not None:
+        w.place(batch, *place)
+    i = 0
+    for n in files:
+        eps = list(range(i, i + n))
+        w.write([_short(demo, lengths[e], shift + e) for e in eps],
+                extra={"hmg/batch": [batch] * n, "hmg/episode": eps, "hmg/env": eps, "hmg/source": [0] * n,
+                       "hmg/end_step": [10 * (e + 1) for e in eps]})
+        i += n
+    w.close()
+    return w
+
+
+def test_a_placed_shard_merges_by_links_into_the_same_dataset(tmp_path, demo):
+    """Shards whose batches were written where the merge puts them (``place``: the Ray launcher's
+    shards once the batches before theirs have ended) are merged by linking their data files:
+    the dataset is the one a merge of unplaced shards rewrites, to the bit; a file whose indices
+    do not fit (a wrong place), or cut by num_episodes, is rewritten instead."""
+    import os
+
+    from hmg_warp.datasets import ShardMerge, merge
+
+    def files(root):
+        return sorted((root / "data").rglob("*.parquet"))
+
+    def episodes(root):
+        t = pq.read_table(sorted((root / "meta/episodes").rglob("*.parquet"))).to_pydict()
+        return {k: v for k, v in t.items() if not k.startswith(("data/", "meta/"))}
+
+    b0, b1 = [12, 9, 14], [11, 8, 10]
+    s0 = _shard(tmp_path / "s0", demo, 0, b0, 0.0, "0/2", place=(0, 0))
+    _shard(tmp_path / "s1", demo, 1, b1, 5.0, "1/2")
+    w1 = _shard(tmp_path / "p1", demo, 1, b1, 5.0, "1/2", place=(3, sum(b0)))
+    assert (s0.frames_of(0), w1.frames_of(1), w1.frames_of(0)) == (35, 29, 0)
+    # a placed shard's rows carry the merged dataset's indices, its own counts stay its own
+    got = read_lerobot(tmp_path / "p1")
+    np.testing.assert_array_equal(got["index"], sum(b0) + np.arange(29))
+    assert (w1.num_episodes, w1.num_frames) == (3, 29) and sorted(set(got["episode_index"].tolist())) == [3, 4, 5]
+    assert merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "rewritten") == 6
+    assert merge([tmp_path / "s0", tmp_path / "p1"], tmp_path / "linked") == 6
+    want, have = read_lerobot(tmp_path / "rewritten"), read_lerobot(tmp_path / "linked")
+    for k in want:
+        np.testing.assert_array_equal(want[k], have[k], err_msg=k)
+    assert episodes(tmp_path / "linked") == episodes(tmp_path / "rewritten")
+    for k in ("stats.json", "info.json"):
+        assert (tmp_path / "linked/meta" / k).read_text() == (tmp_path / "rewritten/meta" / k).read_text()
+    shard_files = files(tmp_path / "s0") + files(tmp_path / "p1")
+    linked = files(tmp_path / "linked")
+    assert len(linked) == 4 and all(os.path.samefile(a, b) for a, b in zip(linked, shard_files))
+    # unplaced, shard 1's files were rewritten (shard 0's batch 0 starts at 0 either way)
+    assert not any(os.path.samefile(a, b) for a in files(tmp_path / "rewritten")[2:] for b in files(tmp_path / "s1"))
+    # placed one frame off: its files are rewritten, the dataset the same
+    _shard(tmp_path / "off", demo, 1, b1, 5.0, "1/2", place=(3, sum(b0) + 1))
+    merge([tmp_path / "s0", tmp_path / "off"], tmp_path / "from_off")
+    np.testing.assert_array_equal(read_lerobot(tmp_path / "from_off")["action"], want["action"])
+    assert not any(os.path.samefile(a, b) for a in files(tmp_path / "from_off") for b in files(tmp_path / "off"))
+    # merged in two steps, the second cut inside shard 1's first file: linked up to the cut
+    with ShardMerge([tmp_path / "s0", tmp_path / "p1"], tmp_path / "cut", num_episodes=4) as m:
+        m.add(upto=1)
+        m.add()
+    cut = read_lerobot(tmp_path / "cut")
+    for k in want:
+        np.testing.assert_array_equal(want[k][:sum(b0) + b1[0]], cut[k], err_msg=k)
+    assert [os.path.samefile(a, b) for a, b in zip(files(tmp_path / "cut"), shard_files)] == [True, True, False]
+    # a placed shard resumed keeps numbering its batch from where it stopped
+    w = LeRobotWriter(tmp_path / "p1", "push_button", "floating", ["button_panel"], 50.0, resume=True)
+    w.place(1, 3, sum(b0))
+    assert w.frames_of(1) == 29
+    w.write([_short(demo, 7, 9.0)], extra={"hmg/batch": [1], "hmg/episode": [3]})
+    np.testing.assert_array_equal(read_lerobot(tmp_path / "p1")["index"], sum(b0) + np.arange(36))
 
 
 def test_read_episode_gives_back_the_demo_and_renders(tmp_path, demo):

@@ -106,6 +106,13 @@ def test_ray_shards_in_turn_merge_while_running(tmp_path, one_process, monkeypat
     one, merged = read_lerobot(one_process), read_lerobot(tmp_path / "ray")
     for k in ("action", "observation.state", "episode_index", "index"):
         np.testing.assert_array_equal(one[k], merged[k], err_msg=k)
+    # each batch ran once the one before it had ended, written where the merge puts it: the
+    # merged data files are the shards' own, linked, none rewritten
+    from hmg_warp.distributed import shard_dir
+
+    shard_files = [f for i in range(2) for f in (shard_dir(tmp_path / "ray", i) / "data").rglob("*.parquet")]
+    out_files = sorted((tmp_path / "ray/data").rglob("*.parquet"))
+    assert out_files and all(any(os.path.samefile(f, s) for s in shard_files) for f in out_files)
 
 
 def test_need_counts_the_ended_batches_of_every_shard(tmp_path):
@@ -128,6 +135,25 @@ def test_need_counts_the_ended_batches_of_every_shard(tmp_path):
     assert _need([tmp_path / "none"], 1, 5) is None and _need([tmp_path / "none"], 0, 5) == 5
 
 
+def test_offset_places_a_batch_once_the_batches_before_it_have_ended(tmp_path):
+    """Where batch g starts in the merged dataset: the episodes and frames of batches 0..g-1,
+    known once they have all ended (a stats.json without frames, an older run's: not known)."""
+    import json
+
+    from hmg_warp.distributed import _offset
+
+    roots = [tmp_path / "s0", tmp_path / "s1", tmp_path / "old"]
+    for r, st in zip(roots, ({"batch_written": {"0": 3, "2": 2}, "batch_frames": {"0": 30, "2": 25}},
+                             {"batch_written": {"1": 4}, "batch_frames": {"1": 41}},
+                             {"batch_written": {"5": 1}})):
+        r.mkdir()
+        (r / "stats.json").write_text(json.dumps(st))
+    assert _offset(roots, 0) == (0, 0) and _offset(roots, 1) == (3, 30)
+    assert _offset(roots, 2) == (7, 71) and _offset(roots, 3) == (9, 96)
+    assert _offset(roots, 4) is None  # batch 3 has not ended
+    assert _offset(roots, 6) is None  # batch 5 ended without its frames
+
+
 def test_a_slot_stops_once_a_batch_stopped_short_fills_the_dataset(tmp_path, monkeypatch):
     """The body of a GPU's Ray task, in this process: batch 0 (2 episodes) is stopped at
     num_demos=1, shard 1 then needs nothing, and shard 0's next turn runs nothing: the batch
@@ -138,9 +164,9 @@ def test_a_slot_stops_once_a_batch_stopped_short_fills_the_dataset(tmp_path, mon
 
     calls = []
 
-    def counted(cfg, keep=None, budget=None):
+    def counted(cfg, keep=None, budget=None, place=None):
         assert len(calls) < 4, f"the slot keeps running batches: {calls}"
-        rep = generate(cfg, keep=keep, budget=budget)["push_button"]
+        rep = generate(cfg, keep=keep, budget=budget, place=place)["push_button"]
         calls.append((cfg.shard, rep["attempts"], rep["written"], rep["next_batch_k"], rep["open_batch"]))
         return {"push_button": rep}
 
