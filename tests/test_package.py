@@ -24,3 +24,19 @@ def test_layout_maps_into_the_package():
 def test_public_names_resolve():
     for name in hmg_warp.__all__:
         assert getattr(hmg_warp, name) is not None, name
+
+
+def test_the_generate_cli_runs_on_one_openmp_thread():
+    """``python -m hmg_warp.generate`` sets OMP_NUM_THREADS=1 before numpy and torch load (the
+    host work ran 1.76x slower on 16 threads), unless the user set it."""
+    import os
+
+    code = ("import runpy, sys\nsys.argv = ['generate', '--help']\n"
+            "try:\n    runpy.run_module('hmg_warp.generate', run_name='__main__', alter_sys=True)\nexcept SystemExit:\n    pass\n"
+            "import torch\nprint('threads', torch.get_num_threads())")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert out.splitlines()[-1] == "threads 1", out[-500:]
+    env["OMP_NUM_THREADS"] = "3"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert out.splitlines()[-1] == "threads 3", out[-500:]
