@@ -37,6 +37,6 @@ def test_the_generate_cli_runs_on_one_openmp_thread():
     env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
     assert out.splitlines()[-1] == "threads 1", out[-500:]
-    env["OMP_NUM_THREADS"] = "3"
+    env["OMP_NUM_THREADS"] = "2"  # torch takes at most the cores
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
-    assert out.splitlines()[-1] == "threads 3", out[-500:]
+    assert out.splitlines()[-1] == f"threads {min(2, os.cpu_count())}", out[-500:]
