@@ -197,6 +197,14 @@ def test_a_placed_shard_merges_by_links_into_the_same_dataset(tmp_path, demo):
     assert w.frames_of(1) == 29
     w.write([_short(demo, 7, 9.0)], extra={"hmg/batch": [1], "hmg/episode": [3]})
     np.testing.assert_array_equal(read_lerobot(tmp_path / "p1")["index"], sum(b0) + np.arange(36))
+    # the shards deleted after the merge: the linked dataset keeps its rows
+    import shutil
+
+    for d in ("s0", "p1"):
+        shutil.rmtree(tmp_path / d)
+    have = read_lerobot(tmp_path / "linked")
+    for k in want:
+        np.testing.assert_array_equal(want[k], have[k], err_msg=k)
 
 
 def test_read_episode_gives_back_the_demo_and_renders(tmp_path, demo):
