@@ -6,7 +6,7 @@
 #   STEPS="ik loco" MINUTES=5 bash bench/gpu_next.sh
 #   RESUME=/tmp/loco/model_<it>.pt STEPS=loco MINUTES=8 bash bench/gpu_next.sh   # same machine
 # loco resumes the committed checkpoint (train/checkpoints/) unless RESUME is set ('' = fresh).
-# Steps: ik (issue 5, re-measures the coalesced IK layout), loco (issue 3: train or RESUME, then
+# Steps: ik (issue 5, re-measures the coalesced IK layout), omp (the planners at 16 and 1 OpenMP threads), loco (issue 3: train or RESUME, then
 # eval), generate (issue 8: DGSR and demos/h, HMG vs DexMimicGen+; GEN_TASKS, GEN_METHODS, GEN_ROUTE ("1 0": also without base routes) and
 # GEN_ATTEMPTS narrow it), legged (issue 8: the legged
 # generator with the policy loco just trained, else the shipped one), planning (issue 6),
@@ -42,6 +42,10 @@ for step in ${STEPS:-ik loco generate planning collision tasks}; do
         --num-envs "${LEG_ENVS:-1024}" --num-demos "${LEG_DEMOS:-1024}" --tasks ${LEG_TASKS:-push_button} \
         --out "$OUT/generate_legged.json" > "$OUT/generate_legged.log" 2>&1; tail -6 "$OUT/generate_legged.log" ;;
     planning) timeout "${PLAN_S:-360}" python bench/planning.py --out "$OUT/planning.json" > "$OUT/planning.log" 2>&1; tail -15 "$OUT/planning.log" ;;
+    omp) for t in ${OMP_COMPARE:-16 1}; do  # the planners with 16 OpenMP threads (the figures before 2026-12-25) and 1
+           OMP_NUM_THREADS=$t timeout "${OMP_S:-240}" python bench/planning.py --arm-retry-samples 0 --base-lean-samples \
+             --no-one-pass-baseline --out "$OUT/planning_omp$t.json" > "$OUT/planning_omp$t.log" 2>&1
+           echo "OMP_NUM_THREADS=$t"; tail -6 "$OUT/planning_omp$t.log"; done ;;
     planning_small) timeout "${PLAN_S:-360}" python bench/planning.py --samples "${PLAN_SAMPLES:-64}" --arm-retry-samples 0 \
         --out "$OUT/planning_s${PLAN_SAMPLES:-64}.json" > "$OUT/planning_small.log" 2>&1; tail -15 "$OUT/planning_small.log" ;;
     losplit) timeout "${SPLIT_S:-240}" python bench/loco_split.py --out "$OUT/loco_split.json" > "$OUT/loco_split.log" 2>&1; tail -22 "$OUT/loco_split.log" ;;
