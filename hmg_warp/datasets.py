@@ -196,7 +196,8 @@ class _Stats:
 
 
 class _Resumable:
-    """What a writer found on resume: the generator batches and their episodes it holds."""
+    """What a writer holds of each generator batch: the episodes found on resume, and the count
+    and frames of those found and written (where a Ray shard's next batch starts)."""
 
     _written: dict[int, set[int]]  # generator batch -> its episodes (``hmg/episode``)
     _held: dict[int, list[int]]  # generator batch -> [episodes, frames] of it held (found and written)
