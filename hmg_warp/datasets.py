@@ -744,18 +744,15 @@ class ShardMerge:
             self.writer = LeRobotWriter(self.out, h0.get("task", "task"), h0.get("embodiment", "floating"), props,
                                         self.base["fps"], robot_type=self.base.get("robot_type", "unitree_g1"),
                                         config=cfg)
-        keys = {"hmg/batch": "batch", "hmg/end_step": "end_step", "hmg/episode": "episode", "hmg/source": "source",
-                "hmg/env": "env"}
         pending: list = []
         for adopt, recs in self._segments(records):
             if adopt:  # a shard's whole data file, its rows already numbered as here: linked
                 r0 = recs[0]
                 src = self.roots[r0.shard] / "data" / _FILE.format(chunk=r0.chunk, file=r0.file)
                 pending.append(self.writer.adopt(src, np.array([r.hi - r.lo for r in recs]), self.ep_tables[r0.table],
-                                                 {k: [getattr(r, f) for r in recs] for k, f in keys.items()},
-                                                 pool=self.pool))
+                                                 _extra(recs), pool=self.pool))
             else:
-                self._rewrite(recs, keys, pending)
+                self._rewrite(recs, pending)
         for f in pending:
             f.result()
         self.writer.close()  # the metadata of what is written so far
@@ -777,7 +774,7 @@ class ShardMerge:
             e, f = e + cnt, f + sum(r.hi - r.lo for r in recs)
         return out
 
-    def _rewrite(self, records, keys, pending):
+    def _rewrite(self, records, pending):
         """Writes ``records`` anew: one output file per 256 episodes, gathered as zero-copy slices
         of the shards' data files (read ahead on the pool)."""
         import pyarrow as pa
@@ -813,14 +810,18 @@ class ShardMerge:
                     del reads[key]
             stats = pa.concat_tables([self.ep_tables[ti].slice(row, cnt) for ti, row, _, cnt
                                       in _runs(group, lambda r: (r.table, r.row, r.row + 1))])
-            extra = {k: [getattr(r, f) for r in group] for k, f in keys.items()}
             pending.append(self.writer.append(pa.concat_tables(parts), np.array([r.hi - r.lo for r in group]), stats,
-                                              extra, pool=self.pool))
+                                              _extra(group), pool=self.pool))
             while len(pending) > 2 * self.threads:  # the slices hold their files' tables until written
                 pending.pop(0).result()
 
     def close(self):
         self.pool.shutdown()
+
+
+def _extra(records) -> dict[str, list]:
+    """The generator's per-episode columns of merged ``records`` (their episodes file's ``hmg/*``)."""
+    return {f"hmg/{k}": [getattr(r, k) for r in records] for k in ("batch", "end_step", "episode", "source", "env")}
 
 
 def _runs(items, at) -> list[list]:

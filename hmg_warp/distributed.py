@@ -86,24 +86,29 @@ def _need(roots: list[pathlib.Path], g: int, num_demos: int) -> int | None:
     those of the batches before g once all of them have ended, 0 once those that have ended up
     to g (g itself, stopped at what it took) hold ``num_demos``, else None (the whole batch:
     what it yields may be needed)."""
-    ended = {int(k): int(v) for r in roots
-             for k, v in (_read_json(r / "stats.json") or {}).get("batch_written", {}).items()}
+    ended, _ = _ended(roots)
     have = sum(v for k, v in ended.items() if k < g)
     if have + ended.get(g, 0) >= num_demos:
         return 0
     return num_demos - have if all(h in ended for h in range(g)) else None
 
 
-def _offset(roots: list[pathlib.Path], g: int) -> tuple[int, int] | None:
-    """Where batch g starts in the merged dataset, (episodes, frames) of the batches before it,
-    once all of them have ended (``batch_written``, ``batch_frames`` in the shards' stats.json);
-    else None."""
+def _ended(roots: list[pathlib.Path]) -> tuple[dict[int, int], dict[int, int]]:
+    """The ended batches of every shard (shard ``j``'s folder ``roots[j]``), from their stats.json:
+    {batch: episodes written} and {batch: their frames}."""
     written: dict[int, int] = {}
     frames: dict[int, int] = {}
     for r in roots:
         st = _read_json(r / "stats.json") or {}
         written.update((int(k), int(v)) for k, v in st.get("batch_written", {}).items())
         frames.update((int(k), int(v)) for k, v in st.get("batch_frames", {}).items())
+    return written, frames
+
+
+def _offset(roots: list[pathlib.Path], g: int) -> tuple[int, int] | None:
+    """Where batch g starts in the merged dataset, (episodes, frames) of the batches before it,
+    once all of them have ended (:func:`_ended`); else None."""
+    written, frames = _ended(roots)
     if not all(h in written and h in frames for h in range(g)):
         return None
     return sum(written[h] for h in range(g)), sum(frames[h] for h in range(g))
